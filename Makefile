@@ -1,0 +1,36 @@
+# kinofleet: `make demo` runs the main job on a built-in default, `make test` runs the tests.
+# Both create (or reuse) .venv and install what they need: torch==2.13.0 first so pip takes the
+# CPU wheel, then the project with its dev extras.
+PYTHON ?= python3
+VENV ?= .venv
+PY := $(VENV)/bin/python
+STAMP := $(VENV)/.kinofleet-installed
+
+.PHONY: demo test lint bench install clean
+
+$(STAMP): pyproject.toml
+	test -x $(PY) || $(PYTHON) -m venv $(VENV)
+	$(PY) -m pip install --quiet --upgrade pip
+	$(PY) -m pip install --quiet torch==2.13.0
+	$(PY) -m pip install --quiet -e '.[dev]'
+	touch $(STAMP)
+
+install: $(STAMP)
+
+demo: $(STAMP)
+	$(VENV)/bin/kinofleet simulate demo-out/fleet --fleet paper-train --trajectories 8 --seed 0 || test -f demo-out/fleet/fleet.json
+	$(VENV)/bin/kinofleet inspect demo-out/fleet
+
+test: $(STAMP)
+	$(VENV)/bin/ruff check src tests benchmarks
+	$(VENV)/bin/python -m pytest -q
+
+lint: $(STAMP)
+	$(VENV)/bin/ruff check src tests benchmarks
+	$(VENV)/bin/ruff format --check src tests benchmarks
+
+bench: $(STAMP)
+	$(VENV)/bin/python benchmarks/bench_sim.py
+
+clean:
+	rm -rf $(VENV) demo-out .pytest_cache .ruff_cache

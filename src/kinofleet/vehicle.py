@@ -1,0 +1,157 @@
+"""Vehicles and physical configurations (paper §V-A, SPEC §1).
+
+A vehicle is data: a name, an embodiment and a configuration ``c = [alpha_m, mu_f, alpha_s]``
+(chassis-mass scale, tire friction coefficient, suspension spring-stiffness scale). The MJCF
+builder (:mod:`kinofleet.mjcf`) turns a :class:`VehicleSpec` into a MuJoCo model.
+
+    >>> spec = VehicleSpec.create("heavy", [3.0, 0.75, 1.6])
+    >>> spec.configuration
+    (3.0, 0.75, 1.6)
+    >>> parse_vehicle_arg("light=0.6,0.7,0.8").name
+    'light'
+"""
+
+from __future__ import annotations
+
+import math
+import re
+from collections.abc import Sequence
+from dataclasses import dataclass
+
+from kinofleet.errors import KinofleetError
+
+CONFIG_FIELDS: tuple[str, str, str] = ("alpha_m", "mu_f", "alpha_s")
+
+# Nominal ranges of the paper (§V-A); also the encoder's min-max normalisation ranges (SPEC §1).
+CONFIG_RANGES: dict[str, tuple[float, float]] = {
+    "alpha_m": (0.5, 4.0),
+    "mu_f": (0.6, 0.9),
+    "alpha_s": (0.6, 1.8),
+}
+
+NOMINAL_CONFIGURATION: tuple[float, float, float] = (1.0, 0.75, 1.0)
+
+EMBODIMENTS: tuple[str, ...] = ("four_wheel",)
+
+_NAME_RE = re.compile(r"^[A-Za-z0-9][A-Za-z0-9_.-]{0,63}$")
+
+
+def validate_name(name: str, where: str = "vehicle name") -> str:
+    """Return ``name`` if it is usable as a vehicle name (and a file name), else raise."""
+    if not isinstance(name, str) or not _NAME_RE.match(name):
+        raise KinofleetError(
+            f"{where}: invalid vehicle name {name!r}; expected 1-64 characters of letters, digits, "
+            "'_', '.' or '-', starting with a letter or digit"
+        )
+    return name
+
+
+def validate_configuration(
+    values: Sequence[float] | None, where: str = "configuration"
+) -> tuple[float, float, float] | None:
+    """Check a configuration: three finite, positive numbers (or ``None`` for unknown).
+
+    Values outside :data:`CONFIG_RANGES` are allowed (users explore); the encoder warns about
+    them. NaN, inf, non-positive values and a wrong length are rejected.
+    """
+    if values is None:
+        return None
+    try:
+        vals = [float(v) for v in values]
+    except (TypeError, ValueError):
+        raise KinofleetError(f"{where}: expected three numbers [alpha_m, mu_f, alpha_s], got {values!r}") from None
+    if len(vals) != 3:
+        raise KinofleetError(f"{where}: expected three numbers [alpha_m, mu_f, alpha_s], got {len(vals)}")
+    for field, v in zip(CONFIG_FIELDS, vals):
+        if not math.isfinite(v) or v <= 0.0:
+            raise KinofleetError(f"{where}: {field} must be a finite positive number, got {v!r}")
+    return (vals[0], vals[1], vals[2])
+
+
+def in_nominal_ranges(config: Sequence[float]) -> bool:
+    """Whether every entry of ``config`` lies inside :data:`CONFIG_RANGES`."""
+    return all(lo <= v <= hi for v, (lo, hi) in zip(config, CONFIG_RANGES.values()))
+
+
+@dataclass(frozen=True)
+class VehicleSpec:
+    """One vehicle of a fleet: name, embodiment and configuration (``None`` when unknown)."""
+
+    name: str
+    configuration: tuple[float, float, float] | None
+    embodiment: str = "four_wheel"
+
+    @classmethod
+    def create(
+        cls,
+        name: str,
+        configuration: Sequence[float] | None,
+        embodiment: str = "four_wheel",
+    ) -> VehicleSpec:
+        """Validated constructor (use this rather than the bare dataclass)."""
+        validate_name(name)
+        where = f"vehicle {name!r}"
+        if embodiment not in EMBODIMENTS:
+            raise KinofleetError(
+                f"{where}: unknown embodiment {embodiment!r}; expected one of {', '.join(EMBODIMENTS)}"
+            )
+        return cls(name, validate_configuration(configuration, f"{where} configuration"), embodiment)
+
+    def to_json(self) -> dict:
+        return {
+            "name": self.name,
+            "embodiment": self.embodiment,
+            "configuration": None if self.configuration is None else list(self.configuration),
+        }
+
+
+def parse_vehicle_arg(text: str) -> VehicleSpec:
+    """Parse the CLI form ``NAME=ALPHA_M,MU_F,ALPHA_S``."""
+    name, sep, rest = text.partition("=")
+    if not sep:
+        raise KinofleetError(f"--vehicle {text!r}: expected NAME=ALPHA_M,MU_F,ALPHA_S (e.g. heavy=3.0,0.75,1.6)")
+    parts = [p.strip() for p in rest.split(",")]
+    try:
+        values = [float(p) for p in parts]
+    except ValueError:
+        raise KinofleetError(f"--vehicle {text!r}: expected NAME=ALPHA_M,MU_F,ALPHA_S with three numbers") from None
+    return VehicleSpec.create(name.strip(), values)
+
+
+# --- The paper's fleets, as data --------------------------------------------------------------
+# The eight training configurations were drawn once, uniformly from CONFIG_RANGES, with
+# ``numpy.random.default_rng(20250321).uniform(lo, hi)`` per vehicle (alpha_m, mu_f, alpha_s in
+# that order) and rounded to three decimals; ``tests/test_vehicle.py`` re-draws and checks them.
+PAPER_TRAIN_SEED = 20250321
+PAPER_TRAIN: tuple[VehicleSpec, ...] = (
+    VehicleSpec("train1", (1.275, 0.885, 1.4)),
+    VehicleSpec("train2", (2.448, 0.645, 0.953)),
+    VehicleSpec("train3", (3.305, 0.713, 1.664)),
+    VehicleSpec("train4", (3.517, 0.841, 1.578)),
+    VehicleSpec("train5", (1.378, 0.782, 1.672)),
+    VehicleSpec("train6", (1.726, 0.644, 1.301)),
+    VehicleSpec("train7", (2.255, 0.633, 0.759)),
+    VehicleSpec("train8", (0.677, 0.872, 1.172)),
+)
+
+# The paper's three new vehicles (SPEC §10).
+PAPER_NEW: tuple[VehicleSpec, ...] = (
+    VehicleSpec("new1", (3.0, 0.75, 1.6)),
+    VehicleSpec("new2", (0.6, 0.7, 0.8)),
+    VehicleSpec("new3", (0.6, 0.75, 1.2)),
+)
+
+
+def draw_paper_train(seed: int = PAPER_TRAIN_SEED, n: int = 8) -> list[tuple[float, float, float]]:
+    """Re-draw the paper's training configurations (used once to write them down, and in tests)."""
+    import numpy as np
+
+    rng = np.random.default_rng(seed)
+    out = []
+    for _ in range(n):
+        vals = [round(float(rng.uniform(lo, hi)), 3) for lo, hi in CONFIG_RANGES.values()]
+        out.append((vals[0], vals[1], vals[2]))
+    return out
+
+
+NAMED_FLEETS: dict[str, tuple[VehicleSpec, ...]] = {"paper-train": PAPER_TRAIN, "paper-new": PAPER_NEW}
