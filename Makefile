@@ -18,8 +18,7 @@ $(STAMP): pyproject.toml
 install: $(STAMP)
 
 demo: $(STAMP)
-	$(VENV)/bin/kinofleet simulate demo-out/fleet --fleet paper-train --trajectories 8 --seed 0 || test -f demo-out/fleet/fleet.json
-	$(VENV)/bin/kinofleet inspect demo-out/fleet
+	$(VENV)/bin/kinofleet demo --out demo-out
 
 test: $(STAMP)
 	$(VENV)/bin/ruff check src tests benchmarks

@@ -125,11 +125,11 @@ def simulate(
         import mujoco
 
         from kinofleet.dataset import NewVehicle, add_vehicles, check_new_names
-        from kinofleet.simulator import default_workers, simulate_fleet
+        from kinofleet.simulator import check_simulation_args, simulate_fleet
 
         specs = _resolve_fleet(vehicle, fleet)
+        n_workers = check_simulation_args(trajectories, duration, workers)
         check_new_names(out_dir, [s.name for s in specs])
-        n_workers = default_workers() if workers is None else workers
         t0 = time.perf_counter()
         with _progress() as progress:
             task = progress.add_task(f"simulating ({n_workers} workers)", total=len(specs) * trajectories)
@@ -210,7 +210,198 @@ import_app = typer.Typer(
 export_app = typer.Typer(help="Export a fleet dataset's vehicle as a ROS bag.", no_args_is_help=True)
 app.add_typer(import_app, name="import")
 app.add_typer(export_app, name="export")
+
+
+def _parse_config(text: str | None):
+    """``--config A,M,S`` -> a validated configuration; absent or ``unknown`` -> None (SPEC §1)."""
+    from kinofleet.vehicle import validate_configuration
+
+    if text is None or text.strip().lower() in ("", "unknown", "none"):
+        return None
+    return validate_configuration(text.split(","), "--config")
+
+
+def _import_summary(out_dir: Path, ds, result, wall: float) -> None:
+    v = result.vehicle
+    src = v.source
+    s = ds.summary(v.spec.name)
+    table = Table(title=f"{out_dir}: vehicle {v.spec.name!r} imported in {wall:.1f} s")
+    for col in ("source", "messages", "log span", "kept", "trajectories", "discarded", "speed m/s", "velocities"):
+        table.add_column(col)
+    kind = src.get("pose_type", "csv") if src["kind"] != "csv" else "csv"
+    table.add_row(
+        f"{kind} ({len(src['files'])} file(s))", f"{result.messages:,}", f"{src['log_span_s']:.1f} s",
+        f"{src['kept_s']:.1f} s", str(len(v.steps_per_traj)),
+        f"{src['discarded_pieces']} ({src['discarded_s']:.1f} s)", _fmt_range(s["speed_mps"]), src["velocities"],
+    )  # fmt: skip
+    notes = [f"configuration {_fmt_config(v.spec.configuration)}", f"steering {src['steer_unit']}"]
+    if src.get("steer_clipped"):
+        notes.append(f"{src['steer_clipped']} steering command(s) beyond full lock clipped")
+    if "time_source" in src:
+        notes.append("time: " + ", ".join(f"{k} {t}" for k, t in src["time_source"].items()))
+    table.caption = "; ".join(notes)
+    console.print(table)
+
+
+_RATE_HELP = "Dataset rate in Hz (fleet datasets are 20 Hz)."
+_LEN_HELP = "Seconds per trajectory; a shorter remainder is kept if it holds one 16-step window."
+_GAP_HELP = "Split where poses are further apart, or the last command is older, than this (s)."
+_STEER_UNIT_HELP = "Steering value's unit: angle (rad, / --max-steer), normalized ([-1, 1]) or yaw-rate (rad/s)."
+
+
+@import_app.command("bag")
+def import_bag_cmd(
+    bags: Annotated[list[Path], typer.Argument(help="ROS 1 .bag files, ROS 2 bag folders or .mcap/.db3 files.")],
+    out: Annotated[Path, typer.Option("--out", help="Fleet dataset folder to create or append to.")],
+    vehicle: Annotated[str, typer.Option("--vehicle", help="Name of the new vehicle.")],
+    pose_topic: Annotated[
+        str, typer.Option(help="Odometry, PoseStamped, PoseWithCovarianceStamped or TransformStamped topic.")
+    ],
+    cmd_topic: Annotated[str, typer.Option(help="AckermannDriveStamped, AckermannDrive, Twist or TwistStamped topic.")],
+    config: Annotated[str | None, typer.Option(help="ALPHA_M,MU_F,ALPHA_S if known (default: unknown).")] = None,
+    rate: Annotated[float, typer.Option(help=_RATE_HELP)] = 20.0,
+    trajectory_length: Annotated[float, typer.Option(help=_LEN_HELP)] = 20.0,
+    max_gap: Annotated[float, typer.Option(help=_GAP_HELP)] = 0.2,
+    steer_field: Annotated[
+        str | None, typer.Option(help="Dotted steering field (default per type: drive.steering_angle, angular.z).")
+    ] = None,
+    speed_field: Annotated[
+        str | None, typer.Option(help="Dotted speed field (default per type: drive.speed, linear.x).")
+    ] = None,
+    steer_unit: Annotated[str | None, typer.Option(help=_STEER_UNIT_HELP + " Default per type.")] = None,
+    max_steer: Annotated[float, typer.Option(help="Steering angle at full lock, rad (steer_cmd = 1).")] = 0.45,
+    wheelbase: Annotated[float, typer.Option(help="Wheelbase in m, for yaw-rate steering.")] = 0.34,
+    time_source: Annotated[str, typer.Option(help="header (header stamps, else bag time) or bag.")] = "header",
+) -> None:
+    """Import a vehicle from ROS 1 / ROS 2 (sqlite3, MCAP) bags into a fleet dataset."""
+    with user_errors():
+        from kinofleet.dataset import add_vehicles, check_new_names
+        from kinofleet.importers.bag import BagImportOptions, import_bag
+        from kinofleet.importers.resample import ResampleOptions
+        from kinofleet.vehicle import VehicleSpec
+
+        spec = VehicleSpec.create(vehicle, _parse_config(config))
+        check_new_names(out, [spec.name])
+        options = BagImportOptions(
+            pose_topic=pose_topic, cmd_topic=cmd_topic, steer_field=steer_field, speed_field=speed_field,
+            steer_unit=steer_unit, max_steer=max_steer, wheelbase=wheelbase, time_source=time_source,
+            resample=ResampleOptions(rate_hz=rate, max_gap_s=max_gap, trajectory_length_s=trajectory_length),
+        )  # fmt: skip
+        t0 = time.perf_counter()
+        result = import_bag(bags, spec, options)
+        ds = add_vehicles(out, [result.vehicle])
+        _import_summary(out, ds, result, time.perf_counter() - t0)
+
+
+@import_app.command("csv")
+def import_csv_cmd(
+    files: Annotated[list[Path], typer.Argument(help="CSV files, one log each.")],
+    out: Annotated[Path, typer.Option("--out", help="Fleet dataset folder to create or append to.")],
+    vehicle: Annotated[str, typer.Option("--vehicle", help="Name of the new vehicle.")],
+    config: Annotated[str | None, typer.Option(help="ALPHA_M,MU_F,ALPHA_S if known (default: unknown).")] = None,
+    columns: Annotated[
+        str | None,
+        typer.Option(
+            help="FIELD=COLUMN,... renaming the default columns t,x,y,z, qw,qx,qy,qz or roll,pitch,yaw, "
+            "steer_cmd,speed_cmd [, vx,vy,vz,wx,wy,wz]."
+        ),
+    ] = None,
+    time_unit: Annotated[str, typer.Option(help="Unit of the time column: s, ms, us or ns.")] = "s",
+    angle_unit: Annotated[str, typer.Option(help="Unit of roll, pitch, yaw columns: rad or deg.")] = "rad",
+    steer_unit: Annotated[str, typer.Option(help=_STEER_UNIT_HELP)] = "normalized",
+    max_steer: Annotated[float, typer.Option(help="Steering angle at full lock, rad (steer_cmd = 1).")] = 0.45,
+    wheelbase: Annotated[float, typer.Option(help="Wheelbase in m, for yaw-rate steering.")] = 0.34,
+    rate: Annotated[float, typer.Option(help=_RATE_HELP)] = 20.0,
+    trajectory_length: Annotated[float, typer.Option(help=_LEN_HELP)] = 20.0,
+    max_gap: Annotated[float, typer.Option(help=_GAP_HELP)] = 0.2,
+) -> None:
+    """Import a vehicle from CSV logs into a fleet dataset."""
+    with user_errors():
+        from kinofleet.dataset import add_vehicles, check_new_names
+        from kinofleet.importers.commands import SteerOptions
+        from kinofleet.importers.csvlog import CsvImportOptions, import_csv, parse_columns
+        from kinofleet.importers.resample import ResampleOptions
+        from kinofleet.vehicle import VehicleSpec
+
+        spec = VehicleSpec.create(vehicle, _parse_config(config))
+        check_new_names(out, [spec.name])
+        options = CsvImportOptions(
+            columns=parse_columns(columns), time_unit=time_unit, angle_unit=angle_unit,
+            steer=SteerOptions(steer_unit, max_steer, wheelbase),
+            resample=ResampleOptions(rate_hz=rate, max_gap_s=max_gap, trajectory_length_s=trajectory_length),
+        )  # fmt: skip
+        t0 = time.perf_counter()
+        result = import_csv(files, spec, options)
+        ds = add_vehicles(out, [result.vehicle])
+        _import_summary(out, ds, result, time.perf_counter() - t0)
+
+
+@export_app.command("bag")
+def export_bag_cmd(
+    dataset: Annotated[Path, typer.Argument(help="Fleet dataset folder.")],
+    vehicle: Annotated[str, typer.Option("--vehicle", help="Vehicle to export.")],
+    out: Annotated[Path, typer.Option("--out", help="New bag: a .bag file (ros1) or a folder (ros2, mcap).")],
+    fmt: Annotated[
+        str | None, typer.Option("--format", help="ros1, ros2 (sqlite3) or mcap (default: ros1 for *.bag, else mcap).")
+    ] = None,
+    rate: Annotated[float, typer.Option(help="Message rate of both topics, Hz.")] = 100.0,
+    pose_topic: Annotated[str, typer.Option(help="Topic of the nav_msgs/Odometry poses.")] = "/odom",
+    cmd_topic: Annotated[str, typer.Option(help="Topic of the AckermannDriveStamped commands.")] = "/ackermann_cmd",
+    max_steer: Annotated[float, typer.Option(help="Steering angle at full lock, rad.")] = 0.45,
+) -> None:
+    """Write a vehicle's trajectories as a ROS bag (Odometry + AckermannDriveStamped)."""
+    with user_errors():
+        from kinofleet.exporters import export_vehicle_bag
+
+        t0 = time.perf_counter()
+        s = export_vehicle_bag(
+            dataset, vehicle, out, fmt, rate, pose_topic=pose_topic, cmd_topic=cmd_topic, max_steer=max_steer
+        )
+        table = Table(title=f"{s.path}: vehicle {vehicle!r} exported in {time.perf_counter() - t0:.1f} s")
+        for col in ("format", "trajectories", "driving", "messages", "topics"):
+            table.add_column(col)
+        table.add_row(
+            s.format, str(s.trajectories), f"{s.duration_s:.1f} s", f"{s.messages:,} at {rate:g} Hz",
+            f"{pose_topic} (nav_msgs/Odometry), {cmd_topic} (ackermann_msgs/AckermannDriveStamped)",
+        )  # fmt: skip
+        console.print(table)
+
+
 # --- end of importers and exporters -------------------------------------------------------------
+
+
+@app.command()
+def demo(
+    out: Annotated[Path, typer.Option(help="Folder for the demo's datasets (replaced on every run).")] = Path(
+        "demo-out"
+    ),
+    trajectories: Annotated[int, typer.Option(help="Trajectories per training vehicle.")] = 4,
+    seed: Annotated[int, typer.Option(help="Seed of every random draw.")] = 0,
+    workers: Annotated[int | None, typer.Option(help="Worker processes (default: all cores).")] = None,
+) -> None:
+    """The main job on a built-in default: simulate the paper's fleets and summarise them."""
+    with user_errors():
+        import shutil
+
+        from kinofleet.dataset import FleetDataset
+        from kinofleet.vehicle import PAPER_NEW, PAPER_TRAIN
+
+        for name, fleet, n in (("fleet", "paper-train", trajectories), ("new", "paper-new", 3)):
+            target = out / name
+            if target.exists():
+                if not (target / "fleet.json").is_file():
+                    raise KinofleetError(f"{target}: exists and is not a fleet dataset; remove it or pass --out")
+                shutil.rmtree(target)
+            simulate(target, [], [fleet], n, 20.0, seed, workers)
+        train, new = FleetDataset.open(out / "fleet"), FleetDataset.open(out / "new")
+        inspect(out / "fleet", False)
+        n_train = sum(v.trajectories for v in train.vehicles)
+        console.print(
+            f"Simulated the paper's {len(PAPER_TRAIN)} training vehicles ({n_train} trajectories of 20 s, "
+            f"{n_train / 3:.0f} minutes of driving) into [bold]{out / 'fleet'}[/] and its {len(PAPER_NEW)} new "
+            f"vehicles ({sum(v.trajectories for v in new.vehicles)} trajectories, one minute each) into "
+            f"[bold]{out / 'new'}[/]. Look at them with `kinofleet inspect`."
+        )
 
 
 @app.command()

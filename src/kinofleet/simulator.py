@@ -63,6 +63,7 @@ class RunOutcome:
 
     rows: np.ndarray | None
     reason: str = ""
+    throttle: np.ndarray | None = None  # (T,) last drive command of each log step, run-up included
 
 
 class VehicleSimulator:
@@ -140,7 +141,7 @@ class VehicleSimulator:
         self.reset(yaw0)
         mj.mj_step(m, d, self.settle_steps)
         lock = self.geometry.steer_lock
-        buf = np.empty((n_total, 13))  # qpos[0:7] (pos, quat), qvel[0:6] (world lin, body ang)
+        buf = np.empty((n_total, 14))  # qpos[0:7] (pos, quat), qvel[0:6] (world lin, body ang), throttle
         qpos, qvel, ctrl, sensordata = d.qpos, d.qvel, d.ctrl, d.sensordata
         steer_slice, drive, v_adr, controller = self._steer_slice, self._drive, self._v_adr, self.controller
         schedule, n_sched = self._schedule, len(self._schedule)
@@ -148,7 +149,7 @@ class VehicleSimulator:
         throttle = 0.0
         for k in range(n_total):
             buf[k, :7] = qpos[:7]
-            buf[k, 7:] = qvel[:6]
+            buf[k, 7:13] = qvel[:6]
             ctrl[steer_slice] = lock * steer[k]
             target = speed[k]
             for update, n in schedule[k % n_sched]:
@@ -156,6 +157,7 @@ class VehicleSimulator:
                     throttle = controller(target, sensordata[v_adr])
                     ctrl[drive] = throttle
                 step(m, d, n)
+            buf[k, 13] = throttle
         reason = self._failure(buf)
         if reason:
             return RunOutcome(None, reason)
@@ -167,7 +169,7 @@ class VehicleSimulator:
         rows[:, 7:13] = log[:, 7:13]
         rows[:, 13] = steer[n_runup:]
         rows[:, 14] = speed[n_runup:]
-        return RunOutcome(rows)
+        return RunOutcome(rows, throttle=buf[:, 13].copy())
 
     def _failure(self, buf: np.ndarray) -> str:
         d = self.data
@@ -254,20 +256,8 @@ def default_workers() -> int:
     return max(1, len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1))
 
 
-def simulate_fleet(
-    specs: Sequence[VehicleSpec],
-    n_trajectories: int,
-    *,
-    seed: int = 0,
-    duration: float = 20.0,
-    workers: int | None = None,
-    chunk_size: int = 4,
-    progress: Callable[[int], None] | None = None,
-) -> list[VehicleResult]:
-    """Simulate ``n_trajectories`` per vehicle in a process pool; identical for any ``workers``.
-
-    ``progress(n)`` is called after every finished chunk with the number of trajectories it held.
-    """
+def check_simulation_args(n_trajectories: int, duration: float, workers: int | None) -> int:
+    """Validate the arguments of :func:`simulate_fleet`; returns the worker count to use."""
     if n_trajectories < 1:
         raise KinofleetError(f"--trajectories: expected a positive count, got {n_trajectories}")
     if not (duration > 0 and math.isfinite(duration)) or round(duration * RATE_HZ) < 3:
@@ -275,6 +265,24 @@ def simulate_fleet(
     workers = default_workers() if workers is None else workers
     if workers < 1:
         raise KinofleetError(f"--workers: expected a positive count, got {workers}")
+    return workers
+
+
+def simulate_fleet(
+    specs: Sequence[VehicleSpec],
+    n_trajectories: int,
+    *,
+    seed: int = 0,
+    duration: float = 20.0,
+    workers: int | None = None,
+    chunk_size: int = 1,
+    progress: Callable[[int], None] | None = None,
+) -> list[VehicleResult]:
+    """Simulate ``n_trajectories`` per vehicle in a process pool; identical for any ``workers``.
+
+    ``progress(n)`` is called after every finished chunk with the number of trajectories it held.
+    """
+    workers = check_simulation_args(n_trajectories, duration, workers)
     tasks = [
         (v, list(range(i, min(i + chunk_size, n_trajectories))))
         for v in range(len(specs))
