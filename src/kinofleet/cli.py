@@ -370,6 +370,14 @@ def export_bag_cmd(
 # --- end of importers and exporters -------------------------------------------------------------
 
 
+# --- mobility representation: build-kb, neighbors, plot-latent (issue 3) ------------------------
+# --- end of mobility representation -------------------------------------------------------------
+
+
+# --- kinodynamics models, adaptation and evaluation: train, adapt, evaluate (issue 4) -----------
+# --- end of kinodynamics ------------------------------------------------------------------------
+
+
 @app.command()
 def demo(
     out: Annotated[Path, typer.Option(help="Folder for the demo's datasets (replaced on every run).")] = Path(
