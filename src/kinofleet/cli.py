@@ -227,19 +227,23 @@ def _import_summary(out_dir: Path, ds, result, wall: float) -> None:
     src = v.source
     s = ds.summary(v.spec.name)
     table = Table(title=f"{out_dir}: vehicle {v.spec.name!r} imported in {wall:.1f} s")
-    for col in ("source", "messages", "log span", "kept", "trajectories", "discarded", "speed m/s", "velocities"):
+    for col in ("vehicle", "messages", "kept", "trajectories", "dropped", "speed m/s", "velocities"):
         table.add_column(col)
-    kind = src.get("pose_type", "csv") if src["kind"] != "csv" else "csv"
     table.add_row(
-        f"{kind} ({len(src['files'])} file(s))", f"{result.messages:,}", f"{src['log_span_s']:.1f} s",
-        f"{src['kept_s']:.1f} s", str(len(v.steps_per_traj)),
-        f"{src['discarded_pieces']} ({src['discarded_s']:.1f} s)", _fmt_range(s["speed_mps"]), src["velocities"],
+        v.spec.name, f"{result.messages:,}", f"{src['kept_s']:.1f} of {src['covered_s']:.1f} s",
+        str(len(v.steps_per_traj)), f"{src['discarded_pieces']} ({src['discarded_s']:.1f} s)",
+        _fmt_range(s["speed_mps"]), src["velocities"],
     )  # fmt: skip
-    notes = [f"configuration {_fmt_config(v.spec.configuration)}", f"steering {src['steer_unit']}"]
+    if src["kind"] == "csv":
+        notes = [f"{len(src['files'])} CSV file(s), {'/'.join(src['orientation'])} orientation"]
+    else:
+        notes = [f"{src['pose_topic']} ({src['pose_type']}) + {src['cmd_topic']} ({src['cmd_type']})"]
+    unit = f"angle / {src['max_steer_rad']:g} rad" if src["steer_unit"] == "angle" else src["steer_unit"]
+    notes += [f"configuration {_fmt_config(v.spec.configuration)}", f"steering {unit}"]
     if src.get("steer_clipped"):
         notes.append(f"{src['steer_clipped']} steering command(s) beyond full lock clipped")
     if "time_source" in src:
-        notes.append("time: " + ", ".join(f"{k} {t}" for k, t in src["time_source"].items()))
+        notes.append("clock: " + ", ".join(f"{k} {t}" for k, t in src["time_source"].items()))
     table.caption = "; ".join(notes)
     console.print(table)
 
@@ -359,12 +363,10 @@ def export_bag_cmd(
             dataset, vehicle, out, fmt, rate, pose_topic=pose_topic, cmd_topic=cmd_topic, max_steer=max_steer
         )
         table = Table(title=f"{s.path}: vehicle {vehicle!r} exported in {time.perf_counter() - t0:.1f} s")
-        for col in ("format", "trajectories", "driving", "messages", "topics"):
+        for col in ("format", "trajectories", "driving", "messages"):
             table.add_column(col)
-        table.add_row(
-            s.format, str(s.trajectories), f"{s.duration_s:.1f} s", f"{s.messages:,} at {rate:g} Hz",
-            f"{pose_topic} (nav_msgs/Odometry), {cmd_topic} (ackermann_msgs/AckermannDriveStamped)",
-        )  # fmt: skip
+        table.add_row(s.format, str(s.trajectories), f"{s.duration_s:.1f} s", f"{s.messages:,} at {rate:g} Hz")
+        table.caption = f"{pose_topic} (nav_msgs/Odometry) + {cmd_topic} (ackermann_msgs/AckermannDriveStamped)"
         console.print(table)
 
 
@@ -372,6 +374,141 @@ def export_bag_cmd(
 
 
 # --- mobility representation: build-kb, neighbors, plot-latent (issue 3) ------------------------
+@app.command("build-kb")
+def build_kb(
+    fleet_dir: Annotated[Path, typer.Argument(help="Training fleet dataset.")],
+    out: Annotated[Path, typer.Option("--out", help="Knowledge-base folder to create (new or empty).")],
+    profile: Annotated[str, typer.Option(help="Encoder budget: quick, paper or paper-gpu.")] = "quick",
+    seed: Annotated[int, typer.Option(help="Seed of every random draw.")] = 0,
+    max_iters: Annotated[int | None, typer.Option("--max-iters", help="Cap on encoder iterations.")] = None,
+    encoder: Annotated[str, typer.Option(help="conditional (AdaLN, the paper's) or simple (no conditioning).")] = (
+        "conditional"
+    ),
+) -> None:
+    """Train the mobility encoder on a fleet and write a knowledge base (paper §III-B, §III-C)."""
+    with user_errors():
+        from kinofleet.encoder_training import PROFILES
+        from kinofleet.knowledge_base import build_knowledge_base
+
+        if profile not in PROFILES:
+            raise KinofleetError(f"--profile {profile!r}: expected one of {', '.join(PROFILES)}")
+        total = max_iters or PROFILES[profile].iterations
+        state = {"sep": float("nan")}
+        with _progress() as progress:
+            task = progress.add_task("encoder", total=total)
+
+            def on_step(rec: dict) -> None:
+                if "separation" in rec:
+                    state["sep"] = rec["separation"]
+                progress.update(
+                    task,
+                    completed=rec["iteration"],
+                    description=f"encoder loss {rec['loss']:.3f} separation {state['sep']:.3f}",
+                )
+
+            kb = build_knowledge_base(
+                fleet_dir, out, profile=profile, seed=seed, max_iters=max_iters, variant=encoder, progress=on_step
+            )
+            progress.update(task, completed=total)
+        tr = kb.manifest["encoder_training"]
+        table = Table(title=f"knowledge base {out}")
+        table.add_column("item")
+        table.add_column("value")
+        mode = "conditional" if encoder == "conditional" else "simple"
+        space = kb.latent(mode)
+        rows = [
+            ("training vehicles", ", ".join(kb.fleet_vehicles)),
+            ("encoder", f"{encoder}, window {tr['window']}, {tr['triplets']} triplets/step"),
+            (
+                "iterations",
+                f"{tr['iterations_run']} run, best at {tr['best_iteration']} ({tr['iterations_per_s']:.1f}/s)",
+            ),
+            ("validation separation", f"{tr['separation']:.3f} (mean cosine silhouette, -1..1)"),
+            ("PCA dimensions (90 % variance)", str(space.pca_dim)),
+            ("neighbour threshold eps", f"{space.threshold:.4f}"),
+        ]
+        for k, v in rows:
+            table.add_row(k, v)
+        console.print(table)
+
+
+def _load_new(new_dir: Path, vehicle: str | None, trajectories: int):
+    from kinofleet.dataset import FleetDataset
+
+    ds = FleetDataset.open(new_dir)
+    entry = ds.resolve_vehicle(vehicle)
+    return entry, ds.first_transitions(entry.name, trajectories)
+
+
+@app.command()
+def neighbors(
+    kb_dir: Annotated[Path, typer.Argument(help="Knowledge base (from build-kb).")],
+    new_dir: Annotated[Path, typer.Argument(help="Fleet dataset holding the new vehicle.")],
+    vehicle: Annotated[str | None, typer.Option(help="The new vehicle (default: the dataset's only one).")] = None,
+    trajectories: Annotated[int, typer.Option(help="How many of its first trajectories to use.")] = 3,
+    unconditional: Annotated[bool, typer.Option("--unconditional", help="Ignore the configuration.")] = False,
+    as_json: Annotated[bool, typer.Option("--json", help="Print JSON.")] = False,
+) -> None:
+    """Mobility neighbours of a new vehicle, with distances and weights, or out of distribution."""
+    with user_errors():
+        from kinofleet.knowledge_base import KnowledgeBase
+        from kinofleet.neighbors import identify
+
+        kb = KnowledgeBase.open(kb_dir)
+        entry, trans = _load_new(new_dir, vehicle, trajectories)
+        res = identify(kb, trans, entry.spec.configuration, unconditional, vehicle=entry.name)
+        for w in res.warnings:
+            err_console.print(f"[yellow]warning:[/] {w}", highlight=False)
+        if as_json:
+            sys.stdout.write(json.dumps(res.to_json(), indent=2) + "\n")
+            return
+        table = Table(title=f"{entry.name}: {res.mode} encoder, {trajectories} trajectories, {res.pca_dim} PCs")
+        for col in ("training vehicle", "cosine distance", "within eps", "weight"):
+            table.add_column(col)
+        chosen = {n.name: n.weight for n in res.neighbors}
+        for name, d in sorted(res.distances.items(), key=lambda kv: kv[1]):
+            table.add_row(
+                name, f"{d:.4f}", "yes" if d <= res.threshold else "no", f"{chosen[name]:.3f}" if name in chosen else ""
+            )
+        table.caption = f"threshold eps = {res.threshold:.4f}"
+        console.print(table)
+        if res.out_of_distribution:
+            console.print(
+                f"[bold red]{entry.name} is out of distribution[/]: no training vehicle is within eps; "
+                "adapting from this fleet would likely hurt."
+            )
+        else:
+            console.print(f"neighbours: {', '.join(f'{n.name} (w={n.weight:.2f})' for n in res.neighbors)}")
+
+
+@app.command("plot-latent")
+def plot_latent_cmd(
+    kb_dir: Annotated[Path, typer.Argument(help="Knowledge base (from build-kb).")],
+    new_dir: Annotated[Path | None, typer.Argument(help="Optional dataset with a new vehicle to highlight.")] = None,
+    out: Annotated[Path, typer.Option("--out", help="PNG file to write.")] = Path("latent.png"),
+    vehicle: Annotated[str | None, typer.Option(help="The new vehicle (default: the dataset's only one).")] = None,
+    trajectories: Annotated[int, typer.Option(help="How many of its first trajectories to use.")] = 3,
+    unconditional: Annotated[bool, typer.Option("--unconditional", help="Plot the unconditional space.")] = False,
+) -> None:
+    """The latent-space figure: fleet embeddings and centroids in two PCs, the new vehicle linked to its neighbours."""
+    with user_errors():
+        from kinofleet.knowledge_base import KnowledgeBase
+        from kinofleet.latent_plot import plot_latent
+        from kinofleet.neighbors import identify
+
+        kb = KnowledgeBase.open(kb_dir)
+        mode = "simple" if kb.embedder.variant == "simple" else ("unconditional" if unconditional else "conditional")
+        kwargs = {}
+        if new_dir is not None:
+            entry, trans = _load_new(new_dir, vehicle, trajectories)
+            res = identify(kb, trans, entry.spec.configuration, unconditional, vehicle=entry.name)
+            mode = res.mode
+            z = kb.embedder.embed(trans, entry.spec.configuration, unconditional=mode != "conditional")
+            kwargs = {"new_z": z, "result": res, "new_name": entry.name}
+        path = plot_latent(kb, out, mode=mode, **kwargs)
+        console.print(f"wrote {path}")
+
+
 # --- end of mobility representation -------------------------------------------------------------
 
 

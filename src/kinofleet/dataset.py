@@ -195,6 +195,28 @@ class FleetDataset:
                 f"{self.root / META_FILE}: no vehicle named {name!r}; it holds {', '.join(self.names) or 'none'}"
             ) from None
 
+    def resolve_vehicle(self, name: str | None) -> VehicleEntry:
+        """The vehicle called ``name``, or the only vehicle of the dataset when ``name`` is None."""
+        if name is not None:
+            return self.vehicle(name)
+        if len(self.vehicles) != 1:
+            raise KinofleetError(
+                f"{self.root / META_FILE}: holds {len(self.vehicles)} vehicles ({', '.join(self.names)}); "
+                "pass --vehicle NAME"
+            )
+        return self.vehicles[0]
+
+    def first_transitions(self, name: str, n: int, extended: bool = False) -> list[Transitions]:
+        """The transitions of the first ``n`` trajectories of ``name`` (the new vehicle's few trajectories)."""
+        entry = self.vehicle(name)
+        if n < 1:
+            raise KinofleetError(f"--trajectories: expected a positive count, got {n}")
+        if n > entry.trajectories:
+            raise KinofleetError(
+                f"{self.root / entry.file}: vehicle {name!r} has {entry.trajectories} trajectories, {n} asked for"
+            )
+        return self.transitions(name, list(range(n)), extended)
+
     @property
     def metric_scales(self) -> np.ndarray:
         """Fleet-wide scales of the six target dimensions (SPEC §8)."""

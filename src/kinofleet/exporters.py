@@ -138,8 +138,8 @@ def _write_messages(writer, ts, ros1: bool, streams, pose_topic: str, cmd_topic:
     serialize = ts.serialize_ros1 if ros1 else ts.serialize_cdr
     T = ts.types
     Time, Header = T["builtin_interfaces/msg/Time"], T["std_msgs/msg/Header"]
-    Odometry, Pose, Point, Quaternion = (T[f"{p}/msg/{n}"] for p, n in
-        (("nav_msgs", "Odometry"), ("geometry_msgs", "Pose"), ("geometry_msgs", "Point"), ("geometry_msgs", "Quaternion")))  # fmt: skip
+    Odometry, Pose = T["nav_msgs/msg/Odometry"], T["geometry_msgs/msg/Pose"]
+    Point, Quaternion = T["geometry_msgs/msg/Point"], T["geometry_msgs/msg/Quaternion"]
     PoseCov, TwistCov = T["geometry_msgs/msg/PoseWithCovariance"], T["geometry_msgs/msg/TwistWithCovariance"]
     Twist, Vector3 = T["geometry_msgs/msg/Twist"], T["geometry_msgs/msg/Vector3"]
     Drive, DriveStamped = T["ackermann_msgs/msg/AckermannDrive"], T["ackermann_msgs/msg/AckermannDriveStamped"]

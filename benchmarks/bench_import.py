@@ -1,0 +1,133 @@
+"""Benchmark: messages per second imported from an MCAP bag (issue 7).
+
+Target: one hour of 100 Hz odometry plus 100 Hz commands (720 000 messages) imports in under
+30 s. The script synthesises an hour of kinematic-bicycle driving at 20 Hz (exploration-driver
+commands, SPEC §2), writes it with the exporter at ``--rate`` as Odometry + AckermannDriveStamped,
+and then times, on the same file and in the same run:
+
+- ``raw``: rosbags' message iteration alone (``AnyReader.messages``, bytes only);
+- ``baseline``: iteration plus ``AnyReader.deserialize`` of every message (what a straightforward
+  importer costs before it has looked at a single field);
+- ``import``: :func:`kinofleet.importers.bag.import_bag` end to end (hashing the files, reading
+  both topics, checks, resampling, cutting) plus the append to a fresh fleet dataset.
+
+The ratio printed is import messages/s over baseline messages/s (> 1: faster than deserialising).
+
+    .venv/bin/python benchmarks/bench_import.py                  # 1 h, MCAP, 100 Hz
+    .venv/bin/python benchmarks/bench_import.py --hours 0.1 --format ros1
+"""
+
+from __future__ import annotations
+
+import argparse
+import shutil
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+from kinofleet.dataset import add_vehicles
+from kinofleet.exporters import trajectory_streams, write_bag
+from kinofleet.importers.bag import BagImportOptions, import_bag, typestore
+from kinofleet.schema import DT, FLOAT_COLUMNS
+from kinofleet.vehicle import VehicleSpec
+
+WHEELBASE, MAX_STEER = 0.34, 0.45  # SPEC §2
+
+
+def synth_rows(hours: float, seed: int) -> np.ndarray:
+    """(N, 15) rows of kinematic-bicycle driving at 20 Hz under exploration-driver commands."""
+    rng = np.random.default_rng(seed)
+    n = round(hours * 3600 / DT) + 1
+    t = np.arange(n) * DT
+    f_s, f_v = rng.uniform(0.1, 0.5), rng.uniform(0.1, 2.5)
+    steer = np.sin(2 * np.pi * f_s * t + rng.uniform(0, 2 * np.pi))  # (N,) normalised
+    speed = 6.5 + 3.0 * np.sin(2 * np.pi * f_v * t)  # (N,) m/s, 3.5 .. 9.5
+    yaw_rate = speed * np.tan(steer * MAX_STEER) / WHEELBASE
+    yaw = np.concatenate([[0.0], np.cumsum(yaw_rate[:-1] * DT)])
+    vx, vy = speed * np.cos(yaw), speed * np.sin(yaw)
+    rows = np.zeros((n, len(FLOAT_COLUMNS)))
+    rows[:, 0] = t
+    rows[:, 1] = np.concatenate([[0.0], np.cumsum(vx[:-1] * DT)])
+    rows[:, 2] = np.concatenate([[0.0], np.cumsum(vy[:-1] * DT)])
+    rows[:, 3] = 0.11 + 0.005 * np.sin(2 * np.pi * 0.7 * t)
+    rows[:, 4] = 0.03 * np.sin(2 * np.pi * 0.3 * t)  # roll
+    rows[:, 5] = 0.02 * np.sin(2 * np.pi * 0.9 * t)  # pitch
+    rows[:, 6] = np.pi - np.mod(np.pi - yaw, 2 * np.pi)
+    rows[:, 7], rows[:, 8] = vx, vy
+    rows[:, 12] = yaw_rate
+    rows[:, 13], rows[:, 14] = steer, speed
+    return rows
+
+
+def bench_raw(bag: Path, deserialize: bool) -> tuple[int, float]:
+    from rosbags.highlevel import AnyReader
+
+    t0 = time.perf_counter()
+    n = 0
+    with AnyReader([bag], default_typestore=typestore(ros1=False)) as reader:
+        if deserialize:
+            des = reader.deserialize
+            for conn, _, raw in reader.messages():
+                des(raw, conn.msgtype)
+                n += 1
+        else:
+            for _ in reader.messages():
+                n += 1
+    return n, time.perf_counter() - t0
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--hours", type=float, default=1.0, help="hours of driving in the bag")
+    ap.add_argument("--rate", type=float, default=100.0, help="message rate of both topics, Hz")
+    ap.add_argument("--format", default="mcap", choices=("mcap", "ros2", "ros1"))
+    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--keep", type=Path, default=None, help="folder to keep the bag in (reused if present)")
+    args = ap.parse_args()
+
+    work = Path(tempfile.mkdtemp(prefix="bench_import_"))
+    try:
+        name = f"hour_{args.hours:g}h_{args.rate:g}hz_{args.format}" + (".bag" if args.format == "ros1" else "")
+        bag = (args.keep or work) / name
+        export_s = float("nan")
+        if not bag.exists():
+            rows = synth_rows(args.hours, args.seed)
+            t0 = time.perf_counter()
+            write_bag(bag, args.format, trajectory_streams([rows], args.rate), max_steer=MAX_STEER)
+            export_s = time.perf_counter() - t0
+        size = sum(p.stat().st_size for p in bag.rglob("*")) if bag.is_dir() else bag.stat().st_size
+
+        n_raw, raw_s = bench_raw(bag, deserialize=False)
+        n_base, base_s = bench_raw(bag, deserialize=True)
+        t0 = time.perf_counter()
+        result = import_bag(
+            [bag], VehicleSpec.create("bench", None), BagImportOptions(pose_topic="/odom", cmd_topic="/ackermann_cmd")
+        )
+        read_s = time.perf_counter() - t0
+        add_vehicles(work / "fleet", [result.vehicle])
+        import_s = time.perf_counter() - t0
+
+        n = result.messages
+        base_rate, import_rate = n_base / base_s, n / import_s
+        print(f"bag: {args.format}, {args.hours:g} h at {args.rate:g} Hz, {n} messages, {size / 2**20:.0f} MiB")
+        if np.isfinite(export_s):
+            print(f"export (write_bag):          {export_s:7.2f} s  {n / export_s:10,.0f} msg/s")
+        print(f"raw iteration (rosbags):     {raw_s:7.2f} s  {n_raw / raw_s:10,.0f} msg/s")
+        print(f"baseline (iter+deserialize): {base_s:7.2f} s  {base_rate:10,.0f} msg/s")
+        print(f"import_bag (read+resample):  {read_s:7.2f} s  {n / read_s:10,.0f} msg/s")
+        print(f"import + append to dataset:  {import_s:7.2f} s  {import_rate:10,.0f} msg/s")
+        print(f"ratio import / baseline:     {import_rate / base_rate:7.2f}x")
+        per_hour = import_s / (n / (2 * args.rate * 3600))
+        verdict = "meets" if per_hour < 30 else "misses"
+        print(
+            f"one hour of data imports in {per_hour:.1f} s ({verdict} the 30 s target); "
+            f"{len(result.vehicle.steps_per_traj)} trajectories kept"
+        )
+    finally:
+        shutil.rmtree(work, ignore_errors=True)
+
+
+if __name__ == "__main__":
+    main()
