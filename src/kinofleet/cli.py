@@ -394,22 +394,27 @@ def build_kb(
             raise KinofleetError(f"--profile {profile!r}: expected one of {', '.join(PROFILES)}")
         total = max_iters or PROFILES[profile].iterations
         state = {"sep": float("nan")}
-        with _progress() as progress:
-            task = progress.add_task("encoder", total=total)
+        progress = _progress()  # started at the first training step, after the inputs are validated
+        task = progress.add_task("encoder", total=total)
 
-            def on_step(rec: dict) -> None:
-                if "separation" in rec:
-                    state["sep"] = rec["separation"]
-                progress.update(
-                    task,
-                    completed=rec["iteration"],
-                    description=f"encoder loss {rec['loss']:.3f} separation {state['sep']:.3f}",
-                )
+        def on_step(rec: dict) -> None:
+            if not progress.live.is_started:
+                progress.start()
+            if "separation" in rec:
+                state["sep"] = rec["separation"]
+            progress.update(
+                task,
+                completed=rec["iteration"],
+                description=f"encoder loss {rec['loss']:.3f} separation {state['sep']:.3f}",
+            )
 
+        try:
             kb = build_knowledge_base(
                 fleet_dir, out, profile=profile, seed=seed, max_iters=max_iters, variant=encoder, progress=on_step
             )
             progress.update(task, completed=total)
+        finally:
+            progress.stop()
         tr = kb.manifest["encoder_training"]
         table = Table(title=f"knowledge base {out}")
         table.add_column("item")
@@ -513,6 +518,327 @@ def plot_latent_cmd(
 
 
 # --- kinodynamics models, adaptation and evaluation: train, adapt, evaluate (issue 4) -----------
+_STATE_HELP = "State kind: paper (roll, pitch, yaw rate, v) or extended (adds lateral velocity, SPEC §3)."
+
+
+def _parse_state(state: str, allow_auto: bool = False) -> bool | None:
+    """``--state`` -> extended (True/False), or None for ``auto``."""
+    kinds = ("auto", "paper", "extended") if allow_auto else ("paper", "extended")
+    if state not in kinds:
+        raise KinofleetError(f"--state {state!r}: expected {' or '.join(kinds)}")
+    return None if state == "auto" else state == "extended"
+
+
+def _check_model_out(out: Path) -> None:
+    if out.exists() and (not out.is_dir() or any(out.iterdir())):
+        raise KinofleetError(f"{out}: exists and is not empty; give a new folder for the model")
+
+
+def _positive(value: int, option: str) -> None:
+    if value < 1:
+        raise KinofleetError(f"{option}: expected a positive count, got {value}")
+
+
+@app.command()
+def train(
+    fleet_dir: Annotated[Path, typer.Argument(help="Fleet dataset holding the vehicle.")],
+    vehicle: Annotated[str, typer.Option("--vehicle", help="Vehicle to model.")],
+    out: Annotated[Path, typer.Option("--out", help="Model folder to create (new or empty).")],
+    trajectories: Annotated[
+        int | None, typer.Option(help="Use its first N trajectories (default: all); 10 % are held out for validation.")
+    ] = None,
+    steps: Annotated[
+        int, typer.Option(help="Maximum gradient steps (validation early stopping may stop sooner).")
+    ] = 3000,
+    batch: Annotated[int, typer.Option(help="Windows of 16 steps per gradient step.")] = 256,
+    state: Annotated[str, typer.Option(help=_STATE_HELP)] = "paper",
+    seed: Annotated[int, typer.Option(help="Seed of every random draw.")] = 0,
+) -> None:
+    """Train a kinodynamics model on one vehicle's data (From Scratch baseline, neighbour models)."""
+    with user_errors():
+        from kinofleet.dataset import FleetDataset
+        from kinofleet.dynamics import TrainConfig, train_vehicle
+
+        extended = _parse_state(state)
+        _positive(steps, "--steps")
+        _positive(batch, "--batch")
+        if trajectories is not None:
+            _positive(trajectories, "--trajectories")
+        _check_model_out(out)
+        entry = FleetDataset.open(fleet_dir).vehicle(vehicle)
+        n = entry.trajectories if trajectories is None else trajectories
+        if n > entry.trajectories:
+            raise KinofleetError(
+                f"{fleet_dir / 'fleet.json'}: vehicle {vehicle!r} has {entry.trajectories} trajectories, "
+                f"--trajectories asks for {n}"
+            )
+        config = TrainConfig(steps=steps, batch_size=batch)
+        with _progress() as progress:
+            task = progress.add_task(f"training {vehicle}", total=steps)
+            rec = train_vehicle(
+                fleet_dir, vehicle, out, seed=seed, config=config, extended=extended, trajectories=n,
+                progress=lambda k: progress.advance(task, k),
+            )  # fmt: skip
+            progress.update(task, completed=steps)
+        t = rec["training"]
+        table = Table(title=f"{out}: kinodynamics model of {vehicle!r} ({'extended' if extended else 'paper'} state)")
+        for col in ("trajectories (train / val)", "steps run", "best step", "validation rollout loss", "wall time"):
+            table.add_column(col)
+        best = "-" if t["best_val_loss"] is None else f"{t['best_val_loss']:.4f}"
+        table.add_row(
+            f"{t['train_trajectories']} / {t['val_trajectories']}", str(t["steps_run"]), str(t["best_step"]), best,
+            f"{t['wall_s']:.1f} s",
+        )  # fmt: skip
+        table.caption = "validation loss: rollout MSE over 16 steps in the model's own normalised units"
+        console.print(table)
+
+
+def _resolve_test_vehicle(ds, vehicle: str | None, meta: dict) -> str:
+    if vehicle is not None:
+        return ds.vehicle(vehicle).name
+    if len(ds.names) == 1:
+        return ds.names[0]
+    recorded = (meta.get("vehicle") or {}).get("name")
+    if recorded in ds.names:
+        return recorded
+    raise KinofleetError(
+        f"{ds.root / 'fleet.json'}: holds {len(ds.names)} vehicles ({', '.join(ds.names)}); pass --vehicle NAME"
+    )
+
+
+def _scales_from(path: Path):
+    """Metric scales of a fleet dataset or a knowledge base folder."""
+    from kinofleet.dataset import FleetDataset
+
+    if (path / "manifest.json").is_file():
+        from kinofleet.knowledge_base import KnowledgeBase
+
+        return KnowledgeBase.open(path).metric_scales
+    return FleetDataset.open(path).metric_scales
+
+
+@app.command()
+def evaluate(
+    model_dir: Annotated[Path, typer.Argument(help="Model folder (from train or adapt, or KB_DIR/models/NAME).")],
+    test_dir: Annotated[Path, typer.Argument(help="Fleet dataset with the held-out test trajectories.")],
+    vehicle: Annotated[
+        str | None, typer.Option(help="Vehicle to score (default: the only one, or the model's).")
+    ] = None,
+    scales: Annotated[
+        Path | None,
+        typer.Option(help="Fleet dataset or knowledge base whose metric scales to use (default: the model's fleet's)."),
+    ] = None,
+    as_json: Annotated[bool, typer.Option("--json", help="Print JSON instead of a table.")] = False,
+) -> None:
+    """Score a model on every 16-step window of a vehicle's test trajectories (rollout MSE, SPEC §8)."""
+    with user_errors():
+        import numpy as np
+
+        from kinofleet.dataset import FleetDataset
+        from kinofleet.dynamics import load_model
+        from kinofleet.evaluate import evaluate_model
+        from kinofleet.transitions import TARGET_NAMES
+
+        model, meta = load_model(model_dir)
+        ds = FleetDataset.open(test_dir)
+        name = _resolve_test_vehicle(ds, vehicle, meta)
+        if scales is not None:
+            metric_scales, source = _scales_from(scales), str(scales)
+        elif meta.get("metric_scales"):
+            metric_scales = np.array([float(meta["metric_scales"][k]) for k in TARGET_NAMES])
+            source = f"recorded in the model ({meta.get('metric_scales_source', 'its training fleet')})"
+        else:
+            metric_scales, source = ds.metric_scales, str(test_dir)
+        trajs = ds.transitions(name, extended=model.config.extended)
+        score = evaluate_model(model, trajs, metric_scales)
+        out = {
+            "model": str(model_dir),
+            "test_dir": str(test_dir),
+            "vehicle": name,
+            "trajectories": len(trajs),
+            "state_kind": model.config.state_kind,
+            **score.to_json(),
+            "metric_scales": {k: float(v) for k, v in zip(TARGET_NAMES, metric_scales)},
+            "metric_scales_source": source,
+        }
+        if as_json:
+            sys.stdout.write(json.dumps(out, indent=2) + "\n")
+            return
+        table = Table(title=f"{model_dir} on {name!r} ({len(trajs)} test trajectories, {score.windows} windows)")
+        table.add_column("metric")
+        table.add_column("mean ± std over windows")
+        table.add_row("rollout MSE (6 dims, standardised)", f"{score.rollout_mse:.4f} ± {score.rollout_mse_std:.4f}")
+        table.add_row("rollout MSE (5 dims, no dz)", f"{score.rollout_mse_5d:.4f} ± {score.rollout_mse_5d_std:.4f}")
+        table.add_row(
+            f"position error at the horizon ({score.horizon} steps)",
+            f"{score.horizon_position_error_m:.3f} ± {score.horizon_position_error_std_m:.3f} m",
+        )
+        table.add_row("MSE per dimension", ", ".join(f"{k} {v:.3f}" for k, v in score.per_dimension.items()))
+        table.caption = f"metric scales: {source}"
+        console.print(table)
+
+
+@app.command()
+def adapt(
+    kb_dir: Annotated[Path, typer.Argument(help="Knowledge base (from build-kb).")],
+    new_dir: Annotated[Path, typer.Argument(help="Fleet dataset holding the new vehicle's few trajectories.")],
+    out: Annotated[Path, typer.Option("--out", help="Model folder to create (new or empty).")],
+    vehicle: Annotated[str | None, typer.Option(help="The new vehicle (default: the dataset's only one).")] = None,
+    trajectories: Annotated[int, typer.Option(help="How many of its first trajectories to use.")] = 3,
+    steps: Annotated[int | None, typer.Option(help="Gradient steps (default: the decided default).")] = None,
+    batch: Annotated[int | None, typer.Option(help="Windows per step over all neighbours (default: decided).")] = None,
+    no_mn: Annotated[bool, typer.Option("--no-mn", help="Ablation: every fleet vehicle, uniform weights.")] = False,
+    no_wd: Annotated[bool, typer.Option("--no-wd", help="Ablation: uniform dataset aggregation.")] = False,
+    no_wl: Annotated[bool, typer.Option("--no-wl", help="Ablation: unweighted loss.")] = False,
+    no_gr: Annotated[bool, typer.Option("--no-gr", help="Ablation: no gradient regulation.")] = False,
+    cold_start: Annotated[
+        bool, typer.Option("--cold-start", help="Start from a new model, not a neighbour's.")
+    ] = False,
+    unconditional: Annotated[bool, typer.Option("--unconditional", help="Ignore the configuration.")] = False,
+    force: Annotated[bool, typer.Option("--force", help="Adapt an out-of-distribution vehicle anyway.")] = False,
+    state: Annotated[str, typer.Option(help=_STATE_HELP + " auto: the knowledge base's models'.")] = "auto",
+    seed: Annotated[int, typer.Option(help="Seed of every random draw.")] = 0,
+) -> None:
+    """CAR adaptation (paper §III-D): neighbours, then weighted aggregation, weighted loss and GR."""
+    with user_errors():
+        import numpy as np
+
+        from kinofleet.adaptation import DEFAULT_BATCH, DEFAULT_STEPS, AdaptationConfig, NeighborData, uniform_neighbors
+        from kinofleet.adaptation import adapt as run_adaptation
+        from kinofleet.dataset import FleetDataset
+        from kinofleet.dynamics import load_model
+        from kinofleet.knowledge_base import KnowledgeBase
+        from kinofleet.neighbors import Neighbor, identify, inverse_square_weights, select_cumulative
+        from kinofleet.transitions import TARGET_NAMES
+
+        steps = DEFAULT_STEPS if steps is None else steps
+        batch = DEFAULT_BATCH if batch is None else batch
+        _positive(steps, "--steps")
+        _positive(batch, "--batch")
+        _positive(trajectories, "--trajectories")
+        want_extended = _parse_state(state, allow_auto=True)
+        _check_model_out(out)
+        new = FleetDataset.open(new_dir)
+        entry = new.resolve_vehicle(vehicle)
+        new_paper = new.first_transitions(entry.name, trajectories)  # checks the count
+        kb = KnowledgeBase.open(kb_dir)
+        fleet = FleetDataset.open(kb.fleet_path)
+        recorded = {v["name"]: v.get("sha256") for v in kb.manifest["fleet"]["vehicles"]}
+        for name, sha in recorded.items():
+            if fleet.vehicle(name).sha256 != sha:
+                raise KinofleetError(
+                    f"{kb.fleet_path}: vehicle {name!r} changed since the knowledge base {kb_dir} was built; rebuild it"
+                )
+        missing = [n for n in kb.fleet_vehicles if not (kb.model_dir(n) / "config.json").is_file()]
+        if missing and not cold_start:
+            raise KinofleetError(
+                f"{kb.model_dir(missing[0])}: missing; the knowledge base has no kinodynamics model for "
+                f"{', '.join(missing)} (rebuild it with build-kb, or use --cold-start)"
+            )
+
+        # 1. mobility neighbours (paper §III-C)
+        result = None
+        if no_mn:
+            chosen = [Neighbor(n, None, w) for n, w in uniform_neighbors(kb.fleet_vehicles)]
+        else:
+            result = identify(kb, new_paper, entry.spec.configuration, unconditional, vehicle=entry.name)
+            for w in result.warnings:
+                err_console.print(f"[yellow]warning:[/] {w}", highlight=False)
+            chosen = list(result.neighbors)
+            if result.out_of_distribution:
+                nearest = min(result.distances, key=result.distances.get)
+                if not force:
+                    raise KinofleetError(
+                        f"{entry.name} is out of distribution: no training vehicle of {kb_dir} is within the "
+                        f"threshold eps = {result.threshold:.4f} (nearest {nearest}, distance "
+                        f"{result.distances[nearest]:.4f}); adapting from this fleet would likely hurt. "
+                        "Pass --force to adapt anyway"
+                    )
+                # --force: every training vehicle weighted 1/d^2, top ones up to cumulative weight 0.9
+                names = list(result.distances)
+                d = np.array([result.distances[n] for n in names])
+                w = inverse_square_weights(d)
+                keep = select_cumulative(w)
+                chosen = [Neighbor(names[i], float(d[i]), float(w[i] / w[keep].sum())) for i in keep]
+        top = max(chosen, key=lambda n: n.weight)  # first of equal weights (fleet order for --no-mn)
+
+        # 2. the models' state kind, the warm start and the data
+        initial = None
+        if not cold_start:
+            initial, _ = load_model(kb.model_dir(top.name))
+            extended = initial.config.extended
+            if want_extended is not None and want_extended != extended:
+                raise KinofleetError(
+                    f"--state {state}: the knowledge base's models use the {initial.config.state_kind} state "
+                    "(a warm start keeps it; use --cold-start for another)"
+                )
+        else:
+            extended = bool(want_extended)
+        with _progress() as progress:
+            task = progress.add_task("loading neighbour data", total=len(chosen))
+            neighbours = []
+            for n in chosen:
+                neighbours.append(
+                    NeighborData(n.name, n.weight, fleet.transitions(n.name, extended=extended), n.distance)
+                )
+                progress.advance(task)
+            new_trans = new.first_transitions(entry.name, trajectories, extended) if extended else new_paper
+            config = AdaptationConfig(
+                steps=steps, batch_size=batch, weighted_aggregation=not no_wd, weighted_loss=not no_wl,
+                gradient_regulation=not no_gr, warm_start=not cold_start,
+            )  # fmt: skip
+            task = progress.add_task(f"adapting to {entry.name}", total=steps)
+            res = run_adaptation(
+                neighbours, new_trans, seed=seed, config=config, initial_model=initial,
+                progress=lambda k: progress.advance(task, k),
+            )  # fmt: skip
+            progress.update(task, completed=steps)
+        rec = res.record
+        rec["adaptation"]["mobility_neighbors"] = not no_mn
+        rec["adaptation"]["forced_out_of_distribution"] = bool(result is not None and result.out_of_distribution)
+        rec["identification"] = None if result is None else result.to_json()
+        rec["vehicle"] = {
+            "name": entry.name,
+            "embodiment": entry.spec.embodiment,
+            "configuration": None if entry.spec.configuration is None else list(entry.spec.configuration),
+        }
+        rec["data"] = {
+            "dataset": str(new_dir.resolve()),
+            "dataset_sha256": entry.sha256,
+            "vehicle": entry.name,
+            "trajectories": list(range(trajectories)),
+        }
+        rec["knowledge_base"] = {
+            "path": str(kb_dir.resolve()),
+            "fingerprint": kb.manifest.get("fingerprint"),
+            "fleet": str(kb.fleet_path),
+        }
+        rec["metric_scales"] = {k: float(v) for k, v in zip(TARGET_NAMES, kb.metric_scales)}
+        rec["metric_scales_source"] = f"training fleet {kb.fleet_path}"
+        res.model.save(out, record=rec)
+
+        a = rec["adaptation"]
+        mode = "all fleet vehicles, uniform (--no-mn)" if result is None else f"{result.mode} encoder"
+        table = Table(title=f"{out}: {entry.name} adapted from {len(neighbours)} neighbour(s) ({mode})")
+        for col in ("neighbour", "distance", "weight", "trajectories aggregated", "windows per step"):
+            table.add_column(col)
+        for n in a["neighbors"]:
+            dist = "-" if n["distance"] is None else f"{n['distance']:.4f}"
+            table.add_row(
+                n["name"], dist, f"{n['weight']:.3f}", str(len(n["trajectories_aggregated"])), str(n["batch_windows"])
+            )
+        first = a["curve"][0]["new_loss"]
+        proj = a["projections"]
+        parts = [
+            f"warm start from {a['warm_start_from']}" if a["warm_start_from"] else "cold start",
+            f"{a['steps_run']} steps in {a['wall_s']:.1f} s",
+            f"loss on the {trajectories} new trajectories {first:.4f} -> {a['best_new_loss']:.4f} (best at step {a['best_step']})",
+            "no gradient regulation" if proj is None else f"{proj['projected']} of {proj['checked']} steps projected",
+        ]
+        table.caption = "; ".join(parts)
+        console.print(table)
+
+
 # --- end of kinodynamics ------------------------------------------------------------------------
 
 

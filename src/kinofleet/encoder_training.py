@@ -281,6 +281,14 @@ class _TripletSampler:
         return self._windows(traj), self.config[veh], self.known[veh]
 
 
+def dual_path_null_mask(known: torch.Tensor, null_prob: float, gen: torch.Generator) -> torch.Tensor:
+    """Which of the 2·n sequences use the null embedding: all of the unconditional path (first n),
+    and in the conditional path those drawn with probability ``null_prob`` or whose configuration
+    is unknown."""
+    drop = torch.rand(len(known), generator=gen) < null_prob
+    return torch.cat([torch.ones(len(known), dtype=torch.bool), drop | ~known])
+
+
 def _triplet(z: torch.Tensor, margin: float) -> torch.Tensor:
     a, p, n = z.chunk(3)  # each (B, d)
     return F.triplet_margin_loss(a, p, n, margin=margin)
@@ -320,8 +328,7 @@ def train_encoder(
         encoder.train()
         tokens, config, known = sampler.sample(b)  # (3B, L, 12), (3B, 3), (3B,)
         if conditioning:
-            drop = torch.rand(3 * b, generator=gen) < architecture.null_prob
-            use_null = torch.cat([torch.ones(3 * b, dtype=torch.bool), drop | ~known])  # (6B,)
+            use_null = dual_path_null_mask(known, architecture.null_prob, gen)  # (6B,)
             z = encoder(tokens.repeat(2, 1, 1), config.repeat(2, 1), use_null)  # (6B, d): one call, both paths
             loss = _triplet(z[: 3 * b], cfg.margin) + _triplet(z[3 * b :], cfg.margin)
         else:

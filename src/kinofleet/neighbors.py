@@ -2,7 +2,12 @@
 
 1. A centroid per training vehicle: the mean of its trajectories' embeddings.
 2. PCA fitted on all training trajectory embeddings, keeping the fewest components that explain
-   at least 90 % of the variance; centroids live in that (centred) space.
+   at least 90 % of the variance; centroids are projected onto those components. The PCA is
+   *uncentred* (an SVD of the raw embeddings, so "variance" is the second moment about zero):
+   cosine distance is a statement about directions from the latent origin, and re-centring on the
+   fleet mean would spread any fleet's centroids around the new origin, push the inter-centroid
+   distances towards their maximum and make ``mean + 2·std`` admit every vehicle — nothing could
+   ever be out of distribution (docs/decisions.md).
 3. The pairwise cosine distances ``d_ij`` (i < j) between training centroids give the adaptive
    threshold ``eps = mean(d) + 2·std(d)`` (population std).
 4. The new vehicle's centroid (from its few trajectories) is compared with every training
@@ -37,10 +42,13 @@ def cosine_distance_matrix(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     return np.clip(1.0 - an @ bn.T, 0.0, 2.0)
 
 
-def pca_fit(x: np.ndarray, variance: float = VARIANCE_KEPT) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+def pca_fit(
+    x: np.ndarray, variance: float = VARIANCE_KEPT, center: bool = True
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """PCA of (n, D) rows: mean (D,), the fewest components (k, D) explaining >= ``variance``, and
-    the explained-variance ratio of every component (min(n, D),)."""
-    mean = x.mean(0)
+    the explained-variance ratio of every component (min(n, D),). ``center=False`` is the uncentred
+    variant (SVD of the raw rows; the "mean" returned is zero), used for neighbour distances."""
+    mean = x.mean(0) if center else np.zeros(x.shape[1])
     _, s, vt = np.linalg.svd(x - mean, full_matrices=False)
     var = s**2
     ratio = var / var.sum() if var.sum() > 0 else np.ones_like(var) / len(var)
@@ -127,7 +135,7 @@ class LatentSpace:
         """``embeddings[i]`` (n_i, D): trajectory embeddings of training vehicle ``names[i]``."""
         if len(names) < 2:
             raise KinofleetError(f"neighbour identification needs at least two training vehicles, got {len(names)}")
-        mean, comps, ratio = pca_fit(np.concatenate(embeddings))
+        mean, comps, ratio = pca_fit(np.concatenate(embeddings), center=False)
         centroids = np.stack([(z.mean(0) - mean) @ comps.T for z in embeddings])  # (V, k)
         eps, pairwise = adaptive_threshold(centroids)
         return cls(list(names), mean, comps, ratio, centroids, eps, pairwise)

@@ -1,0 +1,103 @@
+"""Encoder speed (issue 3): training iterations per second, and embedding + neighbour search.
+
+Prints, from one run on this machine:
+- training steps per second at the `quick` and `paper` profile sizes, for kinofleet's step (both
+  paths in one batched call, fused scaled-dot-product attention) and for a straightforward
+  baseline measured in the same run (one call per path, attention written out with matmul and
+  softmax) — their ratio is the speed-up of the implementation;
+- the projected wall time of the `paper` profile's iteration cap;
+- the time to embed three 20 s trajectories of a new vehicle and identify its neighbours
+  (target < 1 s).
+
+Usage: ``python benchmarks/bench_encoder.py [--steps 60]``
+"""
+
+from __future__ import annotations
+
+import argparse
+import time
+
+import numpy as np
+import torch
+
+from kinofleet.encoder import MobilityEncoder, MobilityEncoderConfig, TransformerBlock
+from kinofleet.encoder_training import PROFILES, TrajectoryEmbedder, _triplet, dual_path_null_mask
+from kinofleet.neighbors import LatentSpace
+from kinofleet.transitions import Transitions
+
+
+def _naive_attention(self, h):
+    b, n, d = h.shape
+    q, k, v = self.qkv(h).view(b, n, 3, self.heads, d // self.heads).permute(2, 0, 3, 1, 4)
+    w = torch.softmax(q @ k.transpose(-1, -2) / (q.shape[-1] ** 0.5), dim=-1)
+    return self.out((w @ v).transpose(1, 2).reshape(b, n, d))
+
+
+def steps_per_second(triplets: int, window: int, steps: int, baseline: bool) -> float:
+    torch.manual_seed(0)
+    enc = MobilityEncoder(MobilityEncoderConfig())
+    opt = torch.optim.Adam(enc.parameters(), lr=1e-4)
+    gen = torch.Generator().manual_seed(0)
+    tokens = torch.randn(3 * triplets, window, 12)
+    config = torch.tensor([[1.0, 0.75, 1.0]]).expand(3 * triplets, 3).contiguous()
+    known = torch.ones(3 * triplets, dtype=torch.bool)
+    original = TransformerBlock.attention
+    if baseline:
+        TransformerBlock.attention = _naive_attention
+    try:
+        for i in range(steps + 5):
+            if i == 5:
+                t0 = time.perf_counter()
+            mask = dual_path_null_mask(known, 0.1, gen)
+            if baseline:
+                z_u = enc(tokens, None)
+                z_c = enc(tokens, config, mask[3 * triplets :])
+                loss = _triplet(z_u, 4.0) + _triplet(z_c, 4.0)
+            else:
+                z = enc(tokens.repeat(2, 1, 1), config.repeat(2, 1), mask)
+                loss = _triplet(z[: 3 * triplets], 4.0) + _triplet(z[3 * triplets :], 4.0)
+            opt.zero_grad()
+            loss.backward()
+            opt.step()
+        return steps / (time.perf_counter() - t0)
+    finally:
+        TransformerBlock.attention = original
+
+
+def embed_and_search() -> float:
+    rng = np.random.default_rng(0)
+    enc = MobilityEncoder(MobilityEncoderConfig())
+    emb = TrajectoryEmbedder(enc, np.zeros(12), np.ones(12), window=32)
+    fleet = [rng.normal(i, 1.0, (50, 16)) for i in range(8)]
+    space = LatentSpace.fit([f"v{i}" for i in range(8)], fleet)
+    trajs = [
+        Transitions(rng.normal(size=(398, 4)), rng.normal(size=(398, 2)), rng.normal(size=(398, 6))) for _ in range(3)
+    ]
+    _ = space.identify(emb.embed(trajs, (1.0, 0.75, 1.0)))  # warm-up
+    t0 = time.perf_counter()
+    for _ in range(10):
+        space.identify(emb.embed(trajs, (1.0, 0.75, 1.0)))
+    return (time.perf_counter() - t0) / 10
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--steps", type=int, default=60)
+    args = ap.parse_args()
+    print(f"torch {torch.__version__}, {torch.get_num_threads()} threads")
+    for name in ("quick", "paper", "paper-gpu"):
+        p = PROFILES[name]
+        steps = args.steps if name != "paper-gpu" else max(5, args.steps // 10)
+        fast = steps_per_second(p.triplets, p.window, steps, baseline=False)
+        slow = steps_per_second(p.triplets, p.window, steps, baseline=True)
+        print(
+            f"{name:9s} ({p.triplets} triplets x 2 paths, L={p.window}): {fast:6.1f} steps/s "
+            f"| baseline {slow:6.1f} steps/s | speed-up {fast / slow:.2f}x "
+            f"| {p.iterations} iterations = {p.iterations / fast / 60:.1f} min (before evaluations)"
+        )
+    t = embed_and_search()
+    print(f"embed 3 x 20 s trajectories + neighbour search: {1000 * t:.1f} ms (target < 1000 ms, ratio {t:.3f})")
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,209 @@
+"""Knowledge base, neighbours on a simulated fleet, and the build-kb / neighbors / plot-latent CLI."""
+
+import json
+import shutil
+
+import numpy as np
+import pytest
+from typer.testing import CliRunner
+
+from conftest import snapshot, write_fleet
+from kinofleet.cli import app
+from kinofleet.dataset import FleetDataset
+from kinofleet.encoder_training import EncoderTrainingConfig
+from kinofleet.errors import KinofleetError
+from kinofleet.knowledge_base import KnowledgeBase, build_knowledge_base
+from kinofleet.neighbors import identify
+from kinofleet.vehicle import VehicleSpec
+
+runner = CliRunner()
+# Four well-separated corners of the configuration box, and new vehicles near one and far outside.
+CORNERS = (
+    VehicleSpec.create("light_grippy", [0.6, 0.9, 1.7]),
+    VehicleSpec.create("heavy_slippery", [3.8, 0.62, 0.65]),
+    VehicleSpec.create("light_slippery", [0.6, 0.62, 0.65]),
+    VehicleSpec.create("heavy_grippy", [3.8, 0.9, 1.7]),
+)
+NEW = (
+    VehicleSpec.create("near_light_grippy", [0.7, 0.88, 1.6]),
+    VehicleSpec.create("far_heavy", [9.0, 0.35, 0.5]),
+)
+FAST = EncoderTrainingConfig(window=32, triplets=16, iterations=300, eval_interval=100, lr=1e-3)
+
+
+@pytest.fixture(scope="session")
+def corner_fleet(tmp_path_factory):
+    root = tmp_path_factory.mktemp("corners")
+    write_fleet(root / "fleet", CORNERS, 8, seed=0, duration=20.0)
+    write_fleet(root / "new", NEW, 3, seed=1, duration=20.0)
+    kb = build_knowledge_base(root / "fleet", root / "kb", training=FAST, seed=0)
+    return root, kb
+
+
+def _user_error(result, fragment):
+    assert result.exit_code == 2, result.output
+    assert "Traceback" not in result.output
+    lines = [ln for ln in result.stderr.splitlines() if ln.strip()]
+    assert len(lines) == 1 and lines[0].startswith("error:"), result.stderr
+    assert fragment in result.stderr, result.stderr
+
+
+@pytest.mark.slow
+def test_held_out_trajectories_are_nearest_their_own_centroid(corner_fleet):
+    root, kb = corner_fleet
+    fleet = FleetDataset.open(root / "fleet")
+    assert kb.manifest["encoder_training"]["separation"] > 0.3
+    for name in fleet.names:
+        held_out = fleet.transitions(name, [6, 7])  # the validation split of the KB build
+        for unconditional in (False, True):
+            res = identify(kb, held_out, fleet.vehicle(name).spec.configuration, unconditional)
+            assert min(res.distances, key=res.distances.get) == name, (name, unconditional, res.distances)
+
+
+@pytest.mark.slow
+def test_new_vehicle_near_a_training_vehicle(corner_fleet):
+    root, kb = corner_fleet
+    new = FleetDataset.open(root / "new")
+    for unconditional in (False, True):
+        near = identify(kb, new.first_transitions("near_light_grippy", 3), (0.7, 0.88, 1.6), unconditional)
+        assert not near.out_of_distribution and near.neighbors[0].name == "light_grippy"
+        assert near.mode == ("unconditional" if unconditional else "conditional")
+    far = identify(kb, new.first_transitions("far_heavy", 3), (9.0, 0.35, 0.5))
+    assert any("extrapolates" in w for w in far.warnings)
+
+
+def _with_latent(kb, dst, space):
+    """A copy of ``kb`` whose conditional latent space is replaced (manifest re-hashed)."""
+    from kinofleet.knowledge_base import write_manifest
+
+    shutil.copytree(kb.root, dst)
+    latent = json.loads((dst / "latent.json").read_text())
+    latent["conditional"] = space.to_json()
+    (dst / "latent.json").write_text(json.dumps(latent))
+    write_manifest(dst, {k: v for k, v in kb.manifest.items() if k != "files"})
+    return dst
+
+
+@pytest.mark.slow
+def test_out_of_distribution_verdict_end_to_end(corner_fleet, tmp_path):
+    """The verdict through the CLI, on a latent geometry where the new vehicle is beyond eps.
+
+    The fleet's centroids are replaced by three pointing away from the new vehicle's embedding
+    (pairwise cosine distance ~0.5, so eps ~0.5; the new vehicle at ~1.8 from each): the rule of
+    SPEC §5 must say out of distribution. (On the simulated corner fleet no simulated vehicle we tried lands beyond
+    eps: see docs/decisions.md.)
+    """
+    from kinofleet.neighbors import LatentSpace
+
+    root, kb = corner_fleet
+    new = FleetDataset.open(root / "new")
+    z = kb.embedder.embed(new.first_transitions("far_heavy", 3), (9.0, 0.35, 0.5)).mean(0)
+    basis = np.linalg.qr(np.c_[z, np.random.default_rng(0).normal(size=(16, 3))])[0].T  # z's direction, then 3 more
+    b0 = basis[0] * np.sign(basis[0] @ z)
+    rng = np.random.default_rng(1)
+    # three centroids, pairwise at cosine distance ~0.5, all pointing away from the new vehicle
+    emb = [np.tile(5 * basis[i] - 5 * b0, (6, 1)) + rng.normal(0, 0.05, (6, 16)) for i in (1, 2, 3)]
+    space = LatentSpace.fit(["light_grippy", "heavy_slippery", "light_slippery"], emb)
+    bad = _with_latent(kb, tmp_path / "kb_ood", space)
+    r = runner.invoke(app, ["neighbors", str(bad), str(root / "new"), "--vehicle", "far_heavy", "--json"])
+    assert r.exit_code == 0, r.output
+    out = json.loads(r.stdout)
+    assert out["out_of_distribution"] is True and out["neighbors"] == []
+    assert min(out["distances"].values()) > out["threshold"]
+    r = runner.invoke(app, ["neighbors", str(bad), str(root / "new"), "--vehicle", "far_heavy"])
+    assert r.exit_code == 0 and "out of distribution" in r.stdout
+
+
+@pytest.mark.slow
+def test_knowledge_base_files_and_validation(corner_fleet, tmp_path):
+    root, kb = corner_fleet
+    m = kb.manifest
+    assert m["format"] == "kinofleet-kb" and m["fleet"]["vehicles"][0]["sha256"]
+    for rel in ("encoder/config.json", "encoder/model.safetensors", "encoder/curves.json", "latent.json"):
+        assert rel in m["files"]
+    curves = json.loads((kb.root / "encoder" / "curves.json").read_text())["curves"]
+    assert curves[-1]["iteration"] == 300 and all("separation" in c for c in curves)
+    emb = kb.embeddings()
+    assert emb["conditional"].shape == (32, 16) and emb["vehicle"].tolist() == sorted(emb["vehicle"].tolist())
+    # corrupted, missing, other version: clear errors
+    for how in ("corrupt", "missing", "version"):
+        bad = tmp_path / how
+        shutil.copytree(kb.root, bad)
+        if how == "corrupt":
+            (bad / "latent.json").write_text("{}")
+            frag = "sha256 differs"
+        elif how == "missing":
+            (bad / "encoder" / "model.safetensors").unlink()
+            frag = "missing from the knowledge base"
+        else:
+            meta = json.loads((bad / "manifest.json").read_text())
+            meta["format_version"] = 7
+            (bad / "manifest.json").write_text(json.dumps(meta))
+            frag = "format_version 7 is not supported"
+        with pytest.raises(KinofleetError, match=frag):
+            KnowledgeBase.open(bad)
+        _user_error(runner.invoke(app, ["neighbors", str(bad), str(root / "new"), "--vehicle", "far_heavy"]), frag)
+
+
+@pytest.mark.slow
+def test_neighbors_cli_json_and_plot(corner_fleet, tmp_path):
+    root, kb = corner_fleet
+    r = runner.invoke(app, ["neighbors", str(kb.root), str(root / "new"), "--vehicle", "near_light_grippy", "--json"])
+    assert r.exit_code == 0, r.output
+    out = json.loads(r.stdout)
+    assert set(out) >= {"vehicle", "threshold", "neighbors", "out_of_distribution"}
+    assert out["neighbors"][0]["name"] == "light_grippy"
+    assert sum(n["weight"] for n in out["neighbors"]) == pytest.approx(1.0)
+    r = runner.invoke(app, ["neighbors", str(kb.root), str(root / "new"), "--vehicle", "far_heavy", "--unconditional"])
+    assert r.exit_code == 0 and "unconditional encoder" in r.stdout and "threshold eps" in r.stdout
+    png = tmp_path / "latent.png"
+    r = runner.invoke(
+        app, ["plot-latent", str(kb.root), str(root / "new"), "--vehicle", "near_light_grippy", "--out", str(png)]
+    )
+    assert r.exit_code == 0, r.output
+    assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n" and png.stat().st_size > 10_000
+
+
+@pytest.mark.slow
+def test_neighbors_bad_input(corner_fleet, tmp_path):
+    root, kb = corner_fleet
+    _user_error(runner.invoke(app, ["neighbors", str(kb.root), str(root / "new")]), "pass --vehicle")
+    _user_error(
+        runner.invoke(
+            app, ["neighbors", str(kb.root), str(root / "new"), "--vehicle", "far_heavy", "--trajectories", "5"]
+        ),
+        "has 3 trajectories, 5 asked for",
+    )
+    _user_error(runner.invoke(app, ["neighbors", str(tmp_path), str(root / "new")]), "not a knowledge base")
+    with pytest.raises(KinofleetError, match="expected three numbers"):
+        identify(kb, FleetDataset.open(root / "new").first_transitions("far_heavy", 1), [1.0, 0.7])
+
+
+def test_short_new_vehicle_is_a_clear_error(small_fleet_dir, tmp_path):
+    """A new vehicle with fewer transitions than one encoder window."""
+    from kinofleet.encoder import MobilityEncoder, MobilityEncoderConfig
+    from kinofleet.encoder_training import TrajectoryEmbedder
+
+    short = write_fleet(tmp_path / "short", [VehicleSpec.create("stub", [1, 0.75, 1])], 1, duration=1.0)
+    emb = TrajectoryEmbedder(MobilityEncoder(MobilityEncoderConfig()), np.zeros(12), np.ones(12), window=32)
+    with pytest.raises(KinofleetError, match="fewer than one encoder window of 32"):
+        emb.embed(short.transitions("stub"), where="new trajectory")
+
+
+def test_build_kb_needs_two_vehicles_and_writes_nothing(small_fleet_dir, tmp_path):
+    one = write_fleet(tmp_path / "one", [VehicleSpec.create("solo", [1, 0.75, 1])], 2, duration=3.0)
+    out = tmp_path / "kb"
+    _user_error(runner.invoke(app, ["build-kb", str(one.root), "--out", str(out), "--max-iters", "5"]), "at least two")
+    assert not out.exists()
+    _user_error(
+        runner.invoke(app, ["build-kb", str(small_fleet_dir), "--out", str(out), "--profile", "huge"]), "--profile"
+    )
+    before = snapshot(small_fleet_dir)
+    r = runner.invoke(app, ["build-kb", str(small_fleet_dir), "--out", str(out), "--max-iters", "4"])
+    assert r.exit_code == 0, r.output
+    assert snapshot(small_fleet_dir) == before  # the fleet is only read
+    assert KnowledgeBase.open(out).manifest["encoder_training"]["iterations_run"] == 4
+    _user_error(
+        runner.invoke(app, ["build-kb", str(small_fleet_dir), "--out", str(out), "--max-iters", "4"]), "not empty"
+    )
+    assert not list(tmp_path.glob(".kb.*"))  # no temporary build folder left behind
