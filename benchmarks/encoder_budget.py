@@ -28,6 +28,7 @@ def main() -> None:
     ap.add_argument("--triplets", type=int, default=16)
     ap.add_argument("--window", type=int, default=32)
     ap.add_argument("--eval-interval", type=int, default=500)
+    ap.add_argument("--lr", type=float, default=1e-4)
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--out", default="encoder-curve.json")
     args = ap.parse_args()
@@ -44,6 +45,7 @@ def main() -> None:
         triplets=args.triplets,
         iterations=args.iterations,
         eval_interval=args.eval_interval,
+        lr=args.lr,
         patience=10**9,
     )
     t0 = time.perf_counter()

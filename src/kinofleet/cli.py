@@ -844,35 +844,63 @@ def adapt(
 
 @app.command()
 def demo(
-    out: Annotated[Path, typer.Option(help="Folder for the demo's datasets (replaced on every run).")] = Path(
+    out: Annotated[Path, typer.Option(help="Folder for the demo's outputs (replaced on every run).")] = Path(
         "demo-out"
     ),
-    trajectories: Annotated[int, typer.Option(help="Trajectories per training vehicle.")] = 4,
+    trajectories: Annotated[int, typer.Option(help="Trajectories per training vehicle.")] = 10,
     seed: Annotated[int, typer.Option(help="Seed of every random draw.")] = 0,
     workers: Annotated[int | None, typer.Option(help="Worker processes (default: all cores).")] = None,
 ) -> None:
-    """The main job on a built-in default: simulate the paper's fleets and summarise them."""
+    """The main job on a built-in default: the paper's fleets, a quick knowledge base, neighbours."""
     with user_errors():
         import shutil
 
         from kinofleet.dataset import FleetDataset
+        from kinofleet.knowledge_base import KnowledgeBase
+        from kinofleet.latent_plot import plot_latent
+        from kinofleet.neighbors import identify
         from kinofleet.vehicle import PAPER_NEW, PAPER_TRAIN
 
-        for name, fleet, n in (("fleet", "paper-train", trajectories), ("new", "paper-new", 3)):
+        for name, marker in (("fleet", "fleet.json"), ("new", "fleet.json"), ("kb", "manifest.json")):
             target = out / name
             if target.exists():
-                if not (target / "fleet.json").is_file():
-                    raise KinofleetError(f"{target}: exists and is not a fleet dataset; remove it or pass --out")
+                if not (target / marker).is_file():
+                    raise KinofleetError(f"{target}: exists and is not a demo output; remove it or pass --out")
                 shutil.rmtree(target)
-            simulate(target, [], [fleet], n, 20.0, seed, workers)
-        train, new = FleetDataset.open(out / "fleet"), FleetDataset.open(out / "new")
-        inspect(out / "fleet", False)
-        n_train = sum(v.trajectories for v in train.vehicles)
+        simulate(out / "fleet", [], ["paper-train"], trajectories, 20.0, seed, workers)
+        simulate(out / "new", [], ["paper-new"], 3, 20.0, seed + 1, workers)
+        build_kb(out / "fleet", out / "kb", "quick", seed, None, "conditional")
+        kb, new = KnowledgeBase.open(out / "kb"), FleetDataset.open(out / "new")
+        table = Table(title="mobility neighbours of the paper's new vehicles (3 trajectories = 1 minute each)")
+        for col in ("new vehicle", "configuration", "neighbours (weight)", "cosine distances", "eps"):
+            table.add_column(col)
+        results = {}
+        for entry in new.vehicles:
+            res = results[entry.name] = identify(kb, new.first_transitions(entry.name, 3), entry.spec.configuration)
+            nbrs = (
+                "out of distribution"
+                if res.out_of_distribution
+                else ", ".join(f"{n.name} ({n.weight:.2f})" for n in res.neighbors)
+            )
+            dists = ", ".join(f"{n.name} {n.distance:.3f}" for n in res.neighbors)
+            table.add_row(entry.name, _fmt_config(entry.spec.configuration), nbrs, dists, f"{res.threshold:.3f}")
+        console.print(table)
+        first = new.vehicles[0].name
+        trans = new.first_transitions(first, 3)
+        z = kb.embedder.embed(trans, new.vehicle(first).spec.configuration)
+        fig = plot_latent(kb, out / "latent.png", new_z=z, result=results[first], new_name=first)
+        n_train = sum(v.trajectories for v in FleetDataset.open(out / "fleet").vehicles)
+        found = results[first]
         console.print(
-            f"Simulated the paper's {len(PAPER_TRAIN)} training vehicles ({n_train} trajectories of 20 s, "
-            f"{n_train / 3:.0f} minutes of driving) into [bold]{out / 'fleet'}[/] and its {len(PAPER_NEW)} new "
-            f"vehicles ({sum(v.trajectories for v in new.vehicles)} trajectories, one minute each) into "
-            f"[bold]{out / 'new'}[/]. Look at them with `kinofleet inspect`."
+            f"Simulated the paper's {len(PAPER_TRAIN)} training vehicles ({n_train} trajectories of 20 s) and "
+            f"its {len(PAPER_NEW)} new vehicles, trained the mobility encoder (quick profile) into "
+            f"[bold]{out / 'kb'}[/], and found {first}'s mobility neighbours from one minute of its driving: "
+            + (
+                "none within the threshold (out of distribution)."
+                if found.out_of_distribution
+                else ", ".join(f"{n.name} (weight {n.weight:.2f})" for n in found.neighbors) + "."
+            )
+            + f" The latent-space figure is [bold]{fig}[/]; the datasets are in {out / 'fleet'} and {out / 'new'}."
         )
 
 

@@ -63,7 +63,7 @@ class EncoderTrainingConfig:
 # Profiles. `paper-gpu` is the paper's own budget; `paper` is the CPU budget chosen from the
 # separation-vs-iterations curve in docs/encoder-budget.md; `quick` fits the quick reproduce run.
 PROFILES: dict[str, EncoderTrainingConfig] = {
-    "quick": EncoderTrainingConfig(window=32, triplets=16, iterations=600, eval_interval=100),
+    "quick": EncoderTrainingConfig(window=32, triplets=16, iterations=600, eval_interval=100, lr=1e-3),
     "paper": EncoderTrainingConfig(window=32, triplets=16, iterations=12000, eval_interval=500),
     "paper-gpu": EncoderTrainingConfig(window=64, triplets=128, iterations=100_000, eval_interval=1000),
 }
