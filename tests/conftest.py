@@ -54,3 +54,22 @@ def snapshot(root: Path) -> dict[str, bytes]:
     if not root.exists():
         return {}
     return {str(p.relative_to(root)): p.read_bytes() for p in sorted(root.rglob("*")) if p.is_file()}
+
+
+# --- kinodynamics models and adaptation (issue 4) ----------------------------------------------
+ADAPT_NEIGHBOURS = (
+    VehicleSpec.create("nb_light", [1.0, 0.75, 1.0]),
+    VehicleSpec.create("nb_heavy", [3.0, 0.75, 1.0]),
+)
+ADAPT_NEW = VehicleSpec.create("mid", [2.0, 0.75, 1.0])
+
+
+@pytest.fixture(scope="session")
+def adapt_dirs(tmp_path_factory) -> dict[str, Path]:
+    """A two-vehicle fleet (8 x 20 s each), a new vehicle between them: 3 adaptation trajectories
+    (seed 1) and 4 test trajectories (seed 2) in separate datasets (read-only)."""
+    root = tmp_path_factory.mktemp("adapt")
+    write_fleet(root / "fleet", ADAPT_NEIGHBOURS, 8, seed=0, duration=20.0)
+    write_fleet(root / "new", (ADAPT_NEW,), 3, seed=1, duration=20.0)
+    write_fleet(root / "test", (ADAPT_NEW,), 4, seed=2, duration=20.0)
+    return {"fleet": root / "fleet", "new": root / "new", "test": root / "test"}

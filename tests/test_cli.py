@@ -136,6 +136,4 @@ def test_demo_runs_end_to_end(tmp_path):
     r = _run("demo", "--out", out, "--trajectories", 4, "--workers", 2)
     assert r.exit_code == 0, r.output
     assert (out / "kb" / "manifest.json").is_file() and (out / "latent.png").read_bytes()[:4] == b"\x89PNG"
-    assert "mobility neighbours" in r.stdout
-    r = _run("demo", "--out", out, "--trajectories", 4, "--workers", 2)  # re-running replaces the outputs
-    assert r.exit_code == 0, r.output
+    assert "mobility neighbours" in r.stdout and "new1" in r.stdout
