@@ -30,6 +30,8 @@ lint: $(STAMP)
 
 bench: $(STAMP)
 	$(VENV)/bin/python benchmarks/bench_sim.py
+	$(VENV)/bin/python benchmarks/bench_encoder.py
+	$(VENV)/bin/python benchmarks/bench_import.py
 
 clean:
 	rm -rf $(VENV) demo-out .pytest_cache .ruff_cache

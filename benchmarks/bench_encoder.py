@@ -82,14 +82,18 @@ def embed_and_search() -> float:
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--steps", type=int, default=60)
+    ap.add_argument("--steps", type=int, default=40)
+    ap.add_argument("--rounds", type=int, default=5)
     args = ap.parse_args()
     print(f"torch {torch.__version__}, {torch.get_num_threads()} threads")
     for name in ("quick", "paper", "paper-gpu"):
         p = PROFILES[name]
-        steps = args.steps if name != "paper-gpu" else max(5, args.steps // 10)
-        fast = steps_per_second(p.triplets, p.window, steps, baseline=False)
-        slow = steps_per_second(p.triplets, p.window, steps, baseline=True)
+        steps = args.steps if name != "paper-gpu" else max(4, args.steps // 10)
+        # alternate the two implementations over several rounds and keep the medians, so a burst of
+        # load from another process does not land on one side only
+        rounds = [(steps_per_second(p.triplets, p.window, steps, False), steps_per_second(p.triplets, p.window, steps, True))
+                  for _ in range(args.rounds)]  # fmt: skip
+        fast, slow = (float(np.median([r[i] for r in rounds])) for i in (0, 1))
         print(
             f"{name:9s} ({p.triplets} triplets x 2 paths, L={p.window}): {fast:6.1f} steps/s "
             f"| baseline {slow:6.1f} steps/s | speed-up {fast / slow:.2f}x "
