@@ -696,6 +696,13 @@ def adapt(
     ] = False,
     unconditional: Annotated[bool, typer.Option("--unconditional", help="Ignore the configuration.")] = False,
     force: Annotated[bool, typer.Option("--force", help="Adapt an out-of-distribution vehicle anyway.")] = False,
+    new_weight: Annotated[
+        float,
+        typer.Option(
+            "--new-weight",
+            help="Beyond the paper: also train on the new trajectories with this share of batch and loss (0-0.9).",
+        ),
+    ] = 0.0,
     state: Annotated[str, typer.Option(help=_STATE_HELP + " auto: the knowledge base's models'.")] = "auto",
     seed: Annotated[int, typer.Option(help="Seed of every random draw.")] = 0,
 ) -> None:
@@ -716,6 +723,8 @@ def adapt(
         _positive(steps, "--steps")
         _positive(batch, "--batch")
         _positive(trajectories, "--trajectories")
+        if not 0.0 <= new_weight <= 0.9:
+            raise KinofleetError(f"--new-weight: expected a share between 0 and 0.9, got {new_weight}")
         want_extended = _parse_state(state, allow_auto=True)
         _check_model_out(out)
         new = FleetDataset.open(new_dir)
@@ -785,7 +794,7 @@ def adapt(
             new_trans = new.first_transitions(entry.name, trajectories, extended) if extended else new_paper
             config = AdaptationConfig(
                 steps=steps, batch_size=batch, weighted_aggregation=not no_wd, weighted_loss=not no_wl,
-                gradient_regulation=not no_gr, warm_start=not cold_start,
+                gradient_regulation=not no_gr, warm_start=not cold_start, new_data_weight=new_weight,
             )  # fmt: skip
             task = progress.add_task(f"adapting to {entry.name}", total=steps)
             res = run_adaptation(

@@ -1,0 +1,197 @@
+"""`kinofleet train`, `evaluate` and `adapt`: behaviour, records and bad input (exit code 2)."""
+
+from __future__ import annotations
+
+import json
+import shutil
+from pathlib import Path
+
+import pytest
+from typer.testing import CliRunner
+
+from conftest import write_fleet
+from kinofleet.cli import app
+from kinofleet.vehicle import VehicleSpec
+
+runner = CliRunner()
+TINY_TRAIN = ["--steps", "20", "--batch", "16"]
+
+
+def _run(*args):
+    return runner.invoke(app, [str(a) for a in args])
+
+
+def _assert_user_error(result, fragment):
+    assert result.exit_code == 2, result.output
+    err = result.stderr
+    assert "Traceback" not in result.output and "Traceback" not in err
+    lines = [ln for ln in err.splitlines() if ln.strip()]
+    assert len(lines) == 1 and lines[0].startswith("error:"), err
+    assert fragment in err, err
+
+
+@pytest.fixture(scope="module")
+def trained_model(small_fleet_dir, tmp_path_factory) -> Path:
+    out = tmp_path_factory.mktemp("model") / "light"
+    r = _run("train", small_fleet_dir, "--vehicle", "light", "--out", out, *TINY_TRAIN)
+    assert r.exit_code == 0, r.output
+    return out
+
+
+@pytest.fixture(scope="module")
+def new_dirs(tmp_path_factory) -> dict[str, Path]:
+    root = tmp_path_factory.mktemp("newveh")
+    spec = (VehicleSpec.create("newbie", [2.0, 0.75, 1.2]),)
+    write_fleet(root / "new", spec, 3, seed=1)
+    write_fleet(root / "test", spec, 2, seed=2)
+    return {"new": root / "new", "test": root / "test"}
+
+
+@pytest.fixture(scope="module")
+def tiny_kb(small_fleet_dir, tmp_path_factory) -> Path:
+    """A knowledge base of the two-vehicle fleet: a barely trained encoder and two small models."""
+    kbm = pytest.importorskip("kinofleet.knowledge_base")
+    from kinofleet.dynamics import TrainConfig, train_fleet_models
+
+    out = tmp_path_factory.mktemp("kb") / "kb"
+    cfg = TrainConfig(steps=20, batch_size=16, eval_every=10)
+    kbm.build_knowledge_base(
+        small_fleet_dir, out, profile="quick", max_iters=20, seed=0,
+        extra_stage=lambda ds, tmp: train_fleet_models(ds, tmp / "models", seed=0, config=cfg, workers=1),
+    )  # fmt: skip
+    return out
+
+
+def test_train_records_the_model_and_evaluate_scores_it(trained_model, small_fleet_dir):
+    meta = json.loads((trained_model / "config.json").read_text())
+    assert meta["vehicle"]["name"] == "light" and meta["state_kind"] == "paper"
+    assert meta["training"]["steps_run"] == 20 and meta["data"]["train_trajectories"]
+    r = _run("evaluate", trained_model, small_fleet_dir, "--json")  # the model's own vehicle by default
+    assert r.exit_code == 0, r.output
+    out = json.loads(r.stdout)
+    assert {"rollout_mse", "rollout_mse_std", "horizon_position_error_m", "windows"} <= set(out)
+    assert out["vehicle"] == "light" and out["windows"] == 3 * (198 - 15) and out["rollout_mse"] > 0
+    assert out["metric_scales"] == meta["metric_scales"] and "recorded in the model" in out["metric_scales_source"]
+    r = _run("evaluate", trained_model, small_fleet_dir, "--vehicle", "heavy")
+    assert r.exit_code == 0 and "rollout MSE" in r.stdout and "heavy" in r.stdout
+
+
+def test_evaluate_with_scales_from_another_dataset(trained_model, small_fleet_dir, new_dirs):
+    r = _run("evaluate", trained_model, new_dirs["test"], "--scales", small_fleet_dir, "--json")
+    assert r.exit_code == 0, r.output
+    out = json.loads(r.stdout)
+    assert out["vehicle"] == "newbie" and out["metric_scales_source"] == str(small_fleet_dir)
+
+
+def test_train_extended_state(small_fleet_dir, tmp_path):
+    out = tmp_path / "ext"
+    r = _run("train", small_fleet_dir, "--vehicle", "heavy", "--out", out, "--state", "extended", "--trajectories", 2,
+             *TINY_TRAIN)  # fmt: skip
+    assert r.exit_code == 0, r.output
+    meta = json.loads((out / "config.json").read_text())
+    assert meta["state_kind"] == "extended" and meta["model"]["state_dim"] == 5
+    assert sorted(meta["data"]["train_trajectories"] + meta["data"]["val_trajectories"]) == [0, 1]
+
+
+@pytest.mark.parametrize(
+    "args, fragment",
+    [
+        (["--vehicle", "nosuch"], "no vehicle named 'nosuch'"),
+        (["--vehicle", "light", "--trajectories", "9"], "has 3 trajectories, --trajectories asks for 9"),
+        (["--vehicle", "light", "--state", "fancy"], "--state 'fancy'"),
+        (["--vehicle", "light", "--steps", "0"], "--steps"),
+    ],
+)
+def test_train_bad_input(small_fleet_dir, tmp_path, args, fragment):
+    out = tmp_path / "m"
+    _assert_user_error(_run("train", small_fleet_dir, "--out", out, *args), fragment)
+    assert not out.exists()
+
+
+def test_train_refuses_a_non_empty_out(small_fleet_dir, tmp_path):
+    (tmp_path / "m").mkdir()
+    (tmp_path / "m" / "x").write_text("keep")
+    _assert_user_error(_run("train", small_fleet_dir, "--vehicle", "light", "--out", tmp_path / "m"), "not empty")
+
+
+def test_evaluate_refuses_a_model_of_another_format_version(trained_model, small_fleet_dir, tmp_path):
+    bad = tmp_path / "bad"
+    shutil.copytree(trained_model, bad)
+    meta = json.loads((bad / "config.json").read_text())
+    meta["format_version"] = 2
+    (bad / "config.json").write_text(json.dumps(meta))
+    _assert_user_error(_run("evaluate", bad, small_fleet_dir), "format_version 2 is not supported")
+
+
+def test_evaluate_bad_input(trained_model, small_fleet_dir, tmp_path):
+    _assert_user_error(_run("evaluate", trained_model, small_fleet_dir, "--vehicle", "nosuch"), "no vehicle named")
+    _assert_user_error(_run("evaluate", tmp_path / "nomodel", small_fleet_dir), "does not exist")
+    _assert_user_error(_run("evaluate", trained_model, tmp_path / "nofleet"), "not a fleet dataset")
+
+
+def test_adapt_refuses_a_new_dir_with_fewer_trajectories_than_asked(new_dirs, tmp_path):
+    r = _run("adapt", tmp_path / "kb", new_dirs["new"], "--out", tmp_path / "m", "--trajectories", 5)
+    _assert_user_error(r, "has 3 trajectories, 5 asked for")
+    r = _run("adapt", tmp_path / "kb", new_dirs["new"], "--out", tmp_path / "m", "--vehicle", "nosuch")
+    _assert_user_error(r, "no vehicle named 'nosuch'")
+    r = _run("adapt", tmp_path / "kb", new_dirs["new"], "--out", tmp_path / "m", "--new-weight", 2)
+    _assert_user_error(r, "--new-weight")
+    r = _run("adapt", tmp_path / "kb", new_dirs["new"], "--out", tmp_path / "m")
+    _assert_user_error(r, "is not a knowledge base")
+    assert not (tmp_path / "m").exists()
+
+
+@pytest.mark.slow
+def test_adapt_end_to_end_records_neighbours_weights_and_trajectories(tiny_kb, new_dirs, tmp_path):
+    out = tmp_path / "car"
+    r = _run("adapt", tiny_kb, new_dirs["new"], "--out", out, "--steps", 30, "--batch", 32, "--force")
+    assert r.exit_code == 0, r.output
+    meta = json.loads((out / "config.json").read_text())
+    a = meta["adaptation"]
+    assert a["steps_run"] == 30 and a["neighbors"] and abs(sum(n["weight"] for n in a["neighbors"]) - 1) < 1e-9
+    assert {n["name"] for n in a["neighbors"]} <= {"light", "heavy"}
+    assert a["warm_start_from"] == max(a["neighbors"], key=lambda n: n["weight"])["name"]
+    assert meta["data"]["trajectories"] == [0, 1, 2] and meta["vehicle"]["name"] == "newbie"
+    assert "threshold" in meta["identification"] and meta["knowledge_base"]["fingerprint"]
+    r = _run("evaluate", out, new_dirs["test"], "--json")
+    assert r.exit_code == 0, r.output
+    assert json.loads(r.stdout)["vehicle"] == "newbie"
+    # ablations: all fleet vehicles with uniform weights, no projection, a cold start
+    out2 = tmp_path / "abl"
+    r = _run("adapt", tiny_kb, new_dirs["new"], "--out", out2, "--steps", 10, "--batch", 32, "--no-mn", "--no-gr",
+             "--cold-start", "--no-wd", "--no-wl", "--trajectories", 2, "--new-weight", 0.25)  # fmt: skip
+    assert r.exit_code == 0, r.output
+    a = json.loads((out2 / "config.json").read_text())["adaptation"]
+    assert [(n["name"], n["weight"]) for n in a["neighbors"]] == [("light", 0.5), ("heavy", 0.5)]
+    assert a["projections"] is None and a["warm_start_from"] is None and a["mobility_neighbors"] is False
+    assert a["new_data_in_loss"]["weight"] == 0.25 and a["new_trajectories"] == 2
+
+
+@pytest.mark.slow
+def test_adapt_refuses_an_out_of_distribution_vehicle_unless_forced(tiny_kb, new_dirs, tmp_path, monkeypatch):
+    import kinofleet.neighbors as nb
+
+    real = nb.identify
+
+    def ood(*args, **kwargs):
+        res = real(*args, **kwargs)
+        far = {k: res.threshold + 1.0 + i for i, k in enumerate(res.distances)}
+        return nb.NeighborResult([], res.threshold, res.pca_dim, True, far, mode=res.mode, vehicle=res.vehicle)
+
+    monkeypatch.setattr(nb, "identify", ood)
+    r = _run("adapt", tiny_kb, new_dirs["new"], "--out", tmp_path / "m", "--steps", 5, "--batch", 16)
+    _assert_user_error(r, "is out of distribution")
+    assert "--force" in r.stderr and not (tmp_path / "m").exists()
+    r = _run("adapt", tiny_kb, new_dirs["new"], "--out", tmp_path / "m", "--steps", 5, "--batch", 16, "--force")
+    assert r.exit_code == 0, r.output
+    a = json.loads((tmp_path / "m" / "config.json").read_text())["adaptation"]
+    assert a["forced_out_of_distribution"] is True and a["neighbors"][0]["name"] == "light"  # the nearer one
+
+
+@pytest.mark.slow
+def test_adapt_needs_the_knowledge_base_models(small_fleet_dir, new_dirs, tmp_path):
+    kbm = pytest.importorskip("kinofleet.knowledge_base")
+    kb = tmp_path / "kb"
+    kbm.build_knowledge_base(small_fleet_dir, kb, profile="quick", max_iters=5, seed=0)
+    r = _run("adapt", kb, new_dirs["new"], "--out", tmp_path / "m", "--steps", 5, "--force")
+    _assert_user_error(r, "no kinodynamics model for light, heavy")
