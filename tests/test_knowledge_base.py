@@ -199,10 +199,14 @@ def test_build_kb_needs_two_vehicles_and_writes_nothing(small_fleet_dir, tmp_pat
         runner.invoke(app, ["build-kb", str(small_fleet_dir), "--out", str(out), "--profile", "huge"]), "--profile"
     )
     before = snapshot(small_fleet_dir)
-    r = runner.invoke(app, ["build-kb", str(small_fleet_dir), "--out", str(out), "--max-iters", "4"])
+    args = ["--max-iters", "4", "--model-steps", "3", "--workers", "1"]
+    r = runner.invoke(app, ["build-kb", str(small_fleet_dir), "--out", str(out), *args])
     assert r.exit_code == 0, r.output
     assert snapshot(small_fleet_dir) == before  # the fleet is only read
-    assert KnowledgeBase.open(out).manifest["encoder_training"]["iterations_run"] == 4
+    kb = KnowledgeBase.open(out)
+    assert kb.manifest["encoder_training"]["iterations_run"] == 4
+    for name in ("light", "heavy"):  # one kinodynamics model per training vehicle, listed in the manifest
+        assert f"models/{name}/model.safetensors" in kb.manifest["files"]
     _user_error(
         runner.invoke(app, ["build-kb", str(small_fleet_dir), "--out", str(out), "--max-iters", "4"]), "not empty"
     )

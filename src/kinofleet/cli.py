@@ -384,8 +384,15 @@ def build_kb(
     encoder: Annotated[str, typer.Option(help="conditional (AdaLN, the paper's) or simple (no conditioning).")] = (
         "conditional"
     ),
+    models: Annotated[
+        bool, typer.Option("--models/--no-models", help="Also train one kinodynamics model per training vehicle.")
+    ] = True,
+    model_steps: Annotated[
+        int | None, typer.Option("--model-steps", help="Training steps of each vehicle model (default: trainer's).")
+    ] = None,
+    workers: Annotated[int | None, typer.Option(help="Processes for the vehicle models (default: all cores).")] = None,
 ) -> None:
-    """Train the mobility encoder on a fleet and write a knowledge base (paper §III-B, §III-C)."""
+    """Train the mobility encoder (and the per-vehicle kinodynamics models) on a fleet into a knowledge base."""
     with user_errors():
         from kinofleet.encoder_training import PROFILES
         from kinofleet.knowledge_base import build_knowledge_base
@@ -408,10 +415,23 @@ def build_kb(
                 description=f"encoder loss {rec['loss']:.3f} separation {state['sep']:.3f}",
             )
 
+        def train_models(ds, tmp: Path) -> None:
+            from kinofleet.dynamics import train_fleet_models
+
+            progress.update(task, completed=total)
+            mtask = progress.add_task("vehicle models", total=len(ds.names))
+            train_fleet_models(
+                ds, tmp / "models", seed=seed, steps=model_steps, workers=workers,
+                progress=lambda n: progress.advance(mtask, n),
+            )  # fmt: skip
+
+        if model_steps is not None and model_steps < 1:
+            raise KinofleetError(f"--model-steps: expected a positive count, got {model_steps}")
         try:
             kb = build_knowledge_base(
-                fleet_dir, out, profile=profile, seed=seed, max_iters=max_iters, variant=encoder, progress=on_step
-            )
+                fleet_dir, out, profile=profile, seed=seed, max_iters=max_iters, variant=encoder, progress=on_step,
+                extra_stage=train_models if models else None,
+            )  # fmt: skip
             progress.update(task, completed=total)
         finally:
             progress.stop()
@@ -878,7 +898,7 @@ def demo(
                 shutil.rmtree(target)
         simulate(out / "fleet", [], ["paper-train"], trajectories, 20.0, seed, workers)
         simulate(out / "new", [], ["paper-new"], 3, 20.0, seed + 1, workers)
-        build_kb(out / "fleet", out / "kb", "quick", seed, None, "conditional")
+        build_kb(out / "fleet", out / "kb", "quick", seed, None, "conditional", False, None, workers)
         kb, new = KnowledgeBase.open(out / "kb"), FleetDataset.open(out / "new")
         table = Table(title="mobility neighbours of the paper's new vehicles (3 trajectories = 1 minute each)")
         for col in ("new vehicle", "configuration", "neighbours (weight)", "cosine distances", "eps"):
