@@ -73,3 +73,13 @@ def adapt_dirs(tmp_path_factory) -> dict[str, Path]:
     write_fleet(root / "new", (ADAPT_NEW,), 3, seed=1, duration=20.0)
     write_fleet(root / "test", (ADAPT_NEW,), 4, seed=2, duration=20.0)
     return {"fleet": root / "fleet", "new": root / "new", "test": root / "test"}
+
+
+def assert_user_error(result, fragment: str) -> None:
+    """A CLI result that failed as bad input must: exit code 2, one ``error:`` line, no traceback."""
+    assert result.exit_code == 2, result.output
+    err = result.stderr
+    assert "Traceback" not in result.output and "Traceback" not in err
+    lines = [ln for ln in err.splitlines() if ln.strip()]
+    assert len(lines) == 1 and lines[0].startswith("error:"), err
+    assert fragment in err, err

@@ -7,7 +7,7 @@ import sys
 import pytest
 from typer.testing import CliRunner
 
-from conftest import snapshot
+from conftest import assert_user_error, snapshot
 from kinofleet.cli import app
 from kinofleet.dataset import FleetDataset
 
@@ -16,15 +16,6 @@ runner = CliRunner()
 
 def _run(*args):
     return runner.invoke(app, [str(a) for a in args])
-
-
-def _assert_user_error(result, fragment):
-    assert result.exit_code == 2, result.output
-    err = result.stderr
-    assert "Traceback" not in result.output and "Traceback" not in err
-    lines = [ln for ln in err.splitlines() if ln.strip()]
-    assert len(lines) == 1 and lines[0].startswith("error:"), err
-    assert fragment in err, err
 
 
 def test_simulate_inspect_and_append(tmp_path):
@@ -75,27 +66,27 @@ def test_simulate_named_and_yaml_fleets(tmp_path):
 )
 def test_simulate_bad_input_writes_nothing(tmp_path, args, fragment):
     out = tmp_path / "fleet"
-    _assert_user_error(_run("simulate", out, *args, "--duration", 1), fragment)
+    assert_user_error(_run("simulate", out, *args, "--duration", 1), fragment)
     assert not out.exists()
 
 
 def test_simulate_name_clash_leaves_dataset_unchanged(fleet_copy):
     before = snapshot(fleet_copy)
-    _assert_user_error(_run("simulate", fleet_copy, "--vehicle", "light=1,0.7,1", "--duration", 1), "already in")
+    assert_user_error(_run("simulate", fleet_copy, "--vehicle", "light=1,0.7,1", "--duration", 1), "already in")
     assert snapshot(fleet_copy) == before
 
 
 def test_bad_fleet_yaml(tmp_path):
     bad = tmp_path / "bad.yaml"
     bad.write_text("vehicles:\n  - name: q\n    configuration: [1, 0.7, 1, 4]\n")
-    _assert_user_error(_run("simulate", tmp_path / "o", "--fleet", bad), "bad.yaml: vehicles[0]")
+    assert_user_error(_run("simulate", tmp_path / "o", "--fleet", bad), "bad.yaml: vehicles[0]")
     assert not (tmp_path / "o").exists()
 
 
 def test_inspect_broken_dataset(fleet_copy):
     (fleet_copy / "vehicles" / "heavy.parquet").write_bytes(b"PAR1 garbage")
-    _assert_user_error(_run("inspect", fleet_copy), "heavy.parquet")
-    _assert_user_error(_run("inspect", fleet_copy / "nope"), "does not exist")
+    assert_user_error(_run("inspect", fleet_copy), "heavy.parquet")
+    assert_user_error(_run("inspect", fleet_copy / "nope"), "does not exist")
 
 
 def test_console_entry_point_exit_code(tmp_path):
@@ -123,7 +114,7 @@ def test_broken_dataset_cli_errors_and_no_write(fleet_copy, how, fragment):
 
     _break(fleet_copy, how)
     before = snapshot(fleet_copy)
-    _assert_user_error(_run("inspect", fleet_copy), fragment)
+    assert_user_error(_run("inspect", fleet_copy), fragment)
     # appending to a broken dataset fails before anything is simulated or written
     r = _run("simulate", fleet_copy, "--vehicle", "extra=1,0.7,1", "--trajectories", 1, "--duration", 1)
     assert r.exit_code == 2 and "Traceback" not in r.output

@@ -9,7 +9,7 @@ from pathlib import Path
 import pytest
 from typer.testing import CliRunner
 
-from conftest import write_fleet
+from conftest import assert_user_error, write_fleet
 from kinofleet.cli import app
 from kinofleet.vehicle import VehicleSpec
 
@@ -19,15 +19,6 @@ TINY_TRAIN = ["--steps", "20", "--batch", "16"]
 
 def _run(*args):
     return runner.invoke(app, [str(a) for a in args])
-
-
-def _assert_user_error(result, fragment):
-    assert result.exit_code == 2, result.output
-    err = result.stderr
-    assert "Traceback" not in result.output and "Traceback" not in err
-    lines = [ln for ln in err.splitlines() if ln.strip()]
-    assert len(lines) == 1 and lines[0].startswith("error:"), err
-    assert fragment in err, err
 
 
 @pytest.fixture(scope="module")
@@ -104,14 +95,14 @@ def test_train_extended_state(small_fleet_dir, tmp_path):
 )
 def test_train_bad_input(small_fleet_dir, tmp_path, args, fragment):
     out = tmp_path / "m"
-    _assert_user_error(_run("train", small_fleet_dir, "--out", out, *args), fragment)
+    assert_user_error(_run("train", small_fleet_dir, "--out", out, *args), fragment)
     assert not out.exists()
 
 
 def test_train_refuses_a_non_empty_out(small_fleet_dir, tmp_path):
     (tmp_path / "m").mkdir()
     (tmp_path / "m" / "x").write_text("keep")
-    _assert_user_error(_run("train", small_fleet_dir, "--vehicle", "light", "--out", tmp_path / "m"), "not empty")
+    assert_user_error(_run("train", small_fleet_dir, "--vehicle", "light", "--out", tmp_path / "m"), "not empty")
 
 
 def test_evaluate_refuses_a_model_of_another_format_version(trained_model, small_fleet_dir, tmp_path):
@@ -120,24 +111,24 @@ def test_evaluate_refuses_a_model_of_another_format_version(trained_model, small
     meta = json.loads((bad / "config.json").read_text())
     meta["format_version"] = 2
     (bad / "config.json").write_text(json.dumps(meta))
-    _assert_user_error(_run("evaluate", bad, small_fleet_dir), "format_version 2 is not supported")
+    assert_user_error(_run("evaluate", bad, small_fleet_dir), "format_version 2 is not supported")
 
 
 def test_evaluate_bad_input(trained_model, small_fleet_dir, tmp_path):
-    _assert_user_error(_run("evaluate", trained_model, small_fleet_dir, "--vehicle", "nosuch"), "no vehicle named")
-    _assert_user_error(_run("evaluate", tmp_path / "nomodel", small_fleet_dir), "does not exist")
-    _assert_user_error(_run("evaluate", trained_model, tmp_path / "nofleet"), "not a fleet dataset")
+    assert_user_error(_run("evaluate", trained_model, small_fleet_dir, "--vehicle", "nosuch"), "no vehicle named")
+    assert_user_error(_run("evaluate", tmp_path / "nomodel", small_fleet_dir), "does not exist")
+    assert_user_error(_run("evaluate", trained_model, tmp_path / "nofleet"), "not a fleet dataset")
 
 
 def test_adapt_refuses_a_new_dir_with_fewer_trajectories_than_asked(new_dirs, tmp_path):
     r = _run("adapt", tmp_path / "kb", new_dirs["new"], "--out", tmp_path / "m", "--trajectories", 5)
-    _assert_user_error(r, "has 3 trajectories, 5 asked for")
+    assert_user_error(r, "has 3 trajectories, 5 asked for")
     r = _run("adapt", tmp_path / "kb", new_dirs["new"], "--out", tmp_path / "m", "--vehicle", "nosuch")
-    _assert_user_error(r, "no vehicle named 'nosuch'")
+    assert_user_error(r, "no vehicle named 'nosuch'")
     r = _run("adapt", tmp_path / "kb", new_dirs["new"], "--out", tmp_path / "m", "--new-weight", 2)
-    _assert_user_error(r, "--new-weight")
+    assert_user_error(r, "--new-weight")
     r = _run("adapt", tmp_path / "kb", new_dirs["new"], "--out", tmp_path / "m")
-    _assert_user_error(r, "is not a knowledge base")
+    assert_user_error(r, "is not a knowledge base")
     assert not (tmp_path / "m").exists()
 
 
@@ -180,7 +171,7 @@ def test_adapt_refuses_an_out_of_distribution_vehicle_unless_forced(tiny_kb, new
 
     monkeypatch.setattr(nb, "identify", ood)
     r = _run("adapt", tiny_kb, new_dirs["new"], "--out", tmp_path / "m", "--steps", 5, "--batch", 16)
-    _assert_user_error(r, "is out of distribution")
+    assert_user_error(r, "is out of distribution")
     assert "--force" in r.stderr and not (tmp_path / "m").exists()
     r = _run("adapt", tiny_kb, new_dirs["new"], "--out", tmp_path / "m", "--steps", 5, "--batch", 16, "--force")
     assert r.exit_code == 0, r.output
@@ -194,4 +185,4 @@ def test_adapt_needs_the_knowledge_base_models(small_fleet_dir, new_dirs, tmp_pa
     kb = tmp_path / "kb"
     kbm.build_knowledge_base(small_fleet_dir, kb, profile="quick", max_iters=5, seed=0)
     r = _run("adapt", kb, new_dirs["new"], "--out", tmp_path / "m", "--steps", 5, "--force")
-    _assert_user_error(r, "no kinodynamics model for light, heavy")
+    assert_user_error(r, "no kinodynamics model for light, heavy")

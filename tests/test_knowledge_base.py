@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 from typer.testing import CliRunner
 
-from conftest import snapshot, write_fleet
+from conftest import assert_user_error, snapshot, write_fleet
 from kinofleet.cli import app
 from kinofleet.dataset import FleetDataset
 from kinofleet.encoder_training import EncoderTrainingConfig
@@ -38,14 +38,6 @@ def corner_fleet(tmp_path_factory):
     write_fleet(root / "new", NEW, 3, seed=1, duration=20.0)
     kb = build_knowledge_base(root / "fleet", root / "kb", training=FAST, seed=0)
     return root, kb
-
-
-def _user_error(result, fragment):
-    assert result.exit_code == 2, result.output
-    assert "Traceback" not in result.output
-    lines = [ln for ln in result.stderr.splitlines() if ln.strip()]
-    assert len(lines) == 1 and lines[0].startswith("error:"), result.stderr
-    assert fragment in result.stderr, result.stderr
 
 
 @pytest.mark.slow
@@ -142,7 +134,9 @@ def test_knowledge_base_files_and_validation(corner_fleet, tmp_path):
             frag = "format_version 7 is not supported"
         with pytest.raises(KinofleetError, match=frag):
             KnowledgeBase.open(bad)
-        _user_error(runner.invoke(app, ["neighbors", str(bad), str(root / "new"), "--vehicle", "far_heavy"]), frag)
+        assert_user_error(
+            runner.invoke(app, ["neighbors", str(bad), str(root / "new"), "--vehicle", "far_heavy"]), frag
+        )
 
 
 @pytest.mark.slow
@@ -167,14 +161,14 @@ def test_neighbors_cli_json_and_plot(corner_fleet, tmp_path):
 @pytest.mark.slow
 def test_neighbors_bad_input(corner_fleet, tmp_path):
     root, kb = corner_fleet
-    _user_error(runner.invoke(app, ["neighbors", str(kb.root), str(root / "new")]), "pass --vehicle")
-    _user_error(
+    assert_user_error(runner.invoke(app, ["neighbors", str(kb.root), str(root / "new")]), "pass --vehicle")
+    assert_user_error(
         runner.invoke(
             app, ["neighbors", str(kb.root), str(root / "new"), "--vehicle", "far_heavy", "--trajectories", "5"]
         ),
         "has 3 trajectories, 5 asked for",
     )
-    _user_error(runner.invoke(app, ["neighbors", str(tmp_path), str(root / "new")]), "not a knowledge base")
+    assert_user_error(runner.invoke(app, ["neighbors", str(tmp_path), str(root / "new")]), "not a knowledge base")
     with pytest.raises(KinofleetError, match="expected three numbers"):
         identify(kb, FleetDataset.open(root / "new").first_transitions("far_heavy", 1), [1.0, 0.7])
 
@@ -193,9 +187,11 @@ def test_short_new_vehicle_is_a_clear_error(small_fleet_dir, tmp_path):
 def test_build_kb_needs_two_vehicles_and_writes_nothing(small_fleet_dir, tmp_path):
     one = write_fleet(tmp_path / "one", [VehicleSpec.create("solo", [1, 0.75, 1])], 2, duration=3.0)
     out = tmp_path / "kb"
-    _user_error(runner.invoke(app, ["build-kb", str(one.root), "--out", str(out), "--max-iters", "5"]), "at least two")
+    assert_user_error(
+        runner.invoke(app, ["build-kb", str(one.root), "--out", str(out), "--max-iters", "5"]), "at least two"
+    )
     assert not out.exists()
-    _user_error(
+    assert_user_error(
         runner.invoke(app, ["build-kb", str(small_fleet_dir), "--out", str(out), "--profile", "huge"]), "--profile"
     )
     before = snapshot(small_fleet_dir)
@@ -207,7 +203,7 @@ def test_build_kb_needs_two_vehicles_and_writes_nothing(small_fleet_dir, tmp_pat
     assert kb.manifest["encoder_training"]["iterations_run"] == 4
     for name in ("light", "heavy"):  # one kinodynamics model per training vehicle, listed in the manifest
         assert f"models/{name}/model.safetensors" in kb.manifest["files"]
-    _user_error(
+    assert_user_error(
         runner.invoke(app, ["build-kb", str(small_fleet_dir), "--out", str(out), "--max-iters", "4"]), "not empty"
     )
     assert not list(tmp_path.glob(".kb.*"))  # no temporary build folder left behind
