@@ -209,9 +209,13 @@ def test_fleet_models_are_identical_for_any_worker_count(small_fleet, tmp_path):
     r2 = train_fleet_models(small_fleet, tmp_path / "w2", seed=1, workers=2, config=cfg)
     assert list(r1) == list(r2) == small_fleet.names
     for name in small_fleet.names:
-        assert (tmp_path / "w1" / name / WEIGHTS_FILE).read_bytes() == (
-            tmp_path / "w2" / name / WEIGHTS_FILE
-        ).read_bytes()
+        # exactly equal values (a bytewise comparison would also tell -0.0 from +0.0, which differ
+        # between an in-process and a worker-process run without any numerical difference)
+        from safetensors.numpy import load_file
+
+        w1, w2 = (load_file(str(tmp_path / w / name / WEIGHTS_FILE)) for w in ("w1", "w2"))
+        assert w1.keys() == w2.keys()
+        assert all(np.array_equal(w1[k], w2[k]) for k in w1)
         meta = json.loads((tmp_path / "w1" / name / CONFIG_FILE).read_text())
         assert meta["vehicle"]["name"] == name and meta["data"]["val_trajectories"]
         assert set(meta["metric_scales"]) == {"dx", "dy", "dz", "roll", "pitch", "dyaw"}

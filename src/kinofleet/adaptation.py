@@ -19,11 +19,14 @@ few trajectories ``D_new``, :func:`adapt` trains the new vehicle's kinodynamics 
    (``scipy.optimize.nnls``).
 
 The model starts from the highest-weight neighbour's model (warm start; keeping its
-normalisation) or from scratch (``warm_start=False``). Each component can be switched off for the
-ablations of paper Table III: MN (every fleet vehicle, uniform weights: :func:`uniform_neighbors`),
-WD (uniform aggregation), WL (unweighted loss ``sum_i L_i / K``), GR (no projection). As in the
-paper, ``D_new`` is never a training target: it gives the constraints and, at each refresh, the
-loss by which the best parameters are kept (``select_best``; see docs/decisions.md).
+normalisation) or from scratch (``warm_start=False``), and trains 2000 steps with Adam from 1e-3
+on a cosine decay (the steps, schedule and batch were chosen by leave-one-vehicle-out on the
+training fleet, docs/decisions.md). Each component can be switched off for the ablations of paper
+Table III: MN (every fleet vehicle, uniform weights: :func:`uniform_neighbors`), WD (uniform
+aggregation), WL (unweighted loss ``sum_i L_i / K``), GR (no projection). As in the paper,
+``D_new`` is not a training target by default: it gives the constraints and, at each refresh,
+the loss by which the best parameters are kept (``select_best``); ``new_data_weight > 0`` (beyond
+the paper) adds it as one more mini-batch of the weighted loss.
 
     >>> neighbours = [NeighborData("train3", 0.7, fleet.transitions("train3")),
     ...               NeighborData("train5", 0.3, fleet.transitions("train5"))]     # doctest: +SKIP

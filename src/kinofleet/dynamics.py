@@ -688,6 +688,7 @@ def train_vehicle(
         "val_trajectories": val_idx,
     }
     rec["metric_scales"] = {k: float(v) for k, v in zip(TARGET_NAMES, fleet.metric_scales)}
+    rec["metric_scales_source"] = f"fleet {Path(fleet_root).resolve()}"
     result.model.save(out_dir, record=rec)
     return rec
 
