@@ -69,6 +69,27 @@ def atomic_write_json(path: Path, obj: dict) -> None:
     atomic_write_bytes(path, (json.dumps(obj, indent=2) + "\n").encode())
 
 
+def read_versioned_json(path: Path, fmt: str, version: int, *, reads: str = "format_version", hint: str = "") -> dict:
+    """Read a JSON object whose ``format`` must be ``fmt`` and ``format_version`` ``version``.
+
+    Every self-describing file of kinofleet (fleet.json, a knowledge-base manifest, a model
+    config) is opened through here, so all report bad files with the same one-line errors.
+    """
+    try:
+        meta = json.loads(path.read_text())
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as e:
+        raise KinofleetError(f"{path}: not valid JSON ({e})") from None
+    if not isinstance(meta, dict) or meta.get("format") != fmt:
+        raise KinofleetError(f"{path}: field 'format' must be {fmt!r}")
+    found = meta.get("format_version")
+    if found != version:
+        raise KinofleetError(
+            f"{path}: format_version {found!r} is not supported; this kinofleet ({__version__}) reads "
+            f"{reads} {version}{hint}"
+        )
+    return meta
+
+
 # --- tables -------------------------------------------------------------------------------------
 def rows_to_table(rows: np.ndarray, steps_per_traj: Sequence[int]):
     """(sum T_i, 15) float rows of consecutive trajectories -> a pyarrow Table in dataset schema."""
@@ -158,18 +179,7 @@ class FleetDataset:
             raise KinofleetError(f"{root}: not a fleet dataset folder (it does not exist)")
         if not meta_path.is_file():
             raise KinofleetError(f"{meta_path}: missing; a fleet dataset folder holds {META_FILE}")
-        try:
-            meta = json.loads(meta_path.read_text())
-        except (OSError, UnicodeDecodeError, json.JSONDecodeError) as e:
-            raise KinofleetError(f"{meta_path}: not valid JSON ({e})") from None
-        if not isinstance(meta, dict) or meta.get("format") != FORMAT:
-            raise KinofleetError(f"{meta_path}: field 'format' must be {FORMAT!r}")
-        version = meta.get("format_version")
-        if version != FORMAT_VERSION:
-            raise KinofleetError(
-                f"{meta_path}: format_version {version!r} is not supported; this kinofleet "
-                f"({__version__}) reads format_version {FORMAT_VERSION}"
-            )
+        meta = read_versioned_json(meta_path, FORMAT, FORMAT_VERSION)
         rate = meta.get("rate_hz")
         if not isinstance(rate, (int, float)) or not math.isclose(float(rate), RATE_HZ):
             raise KinofleetError(f"{meta_path}: field 'rate_hz' must be {RATE_HZ:g}, got {rate!r}")

@@ -29,7 +29,6 @@ from __future__ import annotations
 
 import copy
 import hashlib
-import json
 import math
 import time
 from collections.abc import Callable, Iterator, Sequence
@@ -321,18 +320,9 @@ def read_model_config(model_dir: str | Path) -> dict:
         raise KinofleetError(f"{model_dir}: not a model folder (it does not exist)")
     if not path.is_file():
         raise KinofleetError(f"{path}: missing; a kinodynamics model folder holds {CONFIG_FILE} and {WEIGHTS_FILE}")
-    try:
-        meta = json.loads(path.read_text())
-    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as e:
-        raise KinofleetError(f"{path}: not valid JSON ({e})") from None
-    if not isinstance(meta, dict) or meta.get("format") != FORMAT:
-        raise KinofleetError(f"{path}: field 'format' must be {FORMAT!r}")
-    version = meta.get("format_version")
-    if version != FORMAT_VERSION:
-        raise KinofleetError(
-            f"{path}: format_version {version!r} is not supported; this kinofleet ({__version__}) reads "
-            f"format_version {FORMAT_VERSION}"
-        )
+    from kinofleet.dataset import read_versioned_json
+
+    meta = read_versioned_json(path, FORMAT, FORMAT_VERSION)
     for key in ("model", "normalization", "weights", "state_kind"):
         if key not in meta:
             raise KinofleetError(f"{path}: missing field {key!r}")

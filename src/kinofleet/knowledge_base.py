@@ -24,7 +24,7 @@ from pathlib import Path
 import numpy as np
 
 from kinofleet import __version__
-from kinofleet.dataset import FleetDataset, atomic_write_bytes, atomic_write_json
+from kinofleet.dataset import FleetDataset, atomic_write_bytes, atomic_write_json, read_versioned_json
 from kinofleet.encoder import MobilityEncoderConfig
 from kinofleet.encoder_training import (
     PROFILES,
@@ -83,17 +83,13 @@ class KnowledgeBase:
         path = root / MANIFEST
         if not path.is_file():
             raise KinofleetError(f"{path}: missing; {root} is not a knowledge base (build one with build-kb)")
-        try:
-            manifest = json.loads(path.read_text())
-        except (OSError, UnicodeDecodeError, json.JSONDecodeError) as e:
-            raise KinofleetError(f"{path}: not valid JSON ({e})") from None
-        if not isinstance(manifest, dict) or manifest.get("format") != KB_FORMAT:
-            raise KinofleetError(f"{path}: field 'format' must be {KB_FORMAT!r}")
-        if manifest.get("format_version") != KB_FORMAT_VERSION:
-            raise KinofleetError(
-                f"{path}: format_version {manifest.get('format_version')!r} is not supported; this kinofleet "
-                f"({__version__}) reads knowledge bases of format_version {KB_FORMAT_VERSION}; rebuild it with build-kb"
-            )
+        manifest = read_versioned_json(
+            path,
+            KB_FORMAT,
+            KB_FORMAT_VERSION,
+            reads="knowledge bases of format_version",
+            hint="; rebuild it with build-kb",
+        )
         files = manifest.get("files")
         if not isinstance(files, dict) or not files:
             raise KinofleetError(f"{path}: field 'files' must list the knowledge base's files")
