@@ -133,3 +133,15 @@ def test_metric_scales_have_floors():
     assert s[2] == pytest.approx(1e-3)  # flat ground: dz is ~0, floor 1 mm
     assert s[3] == pytest.approx(1e-3)  # constant roll: floor 1 mrad
     assert s[0] == pytest.approx(max(y[:, 0].std(), 1e-3))
+
+
+def test_windows_min_start_skips_the_history_and_keeps_order():
+    rng = np.random.default_rng(3)
+    rows = rng.normal(size=(40, 15)).cumsum(0)
+    tr = trajectory_transitions(rows)
+    full = make_windows([tr], horizon=5)
+    late = make_windows([tr], horizon=5, min_start=10)
+    assert len(late) == len(full) - 10
+    np.testing.assert_array_equal(late.targets, full.targets[10:])
+    with pytest.raises(ValueError, match="after 40 steps of history"):
+        make_windows([tr], horizon=5, min_start=40)

@@ -141,6 +141,18 @@ def evaluate_model(
     *,
     horizon: int = 16,
     stride: int = 1,
+    min_start: int = 0,
 ) -> RolloutScore:
-    """Score ``model`` on every ``horizon``-step window (start every ``stride``) of ``trajectories``."""
-    return evaluate_windows(model, make_windows(list(trajectories), horizon, stride), scales)
+    """Score ``model`` on every ``horizon``-step window (start every ``stride`` from ``min_start``) of ``trajectories``.
+
+    A model with a ``predict_windows(trajectories, horizon, stride, min_start) -> (W, H, 6)`` method
+    (a history-conditioned model such as AnyCar, which needs the data before each window) predicts
+    the windows itself, in :func:`kinofleet.transitions.make_windows` order; any other model is
+    rolled out from each window's true initial state.
+    """
+    trajectories = list(trajectories)
+    windows = make_windows(trajectories, horizon, stride, min_start)
+    if hasattr(model, "predict_windows"):
+        pred = model.predict_windows(trajectories, horizon=horizon, stride=stride, min_start=min_start)
+        return score_predictions(pred, windows.targets, scales)
+    return evaluate_windows(model, windows, scales)

@@ -105,20 +105,35 @@ class Windows:
         return len(self.state0)
 
 
-def make_windows(trajs: Sequence[Transitions], horizon: int = 16, stride: int = 1) -> Windows:
-    """Every window of ``horizon`` consecutive transitions (start every ``stride``) of each trajectory."""
+def window_starts(n: int, horizon: int = 16, stride: int = 1, min_start: int = 0) -> np.ndarray:
+    """Start rows of the windows of one trajectory of ``n`` transitions (the order every scorer uses).
+
+    Windows start every ``stride`` from ``min_start`` (a history-conditioned model such as AnyCar
+    needs ``min_start`` transitions before a window) while ``horizon`` transitions remain.
+    """
+    if min_start < 0:
+        raise ValueError(f"min_start must be >= 0, got {min_start}")
+    return np.arange(min_start, max(min_start, n - horizon + 1), stride)
+
+
+def make_windows(trajs: Sequence[Transitions], horizon: int = 16, stride: int = 1, min_start: int = 0) -> Windows:
+    """Every window of ``horizon`` consecutive transitions (start every ``stride`` from ``min_start``) of each trajectory."""
     s0, acts, tgts, sts = [], [], [], []
     for tr in trajs:
-        n = len(tr) - horizon + 1
-        if n <= 0:
+        starts = window_starts(len(tr), horizon, stride, min_start)
+        if len(starts) == 0:
             continue
-        idx = np.arange(0, n, stride)[:, None] + np.arange(horizon)[None, :]  # (W, H)
+        idx = starts[:, None] + np.arange(horizon)[None, :]  # (W, H)
         sts.append(tr.states[idx])
         acts.append(tr.actions[idx])
         tgts.append(tr.targets[idx])
         s0.append(tr.states[idx[:, 0]])
     if not s0:
-        raise ValueError(f"no trajectory has the {horizon + 2} logged steps one {horizon}-step window needs")
+        raise ValueError(
+            f"no trajectory has the {min_start + horizon + 2} logged steps one {horizon}-step window"
+            + (f" after {min_start} steps of history" if min_start else "")
+            + " needs"
+        )
     return Windows(np.concatenate(s0), np.concatenate(acts), np.concatenate(tgts), np.concatenate(sts))
 
 
