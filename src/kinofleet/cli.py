@@ -728,15 +728,10 @@ def adapt(
 ) -> None:
     """CAR adaptation (paper §III-D): neighbours, then weighted aggregation, weighted loss and GR."""
     with user_errors():
-        import numpy as np
-
-        from kinofleet.adaptation import DEFAULT_BATCH, DEFAULT_STEPS, AdaptationConfig, NeighborData, uniform_neighbors
-        from kinofleet.adaptation import adapt as run_adaptation
+        from kinofleet.adaptation import DEFAULT_BATCH, DEFAULT_STEPS, AdaptationConfig
+        from kinofleet.car import adapt_new_vehicle
         from kinofleet.dataset import FleetDataset
-        from kinofleet.dynamics import load_model
         from kinofleet.knowledge_base import KnowledgeBase
-        from kinofleet.neighbors import Neighbor, identify, inverse_square_weights, select_cumulative
-        from kinofleet.transitions import TARGET_NAMES
 
         steps = DEFAULT_STEPS if steps is None else steps
         batch = DEFAULT_BATCH if batch is None else batch
@@ -749,106 +744,36 @@ def adapt(
         _check_model_out(out)
         new = FleetDataset.open(new_dir)
         entry = new.resolve_vehicle(vehicle)
-        new_paper = new.first_transitions(entry.name, trajectories)  # checks the count
+        if trajectories > entry.trajectories:  # before opening the knowledge base: the cheap check first
+            new.first_transitions(entry.name, trajectories)
         kb = KnowledgeBase.open(kb_dir)
-        fleet = FleetDataset.open(kb.fleet_path)
-        recorded = {v["name"]: v.get("sha256") for v in kb.manifest["fleet"]["vehicles"]}
-        for name, sha in recorded.items():
-            if fleet.vehicle(name).sha256 != sha:
-                raise KinofleetError(
-                    f"{kb.fleet_path}: vehicle {name!r} changed since the knowledge base {kb_dir} was built; rebuild it"
-                )
-        missing = [n for n in kb.fleet_vehicles if not (kb.model_dir(n) / "config.json").is_file()]
-        if missing and not cold_start:
-            raise KinofleetError(
-                f"{kb.model_dir(missing[0])}: missing; the knowledge base has no kinodynamics model for "
-                f"{', '.join(missing)} (rebuild it with build-kb, or use --cold-start)"
-            )
+        config = AdaptationConfig(
+            steps=steps, batch_size=batch, weighted_aggregation=not no_wd, weighted_loss=not no_wl,
+            gradient_regulation=not no_gr, warm_start=not cold_start, new_data_weight=new_weight,
+        )  # fmt: skip
+        progress = _progress()  # started at the first step, after the inputs are validated
+        task = progress.add_task(f"adapting to {entry.name}", total=steps)
 
-        # 1. mobility neighbours (paper §III-C)
-        result = None
-        if no_mn:
-            chosen = [Neighbor(n, None, w) for n, w in uniform_neighbors(kb.fleet_vehicles)]
-        else:
-            result = identify(kb, new_paper, entry.spec.configuration, unconditional, vehicle=entry.name)
-            for w in result.warnings:
-                err_console.print(f"[yellow]warning:[/] {w}", highlight=False)
-            chosen = list(result.neighbors)
-            if result.out_of_distribution:
-                nearest = min(result.distances, key=result.distances.get)
-                if not force:
-                    raise KinofleetError(
-                        f"{entry.name} is out of distribution: no training vehicle of {kb_dir} is within the "
-                        f"threshold eps = {result.threshold:.4f} (nearest {nearest}, distance "
-                        f"{result.distances[nearest]:.4f}); adapting from this fleet would likely hurt. "
-                        "Pass --force to adapt anyway"
-                    )
-                # --force: every training vehicle weighted 1/d^2, top ones up to cumulative weight 0.9
-                names = list(result.distances)
-                d = np.array([result.distances[n] for n in names])
-                w = inverse_square_weights(d)
-                keep = select_cumulative(w)
-                chosen = [Neighbor(names[i], float(d[i]), float(w[i] / w[keep].sum())) for i in keep]
-        top = max(chosen, key=lambda n: n.weight)  # first of equal weights (fleet order for --no-mn)
+        def on_steps(k: int) -> None:
+            if not progress.live.is_started:
+                progress.start()
+            progress.advance(task, k)
 
-        # 2. the models' state kind, the warm start and the data
-        initial = None
-        if not cold_start:
-            initial, _ = load_model(kb.model_dir(top.name))
-            extended = initial.config.extended
-            if want_extended is not None and want_extended != extended:
-                raise KinofleetError(
-                    f"--state {state}: the knowledge base's models use the {initial.config.state_kind} state "
-                    "(a warm start keeps it; use --cold-start for another)"
-                )
-        else:
-            extended = bool(want_extended)
-        with _progress() as progress:
-            task = progress.add_task("loading neighbour data", total=len(chosen))
-            neighbours = []
-            for n in chosen:
-                neighbours.append(
-                    NeighborData(n.name, n.weight, fleet.transitions(n.name, extended=extended), n.distance)
-                )
-                progress.advance(task)
-            new_trans = new.first_transitions(entry.name, trajectories, extended) if extended else new_paper
-            config = AdaptationConfig(
-                steps=steps, batch_size=batch, weighted_aggregation=not no_wd, weighted_loss=not no_wl,
-                gradient_regulation=not no_gr, warm_start=not cold_start, new_data_weight=new_weight,
-            )  # fmt: skip
-            task = progress.add_task(f"adapting to {entry.name}", total=steps)
-            res = run_adaptation(
-                neighbours, new_trans, seed=seed, config=config, initial_model=initial,
-                progress=lambda k: progress.advance(task, k),
+        try:
+            run = adapt_new_vehicle(
+                kb, new, entry.name, trajectories=trajectories, seed=seed, config=config, mobility_neighbors=not no_mn,
+                unconditional=unconditional, force=force, extended=want_extended,
+                warn=lambda w: err_console.print(f"[yellow]warning:[/] {w}", highlight=False), progress=on_steps,
             )  # fmt: skip
             progress.update(task, completed=steps)
-        rec = res.record
-        rec["adaptation"]["mobility_neighbors"] = not no_mn
-        rec["adaptation"]["forced_out_of_distribution"] = bool(result is not None and result.out_of_distribution)
-        rec["identification"] = None if result is None else result.to_json()
-        rec["vehicle"] = {
-            "name": entry.name,
-            "embodiment": entry.spec.embodiment,
-            "configuration": None if entry.spec.configuration is None else list(entry.spec.configuration),
-        }
-        rec["data"] = {
-            "dataset": str(new_dir.resolve()),
-            "dataset_sha256": entry.sha256,
-            "vehicle": entry.name,
-            "trajectories": list(range(trajectories)),
-        }
-        rec["knowledge_base"] = {
-            "path": str(kb_dir.resolve()),
-            "fingerprint": kb.manifest.get("fingerprint"),
-            "fleet": str(kb.fleet_path),
-        }
-        rec["metric_scales"] = {k: float(v) for k, v in zip(TARGET_NAMES, kb.metric_scales)}
-        rec["metric_scales_source"] = f"training fleet {kb.fleet_path}"
-        res.model.save(out, record=rec)
+        finally:
+            progress.stop()
+        rec, result = run.record, run.identification
+        run.model.save(out, record=rec)
 
         a = rec["adaptation"]
         mode = "all fleet vehicles, uniform (--no-mn)" if result is None else f"{result.mode} encoder"
-        table = Table(title=f"{out}: {entry.name} adapted from {len(neighbours)} neighbour(s) ({mode})")
+        table = Table(title=f"{out}: {entry.name} adapted from {len(run.neighbors)} neighbour(s) ({mode})")
         for col in ("neighbour", "distance", "weight", "trajectories aggregated", "windows per step"):
             table.add_column(col)
         for n in a["neighbors"]:

@@ -1,0 +1,5 @@
+"""The paper's learned baselines (paper §VI, SPEC §9): MAML and AnyCar.
+
+From Scratch and Mobility Neighbours are plain kinodynamics models (:mod:`kinofleet.dynamics`);
+the two meta-/pre-trained baselines live here, each in its own module.
+"""
