@@ -1,6 +1,6 @@
 # kinofleet: `make demo` runs the main job on a built-in default, `make test` runs the tests.
 # Both create (or reuse) .venv and install what they need: torch==2.13.0 first so pip takes the
-# CPU wheel, then the project with its dev extras.
+# CPU wheel, then the project with its dev and ray extras (ray: the Ray backend and its tests).
 PYTHON ?= python3
 VENV ?= .venv
 PY := $(VENV)/bin/python
@@ -12,7 +12,7 @@ $(STAMP): pyproject.toml
 	test -x $(PY) || $(PYTHON) -m venv $(VENV)
 	$(PY) -m pip install --quiet --upgrade pip
 	$(PY) -m pip install --quiet torch==2.13.0
-	$(PY) -m pip install --quiet -e '.[dev]'
+	$(PY) -m pip install --quiet -e '.[dev,ray]'
 	touch $(STAMP)
 
 install: $(STAMP)
@@ -28,10 +28,9 @@ lint: $(STAMP)
 	$(VENV)/bin/ruff check src tests benchmarks
 	$(VENV)/bin/ruff format --check src tests benchmarks
 
+# every benchmarks/bench_*.py with a run(); writes benchmarks/results.json (BENCH_ARGS=--quick: less work)
 bench: $(STAMP)
-	$(VENV)/bin/python benchmarks/bench_sim.py
-	$(VENV)/bin/python benchmarks/bench_encoder.py
-	$(VENV)/bin/python benchmarks/bench_import.py
+	$(PY) -m benchmarks $(BENCH_ARGS)
 
 clean:
 	rm -rf $(VENV) demo-out .pytest_cache .ruff_cache

@@ -9,7 +9,7 @@ Prints, from one run on this machine:
 - the time to embed three 20 s trajectories of a new vehicle and identify its neighbours
   (target < 1 s).
 
-Usage: ``python benchmarks/bench_encoder.py [--steps 60]``
+Usage: ``python benchmarks/bench_encoder.py [--steps 40] [--rounds 5] [--quick]``
 """
 
 from __future__ import annotations
@@ -80,27 +80,47 @@ def embed_and_search() -> float:
     return (time.perf_counter() - t0) / 10
 
 
-def main() -> None:
-    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--steps", type=int, default=40)
-    ap.add_argument("--rounds", type=int, default=5)
-    args = ap.parse_args()
-    print(f"torch {torch.__version__}, {torch.get_num_threads()} threads")
-    for name in ("quick", "paper", "paper-gpu"):
+def run(quick: bool = False, steps: int | None = None, rounds: int | None = None) -> dict:
+    """The named figures of this benchmark (see ``benchmarks/__main__.py`` for the format)."""
+    steps = steps or (10 if quick else 40)
+    rounds = rounds or (2 if quick else 5)
+    threads = torch.get_num_threads()
+    out = {}
+    for name in ("quick", "paper") if quick else ("quick", "paper", "paper-gpu"):
         p = PROFILES[name]
-        steps = args.steps if name != "paper-gpu" else max(4, args.steps // 10)
+        n = steps if name != "paper-gpu" else max(4, steps // 10)
         # alternate the two implementations over several rounds and keep the medians, so a burst of
         # load from another process does not land on one side only
-        rounds = [(steps_per_second(p.triplets, p.window, steps, False), steps_per_second(p.triplets, p.window, steps, True))
-                  for _ in range(args.rounds)]  # fmt: skip
-        fast, slow = (float(np.median([r[i] for r in rounds])) for i in (0, 1))
-        print(
-            f"{name:9s} ({p.triplets} triplets x 2 paths, L={p.window}): {fast:6.1f} steps/s "
-            f"| baseline {slow:6.1f} steps/s | speed-up {fast / slow:.2f}x "
-            f"| {p.iterations} iterations = {p.iterations / fast / 60:.1f} min (before evaluations)"
-        )
+        pairs = [(steps_per_second(p.triplets, p.window, n, False), steps_per_second(p.triplets, p.window, n, True))
+                 for _ in range(rounds)]  # fmt: skip
+        fast, slow = (float(np.median([r[i] for r in pairs])) for i in (0, 1))
+        size = f"{p.triplets} triplets x 2 paths, L={p.window}, {threads} torch threads"
+        out[f"train_steps_per_s_{name}"] = {"value": fast, "unit": "steps/s", "target": None, "note": size}
+        out[f"train_speedup_{name}"] = {
+            "value": fast / slow, "unit": "x", "target": None,
+            "note": "vs one call per path + unfused attention, same run",
+        }  # fmt: skip
+        out[f"profile_minutes_{name}"] = {
+            "value": p.iterations / fast / 60, "unit": "min", "target": None,
+            "note": f"{p.iterations} iterations, before evaluations",
+        }  # fmt: skip
     t = embed_and_search()
-    print(f"embed 3 x 20 s trajectories + neighbour search: {1000 * t:.1f} ms (target < 1000 ms, ratio {t:.3f})")
+    out["embed_and_search_ms"] = {
+        "value": 1000 * t, "unit": "ms", "target": "< 1000", "note": "3 x 20 s trajectories + neighbour search",
+    }  # fmt: skip
+    return out
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--steps", type=int, default=None, help="timed steps per round (default 40, quick 10)")
+    ap.add_argument("--rounds", type=int, default=None, help="alternating rounds (default 5, quick 2)")
+    ap.add_argument("--quick", action="store_true")
+    args = ap.parse_args()
+    print(f"torch {torch.__version__}, {torch.get_num_threads()} threads")
+    for name, f in run(args.quick, args.steps, args.rounds).items():
+        target = f" (target {f['target']})" if f["target"] else ""
+        print(f"{name:28s} {f['value']:8.2f} {f['unit']}{target}  {f['note']}")
 
 
 if __name__ == "__main__":

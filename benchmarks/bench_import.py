@@ -15,6 +15,7 @@ The ratio printed is import messages/s over baseline messages/s (> 1: faster tha
 
     .venv/bin/python benchmarks/bench_import.py                  # 1 h, MCAP, 100 Hz
     .venv/bin/python benchmarks/bench_import.py --hours 0.1 --format ros1
+    .venv/bin/python benchmarks/bench_import.py --quick              # 0.1 h
 """
 
 from __future__ import annotations
@@ -78,24 +79,25 @@ def bench_raw(bag: Path, deserialize: bool) -> tuple[int, float]:
     return n, time.perf_counter() - t0
 
 
-def main() -> None:
-    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--hours", type=float, default=1.0, help="hours of driving in the bag")
-    ap.add_argument("--rate", type=float, default=100.0, help="message rate of both topics, Hz")
-    ap.add_argument("--format", default="mcap", choices=("mcap", "ros2", "ros1"))
-    ap.add_argument("--seed", type=int, default=0)
-    ap.add_argument("--keep", type=Path, default=None, help="folder to keep the bag in (reused if present)")
-    args = ap.parse_args()
-
+def run(
+    quick: bool = False,
+    hours: float | None = None,
+    rate: float = 100.0,
+    fmt: str = "mcap",
+    seed: int = 0,
+    keep: Path | None = None,
+) -> dict:
+    """The named figures of this benchmark (see ``benchmarks/__main__.py`` for the format)."""
+    hours = hours or (0.1 if quick else 1.0)
     work = Path(tempfile.mkdtemp(prefix="bench_import_"))
     try:
-        name = f"hour_{args.hours:g}h_{args.rate:g}hz_{args.format}" + (".bag" if args.format == "ros1" else "")
-        bag = (args.keep or work) / name
+        name = f"hour_{hours:g}h_{rate:g}hz_{fmt}" + (".bag" if fmt == "ros1" else "")
+        bag = (keep or work) / name
         export_s = float("nan")
         if not bag.exists():
-            rows = synth_rows(args.hours, args.seed)
+            rows = synth_rows(hours, seed)
             t0 = time.perf_counter()
-            write_bag(bag, args.format, trajectory_streams([rows], args.rate), max_steer=MAX_STEER)
+            write_bag(bag, fmt, trajectory_streams([rows], rate), max_steer=MAX_STEER)
             export_s = time.perf_counter() - t0
         size = sum(p.stat().st_size for p in bag.rglob("*")) if bag.is_dir() else bag.stat().st_size
 
@@ -108,25 +110,47 @@ def main() -> None:
         read_s = time.perf_counter() - t0
         add_vehicles(work / "fleet", [result.vehicle])
         import_s = time.perf_counter() - t0
-
-        n = result.messages
-        base_rate, import_rate = n_base / base_s, n / import_s
-        print(f"bag: {args.format}, {args.hours:g} h at {args.rate:g} Hz, {n} messages, {size / 2**20:.0f} MiB")
-        if np.isfinite(export_s):
-            print(f"export (write_bag):          {export_s:7.2f} s  {n / export_s:10,.0f} msg/s")
-        print(f"raw iteration (rosbags):     {raw_s:7.2f} s  {n_raw / raw_s:10,.0f} msg/s")
-        print(f"baseline (iter+deserialize): {base_s:7.2f} s  {base_rate:10,.0f} msg/s")
-        print(f"import_bag (read+resample):  {read_s:7.2f} s  {n / read_s:10,.0f} msg/s")
-        print(f"import + append to dataset:  {import_s:7.2f} s  {import_rate:10,.0f} msg/s")
-        print(f"ratio import / baseline:     {import_rate / base_rate:7.2f}x")
-        per_hour = import_s / (n / (2 * args.rate * 3600))
-        verdict = "meets" if per_hour < 30 else "misses"
-        print(
-            f"one hour of data imports in {per_hour:.1f} s ({verdict} the 30 s target); "
-            f"{len(result.vehicle.steps_per_traj)} trajectories kept"
-        )
     finally:
         shutil.rmtree(work, ignore_errors=True)
+    n = result.messages
+    base_rate, import_rate = n_base / base_s, n / import_s
+    bag_note = f"{fmt}, {hours:g} h at {rate:g} Hz, {n} messages, {size / 2**20:.0f} MiB"
+    out = {
+        "raw_iteration_msg_per_s": {"value": n_raw / raw_s, "unit": "msg/s", "target": None, "note": "rosbags, bytes"},
+        "baseline_msg_per_s": {
+            "value": base_rate,
+            "unit": "msg/s",
+            "target": None,
+            "note": "rosbags iteration + deserialize",
+        },  # fmt: skip
+        "import_bag_msg_per_s": {"value": n / read_s, "unit": "msg/s", "target": None, "note": "read + resample"},
+        "import_and_append_msg_per_s": {"value": import_rate, "unit": "msg/s", "target": None, "note": bag_note},
+        "import_over_baseline": {"value": import_rate / base_rate, "unit": "x", "target": "> 1", "note": "same bag"},
+        "import_seconds_per_hour": {
+            "value": import_s / (n / (2 * rate * 3600)),
+            "unit": "s",
+            "target": "< 30",
+            "note": f"one hour of data; {len(result.vehicle.steps_per_traj)} trajectories kept",
+        },  # fmt: skip
+    }
+    if np.isfinite(export_s):
+        out["export_msg_per_s"] = {"value": n / export_s, "unit": "msg/s", "target": None, "note": "write_bag"}
+    return out
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--hours", type=float, default=None, help="hours of driving in the bag (default 1, quick 0.1)")
+    ap.add_argument("--rate", type=float, default=100.0, help="message rate of both topics, Hz")
+    ap.add_argument("--format", default="mcap", choices=("mcap", "ros2", "ros1"))
+    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--keep", type=Path, default=None, help="folder to keep the bag in (reused if present)")
+    ap.add_argument("--quick", action="store_true")
+    args = ap.parse_args()
+    figures = run(args.quick, args.hours, args.rate, args.format, args.seed, args.keep)
+    for name, f in figures.items():
+        target = f" (target {f['target']})" if f["target"] else ""
+        print(f"{name:28s} {f['value']:12,.2f} {f['unit']}{target}  {f['note']}")
 
 
 if __name__ == "__main__":

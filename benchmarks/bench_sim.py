@@ -10,7 +10,7 @@ Prints, from one run:
   and the projected wall time of the paper fleet (8 vehicles x 400 trajectories x 20 s; target
   <= 15 min on 2 cores).
 
-Usage: ``python benchmarks/bench_sim.py [--trajectories 6] [--pool-trajectories 16]``
+Usage: ``python benchmarks/bench_sim.py [--trajectories 6] [--pool-trajectories 32] [--quick]``
 """
 
 from __future__ import annotations
@@ -77,27 +77,45 @@ def pool_speedup(n_traj: int, duration: float = 20.0) -> dict:
     return {"wall_1": out[1], "wall_2": out[2], "speedup": out[1] / out[2], "traj": n_traj}
 
 
+def run(quick: bool = False, trajectories: int | None = None, pool_trajectories: int | None = None) -> dict:
+    """The named figures of this benchmark (see ``benchmarks/__main__.py`` for the format)."""
+    n_traj = trajectories or (2 if quick else 6)
+    n_pool = pool_trajectories or (8 if quick else 32)
+    out = {}
+    for spec in (VehicleSpec.create("nominal", [1.0, 0.75, 1.0]), VehicleSpec.create("heavy", [4.0, 0.9, 0.6])):
+        r = driver_vs_bare(spec, n_traj)
+        cfg = f"{spec.name} {list(spec.configuration)}, {n_traj} x 20 s, one core"
+        out[f"driver_rt_{spec.name}"] = {"value": r["driver_rt"], "unit": "x real time", "target": ">= 50", "note": cfg}
+        out[f"bare_rt_{spec.name}"] = {
+            "value": r["bare_rt"], "unit": "x real time", "target": None, "note": "bare mj_step, same controls",
+        }  # fmt: skip
+        out[f"driver_over_bare_{spec.name}"] = {
+            "value": r["driver_rt"] / r["bare_rt"], "unit": "ratio", "target": ">= 0.85", "note": "same run",
+        }  # fmt: skip
+        out[f"logged_rt_{spec.name}"] = {
+            "value": r["logged_rt"], "unit": "x real time", "target": None, "note": "logged seconds only",
+        }  # fmt: skip
+    p = pool_speedup(n_pool)
+    out["pool_1_worker_s"] = {"value": p["wall_1"], "unit": "s", "target": None, "note": f"{p['traj']} x 20 s"}
+    out["pool_2_workers_s"] = {"value": p["wall_2"], "unit": "s", "target": None, "note": "pool start-up included"}
+    out["pool_speedup_2_vs_1"] = {"value": p["speedup"], "unit": "x", "target": ">= 1.7", "note": "same work"}
+    out["paper_fleet_projection_min"] = {
+        "value": 8 * 400 * p["wall_2"] / p["traj"] / 60, "unit": "min", "target": "<= 15",
+        "note": "8 x 400 x 20 s on 2 workers, from the 2-worker rate",
+    }  # fmt: skip
+    return out
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--trajectories", type=int, default=6)
-    ap.add_argument("--pool-trajectories", type=int, default=32)
+    ap.add_argument("--trajectories", type=int, default=None, help="driver-loop trajectories (default 6, quick 2)")
+    ap.add_argument("--pool-trajectories", type=int, default=None, help="pool trajectories (default 32, quick 8)")
+    ap.add_argument("--quick", action="store_true")
     args = ap.parse_args()
     print(f"mujoco {mujoco.__version__}")
-    for spec in (VehicleSpec.create("nominal", [1.0, 0.75, 1.0]), VehicleSpec.create("heavy", [4.0, 0.9, 0.6])):
-        r = driver_vs_bare(spec, args.trajectories)
-        print(
-            f"{spec.name:8s} {spec.configuration}: driver loop {r['driver_rt']:6.1f}x real time/core | "
-            f"bare mj_step {r['bare_rt']:6.1f}x | ratio {r['driver_rt'] / r['bare_rt']:.3f} (target >= 0.85) | "
-            f"logged data {r['logged_rt']:.1f}x"
-        )
-    p = pool_speedup(args.pool_trajectories)
-    per_traj_2 = p["wall_2"] / p["traj"]
-    paper = 8 * 400 * per_traj_2
-    print(
-        f"pool: {p['traj']} x 20 s trajectories, 1 worker {p['wall_1']:.2f} s, 2 workers {p['wall_2']:.2f} s, "
-        f"speed-up {p['speedup']:.2f}x (target >= 1.7)"
-    )
-    print(f"paper fleet projection (8 x 400 x 20 s, 2 workers): {paper / 60:.1f} min (target <= 15 min)")
+    for name, f in run(args.quick, args.trajectories, args.pool_trajectories).items():
+        target = f" (target {f['target']})" if f["target"] else ""
+        print(f"{name:28s} {f['value']:8.2f} {f['unit']}{target}  {f['note']}")
 
 
 if __name__ == "__main__":

@@ -15,6 +15,7 @@ from typing import Annotated
 
 import typer
 from rich.console import Console
+from rich.markup import escape
 from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn, TimeRemainingColumn
 from rich.table import Table
 
@@ -39,7 +40,7 @@ def user_errors() -> Iterator[None]:
     try:
         yield
     except KinofleetError as e:
-        err_console.print(f"[bold red]error:[/] {e}", highlight=False, soft_wrap=True)
+        err_console.print(f"[bold red]error:[/] {escape(str(e))}", highlight=False, soft_wrap=True)
         raise typer.Exit(2) from None
     except KeyboardInterrupt:
         err_console.print("interrupted; nothing was written")
@@ -58,46 +59,12 @@ def _progress() -> Progress:
     )
 
 
-def load_fleet_file(path: Path):
-    """Read a fleet YAML file: a list (or ``vehicles:`` list) of {name, configuration, embodiment}."""
-    import yaml
-
-    from kinofleet.vehicle import VehicleSpec
-
-    try:
-        doc = yaml.safe_load(path.read_text())
-    except OSError as e:
-        raise KinofleetError(f"{path}: cannot read ({e.strerror})") from None
-    except yaml.YAMLError as e:
-        raise KinofleetError(f"{path}: not valid YAML ({str(e).splitlines()[0]})") from None
-    items = doc.get("vehicles") if isinstance(doc, dict) else doc
-    if not isinstance(items, list) or not items:
-        raise KinofleetError(f"{path}: expected a non-empty list 'vehicles' of {{name, configuration}} entries")
-    specs = []
-    for i, item in enumerate(items):
-        if not isinstance(item, dict) or "name" not in item or "configuration" not in item:
-            raise KinofleetError(f"{path}: vehicles[{i}] must have 'name' and 'configuration' [alpha_m, mu_f, alpha_s]")
-        try:
-            specs.append(
-                VehicleSpec.create(str(item["name"]), item["configuration"], item.get("embodiment", "four_wheel"))
-            )
-        except KinofleetError as e:
-            raise KinofleetError(f"{path}: vehicles[{i}]: {e}") from None
-    return specs
-
-
 def _resolve_fleet(vehicles: list[str], fleets: list[str]):
-    from kinofleet.vehicle import NAMED_FLEETS, parse_vehicle_arg
+    from kinofleet.vehicle import fleet_specs, parse_vehicle_arg
 
     specs = [parse_vehicle_arg(v) for v in vehicles]
     for f in fleets:
-        if f in NAMED_FLEETS:
-            specs += list(NAMED_FLEETS[f])
-        else:
-            path = Path(f)
-            if path.suffix.lower() not in (".yaml", ".yml") and not path.exists():
-                raise KinofleetError(f"--fleet {f!r}: expected {' or '.join(NAMED_FLEETS)} or a YAML file")
-            specs += load_fleet_file(path)
+        specs += fleet_specs(f, option="--fleet")
     if not specs:
         raise KinofleetError("no vehicles: give --vehicle NAME=ALPHA_M,MU_F,ALPHA_S or --fleet")
     return specs
@@ -120,11 +87,16 @@ def simulate(
     duration: Annotated[float, typer.Option(help="Logged seconds per trajectory.")] = 20.0,
     seed: Annotated[int, typer.Option(help="Seed of every random draw.")] = 0,
     workers: Annotated[int | None, typer.Option(help="Worker processes (default: all cores).")] = None,
+    backend: Annotated[str, typer.Option(help="local (process pool) or ray (tasks on a Ray cluster).")] = "local",
+    address: Annotated[
+        str | None, typer.Option(help="Ray cluster address (auto, HOST:PORT); default: start a local Ray.")
+    ] = None,
 ) -> None:
     """Simulate vehicles with the exploration driver and write (or append to) a fleet dataset."""
     with user_errors():
         import mujoco
 
+        from kinofleet.backends import open_backend
         from kinofleet.dataset import NewVehicle, add_vehicles, check_new_names
         from kinofleet.simulator import check_simulation_args, simulate_fleet
 
@@ -132,10 +104,17 @@ def simulate(
         n_workers = check_simulation_args(trajectories, duration, workers)
         check_new_names(out_dir, [s.name for s in specs])
         t0 = time.perf_counter()
-        with _progress() as progress:
-            task = progress.add_task(f"simulating ({n_workers} workers)", total=len(specs) * trajectories)
+        # local: no more processes than trajectories; ray: None = every CPU of the cluster
+        n_workers = workers if backend == "ray" else min(n_workers, len(specs) * trajectories)
+        with (
+            open_backend(backend, workers=n_workers, address=address, preload=["kinofleet.simulator"]) as runner,
+            _progress() as progress,
+        ):
+            task = progress.add_task(
+                f"simulating ({runner.name}, {runner.workers} workers)", total=len(specs) * trajectories
+            )
             results = simulate_fleet(
-                specs, trajectories, seed=seed, duration=duration, workers=n_workers,
+                specs, trajectories, seed=seed, duration=duration, workers=runner.workers, backend=runner,
                 progress=lambda n: progress.advance(task, n),
             )  # fmt: skip
         wall = time.perf_counter() - t0
@@ -648,6 +627,14 @@ def evaluate(
         Path | None,
         typer.Option(help="Fleet dataset or knowledge base whose metric scales to use (default: the model's fleet's)."),
     ] = None,
+    min_start: Annotated[
+        int | None,
+        typer.Option(
+            "--min-start",
+            help="Score windows starting after this many transitions (default: the model's history, 0 or AnyCar's); "
+            "pass the same value to compare models on the same windows (reproduce uses 100).",
+        ),
+    ] = None,
     as_json: Annotated[bool, typer.Option("--json", help="Print JSON instead of a table.")] = False,
 ) -> None:
     """Score a model on every 16-step window of a vehicle's test trajectories (rollout MSE, SPEC §8)."""
@@ -655,11 +642,18 @@ def evaluate(
         import numpy as np
 
         from kinofleet.dataset import FleetDataset
-        from kinofleet.dynamics import load_model
-        from kinofleet.evaluate import evaluate_model
+        from kinofleet.evaluate import evaluate_model, load_scorable
         from kinofleet.transitions import TARGET_NAMES
 
-        model, meta = load_model(model_dir)
+        model, meta, history = load_scorable(model_dir)
+        if min_start is None:
+            min_start = history
+        elif min_start < 0:
+            raise KinofleetError(f"--min-start: expected a count >= 0, got {min_start}")
+        elif min_start < history:
+            raise KinofleetError(
+                f"--min-start {min_start}: {model_dir} is history-conditioned and needs {history} transitions before a window"
+            )
         ds = FleetDataset.open(test_dir)
         name = _resolve_test_vehicle(ds, vehicle, meta)
         if scales is not None:
@@ -670,13 +664,15 @@ def evaluate(
         else:
             metric_scales, source = ds.metric_scales, str(test_dir)
         trajs = ds.transitions(name, extended=model.config.extended)
-        score = evaluate_model(model, trajs, metric_scales)
+        score = evaluate_model(model, trajs, metric_scales, min_start=min_start)
         out = {
             "model": str(model_dir),
             "test_dir": str(test_dir),
             "vehicle": name,
             "trajectories": len(trajs),
-            "state_kind": model.config.state_kind,
+            "state_kind": "extended" if model.config.extended else "paper",
+            "method": meta.get("method", "kinodynamics"),
+            "min_start": min_start,
             **score.to_json(),
             "metric_scales": {k: float(v) for k, v in zip(TARGET_NAMES, metric_scales)},
             "metric_scales_source": source,
@@ -694,7 +690,7 @@ def evaluate(
             f"{score.horizon_position_error_m:.3f} ± {score.horizon_position_error_std_m:.3f} m",
         )
         table.add_row("MSE per dimension", ", ".join(f"{k} {v:.3f}" for k, v in score.per_dimension.items()))
-        table.caption = f"metric scales: {source}"
+        table.caption = f"metric scales: {source}" + (f"; windows from transition {min_start} on" if min_start else "")
         console.print(table)
 
 
@@ -796,66 +792,224 @@ def adapt(
 # --- end of kinodynamics ------------------------------------------------------------------------
 
 
+# --- baselines: MAML and AnyCar (issue 5) -------------------------------------------------------
+BASELINES = ("maml", "anycar")
+
+
+@app.command()
+def baseline(
+    method: Annotated[str, typer.Argument(help="maml (meta-training) or anycar (pre-training).")],
+    fleet_dir: Annotated[Path, typer.Argument(help="Training fleet dataset.")],
+    out: Annotated[Path, typer.Option("--out", help="Model folder to create (new or empty).")],
+    profile: Annotated[str, typer.Option(help="Budget: quick or paper (see docs/decisions.md).")] = "paper",
+    seed: Annotated[int, typer.Option(help="Seed of every random draw.")] = 0,
+) -> None:
+    """Meta-train MAML or pre-train AnyCar on a fleet (paper §VI, SPEC §9); fine-tune with `finetune`."""
+    with user_errors():
+        if method not in BASELINES:
+            raise KinofleetError(f"baseline {method!r}: expected {' or '.join(BASELINES)}")
+        _check_model_out(out)
+        if method == "maml":
+            from kinofleet.baselines import maml as module
+        else:
+            from kinofleet.baselines import anycar as module
+        if profile not in module.PROFILES:
+            raise KinofleetError(f"--profile {profile!r}: expected one of {', '.join(module.PROFILES)}")
+        cfg = module.PROFILES[profile]
+        total = cfg.meta_iterations if method == "maml" else cfg.steps
+        progress = _progress()
+        task = progress.add_task(f"{method} on {fleet_dir}", total=total)
+
+        def on_steps(k: int) -> None:
+            if not progress.live.is_started:
+                progress.start()
+            progress.advance(task, k)
+
+        try:
+            rec = module.pretrain(fleet_dir, out, profile=profile, seed=seed, progress=on_steps)
+            progress.update(task, completed=total)
+        finally:
+            progress.stop()
+        t = rec.get("training", {})
+        console.print(
+            f"{out}: {'MAML meta-initialisation' if method == 'maml' else 'pre-trained AnyCar'} "
+            f"({profile} profile) on {len(rec['data']['vehicles'])} vehicles of {fleet_dir}, "
+            f"{t.get('steps_run', t.get('iterations_run', '?'))} steps in {t.get('wall_s', float('nan')):.1f} s. "
+            f"Next: kinofleet finetune {out} NEW_DIR --trajectories 3 --out DIR"
+        )
+
+
+@app.command()
+def finetune(
+    model_dir: Annotated[Path, typer.Argument(help="A `baseline` folder (MAML meta-initialisation or AnyCar).")],
+    new_dir: Annotated[Path, typer.Argument(help="Fleet dataset holding the new vehicle.")],
+    out: Annotated[Path, typer.Option("--out", help="Model folder to create (new or empty).")],
+    trajectories: Annotated[int, typer.Option(help="Fine-tune on its first N trajectories.")] = 3,
+    vehicle: Annotated[str | None, typer.Option(help="The new vehicle (default: the dataset's only one).")] = None,
+    seed: Annotated[int, typer.Option(help="Seed of every random draw.")] = 0,
+) -> None:
+    """Fine-tune a MAML or AnyCar baseline on a new vehicle's first N trajectories (paper §VI)."""
+    with user_errors():
+        from kinofleet.dataset import FleetDataset
+        from kinofleet.evaluate import load_scorable
+
+        _positive(trajectories, "--trajectories")
+        _check_model_out(out)
+        _, meta, _ = load_scorable(model_dir)
+        method = meta.get("method")
+        if method not in BASELINES:
+            raise KinofleetError(
+                f"{model_dir / 'config.json'}: not a baseline folder (method {method!r}); make one with kinofleet baseline"
+            )
+        new = FleetDataset.open(new_dir)
+        entry = new.resolve_vehicle(vehicle)
+        trajs = new.first_transitions(entry.name, trajectories)
+        data = {"dataset": str(new_dir.resolve()), "dataset_sha256": entry.sha256, "vehicle": entry.name,
+                "trajectories": list(range(trajectories))}  # fmt: skip
+        if method == "maml":
+            from kinofleet.baselines import maml as module
+        else:
+            from kinofleet.baselines import anycar as module
+        with _progress() as progress:
+            task = progress.add_task(f"fine-tuning {method} on {entry.name}", total=None)
+            rec = module.finetune_dir(
+                model_dir, trajs, out, seed=seed, data=data, progress=lambda k: progress.advance(task, k)
+            )
+        ft = rec.get("finetuning") or rec.get("training") or {}
+        console.print(
+            f"{out}: {method} fine-tuned on {trajectories} trajectories of {entry.name} "
+            f"({ft.get('steps_run', '?')} steps, best at {ft.get('best_step', '?')}, {ft.get('wall_s', float('nan')):.1f} s). "
+            f"Score it: kinofleet evaluate {out} TEST_DIR --min-start 100"
+        )
+
+
+# --- end of baselines ---------------------------------------------------------------------------
+
+
+# --- reproduce the paper, and the demo (issue 6) ------------------------------------------------
+def _run_reproduce(profile, out: Path, **kwargs):
+    """Run :func:`kinofleet.reproduce.reproduce` with a stage display; returns the run."""
+    from kinofleet.reproduce import reproduce as run_reproduce
+
+    progress = _progress()
+    tasks: dict[str, object] = {}
+
+    def on_event(kind: str, data: dict) -> None:
+        name = data.get("stage")
+        if kind == "stage-start":
+            if not progress.live.is_started:
+                progress.start()
+            tasks[name] = progress.add_task(f"stage {name}", total=data.get("cells"))
+        elif kind == "cell-done" and name in tasks:
+            progress.advance(tasks[name], data["n"])
+        elif kind == "stage-done":
+            if name in tasks:
+                t = tasks[name]
+                progress.update(t, total=progress.tasks[t].total or 1, completed=progress.tasks[t].total or 1)
+            else:
+                err_console.print(f"stage {name}: cached", highlight=False)
+
+    try:
+        return run_reproduce(profile, out, on_event=on_event, **kwargs)
+    finally:
+        progress.stop()
+
+
+def _timing_table(run) -> Table:
+    table = Table(title="where the time went")
+    for col in ("stage", "status", "wall time", "detail"):
+        table.add_column(col)
+    for s in run.timing:
+        table.add_row(s["stage"], s["status"], "-" if s["status"] == "cached" else f"{s['wall_s']:.1f} s", s["detail"])
+    return table
+
+
+@app.command()
+def reproduce(
+    out: Annotated[Path, typer.Option("--out", help="Results folder (created, or resumed if it holds a run).")],
+    profile: Annotated[str, typer.Option(help="quick, paper, or a profile YAML file.")] = "quick",
+    seeds: Annotated[int | None, typer.Option(help="Seeds per cell (default: the profile's).")] = None,
+    tables: Annotated[str | None, typer.Option(help="Comma-separated subset of I,II,III,IV.")] = None,
+    workers: Annotated[int | None, typer.Option(help="Worker processes (default: all cores).")] = None,
+    backend: Annotated[str, typer.Option(help="local (process pool) or ray.")] = "local",
+    address: Annotated[str | None, typer.Option(help="Ray cluster address (with --backend ray).")] = None,
+    fresh: Annotated[bool, typer.Option("--fresh", help="Ignore (and delete) the cached stages.")] = False,
+) -> None:
+    """Regenerate the paper's Tables I-IV and figures on our simulator (paper §VI, SPEC §10)."""
+    with user_errors():
+        from kinofleet.experiments import load_profile
+
+        prof = load_profile(profile)
+        wanted = None if tables is None else [t.strip() for t in tables.split(",") if t.strip()]
+        run = _run_reproduce(
+            prof, out, seeds=seeds, tables=wanted, workers=workers, backend=backend, address=address, fresh=fresh
+        )
+        console.print(_timing_table(run))
+        res = run.results
+        from kinofleet.report import count_reproduced
+
+        n_ok, n_test = count_reproduced(res["claims"])
+        console.print(
+            f"{n_ok} of the paper's {n_test} testable claims reproduced on our simulator; "
+            f"tables and verdicts in [bold]{run.results_md}[/], every number in {run.results_json}, "
+            f"figures in {run.root / 'figures'}."
+        )
+
+
 @app.command()
 def demo(
-    out: Annotated[Path, typer.Option(help="Folder for the demo's outputs (replaced on every run).")] = Path(
+    out: Annotated[Path, typer.Option(help="Folder for the demo's outputs (resumed if it holds a demo run).")] = Path(
         "demo-out"
     ),
-    trajectories: Annotated[int, typer.Option(help="Trajectories per training vehicle.")] = 10,
-    seed: Annotated[int, typer.Option(help="Seed of every random draw.")] = 0,
+    vehicle: Annotated[str, typer.Option(help="The new vehicle of the paper to adapt to.")] = "new1",
     workers: Annotated[int | None, typer.Option(help="Worker processes (default: all cores).")] = None,
 ) -> None:
-    """The main job on a built-in default: the paper's fleets, a quick knowledge base, neighbours."""
+    """The main job on a built-in default: the quick profile's Table I for one new vehicle, and its latent figure."""
     with user_errors():
-        import shutil
+        from kinofleet.experiments import load_profile
 
-        from kinofleet.dataset import FleetDataset
-        from kinofleet.knowledge_base import KnowledgeBase
-        from kinofleet.latent_plot import plot_latent
-        from kinofleet.neighbors import identify
-        from kinofleet.vehicle import PAPER_NEW, PAPER_TRAIN
-
-        for name, marker in (("fleet", "fleet.json"), ("new", "fleet.json"), ("kb", "manifest.json")):
-            target = out / name
-            if target.exists():
-                if not (target / marker).is_file():
-                    raise KinofleetError(f"{target}: exists and is not a demo output; remove it or pass --out")
-                shutil.rmtree(target)
-        simulate(out / "fleet", [], ["paper-train"], trajectories, 20.0, seed, workers)
-        simulate(out / "new", [], ["paper-new"], 3, 20.0, seed + 1, workers)
-        build_kb(out / "fleet", out / "kb", "quick", seed, None, "conditional", False, None, workers)
-        kb, new = KnowledgeBase.open(out / "kb"), FleetDataset.open(out / "new")
-        table = Table(title="mobility neighbours of the paper's new vehicles (3 trajectories = 1 minute each)")
-        for col in ("new vehicle", "configuration", "neighbours (weight)", "cosine distances", "eps"):
+        prof = load_profile("quick")
+        if vehicle not in prof.tables["I"]:
+            raise KinofleetError(f"--vehicle {vehicle!r}: expected one of {', '.join(prof.tables['I'])}")
+        run = _run_reproduce(prof.restricted({"I": (vehicle,)}), out, workers=workers)
+        res = run.results
+        rows = {r["method"]: r for r in res["tables"]["I"]}
+        car, scratch = rows["car"], rows["scratch"]
+        nbrs = [r for m, r in rows.items() if m.startswith("neighbor-")]
+        table = Table(title=f"{vehicle}: rollout MSE on its held-out test trajectories (lower is better)")
+        for col in ("model", "latent distance", "rollout MSE ± std", "position error at 16 steps"):
             table.add_column(col)
-        results = {}
-        for entry in new.vehicles:
-            res = results[entry.name] = identify(kb, new.first_transitions(entry.name, 3), entry.spec.configuration)
-            nbrs = (
-                "out of distribution"
-                if res.out_of_distribution
-                else ", ".join(f"{n.name} ({n.weight:.2f})" for n in res.neighbors)
-            )
-            dists = ", ".join(f"{n.name} {n.distance:.3f}" for n in res.neighbors)
-            table.add_row(entry.name, _fmt_config(entry.spec.configuration), nbrs, dists, f"{res.threshold:.3f}")
+        for r in res["tables"]["I"]:
+            dist = "-" if r["distance"] is None else f"{r['distance']:.4f}"
+            table.add_row(r["label"], dist, f"{r['mse']:.3f} ± {r['mse_std']:.3f}", f"{r['pos_err_m']:.3f} m")
         console.print(table)
-        first = new.vehicles[0].name
-        trans = new.first_transitions(first, 3)
-        z = kb.embedder.embed(trans, new.vehicle(first).spec.configuration)
-        fig = plot_latent(kb, out / "latent.png", new_z=z, result=results[first], new_name=first)
-        n_train = sum(v.trajectories for v in FleetDataset.open(out / "fleet").vehicles)
-        found = results[first]
-        console.print(
-            f"Simulated the paper's {len(PAPER_TRAIN)} training vehicles ({n_train} trajectories of 20 s) and "
-            f"its {len(PAPER_NEW)} new vehicles, trained the mobility encoder (quick profile) into "
-            f"[bold]{out / 'kb'}[/], and found {first}'s mobility neighbours from one minute of its driving: "
-            + (
-                "none within the threshold (out of distribution)."
-                if found.out_of_distribution
-                else ", ".join(f"{n.name} (weight {n.weight:.2f})" for n in found.neighbors) + "."
+        ident = res["identification"][vehicle]["conditional"]
+        p = res["profile"]
+        if ident["out_of_distribution"]:
+            found = "no training vehicle within the threshold (out of distribution; adapted anyway for the demo)"
+        else:
+            found = ", ".join(f"{n['name']} (weight {n['weight']:.2f})" for n in ident["neighbors"])
+        best = min(nbrs, key=lambda r: r["mse"]) if nbrs else None
+        if best is not None:
+            change = 1 - car["mse"] / best["mse"]
+            verdict = (
+                f"CAR's rollout error is {100 * change:.0f} % lower than its best neighbour's model"
+                if change > 0
+                else f"CAR did not improve on its best neighbour's model ({100 * -change:.0f} % higher error)"
             )
-            + f" The latent-space figure is [bold]{fig}[/]; the datasets are in {out / 'fleet'} and {out / 'new'}."
+        else:
+            verdict = "no neighbour model to compare with"
+        console.print(
+            f"Simulated the paper's 8 training vehicles ({p['fleet']['trajectories']} trajectories of "
+            f"{p['fleet']['duration_s']:.0f} s each) and the new vehicle {vehicle}, trained the mobility encoder "
+            f"and one kinodynamics model per training vehicle (quick budget), and from {p['new']['adapt_trajectories']} "
+            f"trajectories (one minute) of {vehicle} found its mobility neighbours: {found}. {verdict} "
+            f"(From Scratch on {p['new']['scratch_trajectories']} trajectories: {scratch['mse']:.3f}). "
+            f"Results: [bold]{run.results_md}[/]; latent-space figure: [bold]{run.root / 'figures' / f'latent-{vehicle}.png'}[/]."
         )
+
+
+# --- end of reproduce ---------------------------------------------------------------------------
 
 
 @app.command()

@@ -467,3 +467,34 @@ def _entry_json(v: NewVehicle, file: str, data: bytes) -> dict:
         size=len(data),
         sha256=hashlib.sha256(data).hexdigest(),
     ).to_json()
+
+
+def read_json_or_empty(path: str | Path) -> dict:
+    """A JSON object from ``path``, or ``{}`` when it is missing or unreadable (caches, logs)."""
+    try:
+        data = json.loads(Path(path).read_text())
+    except (OSError, ValueError):
+        return {}
+    return data if isinstance(data, dict) else {}
+
+
+def simulation_source(seed: int, duration: float) -> dict:
+    """The ``source`` record of simulated vehicles (fleet.json)."""
+    import mujoco
+
+    return {
+        "kind": "simulated",
+        "simulator": f"mujoco {mujoco.__version__}",
+        "driver": "sinusoidal exploration (paper §V-A)",
+        "seed": seed,
+        "duration_s": duration,
+        "kinofleet_version": __version__,
+    }
+
+
+def simulated_vehicles(results, *, seed: int, duration: float) -> list[NewVehicle]:
+    """:class:`NewVehicle` records of :func:`kinofleet.simulator.simulate_fleet` results, ready for :func:`add_vehicles`."""
+    source = simulation_source(seed, duration)
+    return [
+        NewVehicle(r.spec, r.rows, (r.steps_per_trajectory,) * r.n_trajectories, source, r.discarded) for r in results
+    ]

@@ -156,3 +156,30 @@ def evaluate_model(
         pred = model.predict_windows(trajectories, horizon=horizon, stride=stride, min_start=min_start)
         return score_predictions(pred, windows.targets, scales)
     return evaluate_windows(model, windows, scales)
+
+
+def load_scorable(model_dir) -> tuple[Callable, dict, int]:
+    """``(model, config.json contents, required history)`` of any saved model folder kinofleet writes.
+
+    Kinodynamics models (From Scratch, neighbour, CAR, MAML) need no history (0); an AnyCar model
+    needs its ``history`` transitions before a window, so it can only be scored from there on.
+    """
+    import json
+    from pathlib import Path
+
+    from kinofleet.dynamics import load_model
+
+    path = Path(model_dir) / "config.json"
+    fmt = None
+    if path.is_file():
+        try:
+            fmt = json.loads(path.read_text()).get("format")
+        except (OSError, ValueError, AttributeError):
+            fmt = None  # load_model reports the file's problem in one line
+    if fmt == "kinofleet-anycar-model":
+        from kinofleet.baselines.anycar import load_anycar
+
+        model, meta = load_anycar(model_dir)
+        return model, meta, int(model.history)
+    model, meta = load_model(model_dir)
+    return model, meta, 0

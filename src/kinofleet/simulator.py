@@ -22,13 +22,12 @@ from __future__ import annotations
 
 import hashlib
 import math
-import os
 from collections.abc import Callable, Sequence
-from concurrent.futures import ProcessPoolExecutor, as_completed
 from dataclasses import dataclass, field
 
 import numpy as np
 
+from kinofleet.backends import Backend, default_workers, open_backend
 from kinofleet.driver import ExplorationDriver, SpeedController
 from kinofleet.errors import KinofleetError
 from kinofleet.frames import quat_to_rpy
@@ -229,12 +228,27 @@ def simulate_trajectory(
 _WORKER_SIMS: dict[VehicleSpec, VehicleSimulator] = {}
 
 
-def _simulate_chunk(spec: VehicleSpec, trajs: list[int], seed: int, duration: float) -> list[TrajectoryResult]:
+@dataclass(frozen=True)
+class TrajectoryChunk:
+    """One unit of work for a backend: consecutive trajectories of one vehicle."""
+
+    spec: VehicleSpec  # the vehicle
+    trajs: tuple[int, ...]  # trajectory indices, consecutive
+    seed: int  # the dataset seed (SPEC §2: trajectory_rng)
+    duration: float  # logged seconds per trajectory
+
+    def describe(self) -> str:
+        """The unit's name in errors: ``vehicle train3, trajectories 8-15``."""
+        a, b = self.trajs[0], self.trajs[-1]
+        return f"vehicle {self.spec.name}, " + (f"trajectory {a}" if a == b else f"trajectories {a}-{b}")
+
+
+def simulate_chunk(chunk: TrajectoryChunk) -> list[TrajectoryResult]:
     """Worker entry point: simulate a chunk of one vehicle's trajectories (model cached per process)."""
-    sim = _WORKER_SIMS.get(spec)
+    sim = _WORKER_SIMS.get(chunk.spec)
     if sim is None:
-        sim = _WORKER_SIMS[spec] = VehicleSimulator(spec)
-    return [simulate_trajectory(sim, i, seed=seed, duration=duration) for i in trajs]
+        sim = _WORKER_SIMS[chunk.spec] = VehicleSimulator(chunk.spec)
+    return [simulate_trajectory(sim, i, seed=chunk.seed, duration=chunk.duration) for i in chunk.trajs]
 
 
 @dataclass
@@ -250,10 +264,6 @@ class VehicleResult:
     @property
     def discarded_total(self) -> int:
         return sum(self.discarded.values())
-
-
-def default_workers() -> int:
-    return max(1, len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1))
 
 
 def check_simulation_args(n_trajectories: int, duration: float, workers: int | None) -> int:
@@ -277,44 +287,43 @@ def simulate_fleet(
     workers: int | None = None,
     chunk_size: int = 1,
     progress: Callable[[int], None] | None = None,
+    backend: Backend | str | None = None,
+    address: str | None = None,
 ) -> list[VehicleResult]:
-    """Simulate ``n_trajectories`` per vehicle in a process pool; identical for any ``workers``.
+    """Simulate ``n_trajectories`` per vehicle in parallel; identical for any ``workers`` and backend.
 
-    ``progress(n)`` is called after every finished chunk with the number of trajectories it held.
+    Chunks of ``chunk_size`` trajectories are the units of work of ``backend`` (see
+    :mod:`kinofleet.backends`): an open backend, or ``"local"`` (default: a process pool of
+    ``workers``) / ``"ray"`` (Ray at ``address``, or a local instance of ``workers`` CPUs) to open
+    one for this call. The results are gathered in order here, so a failed chunk (after the
+    backend's retries) raises and nothing partial is returned. ``progress(n)`` is called after
+    every finished chunk with the number of trajectories it held.
     """
+    requested = workers
     workers = check_simulation_args(n_trajectories, duration, workers)
-    tasks = [
-        (v, list(range(i, min(i + chunk_size, n_trajectories))))
-        for v in range(len(specs))
+    if chunk_size < 1:
+        raise KinofleetError(f"chunk_size: expected a positive count, got {chunk_size}")
+    chunks = [
+        TrajectoryChunk(spec, tuple(range(i, min(i + chunk_size, n_trajectories))), seed, duration)
+        for spec in specs
         for i in range(0, n_trajectories, chunk_size)
     ]
-    results: dict[tuple[int, int], list[TrajectoryResult]] = {}
-    if workers == 1 or len(tasks) == 1:
-        for v, trajs in tasks:
-            results[v, trajs[0]] = _simulate_chunk(specs[v], trajs, seed, duration)
-            if progress:
-                progress(len(trajs))
+    report = (lambda i: progress(len(chunks[i].trajs))) if progress else None
+    if backend is None or isinstance(backend, str):
+        kind = backend or "local"
+        n = min(workers, len(chunks)) if kind == "local" else requested  # ray: None = the cluster's CPUs
+        with open_backend(kind, workers=n, address=address, preload=["kinofleet.simulator"]) as opened:
+            done = opened.map(simulate_chunk, chunks, describe=TrajectoryChunk.describe, progress=report)
     else:
-        import multiprocessing as mp
-
-        ctx = mp.get_context("forkserver")
-        ctx.set_forkserver_preload(["kinofleet.simulator"])
-        with ProcessPoolExecutor(max_workers=min(workers, len(tasks)), mp_context=ctx) as pool:
-            futures = {
-                pool.submit(_simulate_chunk, specs[v], trajs, seed, duration): (v, trajs[0]) for v, trajs in tasks
-            }
-            try:
-                for fut in as_completed(futures):
-                    results[futures[fut]] = chunk = fut.result()
-                    if progress:
-                        progress(len(chunk))
-            except BaseException:
-                for f in futures:
-                    f.cancel()
-                raise
+        if address is not None:
+            raise KinofleetError(f"--address {address}: give it to open_backend, not with an open backend")
+        done = backend.map(simulate_chunk, chunks, describe=TrajectoryChunk.describe, progress=report)
+    per_vehicle = len(chunks) // max(1, len(specs))
     out = []
     for v, spec in enumerate(specs):
-        trajs = [r for i in range(0, n_trajectories, chunk_size) for r in results[v, i]]
+        trajs = [r for chunk in done[v * per_vehicle : (v + 1) * per_vehicle] for r in chunk]
+        if len(trajs) != n_trajectories:  # a backend must never return a short result
+            raise RuntimeError(f"vehicle {spec.name}: {len(trajs)} of {n_trajectories} trajectories returned")
         discarded: dict[str, int] = {}
         for r in trajs:
             for k, c in r.discarded.items():

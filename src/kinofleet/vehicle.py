@@ -17,6 +17,7 @@ import math
 import re
 from collections.abc import Sequence
 from dataclasses import dataclass
+from pathlib import Path
 
 from kinofleet.errors import KinofleetError
 
@@ -155,3 +156,41 @@ def draw_paper_train(seed: int = PAPER_TRAIN_SEED, n: int = 8) -> list[tuple[flo
 
 
 NAMED_FLEETS: dict[str, tuple[VehicleSpec, ...]] = {"paper-train": PAPER_TRAIN, "paper-new": PAPER_NEW}
+
+
+def load_fleet_file(path: str | Path) -> list[VehicleSpec]:
+    """Read a fleet YAML file: a list (or ``vehicles:`` list) of {name, configuration, embodiment}."""
+    import yaml
+
+    path = Path(path)
+    try:
+        doc = yaml.safe_load(path.read_text())
+    except OSError as e:
+        raise KinofleetError(f"{path}: cannot read ({e.strerror})") from None
+    except yaml.YAMLError as e:
+        raise KinofleetError(f"{path}: not valid YAML ({str(e).splitlines()[0]})") from None
+    items = doc.get("vehicles") if isinstance(doc, dict) else doc
+    if not isinstance(items, list) or not items:
+        raise KinofleetError(f"{path}: expected a non-empty list 'vehicles' of {{name, configuration}} entries")
+    specs = []
+    for i, item in enumerate(items):
+        if not isinstance(item, dict) or "name" not in item or "configuration" not in item:
+            raise KinofleetError(f"{path}: vehicles[{i}] must have 'name' and 'configuration' [alpha_m, mu_f, alpha_s]")
+        try:
+            specs.append(
+                VehicleSpec.create(str(item["name"]), item["configuration"], item.get("embodiment", "four_wheel"))
+            )
+        except KinofleetError as e:
+            raise KinofleetError(f"{path}: vehicles[{i}]: {e}") from None
+    return specs
+
+
+def fleet_specs(name_or_path: str | Path, option: str = "fleet") -> list[VehicleSpec]:
+    """The vehicles of a named fleet (``paper-train``, ``paper-new``) or of a fleet YAML file."""
+    text = str(name_or_path)
+    if text in NAMED_FLEETS:
+        return list(NAMED_FLEETS[text])
+    path = Path(text)
+    if path.suffix.lower() not in (".yaml", ".yml") and not path.exists():
+        raise KinofleetError(f"{option} {text!r}: expected {' or '.join(NAMED_FLEETS)} or a YAML file")
+    return load_fleet_file(path)

@@ -1,0 +1,471 @@
+"""Execution backends: run independent units of work (trajectory chunks, experiment cells) in parallel.
+
+Issue 8. A backend maps a top-level (picklable) function over a sequence of items and returns the
+results **in item order**; the caller (the driver) gathers them and writes every file itself, so a
+dataset or a result table does not depend on the backend, the worker count or the order in which
+units finish. Two kinds:
+
+- ``local``: a ``forkserver`` process pool on this machine (safe when the parent has imported
+  torch), one torch thread per worker; serial and in-process when ``workers == 1``.
+- ``ray``: Ray tasks (one CPU each) on a cluster at ``address``, or on a local Ray instance that
+  the backend starts (``num_cpus = workers``) and shuts down again. Ray is the optional extra
+  ``kinofleet[ray]``. Every node needs the same kinofleet installed (tasks import their function
+  by name; no code is shipped), and a path inside an item must exist on the node that runs it
+  (shared storage on a multi-node cluster).
+
+``progress(i)`` is called in the driver with the index of each item as it finishes (completion
+order); ``describe(item)`` names a unit in errors.
+
+Failures (the same rules for both kinds):
+
+- A unit whose worker process dies (killed, ``os._exit``, out of memory) or that raises an
+  exception is re-run, at most ``retries`` more times; then the run stops with a
+  :class:`BackendError` naming the unit, e.g. ``vehicle train3, trajectories 8-15 failed after 3
+  attempts: its worker process died``. Outstanding units are cancelled and nothing is returned, so
+  a caller that writes only after ``map`` returns never writes a partial result.
+- A :class:`~kinofleet.errors.KinofleetError` raised by a unit (bad input, an unsimulatable
+  configuration) is deterministic: it is re-raised at once, unchanged, without retries.
+- Retries are counted by the driver, not by Ray (its own ``max_retries`` is 0), so both kinds
+  report the same attempt counts. A broken local pool does not say which unit killed it: when
+  several units were running, none is charged and each is re-run alone, so a crash is always
+  attributed to the unit that caused it.
+- ``KeyboardInterrupt`` (or any exception in the driver) cancels outstanding units, terminates
+  the local pool's workers, and shuts Ray down only if this backend started or connected it.
+
+Fault injection (the test hook): ``faults`` — or, when not given, the environment variable
+``KINOFLEET_FAULTS`` holding a JSON list of ``{"unit": ..., "mode": "exit"|"raise", "runs": N}`` —
+makes the first ``N`` runs of the unit whose description is ``unit`` die (``exit``: the worker
+calls ``os._exit``) or raise (``raise``). The driver decides and sends the decision with the
+task, so the hook needs no shared files and works on any cluster.
+
+    >>> with open_backend("local", workers=2) as backend:                          # doctest: +SKIP
+    ...     squares = backend.map(square, [1, 2, 3], describe=lambda x: f"item {x}")
+    >>> squares                                                                    # doctest: +SKIP
+    [1, 4, 9]
+    >>> with open_backend("ray", address="auto") as backend:                       # doctest: +SKIP
+    ...     cells = backend.map(run_cell, cells, describe=lambda c: f"cell {c.name}")
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import os
+import pickle
+import sys
+from collections import deque
+from collections.abc import Callable, Iterator, Sequence
+from contextlib import contextmanager, suppress
+from dataclasses import dataclass
+from typing import Any, Protocol, TypeVar
+
+from kinofleet.errors import KinofleetError
+
+T = TypeVar("T")
+R = TypeVar("R")
+
+KINDS = ("local", "ray")
+DEFAULT_RETRIES = 2  # re-runs after a unit's first failure: 3 attempts in all
+FAULTS_ENV = "KINOFLEET_FAULTS"
+FAULT_EXIT_CODE = 70  # exit status of a worker killed by an injected "exit" fault
+FAULT_MODES = ("exit", "raise")
+RAY_MISSING = "--backend ray needs Ray, kinofleet's optional 'ray' extra: pip install ray==2.60.0"
+_REASON_CHARS = 300  # longest failure reason quoted in an error message
+
+
+class BackendError(KinofleetError):
+    """A unit of work failed after its retries (the message names the unit and the last failure)."""
+
+
+class InjectedFault(RuntimeError):
+    """Raised by a unit that a ``raise`` fault targets (fault injection, tests only)."""
+
+
+@dataclass(frozen=True)
+class Fault:
+    """A failure to inject into a unit of work (the backend's test hook; see the module docstring)."""
+
+    unit: str  # describe(item) of the unit to fail, exactly
+    mode: str = "exit"  # "exit": the worker process dies (os._exit); "raise": the unit raises InjectedFault
+    runs: int = 1  # how many of the unit's first runs fail (1: only the first; large: every attempt)
+
+    def __post_init__(self) -> None:
+        if self.mode not in FAULT_MODES:
+            raise KinofleetError(
+                f"fault for {self.unit!r}: mode must be one of {', '.join(FAULT_MODES)}, got {self.mode!r}"
+            )
+        if not isinstance(self.runs, int) or self.runs < 0:
+            raise KinofleetError(f"fault for {self.unit!r}: runs must be a non-negative integer, got {self.runs!r}")
+
+
+def faults_from_env(text: str | None = None) -> tuple[Fault, ...]:
+    """Parse ``KINOFLEET_FAULTS`` (or ``text``): a JSON list of ``{unit, mode, runs}`` objects."""
+    text = os.environ.get(FAULTS_ENV, "") if text is None else text
+    if not text.strip():
+        return ()
+    try:
+        doc = json.loads(text)
+    except json.JSONDecodeError as e:
+        raise KinofleetError(f"{FAULTS_ENV}: not valid JSON ({e.msg} at character {e.pos})") from None
+    if not isinstance(doc, list) or not all(isinstance(f, dict) and isinstance(f.get("unit"), str) for f in doc):
+        raise KinofleetError(
+            f'{FAULTS_ENV}: expected a JSON list of {{"unit": str, "mode": "exit"|"raise", "runs": int}}'
+        )
+    extra = {k for f in doc for k in f} - {"unit", "mode", "runs"}
+    if extra:
+        raise KinofleetError(f"{FAULTS_ENV}: unknown field(s) {', '.join(sorted(extra))}; expected unit, mode, runs")
+    return tuple(Fault(**f) for f in doc)
+
+
+class Backend(Protocol):
+    """What every backend offers (``open_backend`` returns one)."""
+
+    name: str  # "local" or "ray"
+    workers: int  # units that run at the same time
+
+    def map(
+        self,
+        fn: Callable[[T], R],
+        items: Sequence[T],
+        *,
+        describe: Callable[[T], str] = str,
+        retries: int = DEFAULT_RETRIES,
+        progress: Callable[[int], None] | None = None,
+    ) -> list[R]:
+        """``[fn(item) for item in items]``, run in parallel; results in item order.
+
+        ``fn`` must be a top-level function (or a ``functools.partial`` of one) and items and
+        results picklable; ``describe(item)`` names a unit in errors and in fault injection;
+        ``progress(i)`` is called in the driver when item ``i`` has finished (in completion order).
+        Raises :class:`BackendError` once a unit has failed ``retries + 1`` times.
+        """
+        ...
+
+
+def default_workers() -> int:
+    """The cores this process may run on."""
+    return max(1, len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1))
+
+
+def _reason(exc: BaseException) -> str:
+    """One line for an error message: the exception's type and first line, shortened."""
+    text = str(exc).strip().splitlines()
+    line = f"{type(exc).__name__}: {text[0]}" if text else type(exc).__name__
+    return line if len(line) <= _REASON_CHARS else line[: _REASON_CHARS - 1] + "…"
+
+
+def _one_torch_thread() -> None:
+    """Worker set-up: one thread for the BLAS/OpenMP pools and for torch (SPEC §6)."""
+    for var in ("OMP_NUM_THREADS", "MKL_NUM_THREADS", "OPENBLAS_NUM_THREADS"):
+        os.environ[var] = "1"
+    torch = sys.modules.get("torch")
+    if torch is not None:
+        torch.set_num_threads(1)
+
+
+def run_unit(fn: Callable[[T], R], item: T, inject: str | None) -> R:
+    """Run one unit in a worker: apply an injected fault if the driver sent one, else ``fn(item)``."""
+    if inject == "exit":
+        os._exit(FAULT_EXIT_CODE)
+    if inject == "raise":
+        raise InjectedFault("injected fault (fault injection hook)")
+    torch = sys.modules.get("torch")  # fn may have imported torch since the worker started
+    if torch is not None and torch.get_num_threads() != 1:
+        torch.set_num_threads(1)
+    return fn(item)
+
+
+def _run_unit_pickled(fn: Callable[[T], R], item: T, inject: str | None) -> bytes:
+    """:func:`run_unit` for Ray: the result pickled in-band, so the driver owns its memory.
+
+    Ray hands numpy arrays back as zero-copy views into its object store; those must not outlive
+    ``ray.shutdown``, which the backend may call before the caller is done with its results.
+    """
+    return pickle.dumps(run_unit(fn, item, inject), protocol=pickle.HIGHEST_PROTOCOL)
+
+
+class _Ledger:
+    """Attempt counts per unit, the retry decision and the failure message (shared by all backends)."""
+
+    def __init__(self, items: Sequence, describe: Callable, retries: int, faults: Sequence[Fault]) -> None:
+        if not isinstance(retries, int) or retries < 0:
+            raise KinofleetError(f"retries: expected a non-negative integer, got {retries!r}")
+        self.items, self.describe, self.retries = items, describe, retries
+        self.runs = [0] * len(items)  # times each unit was started
+        self.failures = [0] * len(items)  # failures charged to each unit
+        self.faults = {f.unit: f for f in faults}
+        if self.faults:
+            known = {describe(x) for x in items}
+            self.faults = {u: f for u, f in self.faults.items() if u in known}
+
+    def start(self, i: int) -> str | None:
+        """Count a run of unit ``i``; returns the fault to inject into it, if any."""
+        run = self.runs[i]
+        self.runs[i] += 1
+        fault = self.faults.get(self.describe(self.items[i])) if self.faults else None
+        return fault.mode if fault is not None and run < fault.runs else None
+
+    def failed(self, i: int, reason: str) -> None:
+        """Charge a failure to unit ``i``; raises :class:`BackendError` when it has no retries left."""
+        self.failures[i] += 1
+        n = self.failures[i]
+        if n > self.retries:
+            raise BackendError(f"{self.describe(self.items[i])} failed after {n} attempt{'s' * (n > 1)}: {reason}")
+
+
+# --- local ------------------------------------------------------------------------------------
+class SerialBackend:
+    """Runs every unit in this process, in order (``open_backend("local", workers=1)``)."""
+
+    name = "local"
+    workers = 1
+
+    def __init__(self, faults: Sequence[Fault] = ()) -> None:
+        self.faults = tuple(faults)
+
+    def map(self, fn, items, *, describe=str, retries=DEFAULT_RETRIES, progress=None) -> list:
+        ledger = _Ledger(items, describe, retries, self.faults)
+        if any(f.mode == "exit" for f in ledger.faults.values()):
+            raise KinofleetError("fault injection: an 'exit' fault kills the process running the unit; "
+                                 "it needs worker processes (local with workers >= 2, or ray)")  # fmt: skip
+        results = []
+        for i, item in enumerate(items):
+            while True:
+                inject = ledger.start(i)
+                try:
+                    result = run_unit(fn, item, inject) if inject else fn(item)  # no thread change in-process
+                except KinofleetError:
+                    raise
+                except Exception as e:
+                    ledger.failed(i, _reason(e))
+                    continue
+                break
+            results.append(result)
+            if progress:
+                progress(i)
+        return results
+
+    def close(self) -> None:
+        pass
+
+
+class ProcessPoolBackend:
+    """A ``forkserver`` process pool on this machine, one torch thread per worker.
+
+    At most ``workers`` units are submitted at a time, so when a worker dies (the pool breaks and
+    takes every running unit with it) the suspects are the few units that were running. The pool is
+    created on the first :meth:`map` and re-created after a break.
+    """
+
+    name = "local"
+
+    def __init__(self, workers: int, preload: Sequence[str] = (), faults: Sequence[Fault] = ()) -> None:
+        import multiprocessing as mp
+
+        self.workers = workers
+        self.faults = tuple(faults)
+        self._ctx = mp.get_context("forkserver")
+        if preload:  # takes effect when the forkserver starts (once per driver process)
+            self._ctx.set_forkserver_preload(list(preload))
+        self._pool = None
+
+    def _get_pool(self):
+        from concurrent.futures import ProcessPoolExecutor
+
+        if self._pool is None:
+            self._pool = ProcessPoolExecutor(self.workers, mp_context=self._ctx, initializer=_one_torch_thread)
+        return self._pool
+
+    def _kill_pool(self) -> None:
+        """Cancel queued units and terminate the workers now (a running unit may take minutes)."""
+        pool, self._pool = self._pool, None
+        if pool is None:
+            return
+        processes = list(getattr(pool, "_processes", {}).values())  # the executor has no public kill
+        pool.shutdown(wait=False, cancel_futures=True)
+        for p in processes:
+            if p.is_alive():
+                p.terminate()
+        for p in processes:
+            p.join(timeout=5)
+
+    def map(self, fn, items, *, describe=str, retries=DEFAULT_RETRIES, progress=None) -> list:
+        from concurrent.futures import FIRST_COMPLETED, wait
+        from concurrent.futures.process import BrokenProcessPool
+
+        ledger = _Ledger(items, describe, retries, self.faults)
+        results: list[Any] = [None] * len(items)
+        pending = deque(range(len(items)))
+        isolated: set[int] = set()  # units to run alone: they were running when the pool broke
+        inflight: dict = {}  # Future -> item index
+
+        def settle(fut, died: list[int]) -> None:
+            i = inflight.pop(fut)
+            exc = fut.exception()
+            if exc is None:
+                results[i] = fut.result()
+                isolated.discard(i)
+                if progress:
+                    progress(i)
+            elif isinstance(exc, BrokenProcessPool):
+                died.append(i)
+            elif isinstance(exc, KinofleetError):
+                raise exc
+            else:
+                ledger.failed(i, _reason(exc))
+                pending.appendleft(i)
+
+        try:
+            while pending or inflight:
+                while pending and len(inflight) < self.workers:
+                    i = pending[0]
+                    if inflight and (i in isolated or not isolated.isdisjoint(inflight.values())):
+                        break
+                    pending.popleft()
+                    inflight[self._get_pool().submit(run_unit, fn, items[i], ledger.start(i))] = i
+                done, _ = wait(list(inflight), return_when=FIRST_COMPLETED)
+                died: list[int] = []
+                for fut in done:
+                    settle(fut, died)
+                if died:  # the pool is broken: every unit still in it fails the same way, soon
+                    for fut in wait(list(inflight))[0]:
+                        settle(fut, died)
+                    self._kill_pool()
+                    if len(died) == 1:
+                        ledger.failed(died[0], "its worker process died")
+                    isolated.update(died)
+                    pending.extendleft(sorted(died, reverse=True))
+        except BaseException:
+            for fut in inflight:
+                fut.cancel()
+            self._kill_pool()
+            raise
+        return results
+
+    def close(self) -> None:
+        pool, self._pool = self._pool, None
+        if pool is not None:
+            pool.shutdown(wait=True)
+
+
+# --- Ray --------------------------------------------------------------------------------------
+class RayBackend:
+    """Ray tasks of one CPU each; results gathered in item order by the driver.
+
+    At most ``2 × workers`` tasks are submitted at a time (results are fetched and released as
+    they finish, so the object store holds a few results, not the whole run).
+    """
+
+    name = "ray"
+
+    def __init__(self, ray_module, workers: int, owns_connection: bool, faults: Sequence[Fault] = ()) -> None:
+        self._ray = ray_module
+        self.workers = workers
+        self.faults = tuple(faults)
+        self.owns_connection = owns_connection  # True: this backend called ray.init, and will call ray.shutdown
+        self._remote = ray_module.remote(num_cpus=1, max_retries=0, retry_exceptions=False)(_run_unit_pickled)
+
+    def map(self, fn, items, *, describe=str, retries=DEFAULT_RETRIES, progress=None) -> list:
+        ray = self._ray
+        from ray.exceptions import RayError, RayTaskError
+
+        ledger = _Ledger(items, describe, retries, self.faults)
+        results: list[Any] = [None] * len(items)
+        pending = deque(range(len(items)))
+        inflight: dict = {}  # ObjectRef -> item index
+        window = 2 * self.workers
+        fn_ref = ray.put(fn)  # shipped once, not with every task
+        try:
+            while pending or inflight:
+                while pending and len(inflight) < window:
+                    i = pending.popleft()
+                    inflight[self._remote.remote(fn_ref, items[i], ledger.start(i))] = i
+                ready, _ = ray.wait(list(inflight), num_returns=1)
+                for ref in ready:
+                    i = inflight.pop(ref)
+                    try:
+                        results[i] = pickle.loads(ray.get(ref))
+                    except RayTaskError as e:  # the unit raised
+                        cause = e.cause if isinstance(getattr(e, "cause", None), BaseException) else e
+                        if isinstance(cause, KinofleetError):
+                            raise cause from None
+                        ledger.failed(i, _reason(cause))
+                        pending.appendleft(i)
+                        continue
+                    except RayError as e:  # the worker (or its node) died
+                        ledger.failed(i, f"its worker process died ({type(e).__name__})")
+                        pending.appendleft(i)
+                        continue
+                    if progress:
+                        progress(i)
+        except BaseException:
+            for ref in inflight:
+                with suppress(Exception):  # the task may have finished meanwhile
+                    ray.cancel(ref, force=True)
+            raise
+        return results
+
+    def close(self) -> None:
+        if self.owns_connection and self._ray.is_initialized():
+            self._ray.shutdown()
+
+
+def _connect_ray(workers: int | None, address: str | None):
+    """Connect to (or start) Ray; returns (ray module, workers, whether we called ray.init)."""
+    try:
+        import ray
+    except ImportError:
+        raise KinofleetError(RAY_MISSING) from None
+    address = address or os.environ.get("RAY_ADDRESS") or None
+    owns = False
+    if not ray.is_initialized():
+        kw: dict[str, Any] = {"logging_level": logging.WARNING, "log_to_driver": False}
+        try:
+            if address:
+                ray.init(address=address, **kw)
+            else:
+                ray.init(num_cpus=workers or default_workers(), include_dashboard=False, **kw)
+        except (ConnectionError, RuntimeError, ValueError) as e:
+            where = f"the Ray cluster at --address {address}" if address else "a local Ray instance"
+            raise KinofleetError(f"cannot start or reach {where}: {_reason(e)}") from None
+        owns = True
+    cpus = int(ray.cluster_resources().get("CPU", 1))
+    return ray, max(1, min(workers, cpus) if workers else cpus), owns
+
+
+@contextmanager
+def open_backend(
+    kind: str = "local",
+    *,
+    workers: int | None = None,
+    address: str | None = None,
+    preload: Sequence[str] = (),
+    faults: Sequence[Fault] | None = None,
+) -> Iterator[Backend]:
+    """Open a backend for the ``with`` block and close it afterwards (issue 8).
+
+    ``kind``: ``local`` or ``ray``. ``workers``: units at a time (default: this machine's cores;
+    for Ray the CPUs of the local instance it starts, or a cap on a cluster's CPUs). ``address``:
+    a Ray cluster (``auto``, ``HOST:PORT``, ``ray://HOST:10001``; default ``RAY_ADDRESS`` or a new
+    local instance); an existing ``ray.init`` in this process is reused and left open.
+    ``preload``: modules the local forkserver imports once (e.g. ``["kinofleet.simulator"]``).
+    ``faults``: the test hook (default: ``KINOFLEET_FAULTS``).
+    """
+    if kind not in KINDS:
+        raise KinofleetError(f"--backend: expected one of {', '.join(KINDS)}, got {kind!r}")
+    if workers is not None and (not isinstance(workers, int) or workers < 1):
+        raise KinofleetError(f"--workers: expected a positive count, got {workers!r}")
+    if address is not None and kind != "ray":
+        raise KinofleetError(f"--address {address}: only meaningful with --backend ray")
+    faults = faults_from_env() if faults is None else tuple(faults)
+    backend: SerialBackend | ProcessPoolBackend | RayBackend
+    if kind == "ray":
+        ray, n, owns = _connect_ray(workers, address)
+        backend = RayBackend(ray, n, owns, faults)
+    else:
+        n = default_workers() if workers is None else workers
+        backend = SerialBackend(faults) if n == 1 else ProcessPoolBackend(n, preload, faults)
+    try:
+        yield backend
+    finally:
+        backend.close()

@@ -1,0 +1,176 @@
+"""Experiment profiles of ``kinofleet reproduce`` as data (SPEC §10): ``quick.yaml`` and ``paper.yaml``.
+
+A profile fixes everything a reproduce run depends on besides the seeds: the fleets, the budgets
+of the encoder, the neighbour models, From Scratch, CAR and the baselines, the evaluation windows
+and which new vehicles each table covers. :func:`load_profile` takes a profile name or a path to
+a YAML file of the same shape and returns a validated :class:`Profile`; ``paper-results.yaml``
+holds the paper's own numbers that ``results.md`` shows beside ours.
+
+    >>> p = load_profile("quick")
+    >>> p.fleet.trajectories, p.tables["II"]
+    (10, ('new2',))
+"""
+
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass, replace
+from pathlib import Path
+
+from kinofleet.errors import KinofleetError
+
+HERE = Path(__file__).parent
+PROFILE_NAMES = ("quick", "paper")
+TABLES = ("I", "II", "III", "IV")
+
+
+@dataclass(frozen=True)
+class FleetSettings:
+    vehicles: str  # named fleet (paper-train, paper-new) or a fleet YAML file
+    trajectories: int  # per vehicle
+    duration_s: float  # logged seconds per trajectory
+    seed: int  # simulation seed
+
+
+@dataclass(frozen=True)
+class NewSettings:
+    vehicles: str  # named fleet or fleet YAML of the new vehicles
+    adapt_trajectories: int  # the few trajectories CAR, MAML(3), AnyCar(3) use (paper: 3)
+    scratch_trajectories: int  # From Scratch and the many-trajectory baselines (paper: 400)
+    test_trajectories: int  # held out after the scratch trajectories; every method is scored on them
+    duration_s: float
+    seed: int
+
+
+@dataclass(frozen=True)
+class Profile:
+    """One reproduce configuration (see the YAML files for each field's meaning)."""
+
+    name: str
+    description: str
+    seeds: int  # seeds of the cells: 0..seeds-1
+    fleet: FleetSettings
+    new: NewSettings
+    encoder: str  # encoder budget, kinofleet.encoder_training.PROFILES
+    encoder_max_iters: int | None  # optional cap on the encoder's iterations (small test profiles)
+    model_steps: int  # neighbour models' training steps
+    kb_seed: int
+    scratch_steps: int
+    adaptation_steps: int
+    adaptation_batch: int
+    maml: str  # kinofleet.baselines.maml.PROFILES
+    anycar: str  # kinofleet.baselines.anycar.PROFILES
+    horizon: int
+    stride: int
+    min_start: int  # windows need this many transitions before them (AnyCar's history)
+    tables: dict[str, tuple[str, ...]]  # table -> new vehicles it covers
+
+    def to_json(self) -> dict:
+        d = asdict(self)
+        d["tables"] = {k: list(v) for k, v in self.tables.items()}
+        return d
+
+    def restricted(self, tables: dict[str, tuple[str, ...]], seeds: int | None = None) -> Profile:
+        """The same profile covering only ``tables`` (e.g. the demo's Table I for one vehicle)."""
+        return replace(self, tables=dict(tables), seeds=self.seeds if seeds is None else seeds)
+
+    @property
+    def new_vehicles(self) -> tuple[str, ...]:
+        """Every new vehicle some table covers, in first-mention order."""
+        out: list[str] = []
+        for t in TABLES:
+            for v in self.tables.get(t, ()):
+                if v not in out:
+                    out.append(v)
+        return tuple(out)
+
+
+def _read_yaml(path: Path) -> dict:
+    import yaml
+
+    try:
+        data = yaml.safe_load(path.read_text())
+    except OSError as e:
+        raise KinofleetError(f"{path}: cannot read the profile ({e.strerror})") from None
+    except yaml.YAMLError as e:
+        raise KinofleetError(f"{path}: not valid YAML ({str(e).splitlines()[0]})") from None
+    if not isinstance(data, dict):
+        raise KinofleetError(f"{path}: a profile is a YAML mapping of sections (see kinofleet/experiments/quick.yaml)")
+    return data
+
+
+def load_profile(name_or_path: str | Path) -> Profile:
+    """The profile ``quick`` or ``paper``, or one read from a YAML file of the same shape."""
+    text = str(name_or_path)
+    if text in PROFILE_NAMES:
+        path = HERE / f"{text}.yaml"
+    else:
+        path = Path(text)
+        if path.suffix not in (".yaml", ".yml") or not path.is_file():
+            raise KinofleetError(f"--profile {text!r}: expected {' or '.join(PROFILE_NAMES)} or a profile YAML file")
+    d = _read_yaml(path)
+
+    def get(section: str, key: str | None, kind: type, *, minimum: float | None = None):
+        where = f"{section}.{key}" if key else section
+        try:
+            value = d[section] if key is None else d[section][key]
+        except (KeyError, TypeError):
+            raise KinofleetError(f"{path}: missing field {where!r}") from None
+        if kind is float and isinstance(value, int) and not isinstance(value, bool):
+            value = float(value)
+        if not isinstance(value, kind) or isinstance(value, bool):
+            raise KinofleetError(f"{path}: field {where!r} must be {kind.__name__}, got {value!r}")
+        if minimum is not None and value < minimum:
+            raise KinofleetError(f"{path}: field {where!r} must be >= {minimum}, got {value!r}")
+        return value
+
+    tables_raw = d.get("tables")
+    if not isinstance(tables_raw, dict) or not tables_raw:
+        raise KinofleetError(f"{path}: field 'tables' must map table names ({', '.join(TABLES)}) to new vehicles")
+    tables: dict[str, tuple[str, ...]] = {}
+    for t, vs in tables_raw.items():
+        if str(t) not in TABLES:
+            raise KinofleetError(f"{path}: tables.{t}: unknown table; expected one of {', '.join(TABLES)}")
+        if not isinstance(vs, list) or not vs or not all(isinstance(v, str) for v in vs):
+            raise KinofleetError(f"{path}: tables.{t} must be a non-empty list of new-vehicle names")
+        tables[str(t)] = tuple(vs)
+    new = NewSettings(
+        get("new", "vehicles", str), get("new", "adapt_trajectories", int, minimum=1),
+        get("new", "scratch_trajectories", int, minimum=2), get("new", "test_trajectories", int, minimum=1),
+        get("new", "duration_s", float, minimum=1.0), get("new", "seed", int),
+    )  # fmt: skip
+    if new.adapt_trajectories > new.scratch_trajectories:
+        raise KinofleetError(f"{path}: new.adapt_trajectories must not exceed new.scratch_trajectories")
+    return Profile(
+        name=get("name", None, str),
+        description=str(d.get("description", "")),
+        seeds=get("seeds", None, int, minimum=1),
+        fleet=FleetSettings(
+            get("fleet", "vehicles", str),
+            get("fleet", "trajectories", int, minimum=2),
+            get("fleet", "duration_s", float, minimum=1.0),
+            get("fleet", "seed", int),
+        ),  # fmt: skip
+        new=new,
+        encoder=get("knowledge_base", "encoder", str),
+        encoder_max_iters=(
+            get("knowledge_base", "encoder_max_iters", int, minimum=1)
+            if "encoder_max_iters" in (d.get("knowledge_base") or {})
+            else None
+        ),
+        model_steps=get("knowledge_base", "model_steps", int, minimum=1),
+        kb_seed=get("knowledge_base", "seed", int),
+        scratch_steps=get("scratch", "steps", int, minimum=1),
+        adaptation_steps=get("adaptation", "steps", int, minimum=1),
+        adaptation_batch=get("adaptation", "batch", int, minimum=1),
+        maml=get("baselines", "maml", str),
+        anycar=get("baselines", "anycar", str),
+        horizon=get("evaluation", "horizon", int, minimum=1),
+        stride=get("evaluation", "stride", int, minimum=1),
+        min_start=get("evaluation", "min_start", int, minimum=0),
+        tables=tables,
+    )
+
+
+def paper_results() -> dict:
+    """The paper's Tables I-IV (``paper-results.yaml``)."""
+    return _read_yaml(HERE / "paper-results.yaml")

@@ -1,0 +1,40 @@
+# The paper profile: SPEC §10 at full size on 2 CPU cores — eight training vehicles x 400
+# trajectories, the new vehicles with 3 adaptation / 400 From Scratch trajectories and separate
+# test trajectories, the paper's adaptation settings (2000 steps), the encoder budget of SPEC §4
+# (docs/encoder-budget.md; `--encoder paper-gpu` style budgets belong to a GPU machine).
+name: paper
+description: SPEC §10 at full size (2-core CPU budget)
+seeds: 1
+fleet:
+  vehicles: paper-train
+  trajectories: 400
+  duration_s: 20.0
+  seed: 0
+new:
+  vehicles: paper-new
+  adapt_trajectories: 3
+  scratch_trajectories: 400
+  test_trajectories: 40
+  duration_s: 20.0
+  seed: 1
+knowledge_base:
+  encoder: paper
+  model_steps: 3000
+  seed: 0
+scratch:
+  steps: 3000
+adaptation:
+  steps: 2000
+  batch: 256
+baselines:
+  maml: paper
+  anycar: paper
+evaluation:
+  horizon: 16
+  stride: 1
+  min_start: 100
+tables:
+  I: [new1, new2, new3]
+  II: [new2]
+  III: [new2]
+  IV: [new2]

@@ -1,0 +1,40 @@
+# The quick profile: the paper's experiments (SPEC §10) scaled down to finish in a few minutes on
+# 2 CPU cores. Same fleets, same methods, same tables; fewer trajectories and training steps, so
+# the numbers are noisier than the paper profile's. `kinofleet demo` runs it restricted to Table I
+# for one new vehicle.
+name: quick
+description: paper experiments scaled down to a few minutes on 2 cores
+seeds: 1                       # seeds of the cells (method x vehicle x seed); --seeds overrides
+fleet:                         # the training fleet (knowledge base)
+  vehicles: paper-train        # a named fleet or a fleet YAML file
+  trajectories: 10             # per vehicle
+  duration_s: 20.0
+  seed: 0
+new:                           # the new vehicles
+  vehicles: paper-new
+  adapt_trajectories: 3        # the few trajectories CAR, MAML(3) and AnyCar(3) see
+  scratch_trajectories: 40     # From Scratch and the "400"-trajectory baselines (paper: 400)
+  test_trajectories: 8         # held out, after the scratch trajectories; every method is scored on them
+  duration_s: 20.0
+  seed: 1
+knowledge_base:
+  encoder: quick               # encoder budget (kinofleet.encoder_training.PROFILES)
+  model_steps: 400             # training steps of each neighbour model (paper: 3000)
+  seed: 0
+scratch:
+  steps: 400                   # From Scratch training steps (early stopping on 10 % held out)
+adaptation:
+  steps: 300                   # CAR gradient steps (paper: 2000)
+  batch: 256
+baselines:
+  maml: quick                  # kinofleet.baselines.maml.PROFILES
+  anycar: quick                # kinofleet.baselines.anycar.PROFILES
+evaluation:
+  horizon: 16
+  stride: 4                    # windows start every 4 steps (paper profile: every step)
+  min_start: 100               # 5 s of history before each window (AnyCar's), for every method
+tables:                        # new vehicles of each table (paper: Table I all three, II-IV the second)
+  I: [new1, new2, new3]
+  II: [new2]
+  III: [new2]
+  IV: [new2]

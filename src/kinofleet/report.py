@@ -1,0 +1,370 @@
+"""The reproduce report: Tables I-IV beside the paper's, the claims' verdicts, ``results.json`` and figures.
+
+Each table row aggregates one method on one new vehicle over the seeds: the rollout MSE (SPEC §8,
+6 dimensions) as the mean over seeds of the window mean, ± the window standard deviation (the
+paper's "MSE ± Std"), the 5-dimensional MSE, the position error at the horizon, the seed count and
+the spread across seeds (population std of the per-seed means, and their range). Each claim of
+the paper (who beats whom, by how much) is checked on our numbers: *reproduced* when the order is
+the paper's, with our and the paper's relative change side by side; with several seeds a
+difference smaller than the seed spreads is flagged. The paper's numbers come from another
+simulator: compare orders and ratios, never absolute values (SPEC §10).
+
+``results.json`` follows ``kinofleet/experiments/results.schema.json`` (a JSON Schema);
+:func:`validate_results` checks a document against it without extra dependencies.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+from pathlib import Path
+
+import numpy as np
+
+from kinofleet.experiments import HERE, Profile, paper_results
+
+SCHEMA_PATH = HERE / "results.schema.json"
+
+
+# --- aggregation --------------------------------------------------------------------------------
+def summarize(records: list[dict]) -> dict:
+    """One table row's numbers from a method's cells on one vehicle (one per seed)."""
+    s = [r["score"] for r in records]
+    mse = np.array([x["rollout_mse"] for x in s])
+    return {
+        "mse": float(mse.mean()),
+        "mse_std": float(np.mean([x["rollout_mse_std"] for x in s])),
+        "mse_5d": float(np.mean([x["rollout_mse_5d"] for x in s])),
+        "pos_err_m": float(np.mean([x["horizon_position_error_m"] for x in s])),
+        "pos_err_std_m": float(np.mean([x["horizon_position_error_std_m"] for x in s])),
+        "seeds": len(s),
+        "seed_spread": float(mse.std()),
+        "seed_min": float(mse.min()),
+        "seed_max": float(mse.max()),
+        "windows": int(s[0]["windows"]),
+    }
+
+
+def _group(cells: dict, prefix: str, vehicle: str) -> list[dict]:
+    """Cells ``prefix@vehicle#sN`` (every seed) or the seedless ``prefix@vehicle``."""
+    out = [c for cid, c in cells.items() if cid == f"{prefix}@{vehicle}" or cid.startswith(f"{prefix}@{vehicle}#")]
+    return sorted(out, key=lambda c: c["seed"])
+
+
+def _row(table: str, vehicle: str, method: str, label: str, recs: list[dict], paper, distance=None) -> dict:
+    row = {"table": table, "vehicle": vehicle, "method": method, "label": label, "distance": distance}
+    row.update(summarize(recs))
+    row["paper_mse"] = None if paper is None else float(paper[0])
+    row["paper_std"] = None if paper is None else float(paper[1])
+    return row
+
+
+def build_tables(profile: Profile, cells: dict, identification: dict) -> dict[str, list[dict]]:
+    paper = paper_results()
+    n_many = profile.new.scratch_trajectories
+    tables: dict[str, list[dict]] = {}
+    if "I" in profile.tables:
+        rows = []
+        for v in profile.tables["I"]:
+            pv = paper["I"].get(v, {})
+            rows.append(_row("I", v, "car", "CAR (proposed)", _group(cells, "car", v), pv.get("car")))
+            pnb = pv.get("neighbors", [])
+            for k, n in enumerate(identification[v]["conditional"]["neighbors"]):
+                p = pnb[k][1:] if k < len(pnb) else None
+                label = f"Neighbour {k + 1} ({n['name']})"
+                recs = _group(cells, f"neighbor-{n['name']}", v)
+                rows.append(_row("I", v, f"neighbor-{n['name']}", label, recs, p, distance=n["distance"]))
+            rows.append(
+                _row(
+                    "I", v, "scratch", f"From Scratch ({n_many} traj.)", _group(cells, "scratch", v), pv.get("scratch")
+                )
+            )
+        tables["I"] = rows
+    if "II" in profile.tables:
+        rows = []
+        p2 = paper["II"]
+        n3 = profile.new.adapt_trajectories
+        for v in profile.tables["II"]:
+            rows.append(_row("II", v, "car", f"CAR ({n3} traj.)", _group(cells, "car", v), p2["car-3"]))
+            for m, name in (("maml", "MAML"), ("anycar", "AnyCar")):
+                for label, n in (("3", n3), ("400", n_many)):
+                    recs = _group(cells, f"{m}-{label}", v)
+                    rows.append(_row("II", v, f"{m}-{label}", f"{name} ({n} traj.)", recs, p2[f"{m}-{label}"]))
+        tables["II"] = rows
+    if "III" in profile.tables:
+        rows = []
+        p3 = paper["III"]
+        for v in profile.tables["III"]:
+            rows.append(_row("III", v, "car", "CAR (proposed)", _group(cells, "car", v), p3["car"]))
+            for w in ("MN", "WD", "WL", "GR"):
+                rows.append(
+                    _row("III", v, f"car-wo-{w}", f"CAR w/o {w}", _group(cells, f"car-wo-{w}", v), p3[f"wo-{w}"])
+                )
+        tables["III"] = rows
+    if "IV" in profile.tables:
+        rows = []
+        p4 = paper["IV"]
+        for v in profile.tables["IV"]:
+            rows.append(_row("IV", v, "car", "Conditional (proposed)", _group(cells, "car", v), p4["conditional"]))
+            rows.append(
+                _row(
+                    "IV",
+                    v,
+                    "car-unconditional",
+                    "Unconditional",
+                    _group(cells, "car-unconditional", v),
+                    p4["unconditional"],
+                )
+            )
+            rows.append(_row("IV", v, "car-simple", "Simple", _group(cells, "car-simple", v), p4["simple"]))
+        tables["IV"] = rows
+    return tables
+
+
+# --- claims ---------------------------------------------------------------------------------------
+def _pct(x: float) -> str:
+    return f"{100 * x:+.1f} %"
+
+
+def _claim(
+    table: str,
+    vehicle: str,
+    text: str,
+    better: dict,
+    worse: dict,
+    untestable: str | None = None,
+    note: str | None = None,
+) -> dict:
+    """The paper claims ``better`` has a lower MSE than ``worse``; check it on ours.
+
+    ``untestable`` (a reason) marks a comparison our setting cannot make (e.g. WD with a single
+    neighbour changes nothing): ``reproduced`` is then None and the verdict says why.
+    """
+    ours = better["mse"] / worse["mse"] - 1.0  # relative change of `better` against `worse`
+    paper = None
+    if better["paper_mse"] is not None and worse["paper_mse"] is not None:
+        paper = better["paper_mse"] / worse["paper_mse"] - 1.0
+    ok = None if untestable else better["mse"] < worse["mse"]
+    gap = abs(better["mse"] - worse["mse"])
+    within = better["seeds"] > 1 and gap < better["seed_spread"] + worse["seed_spread"]
+    verdict = "not testable here" if untestable else "reproduced" if ok else "not reproduced"
+    line = (
+        f"{verdict}: ours {better['label']} {better['mse']:.3f} vs {worse['label']} {worse['mse']:.3f} ({_pct(ours)})"
+    )
+    line += f", paper {_pct(paper)}" if paper is not None else ", no paper value"
+    if within:
+        line += "; within the spread across seeds"
+    if untestable or note:
+        line += f" — {untestable or note}"
+    return {
+        "table": table,
+        "vehicle": vehicle,
+        "claim": text,
+        "ours_relative": ours,
+        "paper_relative": paper,
+        "reproduced": ok,
+        "within_seed_spread": within,
+        "verdict": line,
+    }
+
+
+def build_claims(tables: dict[str, list[dict]], cells: dict | None = None) -> list[dict]:
+    """The paper's claims checked on ``tables``; ``cells`` (seed 0's) tell which neighbours each CAR variant used."""
+    neighbors: dict[str, list[str]] = {}
+    for cid, c in (cells or {}).items():
+        if c["kind"] == "car" and c["seed"] == 0:
+            neighbors[cid.split("#")[0]] = sorted(n["name"] for n in c["info"].get("neighbors", []))
+    claims = []
+    by = lambda t, v: {r["method"]: r for r in tables.get(t, []) if r["vehicle"] == v}  # noqa: E731
+    for v in dict.fromkeys(r["vehicle"] for r in tables.get("I", [])):
+        rows = by("I", v)
+        nbrs = [r for m, r in rows.items() if m.startswith("neighbor-")]
+        if nbrs:
+            best = min(nbrs, key=lambda r: r["mse"])
+            claims.append(_claim("I", v, f"CAR beats its best mobility neighbour on {v}", rows["car"], best))
+        claims.append(
+            _claim("I", v, f"From Scratch (many trajectories) beats CAR on {v}", rows["scratch"], rows["car"])
+        )
+        if len(nbrs) >= 2:
+            ordered = sorted(nbrs, key=lambda r: r["distance"])
+            mono = all(a["mse"] <= b["mse"] for a, b in zip(ordered, ordered[1:]))
+            claims.append({
+                "table": "I", "vehicle": v, "claim": f"neighbour error grows with latent distance on {v}",
+                "ours_relative": None, "paper_relative": None, "reproduced": mono, "within_seed_spread": False,
+                "verdict": ("reproduced" if mono else "not reproduced") + ": ours "
+                + ", ".join(f"{r['label']} d={r['distance']:.3f} MSE {r['mse']:.3f}" for r in ordered),
+            })  # fmt: skip
+    for v in dict.fromkeys(r["vehicle"] for r in tables.get("II", [])):
+        rows = by("II", v)
+        for m in ("maml-3", "anycar-3", "maml-400", "anycar-400"):
+            claims.append(_claim("II", v, f"CAR with 3 trajectories beats {rows[m]['label']}", rows["car"], rows[m]))
+    for v in dict.fromkeys(r["vehicle"] for r in tables.get("III", [])):
+        rows = by("III", v)
+        single = len(neighbors.get(f"car@{v}", [])) == 1
+        for w in ("MN", "WD", "WL", "GR"):
+            why = None
+            if single and w in ("WD", "WL"):
+                why = f"{v} has a single mobility neighbour, so {w} changes nothing"
+            claims.append(_claim("III", v, f"removing {w} makes CAR worse", rows["car"], rows[f"car-wo-{w}"], why))
+    for v in dict.fromkeys(r["vehicle"] for r in tables.get("IV", [])):
+        rows = by("IV", v)
+        pairs = (
+            ("the conditional encoder beats the unconditional one", "car", "car-unconditional"),
+            ("the conditional encoder beats the simple one", "car", "car-simple"),
+            ("the unconditional encoder beats the simple one", "car-unconditional", "car-simple"),
+        )
+        for text, a, b in pairs:
+            na, nb = neighbors.get(f"{a}@{v}"), neighbors.get(f"{b}@{v}")
+            why = None
+            if na is not None and na == nb:
+                why = f"both encoders chose the same neighbours ({', '.join(na)}), so the adapted models are the same"
+            claims.append(_claim("IV", v, text, rows[a], rows[b], note=why))
+    return claims
+
+
+def count_reproduced(claims: list[dict]) -> tuple[int, int]:
+    """``(reproduced, testable)`` claim counts."""
+    testable = [c for c in claims if c["reproduced"] is not None]
+    return sum(bool(c["reproduced"]) for c in testable), len(testable)
+
+
+# --- markdown -------------------------------------------------------------------------------------
+TITLES = {
+    "I": "Table I — cross-vehicle few-shot adaptation (CAR, its mobility neighbours, From Scratch)",
+    "II": "Table II — few-shot generalisation against MAML and AnyCar",
+    "III": "Table III — ablation of the adaptation mechanism",
+    "IV": "Table IV — ablation of the encoder",
+}
+
+
+def _fmt_row(r: dict) -> str:
+    dist = "–" if r["distance"] is None else f"{r['distance']:.4f}"
+    spread = f"{r['seeds']}" + (
+        f" (±{r['seed_spread']:.3f}, {r['seed_min']:.3f}–{r['seed_max']:.3f})" if r["seeds"] > 1 else ""
+    )
+    paper = "–" if r["paper_mse"] is None else f"{r['paper_mse']:.3f} ± {r['paper_std']:.3f}"
+    return (
+        f"| {r['vehicle']} | {r['label']} | {dist} | {r['mse']:.3f} ± {r['mse_std']:.3f} | {r['mse_5d']:.3f} | "
+        f"{r['pos_err_m']:.3f} ± {r['pos_err_std_m']:.3f} | {spread} | {paper} |"
+    )
+
+
+def render_markdown(results: dict) -> str:
+    p = results["profile"]
+    lines = [
+        f"# kinofleet reproduce — profile `{p['name']}`",
+        "",
+        f"{p['description']}. Seeds {results['seeds']}; created {results['created']}; "
+        + ", ".join(f"{k} {v}" for k, v in results["versions"].items())
+        + ".",
+        "",
+        f"Every method is scored on the same windows: {p['horizon']}-step rollouts from the true initial state, "
+        f"windows starting every {p['stride']} step(s) from transition {p['min_start']} of each of the "
+        f"{p['new']['test_trajectories']} held-out test trajectories of the new vehicle; rollout MSE over the six "
+        "targets in the training fleet's standardised units (SPEC §8). MSE ± std is over windows (the paper's); "
+        '"seeds" gives the count and, with several, the std and range of the per-seed means. The paper\'s numbers '
+        "come from another simulator: compare orders and ratios, not absolute values.",
+        "",
+    ]
+    header = (
+        "| vehicle | model | dist. | rollout MSE ± std | MSE 5-d (no dz) | position error at H (m) | seeds | paper MSE ± std |\n"
+        "|---|---|---|---|---|---|---|---|"
+    )
+    for t, rows in results["tables"].items():
+        lines += [f"## {TITLES[t]}", "", header, *(_fmt_row(r) for r in rows), ""]
+        claims = [c for c in results["claims"] if c["table"] == t]
+        if claims:
+            lines += [f"Claims of Table {t}:", ""]
+            lines += [f"- **{c['claim']}** — {c['verdict']}" for c in claims]
+            lines.append("")
+    n_ok, n_test = count_reproduced(results["claims"])
+    lines += [f"**{n_ok} of {n_test} testable claims reproduced on our simulator.**", ""]
+    lines += ["## Where the time went", "", "| stage | status | wall time | detail |", "|---|---|---|---|"]
+    for s in results["timing"]:
+        wall = f"{s['wall_s']:.1f} s" if s["status"] != "cached" else "–"
+        lines.append(f"| {s['stage']} | {s['status']} | {wall} | {s['detail']} |")
+    lines += ["", "## Figures", ""]
+    lines += [f"- [{Path(f).name}]({f})" for f in results["figures"]]
+    lines.append("")
+    return "\n".join(lines)
+
+
+# --- schema -----------------------------------------------------------------------------------
+def validate_results(doc, schema: dict | None = None) -> list[str]:
+    """Errors of ``doc`` against the results JSON Schema (subset: type, required, properties,
+    additionalProperties, items, enum, minimum); empty when it validates."""
+    schema = schema if schema is not None else json.loads(SCHEMA_PATH.read_text())
+    errors: list[str] = []
+    types = {
+        "object": dict, "array": list, "string": str, "boolean": bool, "null": type(None),
+        "integer": int, "number": (int, float),
+    }  # fmt: skip
+
+    def check(x, s: dict, where: str) -> None:
+        t = s.get("type")
+        if t is not None:
+            names = t if isinstance(t, list) else [t]
+            ok = any(
+                isinstance(x, types[n]) and not (n in ("integer", "number") and isinstance(x, bool)) for n in names
+            )
+            if not ok:
+                errors.append(f"{where}: expected {' or '.join(names)}, got {type(x).__name__}")
+                return
+            if isinstance(x, float) and not math.isfinite(x):
+                errors.append(f"{where}: not a finite number")
+        if "enum" in s and x not in s["enum"]:
+            errors.append(f"{where}: {x!r} not one of {s['enum']}")
+        if "minimum" in s and isinstance(x, (int, float)) and not isinstance(x, bool) and x < s["minimum"]:
+            errors.append(f"{where}: {x} < minimum {s['minimum']}")
+        if isinstance(x, dict):
+            for k in s.get("required", []):
+                if k not in x:
+                    errors.append(f"{where}: missing {k!r}")
+            props = s.get("properties", {})
+            extra = s.get("additionalProperties", True)
+            for k, v in x.items():
+                if k in props:
+                    check(v, props[k], f"{where}.{k}")
+                elif extra is False:
+                    errors.append(f"{where}: unexpected field {k!r}")
+                elif isinstance(extra, dict):
+                    check(v, extra, f"{where}.{k}")
+        if isinstance(x, list) and "items" in s:
+            for i, v in enumerate(x):
+                check(v, s["items"], f"{where}[{i}]")
+
+    check(doc, schema, "results")
+    return errors
+
+
+def write_report(root: Path, profile: Profile, seeds, cells: dict, identification: dict, timing, stages) -> dict:
+    """Write ``results.json``, ``results.md`` and ``figures/`` into ``root``; returns the results."""
+    from datetime import UTC, datetime
+
+    from kinofleet.dataset import atomic_write_bytes, atomic_write_json
+    from kinofleet.figures import write_figures
+    from kinofleet.reproduce import RESULTS_FORMAT, RESULTS_FORMAT_VERSION, versions
+
+    tables = build_tables(profile, cells, identification)
+    figures = write_figures(root, profile, cells, identification, tables)
+    results = {
+        "format": RESULTS_FORMAT,
+        "format_version": RESULTS_FORMAT_VERSION,
+        "created": datetime.now(UTC).isoformat(timespec="seconds"),
+        "profile": profile.to_json(),
+        "seeds": list(seeds),
+        "versions": versions(),
+        "tables": tables,
+        "claims": build_claims(tables, cells),
+        "identification": identification,
+        "timing": list(timing),
+        "stages": stages,
+        "cells": cells,
+        "figures": [str(Path(f).relative_to(root)) for f in figures],
+    }
+    errors = validate_results(results)
+    if errors:  # a bug, not a user error: never write a results.json that does not validate
+        raise AssertionError("results.json does not validate: " + "; ".join(errors[:5]))
+    atomic_write_json(root / "results.json", results)
+    atomic_write_bytes(root / "results.md", render_markdown(results).encode())
+    return results

@@ -1,0 +1,246 @@
+"""kinofleet reproduce: profiles, the report's maths and verdicts, caching/resume, the quick profile end to end."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+from typer.testing import CliRunner
+
+from kinofleet.cli import app
+from kinofleet.errors import KinofleetError
+from kinofleet.evaluate import horizon_positions
+from kinofleet.experiments import load_profile
+from kinofleet.figures import window_paths
+from kinofleet.report import _claim, build_claims, summarize, validate_results
+
+
+def _run(*args):
+    return CliRunner().invoke(app, [str(a) for a in args])
+
+
+TINY = """
+name: tiny
+description: test profile
+seeds: {seeds}
+fleet: {{vehicles: {fleet}, trajectories: 4, duration_s: 8.0, seed: 0}}
+new: {{vehicles: {new}, adapt_trajectories: 2, scratch_trajectories: 4, test_trajectories: 2, duration_s: 8.0, seed: 1}}
+knowledge_base: {{encoder: quick, encoder_max_iters: 10, model_steps: 20, seed: 0}}
+scratch: {{steps: 20}}
+adaptation: {{steps: 10, batch: 32}}
+baselines: {{maml: quick, anycar: quick}}
+evaluation: {{horizon: 16, stride: 8, min_start: 40}}
+tables: {{I: [newa], III: [newa]}}
+"""
+
+
+def _tiny_profile(tmp_path: Path, seeds: int = 1) -> Path:
+    (tmp_path / "fleet.yaml").write_text(
+        "vehicles:\n  - {name: light, configuration: [0.6, 0.7, 0.8]}\n"
+        "  - {name: mid, configuration: [1.5, 0.75, 1.2]}\n  - {name: heavy, configuration: [3.0, 0.8, 1.6]}\n"
+    )
+    (tmp_path / "new.yaml").write_text("vehicles:\n  - {name: newa, configuration: [2.8, 0.78, 1.5]}\n")
+    path = tmp_path / "tiny.yaml"
+    path.write_text(TINY.format(seeds=seeds, fleet=tmp_path / "fleet.yaml", new=tmp_path / "new.yaml"))
+    return path
+
+
+# --- profiles -------------------------------------------------------------------------------------
+def test_builtin_profiles_load_and_cover_every_table():
+    for name in ("quick", "paper"):
+        p = load_profile(name)
+        assert set(p.tables) == {"I", "II", "III", "IV"} and p.new_vehicles == ("new1", "new2", "new3")
+        assert p.min_start >= 0 and p.new.adapt_trajectories == 3
+    paper = load_profile("paper")
+    assert (paper.fleet.trajectories, paper.new.scratch_trajectories, paper.adaptation_steps) == (400, 400, 2000)
+
+
+@pytest.mark.parametrize(
+    ("edit", "fragment"),
+    [
+        (
+            lambda t: t.replace(
+                "trajectories: 4, duration_s: 8.0, seed: 0", "trajectories: four, duration_s: 8.0, seed: 0"
+            ),
+            "field 'fleet.trajectories' must be int",
+        ),
+        (lambda t: t.replace("scratch: {steps: 20}\n", ""), "missing field 'scratch.steps'"),
+        (lambda t: t.replace("III: [newa]", "V: [newa]"), "tables.V: unknown table"),
+        (lambda t: t.replace("{I: [newa]", "{I: []"), "tables.I must be a non-empty list"),
+    ],
+)
+def test_bad_profiles_name_the_file_and_field(tmp_path, edit, fragment):
+    path = _tiny_profile(tmp_path)
+    path.write_text(edit(path.read_text()))
+    with pytest.raises(KinofleetError, match=fragment) as e:
+        load_profile(path)
+    assert str(path) in str(e.value)
+
+
+def test_unknown_profile_is_a_one_line_error(tmp_path):
+    r = _run("reproduce", "--profile", "huge", "--out", tmp_path / "r")
+    assert r.exit_code == 2 and "expected quick or paper or a profile YAML file" in r.output
+
+
+# --- report maths -----------------------------------------------------------------------------------
+def _score(mse: float, std: float = 0.1) -> dict:
+    return {
+        "rollout_mse": mse, "rollout_mse_std": std, "rollout_mse_5d": mse, "horizon_position_error_m": 1.0,
+        "horizon_position_error_std_m": 0.5, "windows": 10,
+    }  # fmt: skip
+
+
+def test_summary_averages_seeds_and_reports_their_spread():
+    s = summarize([{"score": _score(1.0, 0.2)}, {"score": _score(3.0, 0.4)}])
+    assert s["mse"] == pytest.approx(2.0) and s["mse_std"] == pytest.approx(0.3)
+    assert s["seed_spread"] == pytest.approx(1.0) and (s["seed_min"], s["seed_max"], s["seeds"]) == (1.0, 3.0, 2)
+
+
+def _rowlike(label, mse, paper, seeds=1, spread=0.0):
+    return {"label": label, "mse": mse, "paper_mse": paper, "seeds": seeds, "seed_spread": spread}
+
+
+def test_claims_compare_relative_changes_with_the_paper():
+    c = _claim("I", "v", "CAR beats N", _rowlike("CAR", 0.5, 0.632), _rowlike("N", 1.0, 1.261))
+    assert c["reproduced"] is True
+    assert c["ours_relative"] == pytest.approx(-0.5) and c["paper_relative"] == pytest.approx(0.632 / 1.261 - 1)
+    c = _claim("I", "v", "CAR beats N", _rowlike("CAR", 1.2, 0.632), _rowlike("N", 1.0, 1.261))
+    assert c["reproduced"] is False and c["verdict"].startswith("not reproduced")
+    c = _claim("I", "v", "x", _rowlike("A", 0.9, 1, 3, 0.2), _rowlike("B", 1.0, 2, 3, 0.2))
+    assert c["reproduced"] and c["within_seed_spread"]
+    c = _claim("III", "v", "x", _rowlike("A", 1.0, 1), _rowlike("B", 1.0, 2), untestable="one neighbour")
+    assert c["reproduced"] is None and "one neighbour" in c["verdict"]
+
+
+def test_wd_wl_with_one_neighbour_are_not_testable_and_mn_is():
+    def row(method, mse):
+        return {"vehicle": "v", "method": method, "label": method, "mse": mse, "paper_mse": None, "seeds": 1,
+                "seed_spread": 0.0}  # fmt: skip
+
+    tables = {"III": [row("car", 1.0), row("car-wo-MN", 2.0), row("car-wo-WD", 1.0), row("car-wo-WL", 1.0),
+                      row("car-wo-GR", 0.9)]}  # fmt: skip
+    cells = {"car@v#s0": {"kind": "car", "seed": 0, "info": {"neighbors": [{"name": "a"}]}}}
+    verdicts = {c["claim"]: c["reproduced"] for c in build_claims(tables, cells)}
+    assert verdicts == {
+        "removing MN makes CAR worse": True, "removing WD makes CAR worse": None,
+        "removing WL makes CAR worse": None, "removing GR makes CAR worse": False,
+    }  # fmt: skip
+
+
+def test_window_paths_end_at_the_metric_horizon_position():
+    rng = np.random.default_rng(0)
+    y = rng.normal(size=(5, 16, 6)) * [0.3, 0.05, 0.001, 0.01, 0.01, 0.1]
+    p = window_paths(y)
+    assert p.shape == (5, 17, 2) and np.allclose(p[:, 0], 0)
+    np.testing.assert_allclose(p[:, -1], horizon_positions(y)[:, :2], atol=1e-12)
+    # a straight drive along x stays on the x axis; a constant turn bends to the left
+    straight = np.zeros((1, 4, 6))
+    straight[..., 0] = 1.0
+    np.testing.assert_allclose(window_paths(straight)[0, :, 0], [0, 1, 2, 3, 4])
+    straight[..., 5] = 0.3
+    assert (window_paths(straight)[0, 2:, 1] > 0).all()
+
+
+def test_schema_validator_rejects_what_it_should():
+    schema = {
+        "type": "object", "required": ["a", "rows"],
+        "properties": {"a": {"type": "integer", "minimum": 1}, "rows": {"type": "array", "items": {
+            "type": "object", "required": ["x"], "additionalProperties": False,
+            "properties": {"x": {"type": ["number", "null"]}, "k": {"enum": ["I", "II"]}}}}},
+    }  # fmt: skip
+    assert validate_results({"a": 2, "rows": [{"x": 1.5}, {"x": None, "k": "I"}]}, schema) == []
+    errors = validate_results({"a": 0, "rows": [{"x": "1"}, {"y": 1}, {"x": 1, "k": "V"}, {"x": float("nan")}]}, schema)
+    assert any("results.a: 0 < minimum 1" in e for e in errors)
+    assert any("results.rows[0].x: expected number or null" in e for e in errors)
+    assert any("missing 'x'" in e for e in errors) and any("unexpected field 'y'" in e for e in errors)
+    assert any("'V' not one of" in e for e in errors) and any("not a finite number" in e for e in errors)
+    assert validate_results({"rows": [], "a": True}, schema) == ["results.a: expected integer, got bool"]
+
+
+# --- runs ---------------------------------------------------------------------------------------------
+def _numbers(results: dict) -> list[float]:
+    return [r[k] for rows in results["tables"].values() for r in rows for k in ("mse", "mse_std", "pos_err_m")]
+
+
+@pytest.mark.slow
+def test_an_interrupted_run_resumes_and_gives_the_same_numbers(tmp_path):
+    from kinofleet.reproduce import reproduce
+
+    profile = load_profile(_tiny_profile(tmp_path))
+    whole = reproduce(profile, tmp_path / "whole", workers=1)
+    assert validate_results(whole.results) == []
+    part = reproduce(profile, tmp_path / "part", workers=1, stop_after="identify")
+    assert part.results is None and not (tmp_path / "part" / "results.json").exists()
+    assert [t["stage"] for t in part.timing] == ["fleet", "new", "kb", "identify"]
+    resumed = reproduce(profile, tmp_path / "part", workers=1)
+    status = {t["stage"]: t["status"] for t in resumed.timing}
+    assert status == {"fleet": "cached", "new": "cached", "kb": "cached", "identify": "cached", "train": "ran",
+                      "adapt": "ran", "report": "ran"}  # fmt: skip
+    log = (tmp_path / "part" / "stages.log").read_text()
+    assert "fleet: cached" in log and "adapt: ran in" in log
+    assert _numbers(resumed.results) == _numbers(whole.results)
+    # a finished run re-renders from its cache alone; a changed setting re-runs only what depends on it
+    again = reproduce(profile, tmp_path / "part", workers=1)
+    assert {t["status"] for t in again.timing if t["stage"] != "report"} == {"cached"} and _numbers(
+        again.results
+    ) == _numbers(whole.results)
+    from dataclasses import replace
+
+    changed = reproduce(replace(profile, adaptation_steps=12), tmp_path / "part", workers=1)
+    status = {t["stage"]: t["status"] for t in changed.timing}
+    assert status["kb"] == "cached" and status["train"] == "cached" and status["adapt"] == "ran"
+    # --fresh ignores the cache
+    fresh = reproduce(profile, tmp_path / "part", workers=1, fresh=True)
+    assert {t["status"] for t in fresh.timing} == {"ran"} and _numbers(fresh.results) == _numbers(whole.results)
+
+
+def test_reproduce_refuses_a_folder_that_is_not_a_run(tmp_path):
+    out = tmp_path / "r"
+    out.mkdir()
+    (out / "precious.txt").write_text("keep")
+    r = _run("reproduce", "--profile", _tiny_profile(tmp_path), "--out", out, "--tables", "I")
+    assert r.exit_code == 2 and "is not a reproduce results folder" in r.output
+    assert (out / "precious.txt").read_text() == "keep" and len(list(out.iterdir())) == 1
+    r = _run("reproduce", "--profile", _tiny_profile(tmp_path), "--out", tmp_path / "r2", "--tables", "II,V")
+    assert r.exit_code == 2 and "unknown table 'V'" in r.output
+
+
+def _is_png(path: Path) -> bool:
+    import matplotlib.image
+
+    return path.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n" and matplotlib.image.imread(path).ndim == 3
+
+
+@pytest.mark.slow
+def test_quick_profile_end_to_end_then_the_demo(tmp_path):
+    out = tmp_path / "quick"
+    r = _run("reproduce", "--profile", "quick", "--out", out, "--workers", 2)
+    assert r.exit_code == 0, r.output
+    results = json.loads((out / "results.json").read_text())
+    assert validate_results(results) == []
+    t = results["tables"]
+    methods = {k: [row["method"] for row in rows] for k, rows in t.items()}
+    assert set(methods) == {"I", "II", "III", "IV"}
+    assert methods["II"] == ["car", "maml-3", "maml-400", "anycar-3", "anycar-400"]
+    assert methods["III"] == ["car", "car-wo-MN", "car-wo-WD", "car-wo-WL", "car-wo-GR"]
+    assert methods["IV"] == ["car", "car-unconditional", "car-simple"]
+    assert {row["vehicle"] for row in t["I"]} == {"new1", "new2", "new3"}
+    for v in ("new1", "new2", "new3"):
+        rows = [row["method"] for row in t["I"] if row["vehicle"] == v]
+        assert rows[0] == "car" and rows[-1] == "scratch" and any(m.startswith("neighbor-") for m in rows)
+    assert all(np.isfinite(x) and x >= 0 for x in _numbers(results))
+    assert results["claims"] and all(c["verdict"] for c in results["claims"])
+    md = (out / "results.md").read_text()
+    for title in ("Table I", "Table II", "Table III", "Table IV", "Where the time went"):
+        assert title in md
+    figures = [out / f for f in results["figures"]]
+    assert {f.name for f in figures} >= {"latent-new1.png", "rollouts-new1.png", "table3-ablations.png"}
+    assert all(_is_png(f) for f in figures)
+    # the demo on the same folder reuses every stage and only re-renders its report
+    r = _run("demo", "--out", out)
+    assert r.exit_code == 0, r.output
+    assert "mobility neighbours" in r.stdout and "From Scratch" in r.stdout
+    stages = [line for line in (out / "stages.log").read_text().splitlines() if "T" in line]
+    assert any("fleet: cached" in line for line in stages[-8:])
