@@ -870,11 +870,18 @@ def finetune(
             from kinofleet.baselines import maml as module
         else:
             from kinofleet.baselines import anycar as module
-        with _progress() as progress:
-            task = progress.add_task(f"fine-tuning {method} on {entry.name}", total=None)
-            rec = module.finetune_dir(
-                model_dir, trajs, out, seed=seed, data=data, progress=lambda k: progress.advance(task, k)
-            )
+        progress = _progress()  # started at the first step, after the inputs are validated
+        task = progress.add_task(f"fine-tuning {method} on {entry.name}", total=None)
+
+        def on_steps(k: int) -> None:
+            if not progress.live.is_started:
+                progress.start()
+            progress.advance(task, k)
+
+        try:
+            rec = module.finetune_dir(model_dir, trajs, out, seed=seed, data=data, progress=on_steps)
+        finally:
+            progress.stop()
         ft = rec.get("finetuning") or rec.get("training") or {}
         console.print(
             f"{out}: {method} fine-tuned on {trajectories} trajectories of {entry.name} "

@@ -1,0 +1,48 @@
+"""CLI of the baselines: `baseline maml|anycar`, `finetune`, and `evaluate` on their folders."""
+
+from __future__ import annotations
+
+import json
+
+import pytest
+from typer.testing import CliRunner
+
+from conftest import assert_user_error
+from kinofleet.cli import app
+
+
+def _run(*args):
+    return CliRunner().invoke(app, [str(a) for a in args])
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("method", ["maml", "anycar"])
+def test_baseline_then_finetune_then_evaluate(adapt_dirs, tmp_path, method):
+    pre, tuned = tmp_path / "pre", tmp_path / "tuned"
+    r = _run("baseline", method, adapt_dirs["fleet"], "--out", pre, "--profile", "quick")
+    assert r.exit_code == 0, r.output
+    assert json.loads((pre / "config.json").read_text())["method"] == method
+    r = _run("finetune", pre, adapt_dirs["new"], "--trajectories", 3, "--out", tuned)
+    assert r.exit_code == 0, r.output
+    meta = json.loads((tuned / "config.json").read_text())
+    assert meta["method"] == method and meta["data"]["trajectories"] == [0, 1, 2]
+    r = _run("evaluate", tuned, adapt_dirs["test"], "--min-start", 100, "--json")
+    assert r.exit_code == 0, r.output
+    score = json.loads(r.stdout)
+    assert score["method"] == method and score["min_start"] == 100 and score["rollout_mse"] > 0
+    # 4 test trajectories of 398 transitions: windows from 100 to 382
+    assert score["windows"] == 4 * (398 - 16 + 1 - 100)
+    # fine-tuning a fine-tuned folder, or a plain model, is refused in one line
+    assert_user_error(_run("finetune", tuned, adapt_dirs["new"], "--out", tmp_path / "again"), "not a")
+    if method == "anycar":
+        assert_user_error(_run("evaluate", tuned, adapt_dirs["test"], "--min-start", 5), "needs")
+
+
+def test_baseline_bad_arguments_are_one_line_errors(adapt_dirs, tmp_path):
+    assert_user_error(
+        _run("baseline", "reptile", adapt_dirs["fleet"], "--out", tmp_path / "x"), "expected maml or anycar"
+    )
+    assert_user_error(
+        _run("baseline", "maml", adapt_dirs["fleet"], "--out", tmp_path / "x", "--profile", "huge"), "--profile 'huge'"
+    )
+    assert not (tmp_path / "x").exists()
