@@ -94,10 +94,8 @@ def simulate(
 ) -> None:
     """Simulate vehicles with the exploration driver and write (or append to) a fleet dataset."""
     with user_errors():
-        import mujoco
-
         from kinofleet.backends import open_backend
-        from kinofleet.dataset import NewVehicle, add_vehicles, check_new_names
+        from kinofleet.dataset import add_vehicles, check_new_names, simulated_vehicles
         from kinofleet.simulator import check_simulation_args, simulate_fleet
 
         specs = _resolve_fleet(vehicle, fleet)
@@ -118,21 +116,7 @@ def simulate(
                 progress=lambda n: progress.advance(task, n),
             )  # fmt: skip
         wall = time.perf_counter() - t0
-        source = {
-            "kind": "simulated",
-            "simulator": f"mujoco {mujoco.__version__}",
-            "driver": "sinusoidal exploration (paper §V-A)",
-            "seed": seed,
-            "duration_s": duration,
-            "kinofleet_version": __version__,
-        }
-        ds = add_vehicles(
-            out_dir,
-            [
-                NewVehicle(r.spec, r.rows, (r.steps_per_trajectory,) * r.n_trajectories, source, r.discarded)
-                for r in results
-            ],
-        )
+        ds = add_vehicles(out_dir, simulated_vehicles(results, seed=seed, duration=duration))
         table = Table(title=f"{out_dir}: {len(results)} vehicle(s) added in {wall:.1f} s")
         for col in ("vehicle", "configuration", "trajectories", "discarded", "speed m/s", "|yaw rate| max"):
             table.add_column(col)

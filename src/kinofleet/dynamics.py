@@ -331,9 +331,6 @@ def read_model_config(model_dir: str | Path) -> dict:
 
 def load_model(model_dir: str | Path) -> tuple[KinodynamicsModel, dict]:
     """``(model in eval mode, config.json contents)`` of a saved model folder."""
-    from safetensors import SafetensorError
-    from safetensors.torch import load as st_load
-
     model_dir = Path(model_dir)
     meta = read_model_config(model_dir)
     path = model_dir / CONFIG_FILE
@@ -347,7 +344,22 @@ def load_model(model_dir: str | Path) -> tuple[KinodynamicsModel, dict]:
         raise KinofleetError(
             f"{path}: state_kind {meta['state_kind']!r} contradicts model.state_dim {config.state_dim}"
         )
-    wpath = model_dir / str(meta["weights"].get("file", WEIGHTS_FILE))
+    load_weights(model, model_dir, meta)
+    return model, meta
+
+
+def load_weights(model: nn.Module, model_dir: str | Path, meta: dict) -> None:
+    """Load ``meta["weights"]`` (safetensors, sha256-checked) of a model folder into ``model``, then eval mode.
+
+    Shared by every model folder kinofleet writes; :class:`KinofleetError` names the file and what is wrong.
+    """
+    from safetensors import SafetensorError
+    from safetensors.torch import load as st_load
+
+    config_path = Path(model_dir) / CONFIG_FILE
+    if not isinstance(meta.get("weights"), dict):
+        raise KinofleetError(f"{config_path}: field 'weights' must be an object with 'file' and 'sha256'")
+    wpath = Path(model_dir) / str(meta["weights"].get("file", WEIGHTS_FILE))
     if not wpath.is_file():
         raise KinofleetError(f"{wpath}: missing weights file of the model")
     blob = wpath.read_bytes()
@@ -374,7 +386,6 @@ def load_model(model_dir: str | Path) -> tuple[KinodynamicsModel, dict]:
             )
     model.load_state_dict(tensors)
     model.eval()
-    return model, meta
 
 
 # --- data: flat window store ----------------------------------------------------------------

@@ -34,14 +34,9 @@ def window_paths(targets: np.ndarray) -> np.ndarray:
 
 
 def _save(fig, out: Path) -> Path:
-    import matplotlib.pyplot as plt
+    from kinofleet.latent_plot import save_figure
 
-    out.parent.mkdir(parents=True, exist_ok=True)
-    tmp = out.with_name(f".{out.name}.tmp.png")
-    fig.savefig(tmp)
-    plt.close(fig)
-    tmp.replace(out)
-    return out
+    return save_figure(fig, out)
 
 
 def plot_rollouts(out: Path, true_targets: np.ndarray, predictions: dict[str, np.ndarray], title: str) -> Path:

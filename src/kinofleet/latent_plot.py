@@ -49,6 +49,13 @@ def plot_latent(kb, out: str | Path, *, mode: str = "conditional", new_z=None, r
     ax.set_title(title)
     ax.legend(fontsize=8, loc="best")
     fig.tight_layout()
+    return save_figure(fig, out)
+
+
+def save_figure(fig, out: str | Path) -> Path:
+    """Write a matplotlib figure to ``out`` as PNG through a temporary file, close it, return the path."""
+    import matplotlib.pyplot as plt
+
     out = Path(out)
     out.parent.mkdir(parents=True, exist_ok=True)
     tmp = out.with_name(f".{out.name}.tmp.png")

@@ -52,6 +52,7 @@ from kinofleet import __version__
 from kinofleet.dynamics import (
     evenly_spaced,
     flat_grad_buffer,
+    load_weights,
     split_trajectories,
     torch_seed,
     torch_threads,
@@ -453,9 +454,6 @@ class AnyCarModel(nn.Module):
 
 def load_anycar(model_dir: str | Path) -> tuple[AnyCarModel, dict]:
     """``(model in eval mode, config.json contents)`` of a saved AnyCar folder; KinofleetError on anything malformed."""
-    from safetensors import SafetensorError
-    from safetensors.torch import load as st_load
-
     from kinofleet.dataset import read_versioned_json
 
     model_dir = Path(model_dir)
@@ -475,34 +473,7 @@ def load_anycar(model_dir: str | Path) -> tuple[AnyCarModel, dict]:
         raise KinofleetError(f"{path}: field 'normalization' is malformed ({e})") from None
     with torch.random.fork_rng(devices=[]):  # the initial weights are overwritten: leave the caller's RNG alone
         model = AnyCarModel(config, norm)
-    if not isinstance(meta["weights"], dict):
-        raise KinofleetError(f"{path}: field 'weights' must be an object with 'file' and 'sha256'")
-    wpath = model_dir / str(meta["weights"].get("file", WEIGHTS_FILE))
-    if not wpath.is_file():
-        raise KinofleetError(f"{wpath}: missing weights file of the model")
-    blob = wpath.read_bytes()
-    sha = meta["weights"].get("sha256")
-    if sha is not None and hashlib.sha256(blob).hexdigest() != sha:
-        raise KinofleetError(
-            f"{wpath}: sha256 differs from the one in {CONFIG_FILE}; the file was replaced or is corrupt"
-        )
-    try:
-        tensors = st_load(blob)
-    except (SafetensorError, ValueError, OSError) as e:
-        raise KinofleetError(f"{wpath}: not a readable safetensors file ({e})") from None
-    expected = model.state_dict()
-    missing, extra = sorted(set(expected) - set(tensors)), sorted(set(tensors) - set(expected))
-    if missing or extra:
-        raise KinofleetError(
-            f"{wpath}: tensors do not match the architecture (missing {missing[:3]}, unexpected {extra[:3]})"
-        )
-    for k, v in tensors.items():
-        if v.shape != expected[k].shape:
-            raise KinofleetError(
-                f"{wpath}: tensor {k!r} has shape {tuple(v.shape)}, expected {tuple(expected[k].shape)}"
-            )
-    model.load_state_dict(tensors)
-    model.eval()
+    load_weights(model, model_dir, meta)
     return model, meta
 
 
