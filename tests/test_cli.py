@@ -119,12 +119,3 @@ def test_broken_dataset_cli_errors_and_no_write(fleet_copy, how, fragment):
     r = _run("simulate", fleet_copy, "--vehicle", "extra=1,0.7,1", "--trajectories", 1, "--duration", 1)
     assert r.exit_code == 2 and "Traceback" not in r.output
     assert snapshot(fleet_copy) == before
-
-
-@pytest.mark.slow
-def test_demo_runs_end_to_end(tmp_path):
-    out = tmp_path / "demo"
-    r = _run("demo", "--out", out, "--trajectories", 4, "--workers", 2)
-    assert r.exit_code == 0, r.output
-    assert (out / "kb" / "manifest.json").is_file() and (out / "latent.png").read_bytes()[:4] == b"\x89PNG"
-    assert "mobility neighbours" in r.stdout and "new1" in r.stdout

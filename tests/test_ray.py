@@ -167,3 +167,16 @@ def test_backend_that_starts_ray_shuts_it_down():
     )
     r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
     assert r.returncode == 0 and r.stdout.strip() == "ok", r.stderr[-2000:]
+
+
+def test_reproduce_cells_on_ray_give_the_local_numbers(ray_cluster, tmp_path):
+    """Experiment cells (method x vehicle x seed) as Ray tasks: the same tables as the local pool."""
+    from kinofleet.experiments import load_profile
+    from kinofleet.reproduce import reproduce
+    from test_reproduce import _numbers, _tiny_profile
+
+    profile = load_profile(_tiny_profile(tmp_path))
+    local = reproduce(profile, tmp_path / "local", workers=2, tables=["I"])
+    on_ray = reproduce(profile, tmp_path / "ray", backend="ray", workers=2, tables=["I"])
+    assert _numbers(on_ray.results) == _numbers(local.results)
+    assert ray.is_initialized()  # the cluster the test started is left running
