@@ -908,10 +908,11 @@ def _run_reproduce(profile, out: Path, **kwargs):
 
 def _timing_table(run) -> Table:
     table = Table(title="where the time went")
-    for col in ("stage", "status", "wall time", "detail"):
+    for col in ("stage", "status", "wall time", "when it ran", "detail"):
         table.add_column(col)
     for s in run.timing:
-        table.add_row(s["stage"], s["status"], "-" if s["status"] == "cached" else f"{s['wall_s']:.1f} s", s["detail"])
+        wall = "-" if s["status"] == "cached" else f"{s['wall_s']:.1f} s"
+        table.add_row(s["stage"], s["status"], wall, f"{s.get('ran_wall_s', s['wall_s']):.1f} s", s["detail"])
     return table
 
 

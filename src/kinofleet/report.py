@@ -279,10 +279,21 @@ def render_markdown(results: dict) -> str:
             lines.append("")
     n_ok, n_test = count_reproduced(results["claims"])
     lines += [f"**{n_ok} of {n_test} testable claims reproduced on our simulator.**", ""]
-    lines += ["## Where the time went", "", "| stage | status | wall time | detail |", "|---|---|---|---|"]
+    lines += [
+        "## Where the time went",
+        "",
+        "Wall time of each stage in this run, and what it cost when it ran (for a cached stage: the earlier run "
+        "whose artefacts this one reuses; train/adapt also give the summed time of their cells).",
+        "",
+        "| stage | status | wall time, this run | wall time when it ran | detail |",
+        "|---|---|---|---|---|",
+    ]
     for s in results["timing"]:
         wall = f"{s['wall_s']:.1f} s" if s["status"] != "cached" else "–"
-        lines.append(f"| {s['stage']} | {s['status']} | {wall} | {s['detail']} |")
+        ran = f"{s.get('ran_wall_s', s['wall_s']):.1f} s" + (
+            f" ({s['ran_at']})" if s.get("ran_at") and s["status"] == "cached" else ""
+        )
+        lines.append(f"| {s['stage']} | {s['status']} | {wall} | {ran} | {s['detail']} |")
     lines += ["", "## Figures", ""]
     lines += [f"- [{Path(f).name}]({f})" for f in results["figures"]]
     lines.append("")

@@ -308,7 +308,14 @@ class StageLog:
         if ran:
             self.data[name] = {"key": key, "wall_s": wall, "finished": _now(), "detail": detail}
         atomic_write_json(self.path, {"format": "kinofleet-stages", "format_version": 1, "stages": self.data})
-        self.timing.append({"stage": name, "status": "ran" if ran else "cached", "wall_s": wall, "detail": detail})
+        prev = self.data.get(name, {})
+        if not ran and prev.get("detail"):
+            detail = f"{detail}; {prev['detail']}" if detail else prev["detail"]
+        entry = {"stage": name, "status": "ran" if ran else "cached", "wall_s": wall, "detail": detail}
+        # what the stage cost when it ran (this run, or the earlier run whose artefacts are reused)
+        entry["ran_wall_s"] = float(wall if ran else prev.get("wall_s", 0.0))
+        entry["ran_at"] = prev.get("finished", "")
+        self.timing.append(entry)
         with open(self.root / "stages.log", "a") as f:
             state = f"ran in {wall:.1f} s" if ran else "cached"
             f.write(f"{_now()} {name}: {state}{' (' + detail + ')' if detail else ''}\n")
@@ -502,7 +509,13 @@ def reproduce(
             key = _key(sorted(c.key for c in cells))
             if not todo:
                 keys[name] = key
-                log.record(name, key, 0.0, ran=False, detail=f"{len(cells)} cells")
+                log.record(
+                    name,
+                    key,
+                    0.0,
+                    ran=False,
+                    detail=f"{len(cells)} cells, {_cell_seconds(root, cells):.0f} s of cell time",
+                )
                 emit("stage-done", {"stage": name, "status": "cached"})
             else:
                 emit("stage-start", {"stage": name, "cells": len(todo)})
@@ -513,7 +526,8 @@ def reproduce(
                 keys[name] = key
                 cached = len(cells) - len(todo)
                 log.record(name, key, time.perf_counter() - t0, ran=True,
-                           detail=f"{len(todo)} cells run" + (f", {cached} cached" if cached else ""))  # fmt: skip
+                           detail=f"{len(todo)} cells run" + (f", {cached} cached" if cached else "")
+                           + f"; {_cell_seconds(root, cells):.0f} s of cell time")  # fmt: skip
                 emit("stage-done", {"stage": name, "status": "ran", "wall_s": time.perf_counter() - t0})
             if r := stopped(name):
                 return r
@@ -523,12 +537,21 @@ def reproduce(
     emit("stage-start", {"stage": "report"})
     t0 = time.perf_counter()
     cells = {c.id: json.loads((root / "cells" / f"{c.folder}.json").read_text()) for c in train_cells + adapt_cells}
-    log.timing.append({"stage": "total", "status": "", "wall_s": time.perf_counter() - t_run + 0.0, "detail": ""})
+    total_ran = sum(t["ran_wall_s"] for t in log.timing)
+    log.timing.append({"stage": "total", "status": "", "wall_s": time.perf_counter() - t_run, "detail": "this run",
+                       "ran_wall_s": total_ran, "ran_at": ""})  # fmt: skip
     results = write_report(root, profile, seed_list, cells, identification, log.timing, log.data)
     log.timing.pop()
     log.record("report", _key(sorted(cells)), time.perf_counter() - t0, ran=True)
     emit("stage-done", {"stage": "report", "status": "ran"})
     return ReproduceRun(root, root / "results.md", root / "results.json", log.timing, results)
+
+
+def _cell_seconds(root: Path, cells: Sequence[Cell]) -> float:
+    """Total wall time of the finished cells (each on one worker): the stage's compute, whichever run did it."""
+    from kinofleet.dataset import read_json_or_empty
+
+    return sum(float(read_json_or_empty(root / "cells" / f"{c.folder}.json").get("wall_s", 0.0)) for c in cells)
 
 
 def _cell_json(c: Cell) -> dict:
