@@ -280,18 +280,7 @@ class KinodynamicsModel(nn.Module):
     # -- checkpoints --
     def save(self, model_dir: str | Path, record: dict | None = None) -> Path:
         """Write ``model.safetensors`` then ``config.json`` (atomically) into ``model_dir``."""
-        from safetensors.torch import save as st_save
-
-        from kinofleet.dataset import atomic_write_bytes, atomic_write_json
-
-        model_dir = Path(model_dir)
-        tensors = {k: v.detach().contiguous().clone() for k, v in self.state_dict().items()}
-        blob = st_save(tensors, metadata={"format": FORMAT, "format_version": str(FORMAT_VERSION)})
-        atomic_write_bytes(model_dir / WEIGHTS_FILE, blob)
-        meta = {
-            "format": FORMAT,
-            "format_version": FORMAT_VERSION,
-            "kinofleet_version": __version__,
+        fields = {
             "model": self.config.to_json(),
             "state_kind": self.config.state_kind,
             "state_names": list(state_names(self.config.extended)),
@@ -299,11 +288,8 @@ class KinodynamicsModel(nn.Module):
             "target_names": list(TARGET_NAMES),
             "horizon": HORIZON,
             "normalization": self.normalization.to_json(),
-            "weights": {"file": WEIGHTS_FILE, "sha256": hashlib.sha256(blob).hexdigest(), "tensors": len(tensors)},
-            **(record or {}),
         }
-        atomic_write_json(model_dir / CONFIG_FILE, meta)
-        return model_dir
+        return save_model_folder(self, model_dir, FORMAT, FORMAT_VERSION, {**fields, **(record or {})})
 
     @classmethod
     def load(cls, model_dir: str | Path) -> KinodynamicsModel:
@@ -346,6 +332,30 @@ def load_model(model_dir: str | Path) -> tuple[KinodynamicsModel, dict]:
         )
     load_weights(model, model_dir, meta)
     return model, meta
+
+
+def save_model_folder(model: nn.Module, model_dir: str | Path, fmt: str, version: int, fields: dict) -> Path:
+    """Write ``model``'s weights (safetensors) then ``config.json`` (format, versions, ``fields``), atomically.
+
+    Every model folder kinofleet writes goes through here; :func:`load_weights` reads the weights back.
+    """
+    from safetensors.torch import save as st_save
+
+    from kinofleet.dataset import atomic_write_bytes, atomic_write_json
+
+    model_dir = Path(model_dir)
+    tensors = {k: v.detach().contiguous().clone() for k, v in model.state_dict().items()}
+    blob = st_save(tensors, metadata={"format": fmt, "format_version": str(version)})
+    atomic_write_bytes(model_dir / WEIGHTS_FILE, blob)
+    meta = {
+        "format": fmt,
+        "format_version": version,
+        "kinofleet_version": __version__,
+        **fields,
+        "weights": {"file": WEIGHTS_FILE, "sha256": hashlib.sha256(blob).hexdigest(), "tensors": len(tensors)},
+    }
+    atomic_write_json(model_dir / CONFIG_FILE, meta)
+    return model_dir
 
 
 def load_weights(model: nn.Module, model_dir: str | Path, meta: dict) -> None:

@@ -158,17 +158,23 @@ def draw_paper_train(seed: int = PAPER_TRAIN_SEED, n: int = 8) -> list[tuple[flo
 NAMED_FLEETS: dict[str, tuple[VehicleSpec, ...]] = {"paper-train": PAPER_TRAIN, "paper-new": PAPER_NEW}
 
 
-def load_fleet_file(path: str | Path) -> list[VehicleSpec]:
-    """Read a fleet YAML file: a list (or ``vehicles:`` list) of {name, configuration, embodiment}."""
+def read_yaml(path: str | Path, what: str = "file"):
+    """The parsed YAML document at ``path``; :class:`KinofleetError` naming the file if unreadable or invalid."""
     import yaml
 
     path = Path(path)
     try:
-        doc = yaml.safe_load(path.read_text())
+        return yaml.safe_load(path.read_text())
     except OSError as e:
-        raise KinofleetError(f"{path}: cannot read ({e.strerror})") from None
+        raise KinofleetError(f"{path}: cannot read the {what} ({e.strerror})") from None
     except yaml.YAMLError as e:
         raise KinofleetError(f"{path}: not valid YAML ({str(e).splitlines()[0]})") from None
+
+
+def load_fleet_file(path: str | Path) -> list[VehicleSpec]:
+    """Read a fleet YAML file: a list (or ``vehicles:`` list) of {name, configuration, embodiment}."""
+    path = Path(path)
+    doc = read_yaml(path, "fleet file")
     items = doc.get("vehicles") if isinstance(doc, dict) else doc
     if not isinstance(items, list) or not items:
         raise KinofleetError(f"{path}: expected a non-empty list 'vehicles' of {{name, configuration}} entries")

@@ -36,7 +36,6 @@ same net the plain way (the reference the tests compare to). Attention runs thro
 from __future__ import annotations
 
 import copy
-import hashlib
 import math
 import time
 from collections.abc import Callable, Sequence
@@ -48,11 +47,11 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
-from kinofleet import __version__
 from kinofleet.dynamics import (
     evenly_spaced,
     flat_grad_buffer,
     load_weights,
+    save_model_folder,
     split_trajectories,
     torch_seed,
     torch_threads,
@@ -425,18 +424,7 @@ class AnyCarModel(nn.Module):
     # -- checkpoints --
     def save(self, model_dir: str | Path, record: dict | None = None) -> Path:
         """Write ``model.safetensors`` then ``config.json`` (atomically) into ``model_dir``."""
-        from safetensors.torch import save as st_save
-
-        from kinofleet.dataset import atomic_write_bytes, atomic_write_json
-
-        model_dir = Path(model_dir)
-        tensors = {k: v.detach().contiguous().clone() for k, v in self.state_dict().items()}
-        blob = st_save(tensors, metadata={"format": FORMAT, "format_version": str(FORMAT_VERSION)})
-        atomic_write_bytes(model_dir / WEIGHTS_FILE, blob)
-        meta = {
-            "format": FORMAT,
-            "format_version": FORMAT_VERSION,
-            "kinofleet_version": __version__,
+        fields = {
             "config": self.config.to_json(),
             "state_kind": "extended" if self.config.extended else "paper",
             "state_names": list(state_names(self.config.extended)),
@@ -445,11 +433,8 @@ class AnyCarModel(nn.Module):
             "history": self.history,
             "horizon": self.horizon,
             "normalization": self.normalization.to_json(),
-            "weights": {"file": WEIGHTS_FILE, "sha256": hashlib.sha256(blob).hexdigest(), "tensors": len(tensors)},
-            **(record or {}),
         }
-        atomic_write_json(model_dir / CONFIG_FILE, meta)
-        return model_dir
+        return save_model_folder(self, model_dir, FORMAT, FORMAT_VERSION, {**fields, **(record or {})})
 
 
 def load_anycar(model_dir: str | Path) -> tuple[AnyCarModel, dict]:

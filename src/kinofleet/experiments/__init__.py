@@ -85,14 +85,9 @@ class Profile:
 
 
 def _read_yaml(path: Path) -> dict:
-    import yaml
+    from kinofleet.vehicle import read_yaml
 
-    try:
-        data = yaml.safe_load(path.read_text())
-    except OSError as e:
-        raise KinofleetError(f"{path}: cannot read the profile ({e.strerror})") from None
-    except yaml.YAMLError as e:
-        raise KinofleetError(f"{path}: not valid YAML ({str(e).splitlines()[0]})") from None
+    data = read_yaml(path, "profile")
     if not isinstance(data, dict):
         raise KinofleetError(f"{path}: a profile is a YAML mapping of sections (see kinofleet/experiments/quick.yaml)")
     return data
