@@ -298,18 +298,24 @@ class KinodynamicsModel(nn.Module):
         return model
 
 
-def read_model_config(model_dir: str | Path) -> dict:
-    """The validated ``config.json`` of a model folder (format and version checked)."""
+def read_model_config(
+    model_dir: str | Path,
+    fmt: str = FORMAT,
+    version: int = FORMAT_VERSION,
+    required: Sequence[str] = ("model", "normalization", "weights", "state_kind"),
+    kind: str = "a kinodynamics model",
+) -> dict:
+    """The validated ``config.json`` of a model folder (format, version and ``required`` fields checked)."""
     model_dir = Path(model_dir)
     path = model_dir / CONFIG_FILE
     if not model_dir.is_dir():
-        raise KinofleetError(f"{model_dir}: not a model folder (it does not exist)")
+        raise KinofleetError(f"{model_dir}: not {kind} folder (it does not exist)")
     if not path.is_file():
-        raise KinofleetError(f"{path}: missing; a kinodynamics model folder holds {CONFIG_FILE} and {WEIGHTS_FILE}")
+        raise KinofleetError(f"{path}: missing; {kind} folder holds {CONFIG_FILE} and {WEIGHTS_FILE}")
     from kinofleet.dataset import read_versioned_json
 
-    meta = read_versioned_json(path, FORMAT, FORMAT_VERSION)
-    for key in ("model", "normalization", "weights", "state_kind"):
+    meta = read_versioned_json(path, fmt, version)
+    for key in required:
         if key not in meta:
             raise KinofleetError(f"{path}: missing field {key!r}")
     return meta

@@ -51,6 +51,7 @@ from kinofleet.dynamics import (
     evenly_spaced,
     flat_grad_buffer,
     load_weights,
+    read_model_config,
     save_model_folder,
     split_trajectories,
     torch_seed,
@@ -439,18 +440,11 @@ class AnyCarModel(nn.Module):
 
 def load_anycar(model_dir: str | Path) -> tuple[AnyCarModel, dict]:
     """``(model in eval mode, config.json contents)`` of a saved AnyCar folder; KinofleetError on anything malformed."""
-    from kinofleet.dataset import read_versioned_json
-
     model_dir = Path(model_dir)
     path = model_dir / CONFIG_FILE
-    if not model_dir.is_dir():
-        raise KinofleetError(f"{model_dir}: not an AnyCar model folder (it does not exist)")
-    if not path.is_file():
-        raise KinofleetError(f"{path}: missing; an AnyCar model folder holds {CONFIG_FILE} and {WEIGHTS_FILE}")
-    meta = read_versioned_json(path, FORMAT, FORMAT_VERSION)
-    for key in ("config", "normalization", "weights"):
-        if key not in meta:
-            raise KinofleetError(f"{path}: missing field {key!r}")
+    meta = read_model_config(
+        model_dir, FORMAT, FORMAT_VERSION, ("config", "normalization", "weights"), "an AnyCar model"
+    )
     config = AnyCarConfig.from_json(meta["config"], where=f"{path}: field 'config'")
     try:
         norm = Normalization.from_json(meta["normalization"])
