@@ -59,6 +59,28 @@ def _progress() -> Progress:
     )
 
 
+@contextmanager
+def _step_progress(description: str, total: int | None) -> Iterator:
+    """A progress bar shown from the first reported step on (an input error before it prints alone).
+
+    Yields ``on_steps(k)`` for the library's ``progress`` callbacks; a block that finishes fills the bar.
+    """
+    progress = _progress()
+    task = progress.add_task(description, total=total)
+
+    def on_steps(k: int) -> None:
+        if not progress.live.is_started:
+            progress.start()
+        progress.advance(task, k)
+
+    try:
+        yield on_steps
+        if total is not None:
+            progress.update(task, completed=total)
+    finally:
+        progress.stop()
+
+
 def _resolve_fleet(vehicles: list[str], fleets: list[str]):
     from kinofleet.vehicle import fleet_specs, parse_vehicle_arg
 
@@ -731,23 +753,12 @@ def adapt(
             steps=steps, batch_size=batch, weighted_aggregation=not no_wd, weighted_loss=not no_wl,
             gradient_regulation=not no_gr, warm_start=not cold_start, new_data_weight=new_weight,
         )  # fmt: skip
-        progress = _progress()  # started at the first step, after the inputs are validated
-        task = progress.add_task(f"adapting to {entry.name}", total=steps)
-
-        def on_steps(k: int) -> None:
-            if not progress.live.is_started:
-                progress.start()
-            progress.advance(task, k)
-
-        try:
+        with _step_progress(f"adapting to {entry.name}", steps) as on_steps:
             run = adapt_new_vehicle(
                 kb, new, entry.name, trajectories=trajectories, seed=seed, config=config, mobility_neighbors=not no_mn,
                 unconditional=unconditional, force=force, extended=want_extended,
                 warn=lambda w: err_console.print(f"[yellow]warning:[/] {w}", highlight=False), progress=on_steps,
             )  # fmt: skip
-            progress.update(task, completed=steps)
-        finally:
-            progress.stop()
         rec, result = run.record, run.identification
         run.model.save(out, record=rec)
 
@@ -801,19 +812,8 @@ def baseline(
             raise KinofleetError(f"--profile {profile!r}: expected one of {', '.join(module.PROFILES)}")
         cfg = module.PROFILES[profile]
         total = cfg.meta_iterations if method == "maml" else cfg.steps
-        progress = _progress()
-        task = progress.add_task(f"{method} on {fleet_dir}", total=total)
-
-        def on_steps(k: int) -> None:
-            if not progress.live.is_started:
-                progress.start()
-            progress.advance(task, k)
-
-        try:
+        with _step_progress(f"{method} on {fleet_dir}", total) as on_steps:
             rec = module.pretrain(fleet_dir, out, profile=profile, seed=seed, progress=on_steps)
-            progress.update(task, completed=total)
-        finally:
-            progress.stop()
         t = rec.get("training", {})
         console.print(
             f"{out}: {'MAML meta-initialisation' if method == 'maml' else 'pre-trained AnyCar'} "
@@ -854,18 +854,8 @@ def finetune(
             from kinofleet.baselines import maml as module
         else:
             from kinofleet.baselines import anycar as module
-        progress = _progress()  # started at the first step, after the inputs are validated
-        task = progress.add_task(f"fine-tuning {method} on {entry.name}", total=None)
-
-        def on_steps(k: int) -> None:
-            if not progress.live.is_started:
-                progress.start()
-            progress.advance(task, k)
-
-        try:
+        with _step_progress(f"fine-tuning {method} on {entry.name}", None) as on_steps:
             rec = module.finetune_dir(model_dir, trajs, out, seed=seed, data=data, progress=on_steps)
-        finally:
-            progress.stop()
         ft = rec.get("finetuning") or rec.get("training") or {}
         console.print(
             f"{out}: {method} fine-tuned on {trajectories} trajectories of {entry.name} "
