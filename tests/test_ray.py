@@ -73,7 +73,8 @@ def user_error(item: tuple[str, int]) -> int:
 
 
 def slow_mark(item: tuple[str, int]) -> int:
-    time.sleep(0.5)
+    # long against Ray's cancel latency (a 0.5 s task could finish before a force-cancel landed: flaky)
+    time.sleep(2.0)
     Path(item[0], f"done-{item[1]}").touch()
     return item[1]
 
@@ -149,7 +150,7 @@ def test_interrupt_cancels_outstanding_tasks(ray_cluster, tmp_path):
     with open_backend("ray") as b:
         with pytest.raises(KeyboardInterrupt):
             b.map(slow_mark, items, progress=interrupt)
-        time.sleep(1.5)  # a task left running would finish in this time
+        time.sleep(3.0)  # a task left running would finish in this time
         assert len(list(tmp_path.glob("done-*"))) <= 2
         assert b.map(cube, [3]) == [27]  # the connection still works
 
