@@ -399,15 +399,31 @@ class RayBackend:
                     if progress:
                         progress(i)
         except BaseException:
-            for ref in inflight:
-                with suppress(Exception):  # the task may have finished meanwhile
-                    ray.cancel(ref, force=True)
+            _cancel_all(ray, list(inflight))
             raise
         return results
 
     def close(self) -> None:
         if self.owns_connection and self._ray.is_initialized():
             self._ray.shutdown()
+
+
+def _cancel_all(ray, refs: list, rounds: int = 4, settle_s: float = 0.5) -> None:
+    """Force-cancel ``refs``, then cancel again any that have not ended after ``settle_s``.
+
+    Ray's cancel is best effort: a task being handed to a worker at the moment of the cancel can
+    miss it and run to the end (measured: about 1 interrupt in 6 on a local 2-CPU instance). A
+    cancelled task's reference becomes ready, so the ones still pending after a short wait are
+    the ones that escaped; a few rounds bound the interrupt path to ``rounds × settle_s`` seconds.
+    """
+    for _ in range(rounds):
+        for ref in refs:
+            with suppress(Exception):  # the task may have finished meanwhile
+                ray.cancel(ref, force=True)
+        with suppress(Exception):
+            _, refs = ray.wait(refs, num_returns=len(refs), timeout=settle_s)
+        if not refs:
+            return
 
 
 def _connect_ray(workers: int | None, address: str | None):
