@@ -20,6 +20,7 @@ from kinofleet.backends import (
     ProcessPoolBackend,
     SerialBackend,
     faults_from_env,
+    map_on,
     open_backend,
 )
 from kinofleet.cli import app
@@ -201,6 +202,19 @@ def test_open_backend_rejects_bad_arguments(kwargs, fragment):
         pass
 
 
+def test_map_on_opens_a_backend_by_name_or_uses_an_open_one():
+    seen = []
+    assert map_on("local", square, [1, 2, 3], workers=2, progress=seen.append) == [1, 4, 9]
+    assert sorted(seen) == [0, 1, 2]
+    assert map_on(None, square, [], workers=2) == []  # no items: nothing to start
+    with open_backend("local", workers=1) as b:
+        assert map_on(b, square, [5]) == [25]
+        with pytest.raises(KinofleetError, match="--address auto: give it to open_backend"):
+            map_on(b, square, [5], address="auto")
+    with pytest.raises(KinofleetError, match="--backend: expected one of local, ray, got 'dask'"):
+        map_on("dask", square, [5])
+
+
 def test_negative_retries_rejected():
     with open_backend("local", workers=1) as b, pytest.raises(KinofleetError, match="retries: expected a non-negative"):
         b.map(square, [1], retries=-1)
@@ -234,6 +248,12 @@ def test_ray_backend_without_ray_says_how_to_install(monkeypatch, tmp_path):
     r = CliRunner().invoke(app, ["simulate", str(tmp_path / "f"), "--vehicle", "a=1,0.75,1", "--backend", "ray"])
     assert r.exit_code == 2 and r.stderr.strip() == f"error: {RAY_MISSING}"
     assert not (tmp_path / "f").exists()
+    # build-kb and reproduce say so before their first (long) stage, not when they reach the backend
+    r = CliRunner().invoke(app, ["build-kb", str(tmp_path / "fleet"), "--out", str(tmp_path / "kb"), "--backend", "ray"])
+    assert r.exit_code == 2 and r.stderr.strip() == f"error: {RAY_MISSING}"
+    r = CliRunner().invoke(app, ["reproduce", "--profile", "quick", "--out", str(tmp_path / "r"), "--backend", "ray"])
+    assert r.exit_code == 2 and r.stderr.strip() == f"error: {RAY_MISSING}"
+    assert not (tmp_path / "kb").exists() and not (tmp_path / "r").exists()
 
 
 # --- the simulator through the backend ----------------------------------------------------------

@@ -203,19 +203,29 @@ def test_missing_model_folder(tmp_path):
 
 
 @pytest.mark.slow
-def test_fleet_models_are_identical_for_any_worker_count(small_fleet, tmp_path):
+def test_fleet_models_are_identical_for_any_worker_count_and_a_killed_worker(small_fleet, tmp_path, monkeypatch):
+    from kinofleet.backends import FAULTS_ENV
+
     cfg = TrainConfig(steps=20, batch_size=16, eval_every=10)
     r1 = train_fleet_models(small_fleet, tmp_path / "w1", seed=1, workers=1, config=cfg)
     r2 = train_fleet_models(small_fleet, tmp_path / "w2", seed=1, workers=2, config=cfg)
     assert list(r1) == list(r2) == small_fleet.names
+    # the worker training "heavy" dies on its first attempt: it is retried, and the models are the same
+    monkeypatch.setenv(FAULTS_ENV, json.dumps([{"unit": "vehicle heavy (model training)", "mode": "exit"}]))
+    r3 = train_fleet_models(small_fleet, tmp_path / "w3", seed=1, workers=2, config=cfg)
+    assert list(r3) == small_fleet.names
+    # ... and one that dies every time is named, after its retries
+    monkeypatch.setenv(FAULTS_ENV, json.dumps([{"unit": "vehicle heavy (model training)", "mode": "exit", "runs": 9}]))
+    with pytest.raises(KinofleetError, match=r"^vehicle heavy \(model training\) failed after 3 attempts: its worker"):
+        train_fleet_models(small_fleet, tmp_path / "w4", seed=1, workers=2, config=cfg)
     for name in small_fleet.names:
         # exactly equal values (a bytewise comparison would also tell -0.0 from +0.0, which differ
         # between an in-process and a worker-process run without any numerical difference)
         from safetensors.numpy import load_file
 
-        w1, w2 = (load_file(str(tmp_path / w / name / WEIGHTS_FILE)) for w in ("w1", "w2"))
-        assert w1.keys() == w2.keys()
-        assert all(np.array_equal(w1[k], w2[k]) for k in w1)
+        w1, w2, w3 = (load_file(str(tmp_path / w / name / WEIGHTS_FILE)) for w in ("w1", "w2", "w3"))
+        assert w1.keys() == w2.keys() == w3.keys()
+        assert all(np.array_equal(w1[k], w2[k]) and np.array_equal(w1[k], w3[k]) for k in w1)
         meta = json.loads((tmp_path / "w1" / name / CONFIG_FILE).read_text())
         assert meta["vehicle"]["name"] == name and meta["data"]["val_trajectories"]
         assert set(meta["metric_scales"]) == {"dx", "dy", "dz", "roll", "pitch", "dyaw"}

@@ -120,6 +120,24 @@ def test_simulate_fleet_opens_the_named_backend(ray_cluster):
     assert (ref.rows == got.rows).all() and ray.is_initialized()
 
 
+def test_fleet_models_on_ray_equal_local(ray_cluster, local_fleet, tmp_path):
+    """The knowledge base's per-vehicle models (build-kb, reproduce's kb stage) as Ray tasks."""
+    import numpy as np
+    from safetensors.numpy import load_file
+
+    from kinofleet.dataset import FleetDataset
+    from kinofleet.dynamics import WEIGHTS_FILE, TrainConfig, train_fleet_models
+
+    fleet, cfg = FleetDataset.open(local_fleet), TrainConfig(steps=12, batch_size=8, eval_every=6)
+    local = train_fleet_models(fleet, tmp_path / "local", seed=2, workers=2, config=cfg)
+    on_ray = train_fleet_models(fleet, tmp_path / "ray", seed=2, config=cfg, backend="ray")
+    assert list(local) == list(on_ray) == ["a", "b"]
+    for name in local:
+        w_local, w_ray = (load_file(str(tmp_path / d / name / WEIGHTS_FILE)) for d in ("local", "ray"))
+        assert w_local.keys() == w_ray.keys() and all(np.array_equal(w_local[k], w_ray[k]) for k in w_local)
+        assert local[name]["training"]["steps_run"] == on_ray[name]["training"]["steps_run"]
+
+
 # --- the backend API on Ray ---------------------------------------------------------------------
 def test_map_order_progress_and_raised_exceptions(ray_cluster, tmp_path):
     with open_backend("ray") as b:

@@ -449,6 +449,21 @@ def _connect_ray(workers: int | None, address: str | None):
     return ray, max(1, min(workers, cpus) if workers else cpus), owns
 
 
+def check_backend(kind: str, *, workers: int | None = None, address: str | None = None) -> None:
+    """Check backend arguments before any work starts (a long stage may precede the backend's use)."""
+    if kind not in KINDS:
+        raise KinofleetError(f"--backend: expected one of {', '.join(KINDS)}, got {kind!r}")
+    if workers is not None and (not isinstance(workers, int) or workers < 1):
+        raise KinofleetError(f"--workers: expected a positive count, got {workers!r}")
+    if address is not None and kind != "ray":
+        raise KinofleetError(f"--address {address}: only meaningful with --backend ray")
+    if kind == "ray":
+        try:
+            import ray  # noqa: F401
+        except ImportError:
+            raise KinofleetError(RAY_MISSING) from None
+
+
 @contextmanager
 def open_backend(
     kind: str = "local",
@@ -467,12 +482,7 @@ def open_backend(
     ``preload``: modules the local forkserver imports once (e.g. ``["kinofleet.simulator"]``).
     ``faults``: the test hook (default: ``KINOFLEET_FAULTS``).
     """
-    if kind not in KINDS:
-        raise KinofleetError(f"--backend: expected one of {', '.join(KINDS)}, got {kind!r}")
-    if workers is not None and (not isinstance(workers, int) or workers < 1):
-        raise KinofleetError(f"--workers: expected a positive count, got {workers!r}")
-    if address is not None and kind != "ray":
-        raise KinofleetError(f"--address {address}: only meaningful with --backend ray")
+    check_backend(kind, workers=workers, address=address)
     faults = faults_from_env() if faults is None else tuple(faults)
     backend: SerialBackend | ProcessPoolBackend | RayBackend
     if kind == "ray":
@@ -485,3 +495,33 @@ def open_backend(
         yield backend
     finally:
         backend.close()
+
+
+def map_on(
+    backend: Backend | str | None,
+    fn: Callable[[T], R],
+    items: Sequence[T],
+    *,
+    workers: int | None = None,
+    address: str | None = None,
+    preload: Sequence[str] = (),
+    describe: Callable[[T], str] = str,
+    progress: Callable[[int], None] | None = None,
+) -> list[R]:
+    """``backend.map(fn, items)`` on an open backend, or on one opened for this call by name.
+
+    ``backend``: an open :class:`Backend` (``workers`` and ``preload`` are then unused and
+    ``address`` must be None: the backend already has them), or ``"local"`` / ``"ray"`` / None
+    (local). A local pool gets at most ``len(items)`` workers; Ray gets ``workers`` as given
+    (None: the cluster's CPUs).
+    """
+    if backend is None or isinstance(backend, str):
+        kind = backend or "local"
+        n = workers
+        if kind == "local":
+            n = min(default_workers() if workers is None else workers, max(1, len(items)))
+        with open_backend(kind, workers=n, address=address, preload=preload) as opened:
+            return opened.map(fn, items, describe=describe, progress=progress)
+    if address is not None:
+        raise KinofleetError(f"--address {address}: give it to open_backend, not with an open backend")
+    return backend.map(fn, items, describe=describe, progress=progress)

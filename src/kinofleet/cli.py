@@ -376,14 +376,20 @@ def build_kb(
         int | None, typer.Option("--model-steps", help="Training steps of each vehicle model (default: trainer's).")
     ] = None,
     workers: Annotated[int | None, typer.Option(help="Processes for the vehicle models (default: all cores).")] = None,
+    backend: Annotated[
+        str, typer.Option(help="Where the vehicle models train: local (process pool) or ray.")
+    ] = "local",
+    address: Annotated[str | None, typer.Option(help="Ray cluster address (with --backend ray).")] = None,
 ) -> None:
     """Train the mobility encoder (and the per-vehicle kinodynamics models) on a fleet into a knowledge base."""
     with user_errors():
+        from kinofleet.backends import check_backend
         from kinofleet.encoder_training import PROFILES
         from kinofleet.knowledge_base import build_knowledge_base
 
         if profile not in PROFILES:
             raise KinofleetError(f"--profile {profile!r}: expected one of {', '.join(PROFILES)}")
+        check_backend(backend, workers=workers, address=address)
         total = max_iters or PROFILES[profile].iterations
         state = {"sep": float("nan")}
         progress = _progress()  # started at the first training step, after the inputs are validated
@@ -406,7 +412,7 @@ def build_kb(
             progress.update(task, completed=total)
             mtask = progress.add_task("vehicle models", total=len(ds.names))
             train_fleet_models(
-                ds, tmp / "models", seed=seed, steps=model_steps, workers=workers,
+                ds, tmp / "models", seed=seed, steps=model_steps, workers=workers, backend=backend, address=address,
                 progress=lambda n: progress.advance(mtask, n),
             )  # fmt: skip
 

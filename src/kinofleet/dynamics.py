@@ -710,10 +710,11 @@ def train_vehicle(
     return rec
 
 
-def _train_vehicle_worker(args: tuple) -> tuple[str, dict]:
+def _train_vehicle_unit(args: tuple) -> dict:
+    """One unit of work for a backend: train one vehicle's model on one torch thread."""
     fleet_root, name, out_dir, seed, config, extended = args
-    torch.set_num_threads(1)
-    return name, train_vehicle(fleet_root, name, out_dir, seed=seed, config=config, extended=extended)
+    with torch_threads(1):
+        return train_vehicle(fleet_root, name, out_dir, seed=seed, config=config, extended=extended)
 
 
 def train_fleet_models(
@@ -726,55 +727,31 @@ def train_fleet_models(
     workers: int | None = None,
     config: TrainConfig | None = None,
     progress: Callable[[int], None] | None = None,
+    backend=None,
+    address: str | None = None,
 ) -> dict[str, dict]:
     """Train one model per vehicle of ``fleet`` (a FleetDataset) into ``out_dir/NAME/``.
 
     Each vehicle's model sees only its own trajectories (a seeded validation split held out for
-    early stopping) — the knowledge base's mobility-neighbour models (SPEC §6). Vehicles train in
-    parallel processes (forkserver), one torch thread each (SPEC §6: faster than two threads in
-    one process); results are identical for any ``workers`` (one thread in the serial path too).
+    early stopping) — the knowledge base's mobility-neighbour models (SPEC §6). Vehicles are the
+    units of work of ``backend`` (:func:`kinofleet.backends.map_on`: an open backend, ``"local"``
+    — default, a process pool of ``workers`` — or ``"ray"`` at ``address``), one torch thread each
+    (SPEC §6: faster than two threads in one process), so results are identical for any
+    ``workers`` and backend; a vehicle whose worker dies is retried, then named. Workers read the
+    fleet and write the models at these paths (on a cluster: storage every node mounts).
     ``progress(n)`` is called with 1 after each finished vehicle. Returns ``{name: record}``.
     """
-    from concurrent.futures import ProcessPoolExecutor, as_completed
-
-    from kinofleet.simulator import default_workers
+    from kinofleet.backends import map_on
 
     config = config or TrainConfig()
     if steps is not None:
         if steps < 1:
             raise KinofleetError(f"--steps: expected a positive count, got {steps}")
         config = TrainConfig(**{**config.to_json(), "steps": steps})
-    workers = default_workers() if workers is None else workers
-    if workers < 1:
-        raise KinofleetError(f"--workers: expected a positive count, got {workers}")
     out_dir = Path(out_dir)
     tasks = [(str(fleet.root), name, str(out_dir / name), seed, config, extended) for name in fleet.names]
-    records: dict[str, dict] = {}
-    if workers == 1 or len(tasks) == 1:
-        threads = torch.get_num_threads()
-        try:
-            for t in tasks:
-                name, rec = _train_vehicle_worker(t)
-                records[name] = rec
-                if progress:
-                    progress(1)
-        finally:
-            torch.set_num_threads(threads)
-    else:
-        import multiprocessing as mp
-
-        ctx = mp.get_context("forkserver")
-        ctx.set_forkserver_preload(["kinofleet.dynamics"])
-        with ProcessPoolExecutor(max_workers=min(workers, len(tasks)), mp_context=ctx) as pool:
-            futures = [pool.submit(_train_vehicle_worker, t) for t in tasks]
-            try:
-                for fut in as_completed(futures):
-                    name, rec = fut.result()
-                    records[name] = rec
-                    if progress:
-                        progress(1)
-            except BaseException:
-                for f in futures:
-                    f.cancel()
-                raise
-    return {name: records[name] for name in fleet.names}
+    records = map_on(
+        backend, _train_vehicle_unit, tasks, workers=workers, address=address, preload=["kinofleet.dynamics"],
+        describe=lambda t: f"vehicle {t[1]} (model training)", progress=(lambda _i: progress(1)) if progress else None,
+    )  # fmt: skip
+    return dict(zip(fleet.names, records))

@@ -335,10 +335,7 @@ def _simulate_into(path: Path, specs, n: int, seed: int, duration: float, worker
     from kinofleet.dataset import add_vehicles, simulated_vehicles
     from kinofleet.simulator import simulate_fleet
 
-    kwargs = {}
-    if backend != "local":
-        kwargs = {"backend": backend, "address": address}
-    results = simulate_fleet(specs, n, seed=seed, duration=duration, workers=workers, **kwargs)
+    results = simulate_fleet(specs, n, seed=seed, duration=duration, workers=workers, backend=backend, address=address)
     tmp = _fresh_dir(path)
     try:
         add_vehicles(tmp, simulated_vehicles(results, seed=seed, duration=duration))
@@ -367,9 +364,10 @@ def reproduce(
     ``stop_after`` ends the run after that stage (resumable); ``on_event(kind, data)`` receives
     ``stage-start``/``stage-done`` and ``cell-done`` events for progress display.
     """
-    from kinofleet.backends import open_backend
+    from kinofleet.backends import check_backend, open_backend
     from kinofleet.vehicle import fleet_specs
 
+    check_backend(backend, workers=workers, address=address)  # before hours of stages, not at the first cell
     root = Path(out).resolve()
     if root.exists() and not root.is_dir():
         raise KinofleetError(f"{root}: exists and is not a folder")
@@ -447,7 +445,8 @@ def reproduce(
         from kinofleet.knowledge_base import build_knowledge_base
 
         def train_models(ds, tmp: Path) -> None:
-            train_fleet_models(ds, tmp / "models", seed=profile.kb_seed, steps=profile.model_steps, workers=workers)
+            train_fleet_models(ds, tmp / "models", seed=profile.kb_seed, steps=profile.model_steps, workers=workers,
+                               backend=backend, address=address)  # fmt: skip
 
         if path.exists():
             shutil.rmtree(path)

@@ -27,7 +27,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from kinofleet.backends import Backend, default_workers, open_backend
+from kinofleet.backends import Backend, default_workers, map_on
 from kinofleet.driver import ExplorationDriver, SpeedController
 from kinofleet.errors import KinofleetError
 from kinofleet.frames import quat_to_rpy
@@ -309,15 +309,10 @@ def simulate_fleet(
         for i in range(0, n_trajectories, chunk_size)
     ]
     report = (lambda i: progress(len(chunks[i].trajs))) if progress else None
-    if backend is None or isinstance(backend, str):
-        kind = backend or "local"
-        n = min(workers, len(chunks)) if kind == "local" else requested  # ray: None = the cluster's CPUs
-        with open_backend(kind, workers=n, address=address, preload=["kinofleet.simulator"]) as opened:
-            done = opened.map(simulate_chunk, chunks, describe=TrajectoryChunk.describe, progress=report)
-    else:
-        if address is not None:
-            raise KinofleetError(f"--address {address}: give it to open_backend, not with an open backend")
-        done = backend.map(simulate_chunk, chunks, describe=TrajectoryChunk.describe, progress=report)
+    done = map_on(
+        backend, simulate_chunk, chunks, workers=workers if backend in (None, "local") else requested,
+        address=address, preload=["kinofleet.simulator"], describe=TrajectoryChunk.describe, progress=report,
+    )  # fmt: skip
     per_vehicle = len(chunks) // max(1, len(specs))
     out = []
     for v, spec in enumerate(specs):
