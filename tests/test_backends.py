@@ -249,7 +249,9 @@ def test_ray_backend_without_ray_says_how_to_install(monkeypatch, tmp_path):
     assert r.exit_code == 2 and r.stderr.strip() == f"error: {RAY_MISSING}"
     assert not (tmp_path / "f").exists()
     # build-kb and reproduce say so before their first (long) stage, not when they reach the backend
-    r = CliRunner().invoke(app, ["build-kb", str(tmp_path / "fleet"), "--out", str(tmp_path / "kb"), "--backend", "ray"])
+    r = CliRunner().invoke(
+        app, ["build-kb", str(tmp_path / "fleet"), "--out", str(tmp_path / "kb"), "--backend", "ray"]
+    )
     assert r.exit_code == 2 and r.stderr.strip() == f"error: {RAY_MISSING}"
     r = CliRunner().invoke(app, ["reproduce", "--profile", "quick", "--out", str(tmp_path / "r"), "--backend", "ray"])
     assert r.exit_code == 2 and r.stderr.strip() == f"error: {RAY_MISSING}"

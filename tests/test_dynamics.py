@@ -231,3 +231,32 @@ def test_fleet_models_are_identical_for_any_worker_count_and_a_killed_worker(sma
         assert set(meta["metric_scales"]) == {"dx", "dy", "dz", "roll", "pitch", "dyaw"}
     # different vehicles get different seeds
     assert r1["light"]["training"]["vehicle_seed"] != r1["heavy"]["training"]["vehicle_seed"]
+
+
+def test_best_weights_keeps_the_best_state_and_counts_patience():
+    from kinofleet.dynamics import BestWeights
+
+    net = torch.nn.Linear(2, 1)
+    best = BestWeights(patience=2)
+    for step, (loss, w) in enumerate([(3.0, 1.0), (2.0, 2.0), (2.5, 3.0), (2.0, 4.0)], start=1):
+        torch.nn.init.constant_(net.weight, w)
+        best.update(step, loss, net)
+    # 2.0 at step 2 is the best; a tie (step 4) is not an improvement, so two evaluations since
+    assert (best.step, best.value, best.since, best.exhausted) == (2, 2.0, 2, True)
+    assert best.restore(net) and torch.equal(net.weight, torch.full((1, 2), 2.0))
+    # the kept state is a copy: training after the best step does not change it
+    torch.nn.init.constant_(net.weight, 9.0)
+    assert torch.equal(best.state["weight"], torch.full((1, 2), 2.0))
+
+    up = BestWeights(maximize=True, min_delta=0.1)  # e.g. the encoder's separation
+    assert up.update(1, 0.5, net) and not up.update(2, 0.55, net) and up.update(3, 0.7, net)
+    assert (up.step, up.value, up.exhausted) == (3, 0.7, False)  # no patience: never exhausted
+
+    nan_start = BestWeights(patience=1)
+    nan_start.update(0, float("nan"), net, force=True)  # a fine-tuning's start is kept whatever its score
+    assert not nan_start.update(1, float("nan"), net) and nan_start.exhausted and nan_start.step == 0
+    assert nan_start.restore(net)
+
+    scores_only = BestWeights(keep_weights=False)
+    assert scores_only.update(5, 1.0, net) and scores_only.step == 5 and not scores_only.restore(net)
+    assert not BestWeights().restore(net)  # nothing evaluated: nothing to restore

@@ -49,6 +49,7 @@ from torch import Tensor
 
 from kinofleet.dynamics import (
     HORIZON,
+    BestWeights,
     KinodynamicsConfig,
     KinodynamicsModel,
     WindowStore,
@@ -419,14 +420,14 @@ def adapt(
         else:
             opt = torch.optim.Adam(model.parameters(), lr=config.lr, fused=True)
             grad = flat_grad_buffer(model)
-        best_loss, best_step, best_state, since_best = math.inf, 0, None, 0
+        best = BestWeights(patience=config.patience, keep_weights=config.select_best)
         curve: list[dict] = []
         running, n_run, n_proj, reported = 0.0, 0, 0, 0
         step = 0
 
         def checkpoint(step: int) -> bool:
             """Refresh point: D_new losses (and constraints); returns True to stop early."""
-            nonlocal best_loss, best_step, best_state, since_best, running, n_run, n_proj
+            nonlocal running, n_run, n_proj
             if projector is not None and step < config.steps:
                 G, losses = constraint_gradients(model, new_store, n_new)
                 projector.set_constraints(G)
@@ -443,13 +444,8 @@ def adapt(
             model.train()
             curve.append(point)
             running, n_run, n_proj = 0.0, 0, 0
-            if new_loss < best_loss:
-                best_loss, best_step, since_best = new_loss, step, 0
-                if config.select_best:
-                    best_state = copy.deepcopy(model.state_dict())
-            else:
-                since_best += 1
-            return config.patience is not None and since_best >= config.patience
+            best.update(step, new_loss, model)
+            return best.exhausted
 
         for step in range(config.steps):
             if step % config.refresh_every == 0 and checkpoint(step):
@@ -481,8 +477,7 @@ def adapt(
         if progress and step > reported:
             progress(step - reported)
     steps_run = step
-    if config.select_best and best_state is not None:
-        model.load_state_dict(best_state)
+    best.restore(model)  # keeps no weights unless config.select_best
     model.eval()
     record = {
         "adaptation": {
@@ -510,8 +505,8 @@ def adapt(
             "new_trajectories": n_new,
             "new_data_in_loss": None if lam == 0 else {"weight": lam, "batch_windows": int(batch_counts[-1])},
             "steps_run": steps_run,
-            "best_step": best_step if config.select_best else steps_run,
-            "best_new_loss": best_loss,
+            "best_step": best.step if config.select_best else steps_run,
+            "best_new_loss": best.value,
             "projections": None
             if projector is None
             else {"checked": projector.checked, "projected": projector.projected},

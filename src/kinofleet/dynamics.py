@@ -27,7 +27,6 @@ gathers windows from flat preloaded tensors with preallocated index tensors.
 
 from __future__ import annotations
 
-import copy
 import hashlib
 import math
 import time
@@ -477,6 +476,53 @@ def evaluate_loss(
 
 
 # --- training -------------------------------------------------------------------------------
+class BestWeights:
+    """Early-stopping bookkeeping shared by every trainer: the weights at the best held-out score.
+
+    :meth:`update` is called at each evaluation with the score; it keeps a copy of the module's
+    state when the score improves (lower, or higher with ``maximize``; by more than ``min_delta``)
+    and counts the evaluations since. :attr:`exhausted` says when ``patience`` evaluations in a
+    row have not improved (never, for ``patience=None``); :meth:`restore` loads the kept weights.
+    ``keep_weights=False`` tracks the best score and step only (e.g. adaptation without
+    selecting the best checkpoint).
+    """
+
+    def __init__(
+        self, *, patience: int | None = None, maximize: bool = False, min_delta: float = 0.0, keep_weights: bool = True
+    ) -> None:
+        self.patience, self.maximize, self.min_delta, self.keep_weights = patience, maximize, min_delta, keep_weights
+        self.value = -math.inf if maximize else math.inf
+        self.step = 0
+        self.state: dict[str, Tensor] | None = None
+        self.since = 0  # evaluations since the best
+
+    def update(self, step: int, value: float, module: nn.Module, *, force: bool = False) -> bool:
+        """Record the score at ``step``; True (and a copy of ``module``'s state) when it is the best.
+
+        ``force`` makes it the best whatever its value (the starting point of a fine-tuning, which
+        is returned if nothing beats it — even when its score is not finite).
+        """
+        better = value > self.value + self.min_delta if self.maximize else value < self.value - self.min_delta
+        if better or force:
+            self.value, self.step, self.since = value, step, 0
+            if self.keep_weights:
+                self.state = {k: v.detach().clone() for k, v in module.state_dict().items()}
+        else:
+            self.since += 1
+        return better
+
+    @property
+    def exhausted(self) -> bool:
+        return self.patience is not None and self.since >= self.patience
+
+    def restore(self, module: nn.Module) -> bool:
+        """Load the kept weights into ``module``; False when none were kept (no evaluation improved)."""
+        if self.state is None:
+            return False
+        module.load_state_dict(self.state)
+        return True
+
+
 @contextmanager
 def torch_threads(n: int | None) -> Iterator[None]:
     """Run the block with ``n`` torch threads (None: leave as is), restoring the count afterwards.
@@ -576,9 +622,9 @@ def train_model(
         model.train()
         opt = torch.optim.Adam(model.parameters(), lr=config.lr, fused=True)
         grad = flat_grad_buffer(model)
-        best, best_step, best_state = math.inf, 0, None
+        best = BestWeights(patience=config.patience)
         curve: list[dict] = []
-        since_best, running, n_run, reported = 0, 0.0, 0, 0
+        running, n_run, reported = 0.0, 0, 0
         step = 0
         for step in range(1, config.steps + 1):
             windows = torch.randint(len(store), (config.batch_size,), generator=gen)
@@ -592,23 +638,15 @@ def train_model(
                 point = {"step": step, "train_loss": running / n_run}
                 running, n_run = 0.0, 0
                 if val_store is not None:
-                    val = evaluate_loss(model, val_store, val_idx)
-                    point["val_loss"] = val
-                    if val < best:
-                        best, best_step, since_best = val, step, 0
-                        best_state = copy.deepcopy(model.state_dict())
-                    else:
-                        since_best += 1
+                    point["val_loss"] = val = evaluate_loss(model, val_store, val_idx)
+                    best.update(step, val, model)
                 curve.append(point)
                 if progress:
                     progress(step - reported)
                     reported = step
-                if val_store is not None and since_best >= config.patience:
+                if best.exhausted:
                     break
-    if best_state is not None:
-        model.load_state_dict(best_state)
-    else:
-        best_step = step
+    kept = best.restore(model)
     model.eval()
     record = {
         "training": {
@@ -616,8 +654,8 @@ def train_model(
             "seed": seed,
             "settings": config.to_json(),
             "steps_run": step,
-            "best_step": best_step,
-            "best_val_loss": None if best_state is None else best,
+            "best_step": best.step if kept else step,
+            "best_val_loss": best.value if kept else None,
             "train_trajectories": len(train_trajs),
             "val_trajectories": len(val_trajs),
             "train_windows": len(store),

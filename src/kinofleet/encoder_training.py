@@ -34,6 +34,7 @@ import torch.nn.functional as F
 
 from kinofleet import __version__
 from kinofleet.dataset import atomic_write_bytes, atomic_write_json
+from kinofleet.dynamics import BestWeights
 from kinofleet.encoder import MobilityEncoder, MobilityEncoderConfig
 from kinofleet.errors import KinofleetError
 from kinofleet.neighbors import cosine_distance_matrix
@@ -321,7 +322,7 @@ def train_encoder(
     conditioning = architecture.conditioning
     b = cfg.triplets
     curves: list[dict] = []
-    best, best_state, bad = -np.inf, None, 0
+    best = BestWeights(patience=cfg.patience, maximize=True, min_delta=1e-4)
     losses: list[float] = []
     t0 = time.perf_counter()
     for it in range(1, cfg.iterations + 1):
@@ -349,25 +350,20 @@ def train_encoder(
             }
             losses = []
             curves.append(record)
-            if sep["separation"] > best + 1e-4:
-                best, bad = sep["separation"], 0
-                best_state = {k: v.detach().clone() for k, v in encoder.state_dict().items()}
-            else:
-                bad += 1
+            best.update(it, sep["separation"], encoder)
         if progress:
             progress(record)
-        if bad >= cfg.patience:
+        if best.exhausted:
             break
-    if best_state is not None:
-        encoder.load_state_dict(best_state)
+    kept = best.restore(encoder)
     encoder.eval()
-    best_rec = max(curves, key=lambda r: r["separation"])
     embedder.training = {
         **cfg.to_json(),
         "seed": seed,
         "iterations_run": curves[-1]["iteration"],
-        "best_iteration": best_rec["iteration"],
-        "separation": best_rec["separation"],
+        # the kept weights' evaluation (a later one within min_delta of it is not an improvement)
+        "best_iteration": best.step if kept else curves[-1]["iteration"],
+        "separation": best.value if kept else curves[-1]["separation"],
         "iterations_per_s": curves[-1]["iteration"] / max(curves[-1]["elapsed_s"], 1e-9),
     }
     return embedder, curves

@@ -48,6 +48,7 @@ import torch.nn.functional as F
 from torch import Tensor, nn
 
 from kinofleet.dynamics import (
+    BestWeights,
     evenly_spaced,
     flat_grad_buffer,
     load_weights,
@@ -616,7 +617,7 @@ def pretrain(
         model.train()
         opt = torch.optim.AdamW(model.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
         grad = flat_grad_buffer(model)
-        best, best_step, best_state = math.inf, 0, None
+        best = BestWeights()  # no patience: the schedule runs to its end
         curve: list[dict] = []
         running, n_run, reported, step = 0.0, 0, 0, 0
         t_train = time.perf_counter()
@@ -634,20 +635,15 @@ def pretrain(
                 point = {"step": step, "train_loss": running / n_run, "lr": opt.param_groups[0]["lr"]}
                 running, n_run = 0.0, 0
                 if val_idx_t is not None:
-                    val = store_loss(model, val_store, val_idx_t)
-                    point["val_loss"] = val
-                    if val < best:
-                        best, best_step, best_state = val, step, copy.deepcopy(model.state_dict())
+                    point["val_loss"] = val = store_loss(model, val_store, val_idx_t)
+                    best.update(step, val, model)
                 point["elapsed_s"] = time.perf_counter() - t_train
                 curve.append(point)
                 if progress:
                     progress(step - reported)
                     reported = step
         train_s = time.perf_counter() - t_train
-    if best_state is not None:
-        model.load_state_dict(best_state)
-    else:
-        best_step = step
+    kept = best.restore(model)
     model.eval()
     record = {
         "method": "anycar",
@@ -657,8 +653,8 @@ def pretrain(
             "seed": seed,
             "settings": cfg.to_json(),
             "steps_run": step,
-            "best_step": best_step,
-            "best_val_loss": None if best_state is None else best,
+            "best_step": best.step if kept else step,
+            "best_val_loss": best.value if kept else None,
             "train_trajectories": len(train_trajs),
             "val_trajectories": len(val_trajs),
             "train_windows": len(store),
@@ -750,13 +746,14 @@ def finetune(
         torch.manual_seed(torch_seed(seed, 2))  # dropout masks
         opt = torch.optim.AdamW(model.parameters(), lr=cfg.finetune_lr, weight_decay=cfg.weight_decay)
         grad = flat_grad_buffer(model)
-        best = store_loss(model, val_store, val_idx)
-        start_loss, best_step, best_state = best, 0, copy.deepcopy(model.state_dict())
-        curve = [{"step": 0, "val_loss": best}]
+        start_loss = store_loss(model, val_store, val_idx)
+        best = BestWeights(patience=cfg.finetune_patience)
+        best.update(0, start_loss, model, force=True)  # the pre-trained model is the one to beat
+        curve = [{"step": 0, "val_loss": start_loss}]
         if monitor:
             monitor(0, model)
         model.train()
-        running, n_run, since_best, reported, step = 0.0, 0, 0, 0, 0
+        running, n_run, reported, step = 0.0, 0, 0, 0
         for step in range(1, max_steps + 1):
             parts = [new_store.gather(torch.randint(len(new_store), (n_new,), generator=gen))]
             if n_reh:
@@ -772,18 +769,15 @@ def finetune(
                 val = store_loss(model, val_store, val_idx)
                 curve.append({"step": step, "train_loss": running / n_run, "val_loss": val})
                 running, n_run = 0.0, 0
-                if val < best:
-                    best, best_step, best_state, since_best = val, step, copy.deepcopy(model.state_dict()), 0
-                else:
-                    since_best += 1
+                best.update(step, val, model)
                 if monitor:
                     monitor(step, model)
                 if progress:
                     progress(step - reported)
                     reported = step
-                if since_best >= cfg.finetune_patience:
+                if best.exhausted:
                     break
-    model.load_state_dict(best_state)
+    best.restore(model)
     model.eval()
     record = {
         "kind": "finetuning",
@@ -797,9 +791,9 @@ def finetune(
         "batch": {"new": n_new, "rehearsal": n_reh},
         "max_steps": max_steps,
         "steps_run": step,
-        "best_step": best_step,
+        "best_step": best.step,
         "val_loss_start": start_loss,
-        "best_val_loss": best,
+        "best_val_loss": best.value,
         "wall_s": time.perf_counter() - t0,
         "curve": curve,
     }

@@ -44,6 +44,7 @@ from torch.func import functional_call, grad, grad_and_value, vmap
 from kinofleet.dynamics import (
     CONFIG_FILE,
     HORIZON,
+    BestWeights,
     KinodynamicsConfig,
     KinodynamicsModel,
     WindowStore,
@@ -470,12 +471,13 @@ def meta_train(
             return v
 
         learner.train()
-        best, best_it, best_params, since_best = math.inf, 0, None, 0
+        best = BestWeights(patience=config.patience)
         curve: list[dict] = []
         running, n_run, reported, it = 0.0, 0, 0, 0
         if val_batches is not None:
-            best, best_params = validate(), copy.deepcopy(learner.state_dict())
-            curve.append({"iteration": 0, "val_loss": best})
+            v = validate()
+            best.update(0, v, learner, force=True)
+            curve.append({"iteration": 0, "val_loss": v})
         for it in range(1, config.meta_iterations + 1):
             tasks = torch.randperm(len(names), generator=gen)[:meta_batch].tolist()
             drawn = [samplers[k].draw(config.support_windows, config.query_windows, gen) for k in tasks]
@@ -493,23 +495,15 @@ def meta_train(
                 point = {"iteration": it, "train_meta_loss": running / n_run}
                 running, n_run = 0.0, 0
                 if val_batches is not None:
-                    v = validate()
-                    point["val_loss"] = v
-                    if v < best:
-                        best, best_it, since_best = v, it, 0
-                        best_params = copy.deepcopy(learner.state_dict())
-                    else:
-                        since_best += 1
+                    point["val_loss"] = v = validate()
+                    best.update(it, v, learner)
                 curve.append(point)
                 if progress:
                     progress(it - reported)
                     reported = it
-                if val_batches is not None and since_best >= config.patience:
+                if best.exhausted:
                     break
-        if best_params is not None:
-            learner.load_state_dict(best_params)
-        else:
-            best_it = it
+        kept = best.restore(learner)
         prefix = "model."
         weights = {k[len(prefix) :]: v for k, v in learner.state_dict().items() if k.startswith(prefix)}
         missing, unexpected = model.load_state_dict(weights, strict=False)
@@ -523,8 +517,8 @@ def meta_train(
         "seed": seed,
         "settings": config.to_json(),
         "iterations_run": it,
-        "best_iteration": best_it,
-        "best_val_loss": None if best_params is None or val_batches is None else best,
+        "best_iteration": best.step if kept else it,
+        "best_val_loss": best.value if kept else None,
         "meta_batch": meta_batch,
         "vehicles": names,
         "train_trajectories": {n: splits[n][0] for n in names},
@@ -610,9 +604,10 @@ def finetune(
             opt = torch.optim.Adam(model.parameters(), lr=config.finetune_lr)
         else:
             opt = torch.optim.SGD(model.parameters(), lr=config.finetune_lr)
-        best = evaluate_loss(model, val_store, val_idx)
-        initial, best_step, best_state, since_best = best, 0, copy.deepcopy(model.state_dict()), 0
-        curve: list[dict] = [{"step": 0, "val_loss": best}]
+        initial = evaluate_loss(model, val_store, val_idx)
+        best = BestWeights(patience=config.finetune_patience)
+        best.update(0, initial, model, force=True)  # the meta-learned model is the one to beat
+        curve: list[dict] = [{"step": 0, "val_loss": initial}]
         running, n_run, reported, step = 0.0, 0, 0, 0
         for step in range(1, config.finetune_steps + 1):
             windows = torch.randint(len(store), (config.finetune_batch,), generator=gen)
@@ -626,17 +621,13 @@ def finetune(
                 v = evaluate_loss(model, val_store, val_idx)
                 curve.append({"step": step, "train_loss": running / n_run, "val_loss": v})
                 running, n_run = 0.0, 0
-                if v < best:
-                    best, best_step, since_best = v, step, 0
-                    best_state = copy.deepcopy(model.state_dict())
-                else:
-                    since_best += 1
+                best.update(step, v, model)
                 if progress:
                     progress(step - reported)
                     reported = step
-                if since_best >= config.finetune_patience:
+                if best.exhausted:
                     break
-        model.load_state_dict(best_state)
+        best.restore(model)
     model.eval()
     record = {
         "kind": FINETUNE_KIND,
@@ -647,9 +638,9 @@ def finetune(
         "train_windows": len(store),
         "val_windows": len(val_idx),
         "steps_run": step,
-        "best_step": best_step,
+        "best_step": best.step,
         "initial_val_loss": initial,
-        "best_val_loss": best,
+        "best_val_loss": best.value,
         "batch_norm": "running statistics recomputed on the training windows, then updated by training",
         "wall_s": time.perf_counter() - t0,
         "curve": curve,
