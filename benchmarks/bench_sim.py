@@ -6,8 +6,8 @@ Prints, from one run:
 - the same for a bare ``mj_step`` loop on the same model replaying the same controls (one
   ``mj_step(m, d, 25)`` call per 50 ms command, no controller, no logging): the engine's limit;
 - their ratio (target >= 0.85) and the real-time factor (target >= 50x per core);
-- the speed-up of ``simulate_fleet`` with 2 workers over 1 on the same work (target >= 1.7x),
-  and the projected wall time of the paper fleet (8 vehicles x 400 trajectories x 20 s; target
+- the speed-up of ``simulate_fleet`` with 2 workers over 1 on the same work (target >= 1.7x;
+  the pool's start-up timed apart and reported with and without), and the projected wall time of the paper fleet (8 vehicles x 400 trajectories x 20 s; target
   <= 15 min on 2 cores).
 
 Usage: ``python benchmarks/bench_sim.py [--trajectories 6] [--pool-trajectories 32] [--quick]``
@@ -68,13 +68,29 @@ def driver_vs_bare(spec: VehicleSpec, n_traj: int, duration: float = 20.0) -> di
 
 
 def pool_speedup(n_traj: int, duration: float = 20.0) -> dict:
+    """1 worker (in-process) vs a 2-worker pool on the same trajectories, start-up timed apart.
+
+    The pool's start-up (forkserver, worker processes, importing kinofleet and MuJoCo) is a fixed
+    cost of a few tenths of a second, ~8 % of this 32-trajectory job and nothing on a paper fleet,
+    so the speed-up is reported both without it (the pool's throughput) and with it.
+    """
+    from kinofleet.backends import open_backend
+
     specs = list(PAPER_TRAIN[:2])
-    out = {}
-    for w in (1, 2):
+    t0 = time.perf_counter()
+    ref = simulate_fleet(specs, n_traj // 2, seed=0, duration=duration, workers=1)
+    wall_1 = time.perf_counter() - t0
+    t0 = time.perf_counter()
+    with open_backend("local", workers=2, preload=["kinofleet.simulator"]) as pool:
+        simulate_fleet(specs, 1, seed=1, duration=1.0, backend=pool)  # starts both workers
+        startup = time.perf_counter() - t0
         t0 = time.perf_counter()
-        simulate_fleet(specs, n_traj // 2, seed=0, duration=duration, workers=w)
-        out[w] = time.perf_counter() - t0
-    return {"wall_1": out[1], "wall_2": out[2], "speedup": out[1] / out[2], "traj": n_traj}
+        got = simulate_fleet(specs, n_traj // 2, seed=0, duration=duration, backend=pool)
+        wall_2 = time.perf_counter() - t0
+    if not all(np.array_equal(a.rows, b.rows) for a, b in zip(ref, got)):
+        raise RuntimeError("the 2-worker pool simulated different trajectories than 1 worker")
+    return {"wall_1": wall_1, "wall_2": wall_2, "startup": startup, "traj": n_traj,
+            "speedup": wall_1 / wall_2, "speedup_cold": wall_1 / (wall_2 + startup)}  # fmt: skip
 
 
 def run(quick: bool = False, trajectories: int | None = None, pool_trajectories: int | None = None) -> dict:
@@ -97,8 +113,14 @@ def run(quick: bool = False, trajectories: int | None = None, pool_trajectories:
         }  # fmt: skip
     p = pool_speedup(n_pool)
     out["pool_1_worker_s"] = {"value": p["wall_1"], "unit": "s", "target": None, "note": f"{p['traj']} x 20 s"}
-    out["pool_2_workers_s"] = {"value": p["wall_2"], "unit": "s", "target": None, "note": "pool start-up included"}
-    out["pool_speedup_2_vs_1"] = {"value": p["speedup"], "unit": "x", "target": ">= 1.7", "note": "same work"}
+    out["pool_2_workers_s"] = {"value": p["wall_2"], "unit": "s", "target": None, "note": "started pool"}
+    out["pool_startup_s"] = {"value": p["startup"], "unit": "s", "target": None, "note": "forkserver + 2 workers"}
+    out["pool_speedup_2_vs_1"] = {
+        "value": p["speedup"], "unit": "x", "target": ">= 1.7", "note": "same work, same trajectories; started pool",
+    }  # fmt: skip
+    out["pool_speedup_2_vs_1_cold"] = {
+        "value": p["speedup_cold"], "unit": "x", "target": None, "note": "pool start-up included",
+    }  # fmt: skip
     out["paper_fleet_projection_min"] = {
         "value": 8 * 400 * p["wall_2"] / p["traj"] / 60, "unit": "min", "target": "<= 15",
         "note": "8 x 400 x 20 s on 2 workers, from the 2-worker rate",
