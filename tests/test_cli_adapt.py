@@ -118,6 +118,28 @@ def test_evaluate_bad_input(trained_model, small_fleet_dir, tmp_path):
     assert_user_error(_run("evaluate", trained_model, small_fleet_dir, "--vehicle", "nosuch"), "no vehicle named")
     assert_user_error(_run("evaluate", tmp_path / "nomodel", small_fleet_dir), "does not exist")
     assert_user_error(_run("evaluate", trained_model, tmp_path / "nofleet"), "not a fleet dataset")
+    (tmp_path / "afile").write_text("x")
+    assert_user_error(_run("evaluate", trained_model, tmp_path / "afile"), "not a fleet dataset folder (it is a file)")
+    # test trajectories too short for one window after the history: the dataset and vehicle are named
+    assert_user_error(
+        _run("evaluate", trained_model, small_fleet_dir, "--min-start", "100000"),
+        f"{small_fleet_dir}: vehicle 'light': no trajectory has the 100018 logged steps one 16-step window after",
+    )
+    # a negative seed is refused when the arguments are parsed (numpy seeds are non-negative)
+    r = _run("train", small_fleet_dir, "--vehicle", "light", "--out", tmp_path / "m", "--seed", "-1")
+    assert r.exit_code == 2 and "greater than or equal to 0" in r.output and not (tmp_path / "m").exists()
+
+
+def test_evaluate_checks_the_metric_scales_recorded_in_the_model(trained_model, small_fleet_dir, tmp_path):
+    for value in ("big", 0):
+        bad = tmp_path / f"bad-{value}"
+        shutil.copytree(trained_model, bad)
+        meta = json.loads((bad / "config.json").read_text())
+        meta["metric_scales"]["dx"] = value
+        (bad / "config.json").write_text(json.dumps(meta))
+        assert_user_error(
+            _run("evaluate", bad, small_fleet_dir), f"{bad / 'config.json'}: field 'metric_scales' must map dx, dy"
+        )
 
 
 def test_adapt_refuses_a_new_dir_with_fewer_trajectories_than_asked(new_dirs, tmp_path):

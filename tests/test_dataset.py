@@ -1,5 +1,6 @@
 """The fleet dataset format (SPEC §3): round trip, determinism, validation, atomic writes."""
 
+import hashlib
 import json
 
 import numpy as np
@@ -64,6 +65,13 @@ def test_metric_scales_cover_the_whole_fleet(small_fleet):
     assert np.allclose(scales, np.maximum(y.std(0), 1e-3))
 
 
+def _rehash(meta, pq_path, meta_path) -> None:
+    """Record a rewritten Parquet file's size and sha256 in fleet.json (a deliberate edit)."""
+    meta["vehicles"][0]["size"] = pq_path.stat().st_size
+    meta["vehicles"][0]["sha256"] = hashlib.sha256(pq_path.read_bytes()).hexdigest()
+    meta_path.write_text(json.dumps(meta))
+
+
 def _break(root, how):
     meta_path = root / "fleet.json"
     meta = json.loads(meta_path.read_text())
@@ -73,9 +81,15 @@ def _break(root, how):
     elif how == "truncated parquet":
         data = pq_path.read_bytes()
         pq_path.write_bytes(data[: len(data) // 2])
-    elif how == "corrupt parquet same size":
+    elif how.startswith("corrupt parquet"):
         data = bytearray(pq_path.read_bytes())
         data[-12:-8] = b"\xff\xff\xff\x7f"  # footer length
+        pq_path.write_bytes(bytes(data))
+        if how.endswith("hash rewritten"):  # fleet.json made to match: the Parquet reader's error
+            _rehash(meta, pq_path, meta_path)
+    elif how == "changed bytes same size":
+        data = bytearray(pq_path.read_bytes())
+        data[len(data) // 2 : len(data) // 2 + 10] = bytes(10)  # inside a column chunk: still readable
         pq_path.write_bytes(bytes(data))
     elif how == "other version":
         meta["format_version"] = 99
@@ -83,16 +97,14 @@ def _break(root, how):
     elif how == "missing columns":
         table = pq.read_table(pq_path).drop_columns(["yaw", "speed_cmd"])
         pq.write_table(table, pq_path)
-        meta["vehicles"][0]["size"] = pq_path.stat().st_size
-        meta_path.write_text(json.dumps(meta))
+        _rehash(meta, pq_path, meta_path)
     elif how == "nan pose":
         table = pq.read_table(pq_path)
         x = table.column("x").to_numpy().copy()
         x[5] = np.nan
         table = table.set_column(table.column_names.index("x"), "x", pa.array(x))
         pq.write_table(table, pq_path)
-        meta["vehicles"][0]["size"] = pq_path.stat().st_size
-        meta_path.write_text(json.dumps(meta))
+        _rehash(meta, pq_path, meta_path)
     elif how == "bad json":
         meta_path.write_text("{not json")
     elif how == "bad configuration":
@@ -106,7 +118,9 @@ def _break(root, how):
     [
         ("missing parquet", "missing Parquet file"),
         ("truncated parquet", "truncated"),
-        ("corrupt parquet same size", "not a readable Parquet file"),
+        ("corrupt parquet same size", "sha256 differs from the one fleet.json records for vehicle 'light'"),
+        ("changed bytes same size", "the file was changed or is corrupt"),
+        ("corrupt parquet, hash rewritten", "not a readable Parquet file"),
         ("other version", "format_version 99 is not supported"),
         ("missing columns", "missing column(s) yaw, speed_cmd"),
         ("nan pose", "column 'x' holds NaN"),

@@ -188,6 +188,23 @@ def test_model_of_another_format_version_is_refused(small_fleet, tmp_path):
         (lambda d: (d / CONFIG_FILE).write_text('{"format": "other"}'), "field 'format' must be"),
         (lambda d: (d / WEIGHTS_FILE).unlink(), "missing weights file"),
         (lambda d: (d / WEIGHTS_FILE).write_bytes(b"junk"), "sha256 differs"),
+        # hand-edited config.json: the field is named, never an error from inside torch at run time
+        (
+            lambda d: _edit(d, "model", "dropout", "x"),
+            r"field 'model' is malformed \(dropout must be a number in \[0, 1\)",
+        ),
+        (lambda d: _edit(d, "model", "dropout", 5), r"field 'model' is malformed \(dropout must be"),
+        (lambda d: _edit(d, "model", "head_widths", None), "head_widths must be two positive integers, got None"),
+        (lambda d: _edit(d, "model", "branch_widths", [8]), r"branch_widths must be two positive integers, got \(8,\)"),
+        (lambda d: _edit(d, "model", "state_dim", "4"), "state_dim must be 4 .* or 5 .*, got '4'"),
+        (
+            lambda d: _edit(d, "normalization", "state_std", [0, 1, 1, 1]),
+            "field 'normalization' is malformed .*state_std must be a list of positive finite numbers",
+        ),  # fmt: skip
+        (
+            lambda d: _edit(d, "normalization", "state_mean", [0.0, 1.0]),
+            "fields 'model' and 'normalization' do not fit",
+        ),
     ],
 )
 def test_damaged_model_folders_are_user_errors(small_fleet, tmp_path, damage, fragment):
@@ -197,9 +214,18 @@ def test_damaged_model_folders_are_user_errors(small_fleet, tmp_path, damage, fr
         KinodynamicsModel.load(d)
 
 
+def _edit(d, section: str, key: str, value) -> None:
+    meta = json.loads((d / CONFIG_FILE).read_text())
+    meta[section][key] = value
+    (d / CONFIG_FILE).write_text(json.dumps(meta))
+
+
 def test_missing_model_folder(tmp_path):
     with pytest.raises(KinofleetError, match="does not exist"):
         KinodynamicsModel.load(tmp_path / "nope")
+    (tmp_path / "afile").write_text("x")
+    with pytest.raises(KinofleetError, match="not a kinodynamics model folder \\(it is a file\\)"):
+        KinodynamicsModel.load(tmp_path / "afile")
 
 
 @pytest.mark.slow

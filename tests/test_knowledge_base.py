@@ -156,6 +156,12 @@ def test_neighbors_cli_json_and_plot(corner_fleet, tmp_path):
     )
     assert r.exit_code == 0, r.output
     assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n" and png.stat().st_size > 10_000
+    # --out naming a folder: one line, nothing left beside it
+    (tmp_path / "afolder").mkdir()
+    r = runner.invoke(app, ["plot-latent", str(kb.root), str(root / "new"), "--vehicle", "far_heavy",
+                            "--out", str(tmp_path / "afolder")])  # fmt: skip
+    assert_user_error(r, "afolder: is a folder; expected the path of a PNG file to write")
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["afolder", "latent.png"]
 
 
 @pytest.mark.slow

@@ -69,6 +69,22 @@ def test_builtin_profiles_load_and_cover_every_table():
         (lambda t: t.replace("scratch: {steps: 20}\n", ""), "missing field 'scratch.steps'"),
         (lambda t: t.replace("III: [newa]", "V: [newa]"), "tables.V: unknown table"),
         (lambda t: t.replace("{I: [newa]", "{I: []"), "tables.I must be a non-empty list"),
+        # a typo is an error, not a silently ignored setting (or a failure after the fleet stages)
+        (
+            lambda t: t.replace("encoder_max_iters:", "encoder_max_iter:"),
+            "unknown field 'knowledge_base.encoder_max_iter'",
+        ),
+        (
+            lambda t: t.replace("trajectories: 4, duration_s", "trajectores: 4, duration_s"),
+            "unknown field 'fleet.trajectores'",
+        ),
+        (lambda t: t.replace("scratch: {", "scrach: {"), "unknown field 'scrach'"),
+        (
+            lambda t: t.replace("encoder: quick", "encoder: quik"),
+            "'knowledge_base.encoder' must be one of quick, paper",
+        ),
+        (lambda t: t.replace("maml: quick", "maml: fast"), "'baselines.maml' must be one of"),
+        (lambda t: t.replace("anycar: quick", "anycar: fast"), "'baselines.anycar' must be one of"),
     ],
 )
 def test_bad_profiles_name_the_file_and_field(tmp_path, edit, fragment):
@@ -82,6 +98,23 @@ def test_bad_profiles_name_the_file_and_field(tmp_path, edit, fragment):
 def test_unknown_profile_is_a_one_line_error(tmp_path):
     r = _run("reproduce", "--profile", "huge", "--out", tmp_path / "r")
     assert r.exit_code == 2 and "expected quick or paper or a profile YAML file" in r.output
+    r = _run("reproduce", "--profile", tmp_path / "nope.yaml", "--out", tmp_path / "r")
+    assert r.exit_code == 2 and f"--profile {tmp_path / 'nope.yaml'}: no such file" in r.output
+    assert not (tmp_path / "r").exists()
+
+
+def test_a_folder_holding_another_profiles_run_is_refused(tmp_path):
+    """Resuming is for the same profile; another one would silently replace that run's stages."""
+    from kinofleet.reproduce import StageLog
+
+    root = tmp_path / "r"
+    root.mkdir()
+    StageLog(root, fresh=False, profile="paper").record("fleet", "k1", 1.0, ran=True)
+    assert json.loads((root / "stages.json").read_text())["profile"] == "paper"
+    StageLog(root, fresh=False, profile="paper")  # the same profile resumes
+    with pytest.raises(KinofleetError, match="holds a reproduce run of profile 'paper', not 'quick'; give another"):
+        StageLog(root, fresh=False, profile="quick")
+    assert StageLog(root, fresh=True, profile="quick").data == {}  # --fresh replaces it
 
 
 # --- report maths -----------------------------------------------------------------------------------

@@ -3,6 +3,7 @@
 import numpy as np
 import pytest
 
+from kinofleet.errors import KinofleetError
 from kinofleet.frames import wrap_angle, yaw_frame_to_world
 from kinofleet.schema import COL, DT, FLOAT_COLUMNS
 from kinofleet.transitions import (
@@ -111,7 +112,7 @@ def test_windows_are_consecutive_transitions():
     assert np.array_equal(w.targets[23], trajs[1].targets[0:16])
     strided = make_windows(trajs, horizon=16, stride=4)
     assert np.array_equal(strided.targets[1], trajs[0].targets[4:20])
-    with pytest.raises(ValueError, match="window"):
+    with pytest.raises(KinofleetError, match="no trajectory has the 18 logged steps one 16-step window needs"):
         make_windows([trajectory_transitions(_circle(n=10))], horizon=16)
 
 
@@ -143,5 +144,5 @@ def test_windows_min_start_skips_the_history_and_keeps_order():
     late = make_windows([tr], horizon=5, min_start=10)
     assert len(late) == len(full) - 10
     np.testing.assert_array_equal(late.targets, full.targets[10:])
-    with pytest.raises(ValueError, match="after 40 steps of history"):
+    with pytest.raises(KinofleetError, match="after 40 steps of history"):
         make_windows([tr], horizon=5, min_start=40)

@@ -107,7 +107,7 @@ def simulate(
     fleet: Annotated[list[str], typer.Option("--fleet", help="paper-train, paper-new or a fleet YAML file.")] = [],  # noqa: B006
     trajectories: Annotated[int, typer.Option(help="Trajectories per vehicle.")] = 10,
     duration: Annotated[float, typer.Option(help="Logged seconds per trajectory.")] = 20.0,
-    seed: Annotated[int, typer.Option(help="Seed of every random draw.")] = 0,
+    seed: Annotated[int, typer.Option(help="Seed of every random draw.", min=0)] = 0,
     workers: Annotated[int | None, typer.Option(help="Worker processes (default: all cores).")] = None,
     backend: Annotated[str, typer.Option(help="local (process pool) or ray (tasks on a Ray cluster).")] = "local",
     address: Annotated[
@@ -364,7 +364,7 @@ def build_kb(
     fleet_dir: Annotated[Path, typer.Argument(help="Training fleet dataset.")],
     out: Annotated[Path, typer.Option("--out", help="Knowledge-base folder to create (new or empty).")],
     profile: Annotated[str, typer.Option(help="Encoder budget: quick, paper or paper-gpu.")] = "quick",
-    seed: Annotated[int, typer.Option(help="Seed of every random draw.")] = 0,
+    seed: Annotated[int, typer.Option(help="Seed of every random draw.", min=0)] = 0,
     max_iters: Annotated[int | None, typer.Option("--max-iters", help="Cap on encoder iterations.")] = None,
     encoder: Annotated[str, typer.Option(help="conditional (AdaLN, the paper's) or simple (no conditioning).")] = (
         "conditional"
@@ -541,8 +541,27 @@ def _parse_state(state: str, allow_auto: bool = False) -> bool | None:
 
 
 def _check_model_out(out: Path) -> None:
-    if out.exists() and (not out.is_dir() or any(out.iterdir())):
+    if out.exists() and not out.is_dir():
+        raise KinofleetError(f"{out}: is a file; give a new folder for the model")
+    if out.exists() and any(out.iterdir()):
         raise KinofleetError(f"{out}: exists and is not empty; give a new folder for the model")
+
+
+def _recorded_scales(recorded, config_path: Path):
+    """The metric scales stored in a model's config.json, checked: six positive finite numbers (an array)."""
+    import numpy as np
+
+    from kinofleet.transitions import TARGET_NAMES
+
+    try:
+        values = np.array([float(recorded[k]) for k in TARGET_NAMES])
+    except (KeyError, TypeError, ValueError):
+        values = None
+    if values is None or not (np.isfinite(values).all() and (values > 0).all()):
+        raise KinofleetError(
+            f"{config_path}: field 'metric_scales' must map {', '.join(TARGET_NAMES)} to positive numbers, got {recorded!r}"
+        )
+    return values
 
 
 def _positive(value: int, option: str) -> None:
@@ -563,7 +582,7 @@ def train(
     ] = 3000,
     batch: Annotated[int, typer.Option(help="Windows of 16 steps per gradient step.")] = 256,
     state: Annotated[str, typer.Option(help=_STATE_HELP)] = "paper",
-    seed: Annotated[int, typer.Option(help="Seed of every random draw.")] = 0,
+    seed: Annotated[int, typer.Option(help="Seed of every random draw.", min=0)] = 0,
 ) -> None:
     """Train a kinodynamics model on one vehicle's data (From Scratch baseline, neighbour models)."""
     with user_errors():
@@ -651,8 +670,6 @@ def evaluate(
 ) -> None:
     """Score a model on every 16-step window of a vehicle's test trajectories (rollout MSE, SPEC §8)."""
     with user_errors():
-        import numpy as np
-
         from kinofleet.dataset import FleetDataset
         from kinofleet.evaluate import evaluate_model, load_scorable
         from kinofleet.transitions import TARGET_NAMES
@@ -671,12 +688,15 @@ def evaluate(
         if scales is not None:
             metric_scales, source = _scales_from(scales), str(scales)
         elif meta.get("metric_scales"):
-            metric_scales = np.array([float(meta["metric_scales"][k]) for k in TARGET_NAMES])
+            metric_scales = _recorded_scales(meta["metric_scales"], model_dir / "config.json")
             source = f"recorded in the model ({meta.get('metric_scales_source', 'its training fleet')})"
         else:
             metric_scales, source = ds.metric_scales, str(test_dir)
         trajs = ds.transitions(name, extended=model.config.extended)
-        score = evaluate_model(model, trajs, metric_scales, min_start=min_start)
+        try:
+            score = evaluate_model(model, trajs, metric_scales, min_start=min_start)
+        except KinofleetError as e:  # e.g. test trajectories too short for one window
+            raise KinofleetError(f"{test_dir}: vehicle {name!r}: {e}") from None
         out = {
             "model": str(model_dir),
             "test_dir": str(test_dir),
@@ -732,7 +752,7 @@ def adapt(
         ),
     ] = 0.0,
     state: Annotated[str, typer.Option(help=_STATE_HELP + " auto: the knowledge base's models'.")] = "auto",
-    seed: Annotated[int, typer.Option(help="Seed of every random draw.")] = 0,
+    seed: Annotated[int, typer.Option(help="Seed of every random draw.", min=0)] = 0,
 ) -> None:
     """CAR adaptation (paper §III-D): neighbours, then weighted aggregation, weighted loss and GR."""
     with user_errors():
@@ -803,7 +823,7 @@ def baseline(
     fleet_dir: Annotated[Path, typer.Argument(help="Training fleet dataset.")],
     out: Annotated[Path, typer.Option("--out", help="Model folder to create (new or empty).")],
     profile: Annotated[str, typer.Option(help="Budget: quick or paper (see docs/decisions.md).")] = "paper",
-    seed: Annotated[int, typer.Option(help="Seed of every random draw.")] = 0,
+    seed: Annotated[int, typer.Option(help="Seed of every random draw.", min=0)] = 0,
 ) -> None:
     """Meta-train MAML or pre-train AnyCar on a fleet (paper §VI, SPEC §9); fine-tune with `finetune`."""
     with user_errors():
@@ -836,7 +856,7 @@ def finetune(
     out: Annotated[Path, typer.Option("--out", help="Model folder to create (new or empty).")],
     trajectories: Annotated[int, typer.Option(help="Fine-tune on its first N trajectories.")] = 3,
     vehicle: Annotated[str | None, typer.Option(help="The new vehicle (default: the dataset's only one).")] = None,
-    seed: Annotated[int, typer.Option(help="Seed of every random draw.")] = 0,
+    seed: Annotated[int, typer.Option(help="Seed of every random draw.", min=0)] = 0,
 ) -> None:
     """Fine-tune a MAML or AnyCar baseline on a new vehicle's first N trajectories (paper §VI)."""
     with user_errors():

@@ -176,7 +176,8 @@ class FleetDataset:
         root = Path(root)
         meta_path = root / META_FILE
         if not root.is_dir():
-            raise KinofleetError(f"{root}: not a fleet dataset folder (it does not exist)")
+            why = "it is a file" if root.exists() else "it does not exist"
+            raise KinofleetError(f"{root}: not a fleet dataset folder ({why})")
         if not meta_path.is_file():
             raise KinofleetError(f"{meta_path}: missing; a fleet dataset folder holds {META_FILE}")
         meta = read_versioned_json(meta_path, FORMAT, FORMAT_VERSION)
@@ -253,8 +254,14 @@ class FleetDataset:
                 f"{path}: {path.stat().st_size} bytes where fleet.json records {entry.size}; "
                 "the file is truncated or was replaced"
             )
+        data = path.read_bytes()
+        if entry.sha256 is not None and hashlib.sha256(data).hexdigest() != entry.sha256:
+            raise KinofleetError(
+                f"{path}: sha256 differs from the one fleet.json records for vehicle {name!r}; "
+                "the file was changed or is corrupt"
+            )
         try:
-            table = pq.read_table(path)
+            table = pq.read_table(pa.BufferReader(data))
         except (pa.ArrowException, OSError) as e:
             raise KinofleetError(f"{path}: not a readable Parquet file ({str(e).splitlines()[0]})") from None
         missing = [c for c in COLUMNS if c not in table.column_names]
@@ -350,6 +357,11 @@ def _parse_entry(meta_path: Path, i: int, v) -> VehicleEntry:
     file = v["file"]
     if not isinstance(file, str) or Path(file).is_absolute() or ".." in Path(file).parts:
         raise KinofleetError(f"{where}.file: expected a relative path inside the dataset, got {file!r}")
+    size, sha = v.get("size"), v.get("sha256")
+    if size is not None and (not isinstance(size, int) or isinstance(size, bool) or size < 0):
+        raise KinofleetError(f"{where}.size: expected the file's size in bytes (an integer), got {size!r}")
+    if sha is not None and not (isinstance(sha, str) and len(sha) == 64):
+        raise KinofleetError(f"{where}.sha256: expected 64 hex digits, got {sha!r}")
     return VehicleEntry(
         spec=VehicleSpec(name, config, v["embodiment"]),
         trajectories=n,
@@ -357,8 +369,8 @@ def _parse_entry(meta_path: Path, i: int, v) -> VehicleEntry:
         source=v["source"] if isinstance(v["source"], dict) else {"description": str(v["source"])},
         discarded=int(v.get("discarded") or 0),
         discarded_reasons=v.get("discarded_reasons") or {},
-        size=v.get("size"),
-        sha256=v.get("sha256"),
+        size=size,
+        sha256=sha,
     )
 
 

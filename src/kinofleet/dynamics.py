@@ -72,6 +72,22 @@ class KinodynamicsConfig:
     head_widths: tuple[int, int] = (32, 16)  # both heads: Linear+BatchNorm+ReLU+dropout each
     dropout: float = 0.1  # the paper gives none; see docs/decisions.md
 
+    def __post_init__(self) -> None:
+        def count(v) -> bool:
+            return isinstance(v, int) and not isinstance(v, bool) and v >= 1
+
+        if self.state_dim not in (4, 5) or isinstance(self.state_dim, bool):
+            raise ValueError(f"state_dim must be 4 (paper state) or 5 (extended), got {self.state_dim!r}")
+        if not count(self.action_dim):
+            raise ValueError(f"action_dim must be a positive integer, got {self.action_dim!r}")
+        for name in ("branch_widths", "head_widths"):
+            widths = getattr(self, name)
+            if not (isinstance(widths, tuple) and len(widths) == 2 and all(count(w) for w in widths)):
+                raise ValueError(f"{name} must be two positive integers, got {widths!r}")
+        d = self.dropout
+        if isinstance(d, bool) or not isinstance(d, int | float) or not 0.0 <= d < 1.0:
+            raise ValueError(f"dropout must be a number in [0, 1), got {d!r}")
+
     @property
     def extended(self) -> bool:
         return self.state_dim == 5
@@ -308,7 +324,8 @@ def read_model_config(
     model_dir = Path(model_dir)
     path = model_dir / CONFIG_FILE
     if not model_dir.is_dir():
-        raise KinofleetError(f"{model_dir}: not {kind} folder (it does not exist)")
+        why = "it is a file" if model_dir.exists() else "it does not exist"
+        raise KinofleetError(f"{model_dir}: not {kind} folder ({why})")
     if not path.is_file():
         raise KinofleetError(f"{path}: missing; {kind} folder holds {CONFIG_FILE} and {WEIGHTS_FILE}")
     from kinofleet.dataset import read_versioned_json
@@ -325,12 +342,15 @@ def load_model(model_dir: str | Path) -> tuple[KinodynamicsModel, dict]:
     model_dir = Path(model_dir)
     meta = read_model_config(model_dir)
     path = model_dir / CONFIG_FILE
+    what = "field 'model' is malformed"
     try:
         config = KinodynamicsConfig.from_json(meta["model"])
+        what = "field 'normalization' is malformed"
         norm = Normalization.from_json(meta["normalization"])
+        what = "fields 'model' and 'normalization' do not fit together"
         model = KinodynamicsModel(config, norm)
-    except (KeyError, TypeError, ValueError) as e:
-        raise KinofleetError(f"{path}: fields 'model'/'normalization' are malformed ({e})") from None
+    except (KeyError, TypeError, ValueError, AttributeError) as e:
+        raise KinofleetError(f"{path}: {what} ({e})") from None
     if meta["state_kind"] != config.state_kind:
         raise KinofleetError(
             f"{path}: state_kind {meta['state_kind']!r} contradicts model.state_dim {config.state_dim}"
@@ -724,10 +744,13 @@ def train_vehicle(
     trajs = fleet.transitions(name, list(range(n)), extended=extended)
     vseed = vehicle_seed(seed, name)
     tr_idx, val_idx = split_trajectories(n, config.val_fraction, np.random.default_rng(vseed))
-    result = train_model(
-        [trajs[i] for i in tr_idx], [trajs[i] for i in val_idx], seed=vseed, config=config,
-        model_config=KinodynamicsConfig.for_state(extended), progress=progress,
-    )  # fmt: skip
+    try:
+        result = train_model(
+            [trajs[i] for i in tr_idx], [trajs[i] for i in val_idx], seed=vseed, config=config,
+            model_config=KinodynamicsConfig.for_state(extended), progress=progress,
+        )  # fmt: skip
+    except KinofleetError as e:  # e.g. trajectories too short for one window: say whose
+        raise KinofleetError(f"{Path(fleet_root)}: vehicle {name!r}: {e}") from None
     rec = result.record
     rec["training"].update(seed=seed, vehicle_seed=vseed)
     rec["vehicle"] = {

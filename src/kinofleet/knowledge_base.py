@@ -173,7 +173,9 @@ def build_knowledge_base(
         raise KinofleetError(f"--profile {profile!r}: expected one of {', '.join(PROFILES)}")
     if variant not in ("conditional", "simple"):
         raise KinofleetError(f"--encoder {variant!r}: expected conditional or simple")
-    if out_dir.exists() and (not out_dir.is_dir() or any(out_dir.iterdir())):
+    if out_dir.exists() and not out_dir.is_dir():
+        raise KinofleetError(f"{out_dir}: is a file; give a new folder for the knowledge base")
+    if out_dir.exists() and any(out_dir.iterdir()):
         raise KinofleetError(f"{out_dir}: exists and is not empty; give a new folder for the knowledge base")
     ds = FleetDataset.open(fleet_dir)
     if len(ds.names) < 2:

@@ -10,6 +10,8 @@ from pathlib import Path
 
 import numpy as np
 
+from kinofleet.errors import KinofleetError
+
 
 def plot_latent(kb, out: str | Path, *, mode: str = "conditional", new_z=None, result=None, new_name: str = "new"):
     """Write a PNG of the latent space of ``kb`` in ``mode``; returns the output path."""
@@ -54,12 +56,19 @@ def plot_latent(kb, out: str | Path, *, mode: str = "conditional", new_z=None, r
 
 def save_figure(fig, out: str | Path) -> Path:
     """Write a matplotlib figure to ``out`` as PNG through a temporary file, close it, return the path."""
+    import io
+
     import matplotlib.pyplot as plt
 
+    from kinofleet.dataset import atomic_write_bytes
+
     out = Path(out)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    tmp = out.with_name(f".{out.name}.tmp.png")
-    fig.savefig(tmp)
-    plt.close(fig)
-    tmp.replace(out)
+    try:
+        if out.is_dir():
+            raise KinofleetError(f"{out}: is a folder; expected the path of a PNG file to write")
+        buf = io.BytesIO()
+        fig.savefig(buf, format="png")
+    finally:
+        plt.close(fig)
+    atomic_write_bytes(out, buf.getvalue())
     return out

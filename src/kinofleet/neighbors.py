@@ -213,5 +213,6 @@ def identify(kb, transitions, configuration=None, unconditional: bool = False, v
         warnings.append(
             f"configuration {list(configuration)} is outside the encoder's ranges ({ranges}): the encoder extrapolates"
         )
-    z = embedder.embed(transitions, configuration, unconditional=mode != "conditional", where="new trajectory")
+    where = f"new vehicle {vehicle!r}, trajectory" if vehicle else "new trajectory"
+    z = embedder.embed(transitions, configuration, unconditional=mode != "conditional", where=where)
     return kb.latent(mode).identify(z, mode=mode, vehicle=vehicle, warnings=warnings)

@@ -290,12 +290,19 @@ def plan_cells(profile: Profile, seeds: Sequence[int], identification: dict, key
 class StageLog:
     """``stages.json`` (keys and timings) and ``stages.log`` (one line per stage, ran or cached)."""
 
-    def __init__(self, root: Path, fresh: bool) -> None:
+    def __init__(self, root: Path, fresh: bool, profile: str) -> None:
         from kinofleet.dataset import read_json_or_empty
 
         self.root = root
         self.path = root / "stages.json"
-        self.data = {} if fresh else read_json_or_empty(self.path).get("stages", {})
+        self.profile = profile
+        previous = {} if fresh else read_json_or_empty(self.path)
+        if previous.get("profile", profile) != profile:  # its stages would be replaced, not resumed
+            raise KinofleetError(
+                f"{root}: holds a reproduce run of profile {previous['profile']!r}, not {profile!r}; "
+                "give another --out folder, or --fresh to replace that run"
+            )
+        self.data = previous.get("stages", {})
         self.timing: list[dict] = []
 
     def cached(self, name: str, key: str, output: Path | None) -> bool:
@@ -307,7 +314,9 @@ class StageLog:
 
         if ran:
             self.data[name] = {"key": key, "wall_s": wall, "finished": _now(), "detail": detail}
-        atomic_write_json(self.path, {"format": "kinofleet-stages", "format_version": 1, "stages": self.data})
+        atomic_write_json(
+            self.path, {"format": "kinofleet-stages", "format_version": 1, "profile": self.profile, "stages": self.data}
+        )
         prev = self.data.get(name, {})
         if not ran and prev.get("detail"):
             detail = f"{detail}; {prev['detail']}" if detail else prev["detail"]
@@ -397,11 +406,11 @@ def reproduce(
     new_specs = list(new_all.values())  # all of them, whatever the tables: a demo reuses a full run's stages
     if len(train_specs) < 2:
         raise KinofleetError(f"profile {profile.name}: the training fleet needs at least two vehicles")
+    log = StageLog(root, fresh, profile.name)  # refuses a folder holding another profile's run
     if fresh and root.exists():
         shutil.rmtree(root)
     root.mkdir(parents=True, exist_ok=True)
     (root / "stages").mkdir(exist_ok=True)
-    log = StageLog(root, fresh)
     emit = on_event or (lambda kind, data: None)
     keys: dict[str, str] = {}
     t_run = time.perf_counter()

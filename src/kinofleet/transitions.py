@@ -27,6 +27,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from kinofleet.errors import KinofleetError
 from kinofleet.frames import world_to_yaw_frame, wrap_angle
 from kinofleet.schema import COL, COMMAND_COLUMNS, DT, POSE_COLUMNS
 
@@ -129,7 +130,7 @@ def make_windows(trajs: Sequence[Transitions], horizon: int = 16, stride: int = 
         tgts.append(tr.targets[idx])
         s0.append(tr.states[idx[:, 0]])
     if not s0:
-        raise ValueError(
+        raise KinofleetError(
             f"no trajectory has the {min_start + horizon + 2} logged steps one {horizon}-step window"
             + (f" after {min_start} steps of history" if min_start else "")
             + " needs"
@@ -164,7 +165,14 @@ class Normalization:
 
     @classmethod
     def from_json(cls, d: dict) -> Normalization:
-        return cls(**{k: np.asarray(d[k], dtype=np.float64) for k in cls.__dataclass_fields__})
+        """Read :meth:`to_json`'s form back; ValueError unless every std is positive and every value finite."""
+        norm = cls(**{k: np.asarray(d[k], dtype=np.float64) for k in cls.__dataclass_fields__})
+        for k in cls.__dataclass_fields__:
+            v = getattr(norm, k)
+            if v.ndim != 1 or not np.isfinite(v).all() or (k.endswith("_std") and not (v > 0).all()):
+                what = "positive finite numbers" if k.endswith("_std") else "finite numbers"
+                raise ValueError(f"{k} must be a list of {what}, got {d[k]!r}")
+        return norm
 
 
 def metric_scales(trajs: Sequence[Transitions]) -> np.ndarray:

@@ -93,6 +93,29 @@ def _read_yaml(path: Path) -> dict:
     return data
 
 
+# Every field a profile may have: a section's keys (None: a plain value or a free mapping).
+FIELDS: dict[str, tuple[str, ...] | None] = {
+    "name": None, "description": None, "seeds": None, "tables": None,
+    "fleet": ("vehicles", "trajectories", "duration_s", "seed"),
+    "new": ("vehicles", "adapt_trajectories", "scratch_trajectories", "test_trajectories", "duration_s", "seed"),
+    "knowledge_base": ("encoder", "encoder_max_iters", "model_steps", "seed"),
+    "scratch": ("steps",), "adaptation": ("steps", "batch"), "baselines": ("maml", "anycar"),
+    "evaluation": ("horizon", "stride", "min_start"),
+}  # fmt: skip
+
+
+def _check_fields(path: Path, d: dict) -> None:
+    """A mistyped field is an error, not a silently ignored setting."""
+    for section, value in d.items():
+        if section not in FIELDS:
+            raise KinofleetError(f"{path}: unknown field {section!r}; expected some of {', '.join(FIELDS)}")
+        keys = FIELDS[section]
+        if keys is not None and isinstance(value, dict):
+            for key in value:
+                if key not in keys:
+                    raise KinofleetError(f"{path}: unknown field '{section}.{key}'; {section} has {', '.join(keys)}")
+
+
 def load_profile(name_or_path: str | Path) -> Profile:
     """The profile ``quick`` or ``paper``, or one read from a YAML file of the same shape."""
     text = str(name_or_path)
@@ -100,9 +123,15 @@ def load_profile(name_or_path: str | Path) -> Profile:
         path = HERE / f"{text}.yaml"
     else:
         path = Path(text)
-        if path.suffix not in (".yaml", ".yml") or not path.is_file():
+        if path.suffix not in (".yaml", ".yml"):
             raise KinofleetError(f"--profile {text!r}: expected {' or '.join(PROFILE_NAMES)} or a profile YAML file")
+        if not path.is_file():
+            why = "is a folder" if path.is_dir() else "no such file"
+            raise KinofleetError(
+                f"--profile {text}: {why}; expected {' or '.join(PROFILE_NAMES)} or a profile YAML file"
+            )
     d = _read_yaml(path)
+    _check_fields(path, d)
 
     def get(section: str, key: str | None, kind: type, *, minimum: float | None = None):
         where = f"{section}.{key}" if key else section
@@ -117,6 +146,16 @@ def load_profile(name_or_path: str | Path) -> Profile:
         if minimum is not None and value < minimum:
             raise KinofleetError(f"{path}: field {where!r} must be >= {minimum}, got {value!r}")
         return value
+
+    def choice(section: str, key: str, options) -> str:
+        value = get(section, key, str)
+        if value not in options:
+            raise KinofleetError(f"{path}: field '{section}.{key}' must be one of {', '.join(options)}, got {value!r}")
+        return value
+
+    from kinofleet.baselines.anycar import PROFILES as anycar_profiles
+    from kinofleet.baselines.maml import PROFILES as maml_profiles
+    from kinofleet.encoder_training import PROFILES as encoder_profiles
 
     tables_raw = d.get("tables")
     if not isinstance(tables_raw, dict) or not tables_raw:
@@ -146,7 +185,7 @@ def load_profile(name_or_path: str | Path) -> Profile:
             get("fleet", "seed", int),
         ),  # fmt: skip
         new=new,
-        encoder=get("knowledge_base", "encoder", str),
+        encoder=choice("knowledge_base", "encoder", encoder_profiles),
         encoder_max_iters=(
             get("knowledge_base", "encoder_max_iters", int, minimum=1)
             if "encoder_max_iters" in (d.get("knowledge_base") or {})
@@ -157,8 +196,8 @@ def load_profile(name_or_path: str | Path) -> Profile:
         scratch_steps=get("scratch", "steps", int, minimum=1),
         adaptation_steps=get("adaptation", "steps", int, minimum=1),
         adaptation_batch=get("adaptation", "batch", int, minimum=1),
-        maml=get("baselines", "maml", str),
-        anycar=get("baselines", "anycar", str),
+        maml=choice("baselines", "maml", maml_profiles),
+        anycar=choice("baselines", "anycar", anycar_profiles),
         horizon=get("evaluation", "horizon", int, minimum=1),
         stride=get("evaluation", "stride", int, minimum=1),
         min_start=get("evaluation", "min_start", int, minimum=0),

@@ -108,16 +108,21 @@ def _read_table(path: Path):
     import pyarrow as pa
     import pyarrow.csv as pcsv
 
+    if path.is_dir():
+        raise KinofleetError(f"{path}: is a folder; expected a CSV file")
     if not path.is_file():
         raise KinofleetError(f"{path}: no such CSV file")
     try:
         # Only an empty cell is missing; "nan" stays a (bad) number, so a NaN pose is caught below.
-        return pcsv.read_csv(path, convert_options=pcsv.ConvertOptions(null_values=[""], strings_can_be_null=True))
+        table = pcsv.read_csv(path, convert_options=pcsv.ConvertOptions(null_values=[""], strings_can_be_null=True))
     except (pa.ArrowInvalid, OSError, UnicodeDecodeError) as e:
         text = str(e).strip().splitlines()[0] if str(e).strip() else type(e).__name__
         raise KinofleetError(
             f"{path}: not a readable CSV file ({text}); expected a header row and numeric columns"
         ) from None
+    if table.num_rows == 0:
+        raise KinofleetError(f"{path}: a header row and no data rows; expected one row per sample below the header")
+    return table
 
 
 def _column(path: Path, table, name: str, field_name: str) -> tuple[np.ndarray, np.ndarray]:

@@ -146,6 +146,8 @@ def normalize_quats(quat: np.ndarray) -> np.ndarray:
 # --- sampling -----------------------------------------------------------------------------------
 def _last_of_equal(t: np.ndarray) -> np.ndarray:
     """Indices that keep the last sample of every run of equal timestamps (t non-decreasing)."""
+    if len(t) == 0:
+        return np.zeros(0, dtype=np.int64)
     return np.flatnonzero(np.append(t[1:] != t[:-1], True))
 
 
