@@ -20,7 +20,7 @@ import numpy as np
 import pytest
 from typer.testing import CliRunner
 
-from conftest import snapshot
+from conftest import assert_user_error, snapshot
 from kinofleet.cli import app
 from kinofleet.dataset import FleetDataset
 from kinofleet.errors import KinofleetError
@@ -387,6 +387,16 @@ def test_cli_export_then_import_appends_with_hashes(fleet_copy, tmp_path):
     assert out.is_file() and "ros1" in r.stdout
     r = runner.invoke(app, ["export", "bag", str(fleet_copy), "--vehicle", "heavy", "--out", str(out)])
     assert r.exit_code == 2 and "exists already" in r.stderr
+    export = ["export", "bag", str(fleet_copy), "--vehicle", "heavy", "--out"]
+    for extra, fragment in [
+        (["--pose-topic", "/bad topic"], "--pose-topic '/bad topic': not a valid ROS topic name"),
+        (["--cmd-topic", "/1cmd"], "--cmd-topic '/1cmd': not a valid ROS topic name"),
+        (["--pose-topic", "/odom", "--cmd-topic", "/odom"], "--pose-topic and --cmd-topic are both '/odom'"),
+    ]:
+        assert_user_error(runner.invoke(app, [*export, str(tmp_path / "x.bag"), *extra]), fragment)
+    r = runner.invoke(app, [*export, str(tmp_path / "x"), "--format", "ros1"])
+    assert_user_error(r, "a ROS 1 bag is a file named *.bag")
+    assert not (tmp_path / "x.bag").exists() and not (tmp_path / "x").exists()
     topics = ["--pose-topic", "/odom", "--cmd-topic", "/ackermann_cmd"]
     args = ["import", "bag", str(out), "--out", str(fleet_copy), "--vehicle", "heavy2", "--config", "3.5,0.65,1.5"]
     r = runner.invoke(app, args + topics)

@@ -21,6 +21,7 @@ Header stamps and bag record times are equal.
 from __future__ import annotations
 
 import os
+import re
 import shutil
 import tempfile
 from collections.abc import Sequence
@@ -82,6 +83,18 @@ def trajectory_streams(
     return out
 
 
+_TOPIC = re.compile(r"/?[A-Za-z_~][A-Za-z0-9_]*(/[A-Za-z_][A-Za-z0-9_]*)*")
+
+
+def check_topic_name(topic: str, option: str) -> None:
+    """A ROS graph name: slash-separated tokens of letters, digits and underscores, not starting with a digit."""
+    if not isinstance(topic, str) or not _TOPIC.fullmatch(topic):
+        raise KinofleetError(
+            f"{option} {topic!r}: not a valid ROS topic name (tokens of letters, digits and _ separated by /, "
+            "each starting with a letter or _), e.g. /odom"
+        )
+
+
 def write_bag(
     path: str | Path,
     fmt: str,
@@ -103,6 +116,14 @@ def write_bag(
     path = Path(path)
     if fmt not in EXPORT_FORMATS:
         raise KinofleetError(f"--format {fmt!r}: expected one of {', '.join(EXPORT_FORMATS)}")
+    for option, topic in (("--pose-topic", pose_topic), ("--cmd-topic", cmd_topic)):
+        check_topic_name(topic, option)
+    if pose_topic == cmd_topic:
+        raise KinofleetError(
+            f"--pose-topic and --cmd-topic are both {pose_topic!r}; the two streams need their own topics"
+        )
+    if fmt == "ros1" and path.suffix != ".bag":
+        raise KinofleetError(f"{path}: a ROS 1 bag is a file named *.bag (importers and ROS tools expect it)")
     if path.exists() or path.is_symlink():
         raise KinofleetError(f"{path}: exists already; give a new path for the bag")
     path.parent.mkdir(parents=True, exist_ok=True)
