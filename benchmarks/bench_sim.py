@@ -67,30 +67,37 @@ def driver_vs_bare(spec: VehicleSpec, n_traj: int, duration: float = 20.0) -> di
     }
 
 
-def pool_speedup(n_traj: int, duration: float = 20.0) -> dict:
-    """1 worker (in-process) vs a 2-worker pool on the same trajectories, start-up timed apart.
+def pool_speedup(n_traj: int, duration: float = 20.0, rounds: int = 3) -> dict:
+    """1 worker (in-process) vs a 2-worker pool on the same trajectories, in interleaved rounds.
 
     The pool's start-up (forkserver, worker processes, importing kinofleet and MuJoCo) is a fixed
-    cost of a few tenths of a second, ~8 % of this 32-trajectory job and nothing on a paper fleet,
-    so the speed-up is reported both without it (the pool's throughput) and with it.
+    cost of about half a second, timed apart: it is several % of this job and nothing on a paper
+    fleet, so the speed-up is reported without it (the pool's throughput) and with it. This VM's
+    speed drifts by tens of % within a minute, so each round times 1 worker then 2 back to back
+    and the figure is the median of the rounds' ratios (their range is printed too).
     """
     from kinofleet.backends import open_backend
 
     specs = list(PAPER_TRAIN[:2])
     t0 = time.perf_counter()
-    ref = simulate_fleet(specs, n_traj // 2, seed=0, duration=duration, workers=1)
-    wall_1 = time.perf_counter() - t0
-    t0 = time.perf_counter()
     with open_backend("local", workers=2, preload=["kinofleet.simulator"]) as pool:
         simulate_fleet(specs, 1, seed=1, duration=1.0, backend=pool)  # starts both workers
         startup = time.perf_counter() - t0
-        t0 = time.perf_counter()
-        got = simulate_fleet(specs, n_traj // 2, seed=0, duration=duration, backend=pool)
-        wall_2 = time.perf_counter() - t0
-    if not all(np.array_equal(a.rows, b.rows) for a, b in zip(ref, got)):
-        raise RuntimeError("the 2-worker pool simulated different trajectories than 1 worker")
-    return {"wall_1": wall_1, "wall_2": wall_2, "startup": startup, "traj": n_traj,
-            "speedup": wall_1 / wall_2, "speedup_cold": wall_1 / (wall_2 + startup)}  # fmt: skip
+        walls_1, walls_2 = [], []
+        for _ in range(rounds):
+            t0 = time.perf_counter()
+            ref = simulate_fleet(specs, n_traj // 2, seed=0, duration=duration, workers=1)
+            walls_1.append(time.perf_counter() - t0)
+            t0 = time.perf_counter()
+            got = simulate_fleet(specs, n_traj // 2, seed=0, duration=duration, backend=pool)
+            walls_2.append(time.perf_counter() - t0)
+            if not all(np.array_equal(a.rows, b.rows) for a, b in zip(ref, got)):
+                raise RuntimeError("the 2-worker pool simulated different trajectories than 1 worker")
+    ratios = [a / b for a, b in zip(walls_1, walls_2)]
+    cold = [a / (b + startup) for a, b in zip(walls_1, walls_2)]
+    return {"wall_1": float(np.median(walls_1)), "wall_2": float(np.median(walls_2)), "startup": startup,
+            "traj": n_traj, "rounds": rounds, "speedup": float(np.median(ratios)), "range": (min(ratios), max(ratios)),
+            "speedup_cold": float(np.median(cold))}  # fmt: skip
 
 
 def run(quick: bool = False, trajectories: int | None = None, pool_trajectories: int | None = None) -> dict:
@@ -111,12 +118,15 @@ def run(quick: bool = False, trajectories: int | None = None, pool_trajectories:
         out[f"logged_rt_{spec.name}"] = {
             "value": r["logged_rt"], "unit": "x real time", "target": None, "note": "logged seconds only",
         }  # fmt: skip
-    p = pool_speedup(n_pool)
-    out["pool_1_worker_s"] = {"value": p["wall_1"], "unit": "s", "target": None, "note": f"{p['traj']} x 20 s"}
-    out["pool_2_workers_s"] = {"value": p["wall_2"], "unit": "s", "target": None, "note": "started pool"}
+    p = pool_speedup(n_pool, rounds=1 if quick else 3)
+    med = f"median of {p['rounds']} rounds"
+    out["pool_1_worker_s"] = {"value": p["wall_1"], "unit": "s", "target": None, "note": f"{p['traj']} x 20 s, {med}"}
+    out["pool_2_workers_s"] = {"value": p["wall_2"], "unit": "s", "target": None, "note": f"started pool, {med}"}
     out["pool_startup_s"] = {"value": p["startup"], "unit": "s", "target": None, "note": "forkserver + 2 workers"}
+    lo, hi = p["range"]
     out["pool_speedup_2_vs_1"] = {
-        "value": p["speedup"], "unit": "x", "target": ">= 1.7", "note": "same work, same trajectories; started pool",
+        "value": p["speedup"], "unit": "x", "target": ">= 1.7",
+        "note": f"same work, same trajectories; started pool; {med}, range {lo:.2f}-{hi:.2f}",
     }  # fmt: skip
     out["pool_speedup_2_vs_1_cold"] = {
         "value": p["speedup_cold"], "unit": "x", "target": None, "note": "pool start-up included",
