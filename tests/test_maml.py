@@ -298,7 +298,7 @@ def test_bad_input_is_a_user_error(small_fleet_dir, small_fleet, fleet_trajs, tm
         meta_train({"light": fleet_trajs["light"][:1], "heavy": fleet_trajs["heavy"]}, seed=0, config=_quick())
     with pytest.raises(KinofleetError, match="unknown MAML profile 'fast'"):
         pretrain(small_fleet_dir, tmp_path / "x", profile="fast", seed=0)
-    with pytest.raises(KinofleetError, match="at least 2 training vehicles"):
+    with pytest.raises(KinofleetError, match=f"^{small_fleet_dir}: MAML needs at least 2 training vehicles"):
         pretrain(small_fleet_dir, tmp_path / "x", seed=0, vehicles=["light"], config=_quick())
     # an ordinary (non-MAML) model folder is refused
     norm = Normalization.fit(fleet_trajs["light"])

@@ -677,7 +677,10 @@ def pretrain(
         raise KinofleetError(f"--vehicles: a vehicle is named twice in {names}")
     entries = {n: fleet.vehicle(n) for n in names}
     data = {n: fleet.transitions(n) for n in names}
-    model, training = meta_train(data, seed=seed, config=config, progress=progress, threads=threads)
+    try:
+        model, training = meta_train(data, seed=seed, config=config, progress=progress, threads=threads)
+    except KinofleetError as e:  # too few vehicles or trajectories: say in which dataset
+        raise KinofleetError(f"{fleet_dir}: {e}") from None
     root = str(Path(fleet_dir).resolve())
     record = {
         "method": "maml",
