@@ -2,6 +2,7 @@
 
 import json
 import shutil
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -137,6 +138,43 @@ def test_knowledge_base_files_and_validation(corner_fleet, tmp_path):
         assert_user_error(
             runner.invoke(app, ["neighbors", str(bad), str(root / "new"), "--vehicle", "far_heavy"]), frag
         )
+
+
+def _edited_kb(kb_root: Path, dst: Path, rel: str, edit) -> Path:
+    """A copy of a knowledge base with one JSON file edited and the manifest's hashes made to match."""
+    import hashlib
+
+    shutil.copytree(kb_root, dst)
+    doc = json.loads((dst / rel).read_text())
+    edit(doc)
+    (dst / rel).write_text(json.dumps(doc))
+    manifest = json.loads((dst / "manifest.json").read_text())
+    manifest["files"][rel] = hashlib.sha256((dst / rel).read_bytes()).hexdigest()
+    (dst / "manifest.json").write_text(json.dumps(manifest))
+    return dst
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize(
+    "rel, edit, fragment",
+    [
+        ("encoder/config.json", lambda d: d["architecture"].update(heads=3), "field 'architecture' is malformed"),
+        ("encoder/config.json", lambda d: d.update(token_mean=d["token_mean"][:3]), "'token_mean' must be 12 finite"),
+        ("encoder/config.json", lambda d: d.update(token_std=[0.0] * 12), "'token_std' must be 12 finite numbers, all"),
+        ("encoder/config.json", lambda d: d.update(window="x"), "field 'window' must be an integer"),
+        (
+            "latent.json",
+            lambda d: d["conditional"].update(threshold="x"),
+            "latent.json: field 'conditional' is malformed",
+        ),
+    ],
+)
+def test_edited_knowledge_base_files_are_one_line_errors(corner_fleet, tmp_path, rel, edit, fragment):
+    """Files whose hashes were made to match (a deliberate edit): the field is named, no traceback."""
+    root, kb = corner_fleet
+    bad = _edited_kb(kb.root, tmp_path / "kb", rel, edit)
+    r = runner.invoke(app, ["neighbors", str(bad), str(root / "new"), "--vehicle", "far_heavy"])
+    assert_user_error(r, fragment)
 
 
 @pytest.mark.slow

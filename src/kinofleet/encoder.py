@@ -52,6 +52,20 @@ class MobilityEncoderConfig:
     conditioning: bool = True  # False: the "simple" encoder of Table IV (no AdaLN, no configuration)
     max_len: int = 1024  # longest window the positional table covers
 
+    def __post_init__(self) -> None:
+        for name in ("token_dim", "width", "depth", "heads", "ffn_mult", "config_hidden", "max_len"):
+            v = getattr(self, name)
+            if not isinstance(v, int) or isinstance(v, bool) or v < 1:
+                raise ValueError(f"{name} must be a positive integer, got {v!r}")
+        if self.width % self.heads or self.width % 2:
+            raise ValueError(f"width {self.width} must be even and divisible by heads {self.heads}")
+        if not isinstance(self.null_prob, int | float) or not 0.0 <= self.null_prob < 1.0:
+            raise ValueError(f"null_prob must be a number in [0, 1), got {self.null_prob!r}")
+        if not isinstance(self.adaln_scale, int | float) or isinstance(self.adaln_scale, bool):
+            raise ValueError(f"adaln_scale must be a number, got {self.adaln_scale!r}")
+        if not isinstance(self.conditioning, bool):
+            raise ValueError(f"conditioning must be true or false, got {self.conditioning!r}")
+
     def to_json(self) -> dict:
         return asdict(self)
 

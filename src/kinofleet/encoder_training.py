@@ -84,6 +84,11 @@ def _config_tensor(configuration) -> tuple[torch.Tensor, bool]:
     return torch.tensor(configuration if known else NOMINAL_CONFIGURATION, dtype=torch.float32), known
 
 
+def _first_line(e: BaseException) -> str:
+    text = str(e).strip()
+    return text.splitlines()[0] if text else type(e).__name__
+
+
 class TrajectoryEmbedder:
     """The trained encoder with its token normalisation and window: trajectories -> embeddings.
 
@@ -188,16 +193,39 @@ class TrajectoryEmbedder:
                 f"{cfg_path}: encoder format {cfg.get('format')!r} version {cfg.get('format_version')!r}; "
                 f"this kinofleet reads {ENCODER_FORMAT!r} version {ENCODER_FORMAT_VERSION}"
             )
-        encoder = MobilityEncoder(MobilityEncoderConfig.from_json(cfg["architecture"]))
+        field = "architecture"
+        try:
+            architecture = MobilityEncoderConfig.from_json(cfg["architecture"])
+            encoder = MobilityEncoder(architecture)
+            field = "token_mean"
+            mean = np.asarray(cfg["token_mean"], dtype=np.float64)
+            field = "token_std"
+            std = np.asarray(cfg["token_std"], dtype=np.float64)
+            field = "window"
+            window = cfg["window"]
+        except (KeyError, TypeError, ValueError, RuntimeError, AssertionError) as e:
+            raise KinofleetError(f"{cfg_path}: field {field!r} is malformed ({_first_line(e)})") from None
+        for name, v in (("token_mean", mean), ("token_std", std)):
+            if (
+                v.shape != (architecture.token_dim,)
+                or not np.isfinite(v).all()
+                or (name == "token_std" and (v <= 0).any())
+            ):
+                raise KinofleetError(
+                    f"{cfg_path}: field {name!r} must be {architecture.token_dim} finite numbers"
+                    + (", all positive" if name == "token_std" else "")
+                )
+        if not isinstance(window, int) or isinstance(window, bool) or not 1 <= window <= architecture.max_len:
+            raise KinofleetError(
+                f"{cfg_path}: field 'window' must be an integer in 1..{architecture.max_len}, got {window!r}"
+            )
         weights = folder / "model.safetensors"
         try:
             state = load_file(str(weights))
             encoder.load_state_dict(state)
         except (OSError, SafetensorError, RuntimeError) as e:
-            raise KinofleetError(f"{weights}: unreadable encoder weights ({str(e).splitlines()[0]})") from None
-        return cls(
-            encoder, np.array(cfg["token_mean"]), np.array(cfg["token_std"]), int(cfg["window"]), cfg["training"]
-        )
+            raise KinofleetError(f"{weights}: unreadable encoder weights ({_first_line(e)})") from None
+        return cls(encoder, mean, std, window, cfg.get("training") or {})
 
 
 # --- separation -----------------------------------------------------------------------------------

@@ -136,7 +136,10 @@ class KnowledgeBase:
             self._latent = json.loads((self.root / "latent.json").read_text())
         if mode not in self._latent:
             raise KinofleetError(f"{self.root / 'latent.json'}: no latent space for mode {mode!r}")
-        return LatentSpace.from_json(self._latent[mode])
+        try:
+            return LatentSpace.from_json(self._latent[mode])
+        except (KeyError, TypeError, ValueError) as e:
+            raise KinofleetError(f"{self.root / 'latent.json'}: field {mode!r} is malformed ({e})") from None
 
     def embeddings(self) -> dict[str, np.ndarray]:
         """Per-trajectory fleet embeddings: ``conditional``/``unconditional`` or ``simple`` (N, D), ``vehicle`` (N,)."""
