@@ -231,9 +231,9 @@ def test_short_new_vehicle_is_a_clear_error(small_fleet_dir, tmp_path):
 def test_build_kb_needs_two_vehicles_and_writes_nothing(small_fleet_dir, tmp_path):
     one = write_fleet(tmp_path / "one", [VehicleSpec.create("solo", [1, 0.75, 1])], 2, duration=3.0)
     out = tmp_path / "kb"
-    assert_user_error(
-        runner.invoke(app, ["build-kb", str(one.root), "--out", str(out), "--max-iters", "5"]), "at least two"
-    )
+    r = runner.invoke(app, ["build-kb", str(one.root), "--out", str(out), "--max-iters", "5"])
+    assert_user_error(r, "at least two")
+    assert r.stderr.startswith("error:")  # no blank line from a progress bar that never started
     assert not out.exists()
     assert_user_error(
         runner.invoke(app, ["build-kb", str(small_fleet_dir), "--out", str(out), "--profile", "huge"]), "--profile"

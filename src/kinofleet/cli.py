@@ -59,6 +59,12 @@ def _progress() -> Progress:
     )
 
 
+def _stop(progress: Progress) -> None:
+    """Stop a bar that was shown (rich's ``Progress.stop`` prints a blank line even for one never started)."""
+    if progress.live.is_started:
+        progress.stop()
+
+
 @contextmanager
 def _step_progress(description: str, total: int | None) -> Iterator:
     """A progress bar shown from the first reported step on (an input error before it prints alone).
@@ -78,7 +84,7 @@ def _step_progress(description: str, total: int | None) -> Iterator:
         if total is not None:
             progress.update(task, completed=total)
     finally:
-        progress.stop()
+        _stop(progress)
 
 
 def _resolve_fleet(vehicles: list[str], fleets: list[str]):
@@ -425,7 +431,7 @@ def build_kb(
             )  # fmt: skip
             progress.update(task, completed=total)
         finally:
-            progress.stop()
+            _stop(progress)
         tr = kb.manifest["encoder_training"]
         table = Table(title=f"knowledge base {out}")
         table.add_column("item")
@@ -919,7 +925,7 @@ def _run_reproduce(profile, out: Path, **kwargs):
     try:
         return run_reproduce(profile, out, on_event=on_event, **kwargs)
     finally:
-        progress.stop()
+        _stop(progress)
 
 
 def _timing_table(run) -> Table:
