@@ -103,7 +103,7 @@ def pool_speedup(n_traj: int, duration: float = 20.0, rounds: int = 3) -> dict:
 def run(quick: bool = False, trajectories: int | None = None, pool_trajectories: int | None = None) -> dict:
     """The named figures of this benchmark (see ``benchmarks/__main__.py`` for the format)."""
     n_traj = trajectories or (2 if quick else 6)
-    n_pool = pool_trajectories or (8 if quick else 32)
+    n_pool = pool_trajectories or (16 if quick else 32)  # below ~16 x 20 s the job is too short to time
     out = {}
     for spec in (VehicleSpec.create("nominal", [1.0, 0.75, 1.0]), VehicleSpec.create("heavy", [4.0, 0.9, 0.6])):
         r = driver_vs_bare(spec, n_traj)
@@ -118,7 +118,7 @@ def run(quick: bool = False, trajectories: int | None = None, pool_trajectories:
         out[f"logged_rt_{spec.name}"] = {
             "value": r["logged_rt"], "unit": "x real time", "target": None, "note": "logged seconds only",
         }  # fmt: skip
-    p = pool_speedup(n_pool, rounds=1 if quick else 3)
+    p = pool_speedup(n_pool, rounds=2 if quick else 3)
     med = f"median of {p['rounds']} rounds"
     out["pool_1_worker_s"] = {"value": p["wall_1"], "unit": "s", "target": None, "note": f"{p['traj']} x 20 s, {med}"}
     out["pool_2_workers_s"] = {"value": p["wall_2"], "unit": "s", "target": None, "note": f"started pool, {med}"}
