@@ -427,11 +427,11 @@ def _cancel_all(ray, refs: list, rounds: int = 4, settle_s: float = 0.5) -> None
 
 
 def _connect_ray(workers: int | None, address: str | None):
-    """Connect to (or start) Ray; returns (ray module, workers, whether we called ray.init)."""
-    try:
-        import ray
-    except ImportError:
-        raise KinofleetError(RAY_MISSING) from None
+    """Connect to (or start) Ray; returns (ray module, workers, whether we called ray.init).
+
+    Called by :func:`open_backend` after :func:`check_backend`, which reports a missing Ray."""
+    import ray
+
     address = address or os.environ.get("RAY_ADDRESS") or None
     owns = False
     if not ray.is_initialized():

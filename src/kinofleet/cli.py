@@ -553,23 +553,6 @@ def _check_model_out(out: Path) -> None:
         raise KinofleetError(f"{out}: exists and is not empty; give a new folder for the model")
 
 
-def _recorded_scales(recorded, config_path: Path):
-    """The metric scales stored in a model's config.json, checked: six positive finite numbers (an array)."""
-    import numpy as np
-
-    from kinofleet.transitions import TARGET_NAMES
-
-    try:
-        values = np.array([float(recorded[k]) for k in TARGET_NAMES])
-    except (KeyError, TypeError, ValueError):
-        values = None
-    if values is None or not (np.isfinite(values).all() and (values > 0).all()):
-        raise KinofleetError(
-            f"{config_path}: field 'metric_scales' must map {', '.join(TARGET_NAMES)} to positive numbers, got {recorded!r}"
-        )
-    return values
-
-
 def _positive(value: int, option: str) -> None:
     if value < 1:
         raise KinofleetError(f"{option}: expected a positive count, got {value}")
@@ -678,7 +661,7 @@ def evaluate(
     with user_errors():
         from kinofleet.dataset import FleetDataset
         from kinofleet.evaluate import evaluate_model, load_scorable
-        from kinofleet.transitions import TARGET_NAMES
+        from kinofleet.transitions import TARGET_NAMES, read_metric_scales
 
         model, meta, history = load_scorable(model_dir)
         if min_start is None:
@@ -694,7 +677,7 @@ def evaluate(
         if scales is not None:
             metric_scales, source = _scales_from(scales), str(scales)
         elif meta.get("metric_scales"):
-            metric_scales = _recorded_scales(meta["metric_scales"], model_dir / "config.json")
+            metric_scales = read_metric_scales(meta["metric_scales"], str(model_dir / "config.json"))
             source = f"recorded in the model ({meta.get('metric_scales_source', 'its training fleet')})"
         else:
             metric_scales, source = ds.metric_scales, str(test_dir)

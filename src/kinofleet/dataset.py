@@ -37,7 +37,13 @@ import numpy as np
 from kinofleet import __version__
 from kinofleet.errors import KinofleetError
 from kinofleet.schema import COLUMNS, FLOAT_COLUMNS, INDEX_COLUMNS, NAN_ALLOWED, RATE_HZ
-from kinofleet.transitions import TARGET_NAMES, Transitions, metric_scales, trajectory_transitions
+from kinofleet.transitions import (
+    TARGET_NAMES,
+    Transitions,
+    metric_scales,
+    read_metric_scales,
+    trajectory_transitions,
+)
 from kinofleet.vehicle import EMBODIMENTS, VehicleSpec, validate_configuration, validate_name
 
 FORMAT = "kinofleet-fleet"
@@ -231,13 +237,7 @@ class FleetDataset:
     @property
     def metric_scales(self) -> np.ndarray:
         """Fleet-wide scales of the six target dimensions (SPEC §8)."""
-        scales = self.meta.get("metric_scales") or {}
-        try:
-            return np.array([float(scales[k]) for k in TARGET_NAMES])
-        except (KeyError, TypeError, ValueError):
-            raise KinofleetError(
-                f"{self.root / META_FILE}: field 'metric_scales' must map {', '.join(TARGET_NAMES)} to numbers"
-            ) from None
+        return read_metric_scales(self.meta.get("metric_scales"), str(self.root / META_FILE))
 
     # -- reading --
     def table(self, name: str):

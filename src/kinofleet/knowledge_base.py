@@ -111,10 +111,9 @@ class KnowledgeBase:
 
     @property
     def metric_scales(self) -> np.ndarray:
-        from kinofleet.transitions import TARGET_NAMES
+        from kinofleet.transitions import read_metric_scales
 
-        s = self.manifest["fleet"]["metric_scales"]
-        return np.array([float(s[k]) for k in TARGET_NAMES])
+        return read_metric_scales(self.manifest["fleet"].get("metric_scales"), str(self.root / MANIFEST))
 
     def vehicle_configuration(self, name: str):
         for v in self.manifest["fleet"]["vehicles"]:

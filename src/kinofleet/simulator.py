@@ -299,8 +299,7 @@ def simulate_fleet(
     backend's retries) raises and nothing partial is returned. ``progress(n)`` is called after
     every finished chunk with the number of trajectories it held.
     """
-    requested = workers
-    workers = check_simulation_args(n_trajectories, duration, workers)
+    check_simulation_args(n_trajectories, duration, workers)
     if chunk_size < 1:
         raise KinofleetError(f"chunk_size: expected a positive count, got {chunk_size}")
     chunks = [
@@ -310,8 +309,7 @@ def simulate_fleet(
     ]
     report = (lambda i: progress(len(chunks[i].trajs))) if progress else None
     done = map_on(
-        backend, simulate_chunk, chunks, workers=workers if backend in (None, "local") else requested,
-        address=address, preload=["kinofleet.simulator"], describe=TrajectoryChunk.describe, progress=report,
+        backend, simulate_chunk, chunks, workers=workers, address=address, preload=["kinofleet.simulator"], describe=TrajectoryChunk.describe, progress=report,
     )  # fmt: skip
     per_vehicle = len(chunks) // max(1, len(specs))
     out = []

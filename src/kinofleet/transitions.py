@@ -175,6 +175,20 @@ class Normalization:
         return norm
 
 
+def read_metric_scales(recorded, where: str) -> np.ndarray:
+    """The six metric scales of a ``{dx: .., dy: .., ..}`` mapping stored in a file (``where`` names
+    the file); KinofleetError unless all six are positive finite numbers."""
+    try:
+        values = np.array([float(recorded[k]) for k in TARGET_NAMES])
+    except (KeyError, TypeError, ValueError):
+        values = None
+    if values is None or not (np.isfinite(values).all() and (values > 0).all()):
+        raise KinofleetError(
+            f"{where}: field 'metric_scales' must map {', '.join(TARGET_NAMES)} to positive numbers, got {recorded!r}"
+        )
+    return values
+
+
 def metric_scales(trajs: Sequence[Transitions]) -> np.ndarray:
     """Fleet-wide per-target scales of the rollout metric (SPEC §8): std with 1 mm / 1 mrad floors."""
     y = np.concatenate([t.targets for t in trajs])
