@@ -10,7 +10,7 @@ Prints, from one run:
 - how often the projection was active, and the time of one projection on its own.
 
 The data is simulated here (seeded): neighbours of the paper fleet (``train1``...) and the new
-vehicle ``new1``, 20 s trajectories. The library runs on one torch thread (SPEC §6/§7), so "2
+vehicle ``new1``, 20 s trajectories. The library runs on one torch thread (docs/protocol.md §6/§7), so "2
 cores" leaves the second core to the rest of the machine.
 
 Usage: ``python benchmarks/bench_adapt.py [--steps 2000] [--neighbours 3] [--trajectories 8] [--quick]``

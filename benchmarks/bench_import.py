@@ -2,7 +2,7 @@
 
 Target: one hour of 100 Hz odometry plus 100 Hz commands (720 000 messages) imports in under
 30 s. The script synthesises an hour of kinematic-bicycle driving at 20 Hz (exploration-driver
-commands, SPEC §2), writes it with the exporter at ``--rate`` as Odometry + AckermannDriveStamped,
+commands, docs/protocol.md §2), writes it with the exporter at ``--rate`` as Odometry + AckermannDriveStamped,
 and then times, on the same file and in the same run:
 
 - ``raw``: rosbags' message iteration alone (``AnyReader.messages``, bytes only);
@@ -34,7 +34,7 @@ from kinofleet.importers.bag import BagImportOptions, import_bag, typestore
 from kinofleet.schema import DT, FLOAT_COLUMNS
 from kinofleet.vehicle import VehicleSpec
 
-WHEELBASE, MAX_STEER = 0.34, 0.45  # SPEC §2
+WHEELBASE, MAX_STEER = 0.34, 0.45  # docs/protocol.md §2
 
 
 def synth_rows(hours: float, seed: int) -> np.ndarray:

@@ -26,7 +26,7 @@ from kinofleet.simulator import simulate_fleet
 from kinofleet.transitions import Normalization, make_windows, trajectory_transitions
 from kinofleet.vehicle import PAPER_TRAIN
 
-HORIZON = 16  # rollout steps (SPEC §6)
+HORIZON = 16  # rollout steps (docs/protocol.md §6)
 TARGET_MS = 20.0  # issue 8: 1024 x 16-step rollout on one core
 
 

@@ -1,4 +1,4 @@
-"""Separation against iterations for the encoder's CPU budget (SPEC §4, issue 3).
+"""Separation against iterations for the encoder's CPU budget (docs/protocol.md §4, issue 3).
 
 Trains the encoder on a fleet dataset (the knowledge base's 90/10 trajectory split) for a fixed
 number of iterations without early stopping, and writes the curve (iteration, loss, separation,

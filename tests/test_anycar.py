@@ -1,4 +1,4 @@
-"""AnyCar baseline (SPEC §9): causal queries, history handling, window order, training, fine-tuning, checkpoints."""
+"""AnyCar baseline (docs/protocol.md §9): causal queries, history handling, window order, training, fine-tuning, checkpoints."""
 
 from __future__ import annotations
 

@@ -1,4 +1,4 @@
-"""The fleet dataset format (SPEC §3): round trip, determinism, validation, atomic writes."""
+"""The fleet dataset format (docs/protocol.md §3): round trip, determinism, validation, atomic writes."""
 
 import hashlib
 import json

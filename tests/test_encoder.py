@@ -1,4 +1,4 @@
-"""The mobility encoder and its dual-path triplet training (paper §III-B, SPEC §4)."""
+"""The mobility encoder and its dual-path triplet training (paper §III-B, docs/protocol.md §4)."""
 
 import numpy as np
 import pytest

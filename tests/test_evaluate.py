@@ -1,4 +1,4 @@
-"""The SPEC §8 metric: hand-computed values, the generic rollout, horizon positions in metres."""
+"""The docs/protocol.md §8 metric: hand-computed values, the generic rollout, horizon positions in metres."""
 
 from __future__ import annotations
 

@@ -83,7 +83,7 @@ def test_out_of_distribution_verdict_end_to_end(corner_fleet, tmp_path):
 
     The fleet's centroids are replaced by three pointing away from the new vehicle's embedding
     (pairwise cosine distance ~0.5, so eps ~0.5; the new vehicle at ~1.8 from each): the rule of
-    SPEC §5 must say out of distribution. (On the simulated corner fleet no simulated vehicle we tried lands beyond
+    docs/protocol.md §5 must say out of distribution. (On the simulated corner fleet no simulated vehicle we tried lands beyond
     eps: see docs/decisions.md.)
     """
     from kinofleet.neighbors import LatentSpace

@@ -1,4 +1,4 @@
-"""Mobility-neighbour identification against hand-computed references (paper §III-C, SPEC §5)."""
+"""Mobility-neighbour identification against hand-computed references (paper §III-C, docs/protocol.md §5)."""
 
 import numpy as np
 import pytest

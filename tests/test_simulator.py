@@ -1,4 +1,4 @@
-"""The MuJoCo vehicle model and driver loop (SPEC §2)."""
+"""The MuJoCo vehicle model and driver loop (docs/protocol.md §2)."""
 
 import itertools
 

@@ -1,4 +1,4 @@
-"""Transitions, windows and scales exactly as SPEC §3 and §8 define them."""
+"""Transitions, windows and scales exactly as docs/protocol.md §3 and §8 define them."""
 
 import numpy as np
 import pytest

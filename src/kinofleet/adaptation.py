@@ -1,4 +1,4 @@
-"""Rapid kinodynamics adaptation: CAR's third phase (paper §III-D, §IV-C; SPEC §7).
+"""Rapid kinodynamics adaptation: CAR's third phase (paper §III-D, §IV-C; docs/protocol.md §7).
 
 Given the new vehicle's mobility neighbours ``v_i`` with weights ``w_i`` (paper §III-C) and its
 few trajectories ``D_new``, :func:`adapt` trains the new vehicle's kinodynamics model with

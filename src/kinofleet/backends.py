@@ -155,7 +155,7 @@ def _reason(exc: BaseException) -> str:
 
 
 def _one_torch_thread() -> None:
-    """Worker set-up: one thread for the BLAS/OpenMP pools and for torch (SPEC §6)."""
+    """Worker set-up: one thread for the BLAS/OpenMP pools and for torch (docs/protocol.md §6)."""
     for var in ("OMP_NUM_THREADS", "MKL_NUM_THREADS", "OPENBLAS_NUM_THREADS"):
         os.environ[var] = "1"
     torch = sys.modules.get("torch")

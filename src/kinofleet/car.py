@@ -4,10 +4,10 @@ The knowledge base supplies the encoder, the fleet's latent space and one kinody
 training vehicle; the new vehicle supplies a few trajectories (and its configuration, if known).
 :func:`adapt_new_vehicle` is what ``kinofleet adapt`` and ``kinofleet reproduce`` both run:
 
-1. mobility neighbours from the encoder (SPEC §5) — or, for the w/o-MN ablation, every fleet
+1. mobility neighbours from the encoder (docs/protocol.md §5) — or, for the w/o-MN ablation, every fleet
    vehicle with uniform weights; an out-of-distribution vehicle is refused unless ``force``
    (then every training vehicle is weighted ``1/d^2`` and the top ones kept up to cumulative 0.9);
-2. the warm start from the highest-weight neighbour's model (SPEC §7), whose state kind the
+2. the warm start from the highest-weight neighbour's model (docs/protocol.md §7), whose state kind the
    adapted model keeps;
 3. :func:`kinofleet.adaptation.adapt` with weighted aggregation, weighted loss and gradient
    regulation against the new trajectories.

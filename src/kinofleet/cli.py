@@ -205,7 +205,7 @@ app.add_typer(export_app, name="export")
 
 
 def _parse_config(text: str | None):
-    """``--config A,M,S`` -> a validated configuration; absent or ``unknown`` -> None (SPEC §1)."""
+    """``--config A,M,S`` -> a validated configuration; absent or ``unknown`` -> None (docs/protocol.md §1)."""
     from kinofleet.vehicle import validate_configuration
 
     if text is None or text.strip().lower() in ("", "unknown", "none"):
@@ -535,7 +535,7 @@ def plot_latent_cmd(
 
 
 # --- kinodynamics models, adaptation and evaluation: train, adapt, evaluate (issue 4) -----------
-_STATE_HELP = "State kind: paper (roll, pitch, yaw rate, v) or extended (adds lateral velocity, SPEC §3)."
+_STATE_HELP = "State kind: paper (roll, pitch, yaw rate, v) or extended (adds lateral velocity, docs/protocol.md §3)."
 
 
 def _parse_state(state: str, allow_auto: bool = False) -> bool | None:
@@ -657,7 +657,7 @@ def evaluate(
     ] = None,
     as_json: Annotated[bool, typer.Option("--json", help="Print JSON instead of a table.")] = False,
 ) -> None:
-    """Score a model on every 16-step window of a vehicle's test trajectories (rollout MSE, SPEC §8)."""
+    """Score a model on every 16-step window of a vehicle's test trajectories (rollout MSE, docs/protocol.md §8)."""
     with user_errors():
         from kinofleet.dataset import FleetDataset
         from kinofleet.evaluate import evaluate_model, load_scorable
@@ -814,7 +814,7 @@ def baseline(
     profile: Annotated[str, typer.Option(help="Budget: quick or paper (see docs/decisions.md).")] = "paper",
     seed: Annotated[int, typer.Option(help="Seed of every random draw.", min=0)] = 0,
 ) -> None:
-    """Meta-train MAML or pre-train AnyCar on a fleet (paper §VI, SPEC §9); fine-tune with `finetune`."""
+    """Meta-train MAML or pre-train AnyCar on a fleet (paper §VI, docs/protocol.md §9); fine-tune with `finetune`."""
     with user_errors():
         if method not in BASELINES:
             raise KinofleetError(f"baseline {method!r}: expected {' or '.join(BASELINES)}")
@@ -932,7 +932,7 @@ def reproduce(
     address: Annotated[str | None, typer.Option(help="Ray cluster address (with --backend ray).")] = None,
     fresh: Annotated[bool, typer.Option("--fresh", help="Ignore (and delete) the cached stages.")] = False,
 ) -> None:
-    """Regenerate the paper's Tables I-IV and figures on our simulator (paper §VI, SPEC §10)."""
+    """Regenerate the paper's Tables I-IV and figures on our simulator (paper §VI, docs/protocol.md §10)."""
     with user_errors():
         from kinofleet.experiments import load_profile
 

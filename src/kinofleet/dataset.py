@@ -1,11 +1,11 @@
-"""Fleet dataset: a folder of ``fleet.json`` plus one Parquet file per vehicle (SPEC §3).
+"""Fleet dataset: a folder of ``fleet.json`` plus one Parquet file per vehicle (docs/protocol.md §3).
 
 Layout::
 
     FLEET_DIR/
       fleet.json              format, version, rate, vehicles (name, embodiment, configuration or
                               null, source, trajectory count, discarded count, file, size, sha256),
-                              and the fleet-wide metric scales of SPEC §8
+                              and the fleet-wide metric scales of docs/protocol.md §8
       vehicles/NAME.parquet   long format, one row per logged step: traj, step, t, x, y, z, roll,
                               pitch, yaw, vx, vy, vz, wx, wy, wz, steer_cmd, speed_cmd
 
@@ -236,7 +236,7 @@ class FleetDataset:
 
     @property
     def metric_scales(self) -> np.ndarray:
-        """Fleet-wide scales of the six target dimensions (SPEC §8)."""
+        """Fleet-wide scales of the six target dimensions (docs/protocol.md §8)."""
         return read_metric_scales(self.meta.get("metric_scales"), str(self.root / META_FILE))
 
     # -- reading --
@@ -301,13 +301,13 @@ class FleetDataset:
         return [trajs[i] for i in indices]
 
     def transitions(self, name: str, indices: Sequence[int] | None = None, extended: bool = False) -> list[Transitions]:
-        """The transitions of each trajectory of ``name`` (SPEC §3)."""
+        """The transitions of each trajectory of ``name`` (docs/protocol.md §3)."""
         return [trajectory_transitions(r, extended) for r in self.trajectories(name, indices)]
 
     def summary(self, name: str) -> dict:
         """What ``kinofleet inspect`` shows for one vehicle: counts, duration and motion ranges.
 
-        Speed and yaw rate are the transition-state finite differences (SPEC §3), so they exist
+        Speed and yaw rate are the transition-state finite differences (docs/protocol.md §3), so they exist
         for imported logs without velocities too.
         """
         entry = self.vehicle(name)

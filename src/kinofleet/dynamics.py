@@ -1,5 +1,5 @@
 """Kinodynamics model ``f_θ(s_t, u_t) -> y_t``, its H-step rollout, trainer and checkpoints
-(paper §IV-C, SPEC §6).
+(paper §IV-C, docs/protocol.md §6).
 
 The network (:class:`KinodynamicsNet`) works in normalised units: a state branch and an action
 branch, each two layers {8, 16} with LayerNorm and Tanh, concatenated, then two heads — the
@@ -8,7 +8,7 @@ translation-yaw head predicting ``[dx, dy, dz, dyaw]`` and the roll-pitch head p
 :class:`KinodynamicsModel` wraps it with the normalisation of its training data (kept out of the
 network, as mbrl-lib does) and the autoregressive rollout: each predicted target becomes the next
 state through :func:`kinofleet.transitions.next_state`, exactly as the data defines the state
-(SPEC §3). Training minimises the rollout MSE on normalised targets over ``H = 16`` steps (Adam
+(docs/protocol.md §3). Training minimises the rollout MSE on normalised targets over ``H = 16`` steps (Adam
 1e-3) with validation-based early stopping; a checkpoint folder holds ``model.safetensors`` and a
 ``config.json`` with the format version, kinofleet version, architecture, normalisation, state kind
 and training record, and :meth:`KinodynamicsModel.load` rebuilds the model from it alone.
@@ -19,7 +19,7 @@ and training record, and :meth:`KinodynamicsModel.load` rebuilds the model from 
     >>> model = KinodynamicsModel.load("models/train1")                   # doctest: +SKIP
     >>> y = model.rollout(state0, actions)  # (B, S), (B, H, 2) -> (B, H, 6), physical units
 
-Speed (SPEC §7: one rollout step is dominated by per-operation overhead): the two heads are
+Speed (docs/protocol.md §7: one rollout step is dominated by per-operation overhead): the two heads are
 evaluated as one block-diagonal network — the same maths in a third of the kernel launches — the
 action branch runs once over all H steps, the next-state map is a single ``addmm`` and training
 gathers windows from flat preloaded tensors with preallocated index tensors.
@@ -66,7 +66,7 @@ ROLL_PITCH_COLUMNS: tuple[int, ...] = (3, 4)  # roll_{t+1}, pitch_{t+1}
 class KinodynamicsConfig:
     """Architecture of :class:`KinodynamicsNet` (paper §IV-C); stored in every checkpoint."""
 
-    state_dim: int = 4  # S: 4 for the paper's state, 5 for the extended state (adds v_lat, SPEC §3)
+    state_dim: int = 4  # S: 4 for the paper's state, 5 for the extended state (adds v_lat, docs/protocol.md §3)
     action_dim: int = 2  # A: steer_cmd, speed_cmd
     branch_widths: tuple[int, int] = (8, 16)  # state and action branches: Linear+LayerNorm+Tanh each
     head_widths: tuple[int, int] = (32, 16)  # both heads: Linear+BatchNorm+ReLU+dropout each
@@ -271,7 +271,7 @@ class KinodynamicsModel(nn.Module):
     def rollout_normalized(self, s0: Tensor, actions: Tensor) -> Tensor:
         """Autoregressive rollout in normalised units: s0 (B, S), actions (B, H, A) -> targets (B, H, 6).
 
-        The state at step h+1 is ``next_state`` of the target predicted at step h (SPEC §3).
+        The state at step h+1 is ``next_state`` of the target predicted at step h (docs/protocol.md §3).
         """
         net = self.net
         b, h, a = actions.shape
@@ -547,7 +547,7 @@ class BestWeights:
 def torch_threads(n: int | None) -> Iterator[None]:
     """Run the block with ``n`` torch threads (None: leave as is), restoring the count afterwards.
 
-    The rollout is a long chain of small operations (SPEC §7): one thread per process is as fast
+    The rollout is a long chain of small operations (docs/protocol.md §7): one thread per process is as fast
     as two on an idle machine and many times faster on a busy one (measured: 60 training steps,
     batch 32, took 1.4 s with one thread and 24 s with two on a loaded 2-core machine).
     """
@@ -564,9 +564,9 @@ def torch_threads(n: int | None) -> Iterator[None]:
 
 @dataclass(frozen=True)
 class TrainConfig:
-    """Settings of :func:`train_model` (SPEC §6); recorded in the checkpoint."""
+    """Settings of :func:`train_model` (docs/protocol.md §6); recorded in the checkpoint."""
 
-    steps: int = 3000  # maximum gradient steps (SPEC §6 prototype: 3000 at batch 256)
+    steps: int = 3000  # maximum gradient steps (docs/protocol.md §6 prototype: 3000 at batch 256)
     batch_size: int = 256  # windows per step
     lr: float = 1e-3  # Adam (paper §IV-C)
     horizon: int = HORIZON  # rollout steps of the loss (paper: T_pred = 16)
@@ -609,7 +609,7 @@ def train_model(
     progress: Callable[[int], None] | None = None,
     threads: int | None = 1,
 ) -> TrainResult:
-    """Train a kinodynamics model on one vehicle's trajectories (paper §IV-C, SPEC §6).
+    """Train a kinodynamics model on one vehicle's trajectories (paper §IV-C, docs/protocol.md §6).
 
     Minimises the H-step rollout MSE on targets normalised by the training data's statistics, with
     Adam; every ``eval_every`` steps the validation rollout loss is measured, the best parameters
@@ -794,10 +794,10 @@ def train_fleet_models(
     """Train one model per vehicle of ``fleet`` (a FleetDataset) into ``out_dir/NAME/``.
 
     Each vehicle's model sees only its own trajectories (a seeded validation split held out for
-    early stopping) — the knowledge base's mobility-neighbour models (SPEC §6). Vehicles are the
+    early stopping) — the knowledge base's mobility-neighbour models (docs/protocol.md §6). Vehicles are the
     units of work of ``backend`` (:func:`kinofleet.backends.map_on`: an open backend, ``"local"``
     — default, a process pool of ``workers`` — or ``"ray"`` at ``address``), one torch thread each
-    (SPEC §6: faster than two threads in one process), so results are identical for any
+    (docs/protocol.md §6: faster than two threads in one process), so results are identical for any
     ``workers`` and backend; a vehicle whose worker dies is retried, then named. Workers read the
     fleet and write the models at these paths (on a cluster: storage every node mounts).
     ``progress(n)`` is called with 1 after each finished vehicle. Returns ``{name: record}``.

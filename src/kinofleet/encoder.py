@@ -1,6 +1,6 @@
 """Mobility encoder: a Transformer over transition tokens with AdaLN conditioning (paper §III-B, §IV-B).
 
-Each window of L transition tokens ``x_t = [s_t, u_t, y_t]`` (12 numbers, SPEC §3) is projected to
+Each window of L transition tokens ``x_t = [s_t, u_t, y_t]`` (12 numbers, docs/protocol.md §3) is projected to
 width d = 16, prepended with a learnable CLS token and given sinusoidal positions, then passes 4
 post-LN Transformer blocks. Only the last block is an :class:`AdaLNBlock`: the configuration
 embedding ``e_c`` (MLP 3→8→16, Tanh, on min-max normalised c) produces
@@ -39,7 +39,7 @@ VARIANTS = ("conditional", "unconditional", "simple")
 
 @dataclass(frozen=True)
 class MobilityEncoderConfig:
-    """Architecture of the mobility encoder (SPEC §4)."""
+    """Architecture of the mobility encoder (docs/protocol.md §4)."""
 
     token_dim: int = 12  # [s_t (4), u_t (2), y_t (6)]
     width: int = 16  # d

@@ -1,4 +1,4 @@
-"""Dual-path triplet training of the mobility encoder and trajectory embedding (paper §III-B, SPEC §4).
+"""Dual-path triplet training of the mobility encoder and trajectory embedding (paper §III-B, docs/protocol.md §4).
 
 For each triplet an anchor and a positive trajectory come from one vehicle and a negative from
 another; a window of L consecutive transitions is drawn from each. All 6·B sequences of a step —
@@ -6,7 +6,7 @@ the unconditional path (null embedding) and the conditional path (configuration,
 null embedding with probability 0.1) — go through the encoder in **one** batched call, and the
 loss is ``L_u + L_c``, each a triplet margin loss (margin 4.0, Euclidean).
 
-Validation **separation** (SPEC §4 asks to define it): the mean silhouette coefficient, with
+Validation **separation** (docs/protocol.md §4 asks to define it): the mean silhouette coefficient, with
 cosine distance (the distance neighbour identification uses), of held-out trajectory embeddings
 grouped by vehicle; averaged over the conditional and unconditional paths (the simple encoder has
 only the latter). It lies in [-1, 1]; 1 means every held-out trajectory is far nearer its own
@@ -47,7 +47,7 @@ ENCODER_FORMAT_VERSION = 1
 
 @dataclass(frozen=True)
 class EncoderTrainingConfig:
-    """Training budget of the encoder (a profile setting, SPEC §4)."""
+    """Training budget of the encoder (a profile setting, docs/protocol.md §4)."""
 
     window: int = 32  # L, transitions per window
     triplets: int = 16  # triplets per step (the paper: 128)

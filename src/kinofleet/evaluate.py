@@ -1,10 +1,10 @@
-"""The evaluation metric of SPEC §8, for any model that maps (state, action) to a target.
+"""The evaluation metric of docs/protocol.md §8, for any model that maps (state, action) to a target.
 
 Every method is scored on the same held-out test trajectories of the new vehicle: each window of
 ``H = 16`` consecutive transitions is rolled out autoregressively from its true initial state with
 its true actions (a predicted target becomes the next state through
 :func:`kinofleet.transitions.next_state`, as the data defines it), and the predicted targets are
-compared with the true ones in units standardised by fixed fleet-wide scales (SPEC §8; floors of
+compared with the true ones in units standardised by fixed fleet-wide scales (docs/protocol.md §8; floors of
 1 mm and 1 mrad), so that every method is judged on one scale:
 
 - **rollout MSE**: mean over windows, steps and the six target dimensions (the paper's figure),
@@ -40,7 +40,7 @@ FIVE_DIMS = tuple(i for i in range(6) if i != DZ)
 
 @dataclass(frozen=True)
 class RolloutScore:
-    """SPEC §8 metric over ``windows`` windows of ``horizon`` steps (means and population stds)."""
+    """docs/protocol.md §8 metric over ``windows`` windows of ``horizon`` steps (means and population stds)."""
 
     rollout_mse: float  # 6 dimensions (the paper's)
     rollout_mse_std: float  # std over windows of the per-window 6-dim MSE
@@ -104,7 +104,7 @@ def horizon_positions(targets: np.ndarray) -> np.ndarray:
 
 
 def score_predictions(pred: np.ndarray, true: np.ndarray, scales: Sequence[float]) -> RolloutScore:
-    """SPEC §8 metric of predicted (W, H, 6) targets against the true ones, standardised by ``scales`` (6,)."""
+    """docs/protocol.md §8 metric of predicted (W, H, 6) targets against the true ones, standardised by ``scales`` (6,)."""
     pred, true = np.asarray(pred, dtype=np.float64), np.asarray(true, dtype=np.float64)
     scales = np.asarray(scales, dtype=np.float64)
     if pred.shape != true.shape or pred.ndim != 3 or pred.shape[2] != 6:

@@ -3,7 +3,7 @@
 Orientation is logged as roll, pitch, yaw in the intrinsic z-y'-x'' convention (yaw about the
 world z axis, then pitch, then roll), i.e. ``R = Rz(yaw) · Ry(pitch) · Rx(roll)`` — the ROS
 ``tf`` RPY convention. Quaternions are ``(w, x, y, z)`` as in MuJoCo. The *gravity-aligned body
-frame* at step t (SPEC §3) is the frame at the vehicle's position rotated by its yaw only.
+frame* at step t (docs/protocol.md §3) is the frame at the vehicle's position rotated by its yaw only.
 
     >>> import numpy as np
     >>> rpy = np.array([[0.1, -0.2, 3.0]])

@@ -1,4 +1,4 @@
-"""Mobility-neighbour identification in the latent space (paper §III-C, SPEC §5).
+"""Mobility-neighbour identification in the latent space (paper §III-C, docs/protocol.md §5).
 
 1. A centroid per training vehicle: the mean of its trajectories' embeddings.
 2. PCA fitted on all training trajectory embeddings, keeping the fewest components that explain
@@ -92,7 +92,7 @@ class Neighbor:
 
 @dataclass(frozen=True)
 class NeighborResult:
-    """The verdict for one new vehicle (SPEC §5)."""
+    """The verdict for one new vehicle (docs/protocol.md §5)."""
 
     neighbors: list[Neighbor]  # selected, highest weight first, weights summing to 1
     threshold: float

@@ -1,13 +1,13 @@
 """The reproduce report: Tables I-IV beside the paper's, the claims' verdicts, ``results.json`` and figures.
 
-Each table row aggregates one method on one new vehicle over the seeds: the rollout MSE (SPEC §8,
+Each table row aggregates one method on one new vehicle over the seeds: the rollout MSE (docs/protocol.md §8,
 6 dimensions) as the mean over seeds of the window mean, ± the window standard deviation (the
 paper's "MSE ± Std"), the 5-dimensional MSE, the position error at the horizon, the seed count and
 the spread across seeds (population std of the per-seed means, and their range). Each claim of
 the paper (who beats whom, by how much) is checked on our numbers: *reproduced* when the order is
 the paper's, with our and the paper's relative change side by side; with several seeds a
 difference smaller than the seed spreads is flagged. The paper's numbers come from another
-simulator: compare orders and ratios, never absolute values (SPEC §10).
+simulator: compare orders and ratios, never absolute values (docs/protocol.md §10).
 
 ``results.json`` follows ``kinofleet/experiments/results.schema.json`` (a JSON Schema);
 :func:`validate_results` checks a document against it without extra dependencies.
@@ -261,7 +261,7 @@ def render_markdown(results: dict) -> str:
         f"Every method is scored on the same windows: {p['horizon']}-step rollouts from the true initial state, "
         f"windows starting every {p['stride']} step(s) from transition {p['min_start']} of each of the "
         f"{p['new']['test_trajectories']} held-out test trajectories of the new vehicle; rollout MSE over the six "
-        "targets in the training fleet's standardised units (SPEC §8). MSE ± std is over windows (the paper's); "
+        "targets in the training fleet's standardised units (docs/protocol.md §8). MSE ± std is over windows (the paper's); "
         '"seeds" gives the count and, with several, the std and range of the per-seed means. The paper\'s numbers '
         "come from another simulator: compare orders and ratios, not absolute values.",
         "",

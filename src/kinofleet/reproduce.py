@@ -1,4 +1,4 @@
-"""``kinofleet reproduce``: the paper's Tables I-IV and figures, regenerated on our simulator (paper §VI, SPEC §10).
+"""``kinofleet reproduce``: the paper's Tables I-IV and figures, regenerated on our simulator (paper §VI, docs/protocol.md §10).
 
 A run is a chain of **stages**, each caching its artefacts in the results folder under a key made
 from everything it depends on (its settings and the keys of the stages before it):
@@ -21,7 +21,7 @@ A **cell** is one method on one new vehicle with one seed (``car@new2#s0``); cel
 finished cell writes its model folder and ``cells/ID.json`` atomically, so an interrupted run
 resumes at the first unfinished cell and a finished one re-renders at once. Every method is
 scored by :func:`kinofleet.evaluate.evaluate_model` on the same windows of the same held-out test
-trajectories of the new vehicle, in the training fleet's metric scales (SPEC §8). ``stages.log``
+trajectories of the new vehicle, in the training fleet's metric scales (docs/protocol.md §8). ``stages.log``
 records what ran and what came from the cache; ``stages.json`` holds the keys.
 
     >>> run = reproduce(load_profile("quick"), "results")                     # doctest: +SKIP

@@ -1,4 +1,4 @@
-"""Row schema of a logged trajectory (SPEC §3), shared by the simulator, the dataset and importers.
+"""Row schema of a logged trajectory (docs/protocol.md §3), shared by the simulator, the dataset and importers.
 
 One row per logged step: world-frame pose (metres, radians; roll/pitch/yaw as in
 :mod:`kinofleet.frames`), world-frame linear velocity, body angular velocity, and the commands

@@ -1,6 +1,6 @@
 """MuJoCo fleet simulator: drives vehicles with the exploration driver and logs trajectories.
 
-Paper §V-A, SPEC §2. One trajectory: the vehicle is placed at rest with its springs at static
+Paper §V-A, docs/protocol.md §2. One trajectory: the vehicle is placed at rest with its springs at static
 compression, settles for ``settle_s`` with zero commands, then drives a run-up of ``runup_s``
 with the trajectory's own exploration commands (so logging starts in motion, not from rest), then
 ``duration`` seconds are logged at 20 Hz. A trajectory in which the vehicle rolls over (tilt
@@ -234,7 +234,7 @@ class TrajectoryChunk:
 
     spec: VehicleSpec  # the vehicle
     trajs: tuple[int, ...]  # trajectory indices, consecutive
-    seed: int  # the dataset seed (SPEC §2: trajectory_rng)
+    seed: int  # the dataset seed (docs/protocol.md §2: trajectory_rng)
     duration: float  # logged seconds per trajectory
 
     def describe(self) -> str:

@@ -1,4 +1,4 @@
-"""Transitions: states, actions, body-frame targets and H-step windows (paper §V-A, SPEC §3, §8).
+"""Transitions: states, actions, body-frame targets and H-step windows (paper §V-A, docs/protocol.md §3, §8).
 
 For a trajectory of logged poses ``p_t = (x, y, z, roll, pitch, yaw)`` and commands ``u_t``:
 
@@ -35,7 +35,7 @@ STATE_NAMES: tuple[str, ...] = ("roll", "pitch", "yaw_rate", "v")
 EXTENDED_STATE_NAMES: tuple[str, ...] = STATE_NAMES + ("v_lat",)
 ACTION_NAMES: tuple[str, ...] = ("steer_cmd", "speed_cmd")
 TARGET_NAMES: tuple[str, ...] = ("dx", "dy", "dz", "roll", "pitch", "dyaw")
-# Floors of the fleet-wide metric scales (SPEC §8): 1 mm for positions, 1 mrad for angles.
+# Floors of the fleet-wide metric scales (docs/protocol.md §8): 1 mm for positions, 1 mrad for angles.
 METRIC_SCALE_FLOORS: tuple[float, ...] = (1e-3, 1e-3, 1e-3, 1e-3, 1e-3, 1e-3)
 
 _POSE = [COL[c] for c in POSE_COLUMNS]
@@ -190,6 +190,6 @@ def read_metric_scales(recorded, where: str) -> np.ndarray:
 
 
 def metric_scales(trajs: Sequence[Transitions]) -> np.ndarray:
-    """Fleet-wide per-target scales of the rollout metric (SPEC §8): std with 1 mm / 1 mrad floors."""
+    """Fleet-wide per-target scales of the rollout metric (docs/protocol.md §8): std with 1 mm / 1 mrad floors."""
     y = np.concatenate([t.targets for t in trajs])
     return np.maximum(y.std(0), np.asarray(METRIC_SCALE_FLOORS))

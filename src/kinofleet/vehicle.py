@@ -1,4 +1,4 @@
-"""Vehicles and physical configurations (paper §V-A, SPEC §1).
+"""Vehicles and physical configurations (paper §V-A, docs/protocol.md §1).
 
 A vehicle is data: a name, an embodiment and a configuration ``c = [alpha_m, mu_f, alpha_s]``
 (chassis-mass scale, tire friction coefficient, suspension spring-stiffness scale). The MJCF
@@ -23,7 +23,7 @@ from kinofleet.errors import KinofleetError
 
 CONFIG_FIELDS: tuple[str, str, str] = ("alpha_m", "mu_f", "alpha_s")
 
-# Nominal ranges of the paper (§V-A); also the encoder's min-max normalisation ranges (SPEC §1).
+# Nominal ranges of the paper (§V-A); also the encoder's min-max normalisation ranges (docs/protocol.md §1).
 CONFIG_RANGES: dict[str, tuple[float, float]] = {
     "alpha_m": (0.5, 4.0),
     "mu_f": (0.6, 0.9),
@@ -135,7 +135,7 @@ PAPER_TRAIN: tuple[VehicleSpec, ...] = (
     VehicleSpec("train8", (0.677, 0.872, 1.172)),
 )
 
-# The paper's three new vehicles (SPEC §10).
+# The paper's three new vehicles (docs/protocol.md §10).
 PAPER_NEW: tuple[VehicleSpec, ...] = (
     VehicleSpec("new1", (3.0, 0.75, 1.6)),
     VehicleSpec("new2", (0.6, 0.7, 0.8)),

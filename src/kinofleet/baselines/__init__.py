@@ -1,4 +1,4 @@
-"""The paper's learned baselines (paper §VI, SPEC §9): MAML and AnyCar.
+"""The paper's learned baselines (paper §VI, docs/protocol.md §9): MAML and AnyCar.
 
 From Scratch and Mobility Neighbours are plain kinodynamics models (:mod:`kinofleet.dynamics`);
 the two meta-/pre-trained baselines live here, each in its own module.

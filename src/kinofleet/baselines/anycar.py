@@ -1,4 +1,4 @@
-"""AnyCar: a universal history-conditioned dynamics Transformer (paper §VI, SPEC §9; Xiao et al. 2025).
+"""AnyCar: a universal history-conditioned dynamics Transformer (paper §VI, docs/protocol.md §9; Xiao et al. 2025).
 
 One model for the whole fleet, with no vehicle identity: what the vehicle is must be read from
 the last K steps of its own driving. A window whose targets are ``y_t .. y_{t+H-1}`` is predicted
@@ -73,12 +73,12 @@ TARGET_DIM = len(TARGET_NAMES)
 # --- configuration ---------------------------------------------------------------------------
 @dataclass(frozen=True)
 class AnyCarConfig:
-    """Architecture, pre-training and fine-tuning settings of AnyCar (SPEC §9); stored in every checkpoint."""
+    """Architecture, pre-training and fine-tuning settings of AnyCar (docs/protocol.md §9); stored in every checkpoint."""
 
     # architecture (the public AnyCar settings, history and horizon scaled from 50 Hz to 20 Hz)
     history: int = 100  # K: history steps before a window (100 = 5 s at 20 Hz; AnyCar: 250 at 50 Hz)
-    horizon: int = 16  # H: future actions / predicted targets per window (SPEC §8)
-    extended: bool = False  # state kind: False = the paper's 4 features, True = adds v_lat (SPEC §3)
+    horizon: int = 16  # H: future actions / predicted targets per window (docs/protocol.md §8)
+    extended: bool = False  # state kind: False = the paper's 4 features, True = adds v_lat (docs/protocol.md §3)
     width: int = 64  # D: token width
     heads: int = 4  # attention heads (self and cross)
     layers: int = 2  # decoder blocks
@@ -234,7 +234,7 @@ class DecoderBlock(nn.Module):
 
 
 class AnyCarNet(nn.Module):
-    """The AnyCar Transformer in normalised units (SPEC §9).
+    """The AnyCar Transformer in normalised units (docs/protocol.md §9).
 
     ``forward(hist_x (B, K, S+6), hist_u (B, K, A), fut_u (B, h, A)) -> (B, h, 6)`` for any
     ``h <= H`` (the self-attention is causal, so the first h predictions do not depend on later
@@ -310,7 +310,7 @@ class AnyCarNet(nn.Module):
 
 # --- model in physical units -----------------------------------------------------------------
 class AnyCarModel(nn.Module):
-    """AnyCar network + the per-channel normalisation of its training data, in physical units (SPEC §9).
+    """AnyCar network + the per-channel normalisation of its training data, in physical units (docs/protocol.md §9).
 
     ``predict`` maps the K transitions before a window and its future actions to the window's H
     targets; ``predict_windows`` predicts every window of :func:`kinofleet.transitions.make_windows`
@@ -540,7 +540,7 @@ def _lr_factor(step: int, cfg: AnyCarConfig) -> float:
 
 
 def window_loss(model: AnyCarModel, hist: Tensor, fut_u: Tensor, targets: Tensor) -> Tensor:
-    """MSE on normalised targets over the H steps and 6 dimensions (the training loss, SPEC §9)."""
+    """MSE on normalised targets over the H steps and 6 dimensions (the training loss, docs/protocol.md §9)."""
     return (model.net.forward_tokens(hist, fut_u) - targets).pow(2).mean()
 
 
@@ -575,7 +575,7 @@ def pretrain(
     progress: Callable[[int], None] | None = None,
     config: AnyCarConfig | None = None,
 ) -> dict:
-    """Pre-train AnyCar on the union of ``vehicles`` (default all) of a fleet dataset and save it (SPEC §9).
+    """Pre-train AnyCar on the union of ``vehicles`` (default all) of a fleet dataset and save it (docs/protocol.md §9).
 
     No vehicle identity: windows of all vehicles are drawn uniformly from one pool. A seeded
     ``val_fraction`` of each vehicle's trajectories is held out; every ``eval_every`` steps the
@@ -710,7 +710,7 @@ def finetune(
     progress: Callable[[int], None] | None = None,
     monitor: Callable[[int, AnyCarModel], None] | None = None,
 ) -> tuple[AnyCarModel, dict]:
-    """Fine-tune every parameter of ``model`` on a new vehicle's ``trajectories`` with fleet rehearsal (SPEC §9).
+    """Fine-tune every parameter of ``model`` on a new vehicle's ``trajectories`` with fleet rehearsal (docs/protocol.md §9).
 
     Each step's batch is ``1 - rehearsal_share`` windows of the new vehicle and ``rehearsal_share``
     windows of ``rehearsal`` (the pre-training fleet), one MSE over the union; AdamW at

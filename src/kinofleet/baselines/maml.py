@@ -1,4 +1,4 @@
-"""MAML baseline (Finn et al. 2017; paper §VI, SPEC §9): a meta-learned initialisation of the
+"""MAML baseline (Finn et al. 2017; paper §VI, docs/protocol.md §9): a meta-learned initialisation of the
 kinodynamics model, fine-tuned on a new vehicle's few (3) or many (400) trajectories.
 
 Tasks are training vehicles. One meta-step draws ``meta_batch`` vehicles; for each, a support
@@ -69,7 +69,7 @@ Batch = tuple[Tensor, Tensor, Tensor]  # s0 (..., B, S), actions (..., B, H, A),
 
 @dataclass(frozen=True)
 class MAMLConfig:
-    """Settings of MAML meta-training and fine-tuning (SPEC §9); stored in every MAML checkpoint.
+    """Settings of MAML meta-training and fine-tuning (docs/protocol.md §9); stored in every MAML checkpoint.
 
     The defaults are plain MAML (second order, SGD fine-tuning at the inner rate); the tuned
     settings are :data:`PROFILES` (``paper`` chosen by leave-one-vehicle-out on the training
@@ -169,7 +169,7 @@ PROFILES: dict[str, MAMLConfig] = {
 class RolloutLoss(nn.Module):
     """The H-step rollout loss of a :class:`KinodynamicsModel` as a module, the entry point of
     :func:`torch.func.functional_call`: ``(s0 (B, S), actions (B, H, A), targets (B, H, 6)) ->
-    mean rollout MSE`` on normalised targets (SPEC §6). Parameter names are the model's with the
+    mean rollout MSE`` on normalised targets (docs/protocol.md §6). Parameter names are the model's with the
     prefix ``model.``.
 
         >>> learner = RolloutLoss(meta_learning_copy(model))          # doctest: +SKIP

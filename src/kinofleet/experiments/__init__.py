@@ -1,4 +1,4 @@
-"""Experiment profiles of ``kinofleet reproduce`` as data (SPEC §10): ``quick.yaml`` and ``paper.yaml``.
+"""Experiment profiles of ``kinofleet reproduce`` as data (docs/protocol.md §10): ``quick.yaml`` and ``paper.yaml``.
 
 A profile fixes everything a reproduce run depends on besides the seeds: the fleets, the budgets
 of the encoder, the neighbour models, From Scratch, CAR and the baselines, the evaluation windows

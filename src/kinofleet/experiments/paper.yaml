@@ -1,9 +1,9 @@
-# The paper profile: SPEC §10 at full size on 2 CPU cores — eight training vehicles x 400
+# The paper profile: docs/protocol.md §10 at full size on 2 CPU cores — eight training vehicles x 400
 # trajectories, the new vehicles with 3 adaptation / 400 From Scratch trajectories and separate
-# test trajectories, the paper's adaptation settings (2000 steps), the encoder budget of SPEC §4
+# test trajectories, the paper's adaptation settings (2000 steps), the encoder budget of docs/protocol.md §4
 # (docs/encoder-budget.md; `--encoder paper-gpu` style budgets belong to a GPU machine).
 name: paper
-description: SPEC §10 at full size (2-core CPU budget)
+description: docs/protocol.md §10 at full size (2-core CPU budget)
 seeds: 1
 fleet:
   vehicles: paper-train

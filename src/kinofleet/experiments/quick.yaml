@@ -1,4 +1,4 @@
-# The quick profile: the paper's experiments (SPEC §10) scaled down to finish in a few minutes on
+# The quick profile: the paper's experiments (docs/protocol.md §10) scaled down to finish in a few minutes on
 # 2 CPU cores. Same fleets, same methods, same tables; fewer trajectories and training steps, so
 # the numbers are noisier than the paper profile's. `kinofleet demo` runs it restricted to Table I
 # for one new vehicle.

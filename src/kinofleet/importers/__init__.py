@@ -1,4 +1,4 @@
-"""Importers of real vehicle logs (ROS 1 / ROS 2 bags, CSV) into fleet datasets (SPEC §3, issue 7).
+"""Importers of real vehicle logs (ROS 1 / ROS 2 bags, CSV) into fleet datasets (docs/protocol.md §3, issue 7).
 
 A real log is two streams — poses (with optional velocities) and commands — at whatever rates
 the robot recorded them. Every importer reads its format into the same two containers,

@@ -1,6 +1,6 @@
 """Command normalisation: a logged steering value and speed -> the dataset's ``steer_cmd``, ``speed_cmd``.
 
-The dataset's action (SPEC §2, §3) is the normalised steering command in [-1, 1] (1 = full lock,
+The dataset's action (docs/protocol.md §2, §3) is the normalised steering command in [-1, 1] (1 = full lock,
 ``max_steer`` radians at the front wheels) and the speed command in m/s. Real logs carry one of:
 
 - ``angle``: a steering angle in radians (``ackermann_msgs`` ``steering_angle``), divided by
@@ -29,8 +29,8 @@ from kinofleet.errors import KinofleetError
 
 STEER_UNITS: tuple[str, ...] = ("angle", "normalized", "yaw-rate")
 MIN_SPEED = 0.1  # m/s: below it a yaw-rate command is converted as if at this speed
-DEFAULT_MAX_STEER = 0.45  # rad: the steering lock of the simulated vehicles (SPEC §2)
-DEFAULT_WHEELBASE = 0.34  # m: the simulated vehicles' wheelbase (SPEC §2)
+DEFAULT_MAX_STEER = 0.45  # rad: the steering lock of the simulated vehicles (docs/protocol.md §2)
+DEFAULT_WHEELBASE = 0.34  # m: the simulated vehicles' wheelbase (docs/protocol.md §2)
 
 
 @dataclass(frozen=True)

@@ -70,7 +70,7 @@ def check_resample_options(ro: ResampleOptions) -> None:
     """Reject settings that cannot give a valid fleet dataset, before any file is read."""
     if not ro.rate_hz == RATE_HZ:
         raise KinofleetError(
-            f"--rate {ro.rate_hz:g}: fleet datasets are logged at {RATE_HZ:g} Hz (SPEC §2); use --rate {RATE_HZ:g}"
+            f"--rate {ro.rate_hz:g}: fleet datasets are logged at {RATE_HZ:g} Hz (docs/protocol.md §2); use --rate {RATE_HZ:g}"
         )
     if not (ro.max_gap_s > 0 and ro.max_gap_s < float("inf")):
         raise KinofleetError(f"--max-gap {ro.max_gap_s!r}: expected a positive number of seconds")

@@ -1,15 +1,15 @@
-"""Resampling of real pose and command streams to fleet-dataset rows (SPEC §3, issue 7).
+"""Resampling of real pose and command streams to fleet-dataset rows (docs/protocol.md §3, issue 7).
 
 Real logs arrive at their own rates (mocap at 100-360 Hz, odometry at 30-100 Hz, commands at
 10-50 Hz) with jitter and gaps. :func:`resample` puts them on the dataset's 20 Hz grid:
 
 - positions and velocities are interpolated linearly, orientation by slerp of the quaternions;
 - commands are held (zero-order hold): the command logged at step t is the latest one sent at or
-  before t, matching the simulator's convention that ``u_t`` acts from t to t+dt (SPEC §2);
+  before t, matching the simulator's convention that ``u_t`` acts from t to t+dt (docs/protocol.md §2);
 - the pose stream is split wherever two poses are more than ``max_gap_s`` apart, and a grid step
   is dropped when no command is younger than ``max_gap_s``;
 - each continuous stretch is cut into trajectories of ``trajectory_length_s``; a remainder is
-  kept when it holds at least one evaluation window (16 transitions = 18 logged steps, SPEC §8).
+  kept when it holds at least one evaluation window (16 transitions = 18 logged steps, docs/protocol.md §8).
 
 The grid of each stretch starts at its first pose, in integer nanoseconds, so a log that already
 has poses on a 20 Hz sub-grid (for instance a 100 Hz export of a simulated vehicle) is sampled
@@ -34,7 +34,7 @@ import numpy as np
 from kinofleet.frames import quat_to_rpy
 from kinofleet.schema import FLOAT_COLUMNS, RATE_HZ
 
-# One evaluation window (SPEC §8, H = 16 transitions) needs H + 2 logged steps: a trajectory of
+# One evaluation window (docs/protocol.md §8, H = 16 transitions) needs H + 2 logged steps: a trajectory of
 # T steps gives T - 2 transitions (kinofleet.transitions).
 WINDOW_TRANSITIONS = 16
 WINDOW_STEPS = WINDOW_TRANSITIONS + 2
@@ -74,9 +74,9 @@ class CommandStream:
 class ResampleOptions:
     """How a log is put on the dataset grid (``kinofleet import --rate/--max-gap/--trajectory-length``)."""
 
-    rate_hz: float = RATE_HZ  # output rate; fleet datasets are 20 Hz (SPEC §2)
+    rate_hz: float = RATE_HZ  # output rate; fleet datasets are 20 Hz (docs/protocol.md §2)
     max_gap_s: float = 0.2  # split where poses are further apart, or the last command is older
-    trajectory_length_s: float = 20.0  # length of the trajectories the log is cut into (SPEC §2)
+    trajectory_length_s: float = 20.0  # length of the trajectories the log is cut into (docs/protocol.md §2)
     min_steps: int = WINDOW_STEPS  # shortest piece kept: one 16-transition window
 
     @property
