@@ -30,6 +30,8 @@ import numpy as np
 
 from kinofleet import neighbors as nb
 from kinofleet.adaptation import AdaptationConfig, NeighborData, adapt, uniform_neighbors
+from kinofleet.dataset import FleetDataset
+from kinofleet.dynamics import load_model
 from kinofleet.errors import KinofleetError
 from kinofleet.neighbors import Neighbor, NeighborResult, inverse_square_weights, select_cumulative
 from kinofleet.transitions import TARGET_NAMES
@@ -47,7 +49,6 @@ class CarRun:
 
 def check_kb_models(kb, cold_start: bool = False) -> None:
     """The knowledge base's fleet is unchanged since it was built and (unless cold start) has its models."""
-    from kinofleet.dataset import FleetDataset
 
     fleet = FleetDataset.open(kb.fleet_path)
     recorded = {v["name"]: v.get("sha256") for v in kb.manifest["fleet"]["vehicles"]}
@@ -126,8 +127,6 @@ def adapt_new_vehicle(
     cold-start ablation (then ``extended`` picks the state kind; with a warm start it must match the
     models' or be None). ``warn(message)`` receives identification warnings.
     """
-    from kinofleet.dataset import FleetDataset
-    from kinofleet.dynamics import load_model
 
     cold_start = not config.warm_start
     entry = new.resolve_vehicle(vehicle)

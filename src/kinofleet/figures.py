@@ -17,6 +17,15 @@ from pathlib import Path
 
 import numpy as np
 
+from kinofleet.cells import test_trajectories
+from kinofleet.dataset import FleetDataset
+from kinofleet.dynamics import load_model
+from kinofleet.evaluate import rollout_predictions
+from kinofleet.knowledge_base import KnowledgeBase
+from kinofleet.latent_plot import plot_latent, save_figure
+from kinofleet.neighbors import Neighbor, NeighborResult
+from kinofleet.transitions import make_windows
+
 
 def window_paths(targets: np.ndarray) -> np.ndarray:
     """(W, H, 6) targets -> (W, H + 1, 2) planar positions in the yaw frame of each window's start.
@@ -34,7 +43,6 @@ def window_paths(targets: np.ndarray) -> np.ndarray:
 
 
 def _save(fig, out: Path) -> Path:
-    from kinofleet.latent_plot import save_figure
 
     return save_figure(fig, out)
 
@@ -94,14 +102,6 @@ def plot_ablations(out: Path, rows: list[dict]) -> Path:
 
 def write_figures(root: Path, profile, cells: dict, identification: dict, tables: dict) -> list[Path]:
     """Every figure of the run into ``root/figures``; returns their paths."""
-    from kinofleet.dataset import FleetDataset
-    from kinofleet.dynamics import load_model
-    from kinofleet.evaluate import rollout_predictions
-    from kinofleet.knowledge_base import KnowledgeBase
-    from kinofleet.latent_plot import plot_latent
-    from kinofleet.neighbors import NeighborResult
-    from kinofleet.reproduce import _test_trajectories
-    from kinofleet.transitions import make_windows
 
     figs = root / "figures"
     kb = KnowledgeBase.open(root / "stages" / "kb")
@@ -121,7 +121,7 @@ def write_figures(root: Path, profile, cells: dict, identification: dict, tables
         nbrs = [r for r in tables["I"] if r["vehicle"] == v and r["method"].startswith("neighbor-")]
         if car is None or scratch is None:
             continue
-        test = _test_trajectories(new, v, {"scratch_trajectories": profile.new.scratch_trajectories,
+        test = test_trajectories(new, v, {"scratch_trajectories": profile.new.scratch_trajectories,
                                            "test_trajectories": profile.new.test_trajectories})  # fmt: skip
         w = make_windows(test, profile.horizon, profile.stride, profile.min_start)
         pick = np.linspace(0, len(w) - 1, 4).round().astype(int)
@@ -145,6 +145,5 @@ def write_figures(root: Path, profile, cells: dict, identification: dict, tables
 
 
 def _nb(n: dict):
-    from kinofleet.neighbors import Neighbor
 
     return Neighbor(n["name"], n["distance"], n["weight"])

@@ -6,11 +6,14 @@ first two principal components, a new vehicle highlighted and linked to its mobi
 
 from __future__ import annotations
 
+import io
 from pathlib import Path
 
 import numpy as np
 
+from kinofleet.dataset import atomic_write_bytes
 from kinofleet.errors import KinofleetError
+from kinofleet.neighbors import identify
 
 
 def plot_latent(kb, out: str | Path, *, mode: str = "conditional", new_z=None, result=None, new_name: str = "new"):
@@ -54,13 +57,26 @@ def plot_latent(kb, out: str | Path, *, mode: str = "conditional", new_z=None, r
     return save_figure(fig, out)
 
 
+def plot_kb_latent(kb, out: str | Path, *, unconditional: bool = False, new=None) -> Path:
+    """The latent figure of a knowledge base, with a new vehicle linked to its neighbours if ``new`` is given.
+
+    ``new`` = ``(vehicle entry, its transitions)``; the space is the simple encoder's for a simple
+    knowledge base, else the conditional one (the unconditional with ``unconditional``).
+    """
+    mode = "simple" if kb.embedder.variant == "simple" else ("unconditional" if unconditional else "conditional")
+    kwargs = {}
+    if new is not None:
+        entry, trans = new
+        res = identify(kb, trans, entry.spec.configuration, unconditional, vehicle=entry.name)
+        mode = res.mode
+        z = kb.embedder.embed(trans, entry.spec.configuration, unconditional=mode != "conditional")
+        kwargs = {"new_z": z, "result": res, "new_name": entry.name}
+    return plot_latent(kb, out, mode=mode, **kwargs)
+
+
 def save_figure(fig, out: str | Path) -> Path:
     """Write a matplotlib figure to ``out`` as PNG through a temporary file, close it, return the path."""
-    import io
-
     import matplotlib.pyplot as plt
-
-    from kinofleet.dataset import atomic_write_bytes
 
     out = Path(out)
     try:

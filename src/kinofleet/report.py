@@ -17,13 +17,22 @@ from __future__ import annotations
 
 import json
 import math
+import platform
+from datetime import UTC, datetime
 from pathlib import Path
 
+import mujoco
 import numpy as np
+import torch
 
+from kinofleet import __version__
+from kinofleet.dataset import atomic_write_bytes, atomic_write_json
 from kinofleet.experiments import HERE, Profile, paper_results
+from kinofleet.figures import write_figures
 
 SCHEMA_PATH = HERE / "results.schema.json"
+RESULTS_FORMAT = "kinofleet-results"
+RESULTS_FORMAT_VERSION = 1
 
 
 # --- aggregation --------------------------------------------------------------------------------
@@ -350,11 +359,6 @@ def validate_results(doc, schema: dict | None = None) -> list[str]:
 
 def write_report(root: Path, profile: Profile, seeds, cells: dict, identification: dict, timing, stages) -> dict:
     """Write ``results.json``, ``results.md`` and ``figures/`` into ``root``; returns the results."""
-    from datetime import UTC, datetime
-
-    from kinofleet.dataset import atomic_write_bytes, atomic_write_json
-    from kinofleet.figures import write_figures
-    from kinofleet.reproduce import RESULTS_FORMAT, RESULTS_FORMAT_VERSION, versions
 
     tables = build_tables(profile, cells, identification)
     figures = write_figures(root, profile, cells, identification, tables)
@@ -379,3 +383,14 @@ def write_report(root: Path, profile: Profile, seeds, cells: dict, identificatio
     atomic_write_json(root / "results.json", results)
     atomic_write_bytes(root / "results.md", render_markdown(results).encode())
     return results
+
+
+def versions() -> dict:
+    """Versions of what produced a result (kinofleet, Python and the numerical stack)."""
+    return {
+        "kinofleet": __version__,
+        "python": platform.python_version(),
+        "torch": torch.__version__,
+        "mujoco": mujoco.__version__,
+        "numpy": np.__version__,
+    }

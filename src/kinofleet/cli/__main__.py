@@ -1,0 +1,5 @@
+"""``python -m kinofleet.cli``: the same as the ``kinofleet`` entry point."""
+
+from kinofleet.cli import main
+
+main()

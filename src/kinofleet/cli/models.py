@@ -1,0 +1,275 @@
+"""``kinofleet train``, ``evaluate``, ``adapt``, ``baseline`` and ``finetune``: models of a new vehicle.
+
+Every command dispatches through the method registry (:mod:`kinofleet.methods`).
+"""
+
+from __future__ import annotations
+
+import json
+import sys
+from pathlib import Path
+from typing import Annotated
+
+import typer
+from rich.table import Table
+
+from kinofleet import methods
+from kinofleet.adaptation import DEFAULT_BATCH, DEFAULT_STEPS, AdaptationConfig
+from kinofleet.cli.common import (
+    STATE_HELP,
+    app,
+    console,
+    err_console,
+    parse_state,
+    positive,
+    progress_bar,
+    step_progress,
+    user_errors,
+)
+from kinofleet.dataset import FleetDataset
+from kinofleet.dynamics import TrainConfig
+from kinofleet.errors import KinofleetError
+from kinofleet.evaluate import evaluate_folder
+from kinofleet.knowledge_base import KnowledgeBase
+from kinofleet.methods import NewVehicle, car, check_model_out, kinodynamics, pretrained_methods
+
+
+@app.command()
+def train(
+    fleet_dir: Annotated[Path, typer.Argument(help="Fleet dataset holding the vehicle.")],
+    vehicle: Annotated[str, typer.Option("--vehicle", help="Vehicle to model.")],
+    out: Annotated[Path, typer.Option("--out", help="Model folder to create (new or empty).")],
+    trajectories: Annotated[
+        int | None, typer.Option(help="Use its first N trajectories (default: all); 10 % are held out for validation.")
+    ] = None,
+    steps: Annotated[
+        int, typer.Option(help="Maximum gradient steps (validation early stopping may stop sooner).")
+    ] = 3000,
+    batch: Annotated[int, typer.Option(help="Windows of 16 steps per gradient step.")] = 256,
+    state: Annotated[str, typer.Option(help=STATE_HELP)] = "paper",
+    seed: Annotated[int, typer.Option(help="Seed of every random draw.", min=0)] = 0,
+) -> None:
+    """Train a kinodynamics model on one vehicle's data (From Scratch baseline, neighbour models)."""
+    with user_errors():
+        extended = parse_state(state)
+        positive(steps, "--steps")
+        positive(batch, "--batch")
+        if trajectories is not None:
+            positive(trajectories, "--trajectories")
+        check_model_out(out)
+        ds = FleetDataset.open(fleet_dir)
+        entry = ds.vehicle(vehicle)
+        n = entry.trajectories if trajectories is None else trajectories
+        if n > entry.trajectories:
+            raise KinofleetError(
+                f"{fleet_dir / 'fleet.json'}: vehicle {vehicle!r} has {entry.trajectories} trajectories, "
+                f"--trajectories asks for {n}"
+            )
+        settings = kinodynamics.Settings(config=TrainConfig(steps=steps, batch_size=batch), extended=extended)
+        with progress_bar() as progress:
+            task = progress.add_task(f"training {vehicle}", total=steps)
+            adapted = methods.get("kinodynamics").adapt(
+                NewVehicle(ds, vehicle, n), out, seed=seed, settings=settings,
+                progress=lambda k: progress.advance(task, k),
+            )  # fmt: skip
+            progress.update(task, completed=steps)
+        t = adapted.record["training"]
+        table = Table(title=f"{out}: kinodynamics model of {vehicle!r} ({'extended' if extended else 'paper'} state)")
+        for col in ("trajectories (train / val)", "steps run", "best step", "validation rollout loss", "wall time"):
+            table.add_column(col)
+        best = "-" if t["best_val_loss"] is None else f"{t['best_val_loss']:.4f}"
+        table.add_row(
+            f"{t['train_trajectories']} / {t['val_trajectories']}", str(t["steps_run"]), str(t["best_step"]), best,
+            f"{t['wall_s']:.1f} s",
+        )  # fmt: skip
+        table.caption = "validation loss: rollout MSE over 16 steps in the model's own normalised units"
+        console.print(table)
+
+
+@app.command()
+def evaluate(
+    model_dir: Annotated[Path, typer.Argument(help="Model folder (from train or adapt, or KB_DIR/models/NAME).")],
+    test_dir: Annotated[Path, typer.Argument(help="Fleet dataset with the held-out test trajectories.")],
+    vehicle: Annotated[
+        str | None, typer.Option(help="Vehicle to score (default: the only one, or the model's).")
+    ] = None,
+    scales: Annotated[
+        Path | None,
+        typer.Option(help="Fleet dataset or knowledge base whose metric scales to use (default: the model's fleet's)."),
+    ] = None,
+    min_start: Annotated[
+        int | None,
+        typer.Option(
+            "--min-start",
+            help="Score windows starting after this many transitions (default: the model's history, 0 or AnyCar's); "
+            "pass the same value to compare models on the same windows (reproduce uses 100).",
+        ),
+    ] = None,
+    as_json: Annotated[bool, typer.Option("--json", help="Print JSON instead of a table.")] = False,
+) -> None:
+    """Score a model on every 16-step window of a vehicle's test trajectories (rollout MSE, docs/protocol.md §8)."""
+    with user_errors():
+        res = evaluate_folder(model_dir, test_dir, vehicle=vehicle, scales=scales, min_start=min_start)
+        score, name, source, min_start = res.score, res.vehicle, res.metric_scales_source, res.min_start
+        out = res.to_json(model_dir, test_dir)
+        if as_json:
+            sys.stdout.write(json.dumps(out, indent=2) + "\n")
+            return
+        table = Table(title=f"{model_dir} on {name!r} ({res.trajectories} test trajectories, {score.windows} windows)")
+        table.add_column("metric")
+        table.add_column("mean ± std over windows")
+        table.add_row("rollout MSE (6 dims, standardised)", f"{score.rollout_mse:.4f} ± {score.rollout_mse_std:.4f}")
+        table.add_row("rollout MSE (5 dims, no dz)", f"{score.rollout_mse_5d:.4f} ± {score.rollout_mse_5d_std:.4f}")
+        table.add_row(
+            f"position error at the horizon ({score.horizon} steps)",
+            f"{score.horizon_position_error_m:.3f} ± {score.horizon_position_error_std_m:.3f} m",
+        )
+        table.add_row("MSE per dimension", ", ".join(f"{k} {v:.3f}" for k, v in score.per_dimension.items()))
+        table.caption = f"metric scales: {source}" + (f"; windows from transition {min_start} on" if min_start else "")
+        console.print(table)
+
+
+@app.command()
+def adapt(
+    kb_dir: Annotated[Path, typer.Argument(help="Knowledge base (from build-kb).")],
+    new_dir: Annotated[Path, typer.Argument(help="Fleet dataset holding the new vehicle's few trajectories.")],
+    out: Annotated[Path, typer.Option("--out", help="Model folder to create (new or empty).")],
+    vehicle: Annotated[str | None, typer.Option(help="The new vehicle (default: the dataset's only one).")] = None,
+    trajectories: Annotated[int, typer.Option(help="How many of its first trajectories to use.")] = 3,
+    steps: Annotated[int | None, typer.Option(help="Gradient steps (default: the decided default).")] = None,
+    batch: Annotated[int | None, typer.Option(help="Windows per step over all neighbours (default: decided).")] = None,
+    no_mn: Annotated[bool, typer.Option("--no-mn", help="Ablation: every fleet vehicle, uniform weights.")] = False,
+    no_wd: Annotated[bool, typer.Option("--no-wd", help="Ablation: uniform dataset aggregation.")] = False,
+    no_wl: Annotated[bool, typer.Option("--no-wl", help="Ablation: unweighted loss.")] = False,
+    no_gr: Annotated[bool, typer.Option("--no-gr", help="Ablation: no gradient regulation.")] = False,
+    cold_start: Annotated[
+        bool, typer.Option("--cold-start", help="Start from a new model, not a neighbour's.")
+    ] = False,
+    unconditional: Annotated[bool, typer.Option("--unconditional", help="Ignore the configuration.")] = False,
+    force: Annotated[bool, typer.Option("--force", help="Adapt an out-of-distribution vehicle anyway.")] = False,
+    new_weight: Annotated[
+        float,
+        typer.Option(
+            "--new-weight",
+            help="Beyond the paper: also train on the new trajectories with this share of batch and loss (0-0.9).",
+        ),
+    ] = 0.0,
+    state: Annotated[str, typer.Option(help=STATE_HELP + " auto: the knowledge base's models'.")] = "auto",
+    seed: Annotated[int, typer.Option(help="Seed of every random draw.", min=0)] = 0,
+) -> None:
+    """CAR adaptation (paper §III-D): neighbours, then weighted aggregation, weighted loss and GR."""
+    with user_errors():
+        steps = DEFAULT_STEPS if steps is None else steps
+        batch = DEFAULT_BATCH if batch is None else batch
+        positive(steps, "--steps")
+        positive(batch, "--batch")
+        positive(trajectories, "--trajectories")
+        if not 0.0 <= new_weight <= 0.9:
+            raise KinofleetError(f"--new-weight: expected a share between 0 and 0.9, got {new_weight}")
+        want_extended = parse_state(state, allow_auto=True)
+        check_model_out(out)
+        new = FleetDataset.open(new_dir)
+        entry = new.resolve_vehicle(vehicle)
+        if trajectories > entry.trajectories:  # before opening the knowledge base: the cheap check first
+            new.first_transitions(entry.name, trajectories)
+        kb = KnowledgeBase.open(kb_dir)
+        config = AdaptationConfig(
+            steps=steps, batch_size=batch, weighted_aggregation=not no_wd, weighted_loss=not no_wl,
+            gradient_regulation=not no_gr, warm_start=not cold_start, new_data_weight=new_weight,
+        )  # fmt: skip
+        settings = car.Settings(
+            config=config,
+            mobility_neighbors=not no_mn,
+            unconditional=unconditional,
+            force=force,
+            extended=want_extended,
+        )
+        with step_progress(f"adapting to {entry.name}", steps) as on_steps:
+            adapted = methods.get("car").adapt(
+                NewVehicle(new, entry.name, trajectories, kb=kb), out, seed=seed, settings=settings,
+                warn=lambda w: err_console.print(f"[yellow]warning:[/] {w}", highlight=False), progress=on_steps,
+            )  # fmt: skip
+        rec, ident = adapted.record, adapted.record["identification"]
+
+        a = rec["adaptation"]
+        mode = "all fleet vehicles, uniform (--no-mn)" if ident is None else f"{ident['mode']} encoder"
+        table = Table(
+            title=f"{out}: {entry.name} adapted from {len(adapted.summary['neighbors'])} neighbour(s) ({mode})"
+        )
+        for col in ("neighbour", "distance", "weight", "trajectories aggregated", "windows per step"):
+            table.add_column(col)
+        for n in a["neighbors"]:
+            dist = "-" if n["distance"] is None else f"{n['distance']:.4f}"
+            table.add_row(
+                n["name"], dist, f"{n['weight']:.3f}", str(len(n["trajectories_aggregated"])), str(n["batch_windows"])
+            )
+        first = a["curve"][0]["new_loss"]
+        proj = a["projections"]
+        parts = [
+            f"warm start from {a['warm_start_from']}" if a["warm_start_from"] else "cold start",
+            f"{a['steps_run']} steps in {a['wall_s']:.1f} s",
+            f"loss on the {trajectories} new trajectories {first:.4f} -> {a['best_new_loss']:.4f} (best at step {a['best_step']})",
+            "no gradient regulation" if proj is None else f"{proj['projected']} of {proj['checked']} steps projected",
+        ]
+        table.caption = "; ".join(parts)
+        console.print(table)
+
+
+@app.command()
+def baseline(
+    method: Annotated[str, typer.Argument(help="maml (meta-training) or anycar (pre-training).")],
+    fleet_dir: Annotated[Path, typer.Argument(help="Training fleet dataset.")],
+    out: Annotated[Path, typer.Option("--out", help="Model folder to create (new or empty).")],
+    profile: Annotated[str, typer.Option(help="Budget: quick or paper (see docs/decisions.md).")] = "paper",
+    seed: Annotated[int, typer.Option(help="Seed of every random draw.", min=0)] = 0,
+) -> None:
+    """Meta-train MAML or pre-train AnyCar on a fleet (paper §VI, docs/protocol.md §9); fine-tune with `finetune`."""
+    with user_errors():
+        baselines = pretrained_methods()
+        if method not in baselines:
+            raise KinofleetError(f"baseline {method!r}: expected {' or '.join(baselines)}")
+        check_model_out(out)
+        pre = methods.get(method).pretraining
+        if profile not in pre.profiles:
+            raise KinofleetError(f"--profile {profile!r}: expected one of {', '.join(pre.profiles)}")
+        with step_progress(f"{method} on {fleet_dir}", pre.steps(profile)) as on_steps:
+            rec = pre.run(fleet_dir, out, profile=profile, seed=seed, progress=on_steps)
+        t = rec.get("training", {})
+        console.print(
+            f"{out}: {pre.label} "
+            f"({profile} profile) on {len(rec['data']['vehicles'])} vehicles of {fleet_dir}, "
+            f"{t.get('steps_run', t.get('iterations_run', '?'))} steps in {t.get('wall_s', float('nan')):.1f} s. "
+            f"Next: kinofleet finetune {out} NEW_DIR --trajectories 3 --out DIR"
+        )
+
+
+@app.command()
+def finetune(
+    model_dir: Annotated[Path, typer.Argument(help="A `baseline` folder (MAML meta-initialisation or AnyCar).")],
+    new_dir: Annotated[Path, typer.Argument(help="Fleet dataset holding the new vehicle.")],
+    out: Annotated[Path, typer.Option("--out", help="Model folder to create (new or empty).")],
+    trajectories: Annotated[int, typer.Option(help="Fine-tune on its first N trajectories.")] = 3,
+    vehicle: Annotated[str | None, typer.Option(help="The new vehicle (default: the dataset's only one).")] = None,
+    seed: Annotated[int, typer.Option(help="Seed of every random draw.", min=0)] = 0,
+) -> None:
+    """Fine-tune a MAML or AnyCar baseline on a new vehicle's first N trajectories (paper §VI)."""
+    with user_errors():
+        positive(trajectories, "--trajectories")
+        check_model_out(out)
+        meta = methods.load(model_dir).meta
+        method = meta.get("method")
+        if method not in pretrained_methods():
+            raise KinofleetError(
+                f"{model_dir / 'config.json'}: not a baseline folder (method {method!r}); make one with kinofleet baseline"
+            )
+        new = FleetDataset.open(new_dir)
+        entry = new.resolve_vehicle(vehicle)
+        target = NewVehicle(new, entry.name, trajectories, pretrained=model_dir)
+        with step_progress(f"fine-tuning {method} on {entry.name}", None) as on_steps:
+            rec = methods.get(method).adapt(target, out, seed=seed, progress=on_steps).record
+        ft = rec.get("finetuning") or rec.get("training") or {}
+        console.print(
+            f"{out}: {method} fine-tuned on {trajectories} trajectories of {entry.name} "
+            f"({ft.get('steps_run', '?')} steps, best at {ft.get('best_step', '?')}, {ft.get('wall_s', float('nan')):.1f} s). "
+            f"Score it: kinofleet evaluate {out} TEST_DIR --min-start 100"
+        )

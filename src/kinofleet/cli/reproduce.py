@@ -1,0 +1,138 @@
+"""``kinofleet reproduce``, ``demo`` and ``version``: the paper's experiments on our simulator (paper §VI)."""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Annotated
+
+import typer
+from rich.table import Table
+
+from kinofleet import __version__
+from kinofleet.cli.common import app, console, err_console, progress_bar, stop, user_errors
+from kinofleet.errors import KinofleetError
+from kinofleet.experiments import load_profile
+from kinofleet.report import count_reproduced
+from kinofleet.reproduce import reproduce as run_reproduce
+
+
+def _run_reproduce(profile, out: Path, **kwargs):
+    """Run :func:`kinofleet.reproduce.reproduce` with a stage display; returns the run."""
+    progress = progress_bar()
+    tasks: dict[str, object] = {}
+
+    def on_event(kind: str, data: dict) -> None:
+        name = data.get("stage")
+        if kind == "stage-start":
+            if not progress.live.is_started:
+                progress.start()
+            tasks[name] = progress.add_task(f"stage {name}", total=data.get("cells"))
+        elif kind == "cell-done" and name in tasks:
+            progress.advance(tasks[name], data["n"])
+        elif kind == "stage-done":
+            if name in tasks:
+                t = tasks[name]
+                progress.update(t, total=progress.tasks[t].total or 1, completed=progress.tasks[t].total or 1)
+            else:
+                err_console.print(f"stage {name}: cached", highlight=False)
+
+    try:
+        return run_reproduce(profile, out, on_event=on_event, **kwargs)
+    finally:
+        stop(progress)
+
+
+def _timing_table(run) -> Table:
+    table = Table(title="where the time went")
+    for col in ("stage", "status", "wall time", "when it ran", "detail"):
+        table.add_column(col)
+    for s in run.timing:
+        wall = "-" if s["status"] == "cached" else f"{s['wall_s']:.1f} s"
+        table.add_row(s["stage"], s["status"], wall, f"{s.get('ran_wall_s', s['wall_s']):.1f} s", s["detail"])
+    return table
+
+
+@app.command()
+def reproduce(
+    out: Annotated[Path, typer.Option("--out", help="Results folder (created, or resumed if it holds a run).")],
+    profile: Annotated[str, typer.Option(help="quick, paper, or a profile YAML file.")] = "quick",
+    seeds: Annotated[int | None, typer.Option(help="Seeds per cell (default: the profile's).")] = None,
+    tables: Annotated[str | None, typer.Option(help="Comma-separated subset of I,II,III,IV.")] = None,
+    workers: Annotated[int | None, typer.Option(help="Worker processes (default: all cores).")] = None,
+    backend: Annotated[str, typer.Option(help="local (process pool) or ray.")] = "local",
+    address: Annotated[str | None, typer.Option(help="Ray cluster address (with --backend ray).")] = None,
+    fresh: Annotated[bool, typer.Option("--fresh", help="Ignore (and delete) the cached stages.")] = False,
+) -> None:
+    """Regenerate the paper's Tables I-IV and figures on our simulator (paper §VI, docs/protocol.md §10)."""
+    with user_errors():
+        prof = load_profile(profile)
+        wanted = None if tables is None else [t.strip() for t in tables.split(",") if t.strip()]
+        run = _run_reproduce(
+            prof, out, seeds=seeds, tables=wanted, workers=workers, backend=backend, address=address, fresh=fresh
+        )
+        console.print(_timing_table(run))
+        res = run.results
+
+        n_ok, n_test = count_reproduced(res["claims"])
+        console.print(
+            f"{n_ok} of the paper's {n_test} testable claims reproduced on our simulator; "
+            f"tables and verdicts in [bold]{run.results_md}[/], every number in {run.results_json}, "
+            f"figures in {run.root / 'figures'}."
+        )
+
+
+@app.command()
+def demo(
+    out: Annotated[Path, typer.Option(help="Folder for the demo's outputs (resumed if it holds a demo run).")] = Path(
+        "demo-out"
+    ),
+    vehicle: Annotated[str, typer.Option(help="The new vehicle of the paper to adapt to.")] = "new1",
+    workers: Annotated[int | None, typer.Option(help="Worker processes (default: all cores).")] = None,
+) -> None:
+    """The main job on a built-in default: the quick profile's Table I for one new vehicle, and its latent figure."""
+    with user_errors():
+        prof = load_profile("quick")
+        if vehicle not in prof.tables["I"]:
+            raise KinofleetError(f"--vehicle {vehicle!r}: expected one of {', '.join(prof.tables['I'])}")
+        run = _run_reproduce(prof.restricted({"I": (vehicle,)}), out, workers=workers)
+        res = run.results
+        rows = {r["method"]: r for r in res["tables"]["I"]}
+        car, scratch = rows["car"], rows["scratch"]
+        nbrs = [r for m, r in rows.items() if m.startswith("neighbor-")]
+        table = Table(title=f"{vehicle}: rollout MSE on its held-out test trajectories (lower is better)")
+        for col in ("model", "latent distance", "rollout MSE ± std", "position error at 16 steps"):
+            table.add_column(col)
+        for r in res["tables"]["I"]:
+            dist = "-" if r["distance"] is None else f"{r['distance']:.4f}"
+            table.add_row(r["label"], dist, f"{r['mse']:.3f} ± {r['mse_std']:.3f}", f"{r['pos_err_m']:.3f} m")
+        console.print(table)
+        ident = res["identification"][vehicle]["conditional"]
+        p = res["profile"]
+        if ident["out_of_distribution"]:
+            found = "no training vehicle within the threshold (out of distribution; adapted anyway for the demo)"
+        else:
+            found = ", ".join(f"{n['name']} (weight {n['weight']:.2f})" for n in ident["neighbors"])
+        best = min(nbrs, key=lambda r: r["mse"]) if nbrs else None
+        if best is not None:
+            change = 1 - car["mse"] / best["mse"]
+            verdict = (
+                f"CAR's rollout error is {100 * change:.0f} % lower than its best neighbour's model"
+                if change > 0
+                else f"CAR did not improve on its best neighbour's model ({100 * -change:.0f} % higher error)"
+            )
+        else:
+            verdict = "no neighbour model to compare with"
+        console.print(
+            f"Simulated the paper's 8 training vehicles ({p['fleet']['trajectories']} trajectories of "
+            f"{p['fleet']['duration_s']:.0f} s each) and the new vehicle {vehicle}, trained the mobility encoder "
+            f"and one kinodynamics model per training vehicle (quick budget), and from {p['new']['adapt_trajectories']} "
+            f"trajectories (one minute) of {vehicle} found its mobility neighbours: {found}. {verdict} "
+            f"(From Scratch on {p['new']['scratch_trajectories']} trajectories: {scratch['mse']:.3f}). "
+            f"Results: [bold]{run.results_md}[/]; latent-space figure: [bold]{run.root / 'figures' / f'latent-{vehicle}.png'}[/]."
+        )
+
+
+@app.command()
+def version() -> None:
+    """Print the kinofleet version."""
+    console.print(__version__)

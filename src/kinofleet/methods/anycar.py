@@ -1,0 +1,52 @@
+"""AnyCar baseline: a history-conditioned Transformer pre-trained on the fleet, fine-tuned with rehearsal (paper §VI).
+
+The work is :mod:`kinofleet.baselines.anycar`; this module fits it to the method protocol. Its
+models need ``history`` transitions before a window, so they are scored from there on.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable, Mapping
+from pathlib import Path
+
+from kinofleet.baselines import anycar as baseline
+from kinofleet.errors import KinofleetError
+from kinofleet.methods.base import Adapted, CellInputs, Loaded, NewVehicle, Pretraining, without_curve
+
+name = "anycar"
+formats = (baseline.FORMAT,)
+pretraining = Pretraining(
+    label="pre-trained AnyCar",
+    profiles=baseline.PROFILES,
+    steps=lambda profile: baseline.PROFILES[profile].steps,
+    run=baseline.pretrain,
+)
+
+
+def adapt(
+    new: NewVehicle,
+    out_dir: Path,
+    *,
+    seed: int,
+    settings: None = None,
+    progress: Callable[[int], None] | None = None,
+    warn: Callable[[str], None] | None = None,
+) -> Adapted:
+    """Fine-tune the pre-trained ``new.pretrained`` (rehearsing its fleet); saved to ``out_dir``."""
+    if new.pretrained is None:
+        raise KinofleetError("AnyCar fine-tunes a pre-trained model (make one with kinofleet baseline anycar)")
+    trajs = new.transitions()
+    rec = baseline.finetune_dir(new.pretrained, trajs, out_dir, seed=seed, data=new.provenance(), progress=progress)
+    model, _ = baseline.load_anycar(out_dir)
+    return Adapted(model, rec, {"finetuning": without_curve(rec.get("finetuning") or rec.get("training"))})
+
+
+def cell(vehicle: str, params: Mapping, inputs: CellInputs) -> tuple[NewVehicle, None]:
+    """A reproduce ``anycar`` cell: fine-tune ``models/anycar-pretrain`` on ``trajectories`` trajectories."""
+    pretrained = inputs.models_dir / "anycar-pretrain"
+    return NewVehicle(inputs.new, vehicle, params["trajectories"], pretrained=pretrained), None
+
+
+def load(model_dir: Path) -> Loaded:
+    model, meta = baseline.load_anycar(model_dir)
+    return Loaded(model, meta, int(model.history))

@@ -1,0 +1,51 @@
+"""MAML baseline: first-order meta-training on the fleet, then fine-tuning on the new vehicle (paper §VI).
+
+The work is :mod:`kinofleet.baselines.maml`; this module fits it to the method protocol.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable, Mapping
+from pathlib import Path
+
+from kinofleet.baselines import maml as baseline
+from kinofleet.dynamics import FORMAT, load_model
+from kinofleet.errors import KinofleetError
+from kinofleet.methods.base import Adapted, CellInputs, Loaded, NewVehicle, Pretraining, without_curve
+
+name = "maml"
+formats = (FORMAT,)
+pretraining = Pretraining(
+    label="MAML meta-initialisation",
+    profiles=baseline.PROFILES,
+    steps=lambda profile: baseline.PROFILES[profile].meta_iterations,
+    run=baseline.pretrain,
+)
+
+
+def adapt(
+    new: NewVehicle,
+    out_dir: Path,
+    *,
+    seed: int,
+    settings: None = None,
+    progress: Callable[[int], None] | None = None,
+    warn: Callable[[str], None] | None = None,
+) -> Adapted:
+    """Fine-tune the meta-initialisation ``new.pretrained`` with its recorded settings; saved to ``out_dir``."""
+    if new.pretrained is None:
+        raise KinofleetError("MAML fine-tunes a meta-initialisation (make one with kinofleet baseline maml)")
+    trajs = new.transitions()
+    rec = baseline.finetune_dir(new.pretrained, trajs, out_dir, seed=seed, data=new.provenance(), progress=progress)
+    model, _ = load_model(out_dir)
+    return Adapted(model, rec, {"finetuning": without_curve(rec.get("finetuning") or rec.get("training"))})
+
+
+def cell(vehicle: str, params: Mapping, inputs: CellInputs) -> tuple[NewVehicle, None]:
+    """A reproduce ``maml`` cell: fine-tune ``models/maml-pretrain`` on ``trajectories`` trajectories."""
+    return NewVehicle(inputs.new, vehicle, params["trajectories"], pretrained=inputs.models_dir / "maml-pretrain"), None
+
+
+def load(model_dir: Path) -> Loaded:
+    model, meta = load_model(model_dir)
+    return Loaded(model, meta, 0)
