@@ -19,6 +19,10 @@ baseline, an analytic model. A model with a ``rollout(state0, actions)`` method 
 -> (B, H, 6) is rolled out by that method (same maths, faster); a model that predicts whole
 windows another way can score its (W, H, 6) predictions with :func:`score_predictions`.
 
+A saved model folder of any method is loaded through the method registry
+(:func:`load_scorable`) and scored on a test dataset by :func:`evaluate_folder` (what
+``kinofleet evaluate`` prints), which picks the test vehicle and the metric scales.
+
     >>> trajs = FleetDataset.open("test").transitions("new1")                 # doctest: +SKIP
     >>> score = evaluate_model(model, trajs, fleet.metric_scales)             # doctest: +SKIP
     >>> score.rollout_mse, score.rollout_mse_std, score.horizon_position_error_m  # doctest: +SKIP

@@ -16,12 +16,14 @@ from everything it depends on (its settings and the keys of the stages before it
 ``report``     ``results.md``, ``results.json`` and ``figures/`` (always re-rendered: cheap)
 =============  ==========================================================================
 
-A **cell** is one method on one new vehicle with one seed (``car@new2#s0``); cells run through a
-:mod:`kinofleet.backends` backend (local process pool or Ray), one torch thread each, and each
+A **cell** is one method on one new vehicle with one seed (``car@new2#s0``): :mod:`kinofleet.cells`
+plans the grid and runs each cell through the method registry (:mod:`kinofleet.methods`) on a
+:mod:`kinofleet.backends` backend (local process pool or Ray), one torch thread each; each
 finished cell writes its model folder and ``cells/ID.json`` atomically, so an interrupted run
 resumes at the first unfinished cell and a finished one re-renders at once. Every method is
 scored by :func:`kinofleet.evaluate.evaluate_model` on the same windows of the same held-out test
-trajectories of the new vehicle, in the training fleet's metric scales (docs/protocol.md §8). ``stages.log``
+trajectories of the new vehicle, in the training fleet's metric scales (docs/protocol.md §8).
+:func:`kinofleet.report.write_report` renders the results. ``stages.log``
 records what ran and what came from the cache; ``stages.json`` holds the keys.
 
     >>> run = reproduce(load_profile("quick"), "results")                     # doctest: +SKIP
