@@ -231,6 +231,19 @@ def build_claims(tables: dict[str, list[dict]], cells: dict | None = None) -> li
     return claims
 
 
+def best_neighbor_comparison(rows: list[dict]) -> dict:
+    """CAR against the best neighbour model in Table I rows of one vehicle (what ``kinofleet demo`` reports).
+
+    ``{"car", "scratch", "best_neighbor"}`` rows (``best_neighbor`` None without neighbour rows) and
+    ``change`` = 1 - CAR's MSE / the best neighbour's (positive: CAR is better; None without one).
+    """
+    by = {r["method"]: r for r in rows}
+    nbrs = [r for m, r in by.items() if m.startswith("neighbor-")]
+    best = min(nbrs, key=lambda r: r["mse"]) if nbrs else None
+    change = None if best is None else 1 - by["car"]["mse"] / best["mse"]
+    return {"car": by["car"], "scratch": by["scratch"], "best_neighbor": best, "change": change}
+
+
 def count_reproduced(claims: list[dict]) -> tuple[int, int]:
     """``(reproduced, testable)`` claim counts."""
     testable = [c for c in claims if c["reproduced"] is not None]

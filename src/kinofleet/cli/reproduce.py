@@ -12,7 +12,7 @@ from kinofleet import __version__
 from kinofleet.cli.common import app, console, err_console, progress_bar, stop, user_errors
 from kinofleet.errors import KinofleetError
 from kinofleet.experiments import load_profile
-from kinofleet.report import count_reproduced
+from kinofleet.report import best_neighbor_comparison, count_reproduced
 from kinofleet.reproduce import reproduce as run_reproduce
 
 
@@ -96,9 +96,7 @@ def demo(
             raise KinofleetError(f"--vehicle {vehicle!r}: expected one of {', '.join(prof.tables['I'])}")
         run = _run_reproduce(prof.restricted({"I": (vehicle,)}), out, workers=workers)
         res = run.results
-        rows = {r["method"]: r for r in res["tables"]["I"]}
-        car, scratch = rows["car"], rows["scratch"]
-        nbrs = [r for m, r in rows.items() if m.startswith("neighbor-")]
+        cmp = best_neighbor_comparison(res["tables"]["I"])
         table = Table(title=f"{vehicle}: rollout MSE on its held-out test trajectories (lower is better)")
         for col in ("model", "latent distance", "rollout MSE ± std", "position error at 16 steps"):
             table.add_column(col)
@@ -112,9 +110,8 @@ def demo(
             found = "no training vehicle within the threshold (out of distribution; adapted anyway for the demo)"
         else:
             found = ", ".join(f"{n['name']} (weight {n['weight']:.2f})" for n in ident["neighbors"])
-        best = min(nbrs, key=lambda r: r["mse"]) if nbrs else None
-        if best is not None:
-            change = 1 - car["mse"] / best["mse"]
+        change = cmp["change"]
+        if change is not None:
             verdict = (
                 f"CAR's rollout error is {100 * change:.0f} % lower than its best neighbour's model"
                 if change > 0
@@ -127,7 +124,7 @@ def demo(
             f"{p['fleet']['duration_s']:.0f} s each) and the new vehicle {vehicle}, trained the mobility encoder "
             f"and one kinodynamics model per training vehicle (quick budget), and from {p['new']['adapt_trajectories']} "
             f"trajectories (one minute) of {vehicle} found its mobility neighbours: {found}. {verdict} "
-            f"(From Scratch on {p['new']['scratch_trajectories']} trajectories: {scratch['mse']:.3f}). "
+            f"(From Scratch on {p['new']['scratch_trajectories']} trajectories: {cmp['scratch']['mse']:.3f}). "
             f"Results: [bold]{run.results_md}[/]; latent-space figure: [bold]{run.root / 'figures' / f'latent-{vehicle}.png'}[/]."
         )
 
