@@ -25,8 +25,9 @@ import time
 import numpy as np
 import torch
 
-from kinofleet.adaptation import AdaptationConfig, GradientProjector, NeighborData, adapt
+from kinofleet.adaptation import AdaptationConfig, NeighborData, adapt
 from kinofleet.dynamics import KinodynamicsConfig, KinodynamicsModel
+from kinofleet.gem import GradientProjector
 from kinofleet.simulator import simulate_fleet
 from kinofleet.transitions import Normalization, trajectory_transitions
 from kinofleet.vehicle import PAPER_NEW, PAPER_TRAIN

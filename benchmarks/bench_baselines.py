@@ -29,8 +29,8 @@ import torch
 
 from kinofleet.baselines import anycar, maml
 from kinofleet.dataset import FleetDataset, add_vehicles, simulated_vehicles
-from kinofleet.dynamics import TrainConfig, train_model
 from kinofleet.simulator import simulate_fleet
+from kinofleet.supervised import TrainConfig, train_model
 from kinofleet.vehicle import PAPER_NEW, PAPER_TRAIN
 
 

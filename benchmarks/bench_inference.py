@@ -21,8 +21,9 @@ import time
 import numpy as np
 import torch
 
-from kinofleet.dynamics import KinodynamicsConfig, KinodynamicsModel, torch_threads
+from kinofleet.dynamics import KinodynamicsConfig, KinodynamicsModel
 from kinofleet.simulator import simulate_fleet
+from kinofleet.training import torch_threads
 from kinofleet.transitions import Normalization, make_windows, trajectory_transitions
 from kinofleet.vehicle import PAPER_TRAIN
 

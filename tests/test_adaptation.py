@@ -11,7 +11,6 @@ import torch
 
 from kinofleet.adaptation import (
     AdaptationConfig,
-    GradientProjector,
     NeighborData,
     WeightedBatchSampler,
     adapt,
@@ -21,9 +20,12 @@ from kinofleet.adaptation import (
     uniform_neighbors,
     weighted_loss,
 )
-from kinofleet.dynamics import KinodynamicsConfig, KinodynamicsModel, WindowStore, rollout_sample_losses
+from kinofleet.dynamics import KinodynamicsConfig, KinodynamicsModel, rollout_sample_losses
 from kinofleet.errors import KinofleetError
+from kinofleet.gem import FlatAdam, GradientProjector
+from kinofleet.supervised import TrainConfig, train_model
 from kinofleet.transitions import Normalization
+from kinofleet.windows import WindowStore
 
 
 # --- gradient projection ----------------------------------------------------------------------
@@ -258,7 +260,6 @@ def test_bad_adaptation_input_is_a_user_error(small_fleet):
 def test_adapted_model_beats_the_untouched_nearest_neighbour(adapt_dirs):
     """Seeded, bounded: neighbour models of a light and a heavy vehicle, a new vehicle between them."""
     from kinofleet.dataset import FleetDataset
-    from kinofleet.dynamics import TrainConfig, train_model
     from kinofleet.evaluate import evaluate_model
 
     fleet, new, test = (FleetDataset.open(adapt_dirs[k]) for k in ("fleet", "new", "test"))
@@ -289,8 +290,6 @@ def test_adapted_model_beats_the_untouched_nearest_neighbour(adapt_dirs):
 def test_flat_adam_equals_torch_adam_and_projects_the_update():
     import copy
 
-    from kinofleet.adaptation import FlatAdam
-
     torch.manual_seed(0)
     norm = Normalization(*(np.zeros(4), np.ones(4), np.zeros(2), np.ones(2), np.zeros(6), np.ones(6)))
     a = KinodynamicsModel(KinodynamicsConfig(dropout=0.0), norm).eval()
@@ -312,8 +311,9 @@ def test_flat_adam_equals_torch_adam_and_projects_the_update():
     G = torch.randn(3, len(flat.params), generator=gen, dtype=torch.float64)
     flat.grad.copy_(-G.sum(0).float())  # a gradient that conflicts with the constraints
     before = flat.params.clone()
-    assert flat.step(GradientProjector(G)) is True
-    update = (before - flat.params).double() / flat.lr  # the direction actually subtracted
+    flat.projector = GradientProjector(G)
+    assert flat.step() is True
+    update = (before - flat.params).double() / flat.param_groups[0]["lr"]  # the direction actually subtracted
     assert (G @ update >= -1e-4 * G.norm() * update.norm()).all()
 
 

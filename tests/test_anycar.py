@@ -10,24 +10,13 @@ import numpy as np
 import pytest
 import torch
 
-from kinofleet.baselines.anycar import (
-    CONFIG_FILE,
-    FORMAT,
-    PROFILES,
-    WEIGHTS_FILE,
-    AnyCarConfig,
-    AnyCarModel,
-    HistoryWindowStore,
-    _lr_factor,
-    finetune_dir,
-    finetune_split,
-    load_anycar,
-    pretrain,
-    store_loss,
-)
+from kinofleet.baselines.anycar import PROFILES, finetune_dir, finetune_split, pretrain, store_loss
+from kinofleet.baselines.anycar_model import FORMAT, AnyCarConfig, AnyCarModel, HistoryWindowStore, load_anycar
+from kinofleet.checkpoints import CONFIG_FILE, WEIGHTS_FILE
 from kinofleet.dataset import FleetDataset
 from kinofleet.errors import KinofleetError
 from kinofleet.evaluate import evaluate_model, score_predictions
+from kinofleet.training import warmup_schedule
 from kinofleet.transitions import Normalization, Transitions, make_windows
 
 TINY = AnyCarConfig(
@@ -194,6 +183,10 @@ def test_finetune_split_holds_out_without_target_overlap(small_fleet):
 
 def test_learning_rate_warms_up_then_follows_cosine():
     cfg = TINY.replace(steps=120, warmup_steps=20)
+
+    def _lr_factor(step, cfg):
+        return warmup_schedule(1.0, cfg.steps, cfg.warmup_steps, cfg.schedule)(step)
+
     assert _lr_factor(1, cfg) == pytest.approx(1 / 20) and _lr_factor(20, cfg) == pytest.approx(1.0)
     assert _lr_factor(70, cfg) == pytest.approx(0.5)  # halfway through the decay
     assert _lr_factor(120, cfg) == pytest.approx(0.0, abs=1e-12)

@@ -42,7 +42,8 @@ def new_dirs(tmp_path_factory) -> dict[str, Path]:
 def tiny_kb(small_fleet_dir, tmp_path_factory) -> Path:
     """A knowledge base of the two-vehicle fleet: a barely trained encoder and two small models."""
     kbm = pytest.importorskip("kinofleet.knowledge_base")
-    from kinofleet.dynamics import TrainConfig, train_fleet_models
+    from kinofleet.fleet_models import train_fleet_models
+    from kinofleet.supervised import TrainConfig
 
     out = tmp_path_factory.mktemp("kb") / "kb"
     cfg = TrainConfig(steps=20, batch_size=16, eval_every=10)

@@ -8,22 +8,14 @@ import numpy as np
 import pytest
 import torch
 
-from kinofleet.dynamics import (
-    CONFIG_FILE,
-    WEIGHTS_FILE,
-    KinodynamicsConfig,
-    KinodynamicsModel,
-    TrainConfig,
-    WindowStore,
-    flat_grad_buffer,
-    load_model,
-    rollout_sample_losses,
-    split_trajectories,
-    train_fleet_models,
-    train_model,
-)
+from kinofleet.checkpoints import CONFIG_FILE, WEIGHTS_FILE
+from kinofleet.dynamics import KinodynamicsConfig, KinodynamicsModel, load_model, rollout_sample_losses
 from kinofleet.errors import KinofleetError
+from kinofleet.fleet_models import train_fleet_models
+from kinofleet.supervised import TrainConfig, train_model
+from kinofleet.training import BestWeights, flat_grad_buffer
 from kinofleet.transitions import Normalization, make_windows, next_state
+from kinofleet.windows import WindowStore, split_trajectories
 
 
 def _model(trajs, seed=0, **cfg) -> KinodynamicsModel:
@@ -260,8 +252,6 @@ def test_fleet_models_are_identical_for_any_worker_count_and_a_killed_worker(sma
 
 
 def test_best_weights_keeps_the_best_state_and_counts_patience():
-    from kinofleet.dynamics import BestWeights
-
     net = torch.nn.Linear(2, 1)
     best = BestWeights(patience=2)
     for step, (loss, w) in enumerate([(3.0, 1.0), (2.0, 2.0), (2.5, 3.0), (2.0, 4.0)], start=1):

@@ -11,28 +11,23 @@ import pytest
 import torch
 from typer.testing import CliRunner
 
-from kinofleet.baselines.maml import (
-    PROFILES,
-    MAMLConfig,
+from kinofleet.baselines.maml import PROFILES, MAMLConfig, finetune, finetune_dir, finetune_split, meta_train, pretrain
+from kinofleet.baselines.maml_functional import (
     RolloutLoss,
     adapted_query_loss,
-    finetune,
-    finetune_dir,
-    finetune_split,
     inner_adapt,
     meta_gradient,
     meta_learning_copy,
     meta_loss,
-    meta_train,
-    pretrain,
     split_state,
     task_loss,
 )
 from kinofleet.cli import app
-from kinofleet.dynamics import KinodynamicsConfig, KinodynamicsModel, WindowStore, evaluate_loss, load_model
+from kinofleet.dynamics import KinodynamicsConfig, KinodynamicsModel, evaluate_loss, load_model
 from kinofleet.errors import KinofleetError
 from kinofleet.evaluate import evaluate_model
 from kinofleet.transitions import Normalization, Transitions
+from kinofleet.windows import WindowStore
 
 TINY_NET = KinodynamicsConfig(branch_widths=(4, 8), head_widths=(8, 4), dropout=0.0)
 H = 4  # horizon of the hand-built batches

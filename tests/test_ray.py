@@ -125,8 +125,10 @@ def test_fleet_models_on_ray_equal_local(ray_cluster, local_fleet, tmp_path):
     import numpy as np
     from safetensors.numpy import load_file
 
+    from kinofleet.checkpoints import WEIGHTS_FILE
     from kinofleet.dataset import FleetDataset
-    from kinofleet.dynamics import WEIGHTS_FILE, TrainConfig, train_fleet_models
+    from kinofleet.fleet_models import train_fleet_models
+    from kinofleet.supervised import TrainConfig
 
     fleet, cfg = FleetDataset.open(local_fleet), TrainConfig(steps=12, batch_size=8, eval_every=6)
     local = train_fleet_models(fleet, tmp_path / "local", seed=2, workers=2, config=cfg)

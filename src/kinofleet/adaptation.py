@@ -47,19 +47,12 @@ import numpy as np
 import torch
 from torch import Tensor
 
-from kinofleet.dynamics import (
-    HORIZON,
-    BestWeights,
-    KinodynamicsConfig,
-    KinodynamicsModel,
-    WindowStore,
-    flat_grad_buffer,
-    rollout_sample_losses,
-    torch_seed,
-    torch_threads,
-)
+from kinofleet.dynamics import KinodynamicsConfig, KinodynamicsModel, rollout_sample_losses
 from kinofleet.errors import KinofleetError
+from kinofleet.gem import FlatAdam, GradientProjector
+from kinofleet.training import Evaluation, FitSettings, Task, cosine_schedule, fit, torch_seed
 from kinofleet.transitions import Normalization, Transitions
+from kinofleet.windows import HORIZON, WindowStore
 
 # Defaults chosen by leave-one-vehicle-out on the training fleet (docs/decisions.md).
 DEFAULT_STEPS = 2000
@@ -182,111 +175,6 @@ def weighted_loss(sample_losses: Tensor, weights: Tensor) -> Tensor:
     return sample_losses @ weights
 
 
-# --- gradient regulation --------------------------------------------------------------------
-class GradientProjector:
-    """GEM-style projection of a training gradient onto the gradients that do not conflict with
-    any constraint (paper §III-D; Lopez-Paz & Ranzato, "Gradient Episodic Memory", 2017).
-
-    With constraint gradients ``G`` (K, P), a gradient ``g`` with ``G g >= 0`` is left unchanged;
-    otherwise it becomes ``g~ = g + G^T v``, the solution of ``min ||g~ - g||² s.t. G g~ >= 0``,
-    where ``v >= 0`` solves the dual ``min_v ||G^T v + g||²`` — a non-negative least-squares
-    problem. It is solved in the K-dimensional form ``||A v - b||`` with ``A^T A = G G^T`` (from an
-    eigendecomposition of the Gram matrix, computed once per refresh) and ``A^T b = -G g``, so a
-    projection costs one (K, P) product, a K×K ``nnls`` and one (P,) update.
-
-        >>> proj = GradientProjector(torch.stack([c1, c2, c3]))   # doctest: +SKIP
-        >>> changed = proj.project_(flat_grad)                     # in place; True if projected
-    """
-
-    def __init__(self, constraints: Tensor | np.ndarray | None = None, rank_tol: float = 1e-10) -> None:
-        self.rank_tol = rank_tol
-        self.checked = 0
-        self.projected = 0
-        self.G: Tensor | None = None
-        if constraints is not None:
-            self.set_constraints(constraints)
-
-    def set_constraints(self, constraints: Tensor | np.ndarray) -> None:
-        """Constraint gradients (K, P), e.g. one per new-vehicle trajectory."""
-        G = torch.as_tensor(constraints).detach().to(torch.float64)
-        if G.ndim != 2 or G.shape[0] < 1:
-            raise ValueError(f"constraints must be a (K, P) matrix with K >= 1, got {tuple(G.shape)}")
-        self.G = G  # (K, P)
-        gram = (G @ G.T).numpy()  # (K, K)
-        lam, u = np.linalg.eigh(gram)
-        keep = lam > self.rank_tol * max(float(lam.max()), 1e-300)
-        lam, u = lam[keep], u[:, keep]  # rank-r part: gram = u diag(lam) u^T
-        self._A = np.sqrt(lam)[:, None] * u.T  # (r, K): A^T A = gram
-        self._B = u.T / np.sqrt(lam)[:, None]  # (r, K): b = -B q gives A^T b = -q for q in range(gram)
-
-    def dots(self, g: Tensor) -> Tensor:
-        """``G g`` (K,) in float64."""
-        return self.G @ g.to(torch.float64)
-
-    def dual(self, q: np.ndarray) -> np.ndarray:
-        """``v >= 0`` minimising ``||G^T v + g||²`` given ``q = G g`` (K,)."""
-        from scipy.optimize import nnls
-
-        if len(self._A) == 0:  # every constraint is the zero vector: nothing to satisfy
-            return np.zeros(len(q))
-        v, _ = nnls(self._A, -self._B @ q)
-        return v
-
-    def project(self, g: Tensor) -> Tensor:
-        """The projected copy of ``g`` (P,) (``g`` itself if it conflicts with no constraint)."""
-        q = self.dots(g)
-        self.checked += 1
-        if bool((q >= 0).all()):
-            return g
-        self.projected += 1
-        v = torch.as_tensor(self.dual(q.numpy()))
-        return (g.to(torch.float64) + self.G.T @ v).to(g.dtype)
-
-    def project_(self, g: Tensor) -> bool:
-        """Project ``g`` (P,) in place; returns whether it was changed."""
-        out = self.project(g)
-        if out is g:
-            return False
-        g.copy_(out)
-        return True
-
-
-class FlatAdam:
-    """Adam on the model's parameters as one flat vector, with a slot to project the update.
-
-    The same arithmetic as ``torch.optim.Adam`` (bias-corrected moments, ``eps`` outside the square
-    root). GEM's guarantee — a first-order non-increase of every constraint loss — holds for the
-    step actually taken, so with ``projection="update"`` the projector acts on Adam's step
-    ``m_hat / (sqrt(v_hat) + eps)`` instead of on the raw gradient, whose direction Adam's
-    per-parameter scaling would change again. The model's parameters become views of
-    :attr:`params` and their gradients views of :attr:`grad`.
-    """
-
-    def __init__(self, model: torch.nn.Module, lr: float, betas=(0.9, 0.999), eps: float = 1e-8) -> None:
-        params = [p for p in model.parameters() if p.requires_grad]
-        self.params = torch.cat([p.detach().reshape(-1) for p in params])  # (P,)
-        offset = 0
-        for p in params:
-            p.data = self.params[offset : offset + p.numel()].view_as(p)
-            offset += p.numel()
-        self.grad = flat_grad_buffer(model)  # (P,)
-        self.m = torch.zeros_like(self.params)
-        self.v = torch.zeros_like(self.params)
-        self.lr, self.betas, self.eps, self.t = lr, betas, eps, 0
-
-    def step(self, projector: GradientProjector | None = None) -> bool:
-        """One Adam step from :attr:`grad`; returns whether ``projector`` changed the update."""
-        b1, b2 = self.betas
-        self.t += 1
-        self.m.mul_(b1).add_(self.grad, alpha=1 - b1)
-        self.v.mul_(b2).addcmul_(self.grad, self.grad, value=1 - b2)
-        denom = (self.v / (1 - b2**self.t)).sqrt_().add_(self.eps)
-        update = self.m.div(denom).div_(1 - b1**self.t)  # (P,): the step is -lr * update
-        projected = projector.project_(update) if projector is not None else False
-        self.params.sub_(update, alpha=self.lr)
-        return projected
-
-
 # --- adaptation -----------------------------------------------------------------------------
 def _per_trajectory_losses(model: KinodynamicsModel, store: WindowStore, n_traj: int) -> Tensor:
     """Rollout loss of each trajectory (mean over its windows) of ``store``: (K,), with grad."""
@@ -347,7 +235,7 @@ def adapt(
     new model (``model_config``, default the paper's architecture for the data's state kind) is
     initialised with normalisation fitted on the aggregated data. ``new_trajectories`` (the few
     trajectories of the new vehicle, one constraint each) must be of the same state kind.
-    Runs on ``threads`` torch threads (:func:`kinofleet.dynamics.torch_threads`); deterministic for a
+    Runs on ``threads`` torch threads (:func:`kinofleet.training.torch_threads`); deterministic for a
     given ``seed`` and thread count; the caller's global torch RNG is untouched. ``progress(n)``
     gets step counts; ``on_checkpoint(step, model)`` (research hook, e.g. a held-out score for a
     leave-one-vehicle-out curve) is called at every refresh point and what it returns is added to
@@ -357,127 +245,62 @@ def adapt(
     neighbors = list(neighbors)
     new_trajectories = list(new_trajectories)
     _check_inputs(neighbors, new_trajectories, config, initial_model)
-    state_dim = new_trajectories[0].states.shape[1]
     k_nb = len(neighbors)
     weights = np.array([n.weight for n in neighbors], dtype=np.float64)
     weights = weights / weights.sum()
     uniform = np.full(k_nb, 1.0 / k_nb)
 
-    # 1. weighted dataset aggregation
+    # 1. weighted dataset aggregation; D_new is one more group, after the neighbours, if in the loss
     rng = np.random.default_rng(np.random.SeedSequence([seed, 2]))
-    chosen = aggregate(
-        [len(n.trajectories) for n in neighbors], weights if config.weighted_aggregation else uniform, rng
-    )
+    sizes = [len(n.trajectories) for n in neighbors]
+    chosen = aggregate(sizes, weights if config.weighted_aggregation else uniform, rng)
     agg = [[n.trajectories[i] for i in idx] for n, idx in zip(neighbors, chosen)]
     lam = config.new_data_weight
-    groups = agg + [new_trajectories] if lam > 0 else agg  # D_new: one more group, after the neighbours
-    k_g = len(groups)
+    groups = agg + [new_trajectories] if lam > 0 else agg
     flat_agg = [t for group in agg for t in group]
+    norm = initial_model.normalization if config.warm_start else Normalization.fit(flat_agg)
+    store = WindowStore.build([t for g in groups for t in g], norm, config.horizon)
+    ranges = _group_ranges(store, [len(g) for g in groups])
+    if any(hi <= lo for lo, hi in ranges[:k_nb]):
+        empty = [n.name for n, (lo, hi) in zip(neighbors, ranges) if hi <= lo]
+        raise KinofleetError(f"neighbour(s) {', '.join(empty)} have no {config.horizon}-step window in their data")
+    if config.batch_size < len(groups):
+        raise KinofleetError(f"--batch {config.batch_size} is smaller than the {len(groups)} mini-batches of a step")
 
-    gen = torch.Generator().manual_seed(torch_seed(seed, 4))
-    with torch.random.fork_rng(devices=[]), torch_threads(threads):
-        torch.manual_seed(torch_seed(seed, 3))  # cold-start initial weights and dropout masks
+    # 2. weighted loss: each group's mini-batch size and loss coefficient
+    coefs = weights if config.weighted_loss else uniform
+    batch_counts, loss_coefs = _batch_plan(config.batch_size, [hi - lo for lo, hi in ranges[:k_nb]], coefs, lam)
+
+    # 3. gradient regulation: the new vehicle's trajectories, one constraint each
+    new_store = WindowStore.build(new_trajectories, norm, config.horizon)
+    projector = GradientProjector() if config.gradient_regulation else None
+
+    def build(gen: torch.Generator) -> Task:
         if config.warm_start:
             model = copy.deepcopy(initial_model)
-            warm_from = neighbors[int(np.argmax(weights))].name  # the caller passes this neighbour's model
-        else:
-            model = KinodynamicsModel(
-                model_config or KinodynamicsConfig(state_dim=state_dim), Normalization.fit(flat_agg)
-            )
-            warm_from = None
-        norm = model.normalization
-        store = WindowStore.build([t for g in groups for t in g], norm, config.horizon)
-        # window range of each group in the store (trajectories are concatenated group by group)
-        owner = np.repeat(np.arange(k_g), [len(g) for g in groups])[store.window_traj.numpy()]
-        bounds = np.searchsorted(owner, np.arange(k_g + 1))
-        ranges = [(int(bounds[i]), int(bounds[i + 1])) for i in range(k_g)]
-        if any(hi <= lo for lo, hi in ranges[:k_nb]):
-            empty = [n.name for n, (lo, hi) in zip(neighbors, ranges) if hi <= lo]
-            raise KinofleetError(f"neighbour(s) {', '.join(empty)} have no {config.horizon}-step window in their data")
-        if config.batch_size < k_g:
-            raise KinofleetError(f"--batch {config.batch_size} is smaller than the {k_g} mini-batches of a step")
-        shares = np.array([hi - lo for lo, hi in ranges[:k_nb]], dtype=np.float64)
-        coefs = weights if config.weighted_loss else uniform
-        if lam > 0:  # neighbours share (1 - lam) of the batch and of the loss, D_new the rest
-            n_new_b = min(config.batch_size - k_nb, max(1, round(lam * config.batch_size)))
-            batch_counts = np.append(largest_remainder(config.batch_size - n_new_b, shares, minimum=1), n_new_b)
-            sampler = WeightedBatchSampler(ranges, batch_counts, np.append((1 - lam) * coefs, lam), gen)
-        else:
-            batch_counts = largest_remainder(config.batch_size, shares, minimum=1)
-            sampler = WeightedBatchSampler(ranges, batch_counts, coefs, gen)
-
-        # 3. gradient regulation: the new vehicle's trajectories, one constraint each
-        new_store = WindowStore.build(new_trajectories, norm, config.horizon)
-        n_new = len(new_trajectories)
-        projector = GradientProjector() if config.gradient_regulation else None
-
+        else:  # initial weights from the seeded RNG
+            state_dim = new_trajectories[0].states.shape[1]
+            model = KinodynamicsModel(model_config or KinodynamicsConfig(state_dim=state_dim), norm)
         model.train()
-        cosine = config.lr_schedule == "cosine"
-        flat_adam = config.projection == "update"
-        if flat_adam:
-            opt = FlatAdam(model, config.lr)
-            grad = opt.grad
-        else:
-            opt = torch.optim.Adam(model.parameters(), lr=config.lr, fused=True)
-            grad = flat_grad_buffer(model)
-        best = BestWeights(patience=config.patience, keep_weights=config.select_best)
-        curve: list[dict] = []
-        running, n_run, n_proj, reported = 0.0, 0, 0, 0
-        step = 0
+        sampler = WeightedBatchSampler(ranges, batch_counts, loss_coefs, gen)
 
-        def checkpoint(step: int) -> bool:
-            """Refresh point: D_new losses (and constraints); returns True to stop early."""
-            nonlocal running, n_run, n_proj
-            if projector is not None and step < config.steps:
-                G, losses = constraint_gradients(model, new_store, n_new)
-                projector.set_constraints(G)
-            else:
-                losses = new_data_losses(model, new_store, n_new)
-            new_loss = float(losses.mean())
-            point = {"step": step, "new_loss": new_loss, "new_losses": [float(x) for x in losses]}
-            if n_run:
-                point["train_loss"] = running / n_run
-                point["projected_fraction"] = n_proj / n_run
-            if on_checkpoint is not None:
-                with torch.random.fork_rng(devices=[]):  # the hook cannot disturb the dropout stream
-                    point.update(on_checkpoint(step, model) or {})
-            model.train()
-            curve.append(point)
-            running, n_run, n_proj = 0.0, 0, 0
-            best.update(step, new_loss, model)
-            return best.exhausted
+        def loss() -> Tensor:
+            return weighted_loss(rollout_sample_losses(model, *store.gather(sampler.sample())), sampler.weights)
 
-        for step in range(config.steps):
-            if step % config.refresh_every == 0 and checkpoint(step):
-                break
-            if cosine:
-                lr = 0.5 * config.lr * (1.0 + math.cos(math.pi * step / config.steps))
-                if flat_adam:
-                    opt.lr = lr
-                else:
-                    opt.param_groups[0]["lr"] = lr
-            losses = rollout_sample_losses(model, *store.gather(sampler.sample()))  # (B,)
-            loss = weighted_loss(losses, sampler.weights)
-            grad.zero_()
-            loss.backward()
-            if flat_adam:
-                n_proj += opt.step(projector)
-            else:
-                if projector is not None:
-                    n_proj += projector.project_(grad)
-                opt.step()
-            running += float(loss.detach())
-            n_run += 1
-            if progress and (step + 1) % config.refresh_every == 0:
-                progress(step + 1 - reported)
-                reported = step + 1
-        else:
-            step = config.steps
-            checkpoint(step)
-        if progress and step > reported:
-            progress(step - reported)
-    steps_run = step
-    best.restore(model)  # keeps no weights unless config.select_best
+        refresh = RefreshPoint(model, new_store, len(new_trajectories), projector, config.steps, on_checkpoint)
+        if config.projection == "update":  # GR acts on Adam's step
+            opt = FlatAdam(model, config.lr, projector=projector)
+            return Task(model, opt, refresh, loss=loss, grad=opt.grad)
+        opt = torch.optim.Adam(model.parameters(), lr=config.lr, fused=True)
+        return Task(model, opt, refresh, loss=loss, transform=None if projector is None else projector.project_)
+
+    settings = FitSettings(
+        steps=config.steps, eval_every=config.refresh_every, seed=torch_seed(seed, 3), batch_seed=torch_seed(seed, 4),
+        threads=threads, schedule=cosine_schedule(config.lr, config.steps) if config.lr_schedule == "cosine" else None,
+        evaluate_start=True, patience=config.patience, keep_best=config.select_best,
+    )  # fmt: skip
+    fitted = fit(build, settings, progress=progress)
+    model, best, steps_run = fitted.module, fitted.best, fitted.steps_run
     model.eval()
     record = {
         "adaptation": {
@@ -490,7 +313,7 @@ def adapt(
                 "GR": config.gradient_regulation,
                 "warm_start": config.warm_start,
             },
-            "warm_start_from": warm_from if config.warm_start else None,
+            "warm_start_from": neighbors[int(np.argmax(weights))].name if config.warm_start else None,
             "neighbors": [
                 {
                     "name": n.name,
@@ -502,7 +325,7 @@ def adapt(
                 }
                 for n, w, c, idx, b in zip(neighbors, weights, coefs, chosen, batch_counts)
             ],
-            "new_trajectories": n_new,
+            "new_trajectories": len(new_trajectories),
             "new_data_in_loss": None if lam == 0 else {"weight": lam, "batch_windows": int(batch_counts[-1])},
             "steps_run": steps_run,
             "best_step": best.step if config.select_best else steps_run,
@@ -511,10 +334,65 @@ def adapt(
             if projector is None
             else {"checked": projector.checked, "projected": projector.projected},
             "wall_s": time.perf_counter() - t0,
-            "curve": curve,
+            "curve": fitted.curve,
         }
     }
     return AdaptationResult(model, record)
+
+
+def _group_ranges(store: WindowStore, group_sizes: Sequence[int]) -> list[tuple[int, int]]:
+    """Window range ``[lo, hi)`` of each group of the store (its trajectories concatenated group by group)."""
+    k = len(group_sizes)
+    owner = np.repeat(np.arange(k), group_sizes)[store.window_traj.numpy()]
+    bounds = np.searchsorted(owner, np.arange(k + 1))
+    return [(int(bounds[i]), int(bounds[i + 1])) for i in range(k)]
+
+
+def _batch_plan(batch_size: int, shares: Sequence[int], coefs: np.ndarray, lam: float) -> tuple[np.ndarray, np.ndarray]:
+    """Windows per mini-batch (by the neighbours' window ``shares``, at least one each) and loss
+    coefficients; with ``lam > 0`` the neighbours share ``1 - lam`` of both and D_new the rest."""
+    shares = np.asarray(shares, dtype=np.float64)
+    if lam == 0:
+        return largest_remainder(batch_size, shares, minimum=1), coefs
+    n_new = min(batch_size - len(shares), max(1, round(lam * batch_size)))
+    counts = np.append(largest_remainder(batch_size - n_new, shares, minimum=1), n_new)
+    return counts, np.append((1 - lam) * coefs, lam)
+
+
+class RefreshPoint:
+    """CAR's evaluation every ``refresh_every`` steps (paper §III-D), as :func:`kinofleet.training.fit` calls it.
+
+    Measures the loss of each new-vehicle trajectory (eval mode), the score by which the best
+    parameters are kept, and, with gradient regulation, refreshes the projector's constraints
+    with their gradients (not at the last step: no step follows). The curve point also records
+    the mean training loss and the share of projected steps since the previous refresh, and what
+    ``on_checkpoint(step, model)`` returns (run under a forked RNG: it cannot disturb dropout).
+    """
+
+    def __init__(self, model, new_store, n_new, projector, steps, on_checkpoint) -> None:
+        self.model, self.new_store, self.n_new, self.projector = model, new_store, n_new, projector
+        self.steps, self.on_checkpoint = steps, on_checkpoint
+        self.projected = 0  # the projector's count at the previous refresh
+
+    def __call__(self, step: int, losses: list[float]) -> Evaluation:
+        model, projector = self.model, self.projector
+        if projector is not None and step < self.steps:
+            G, per_traj = constraint_gradients(model, self.new_store, self.n_new)
+            projector.set_constraints(G)
+        else:
+            per_traj = new_data_losses(model, self.new_store, self.n_new)
+        new_loss = float(per_traj.mean())
+        point = {"step": step, "new_loss": new_loss, "new_losses": [float(x) for x in per_traj]}
+        if losses:
+            done = 0 if projector is None else projector.projected
+            point["train_loss"] = sum(losses) / len(losses)
+            point["projected_fraction"] = (done - self.projected) / len(losses)
+            self.projected = done
+        if self.on_checkpoint is not None:
+            with torch.random.fork_rng(devices=[]):
+                point.update(self.on_checkpoint(step, model) or {})
+        model.train()
+        return Evaluation(point, new_loss)
 
 
 def _check_inputs(neighbors, new_trajectories, config: AdaptationConfig, initial_model) -> None:

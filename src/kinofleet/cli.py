@@ -413,7 +413,7 @@ def build_kb(
             )
 
         def train_models(ds, tmp: Path) -> None:
-            from kinofleet.dynamics import train_fleet_models
+            from kinofleet.fleet_models import train_fleet_models
 
             progress.update(task, completed=total)
             mtask = progress.add_task("vehicle models", total=len(ds.names))
@@ -576,7 +576,8 @@ def train(
     """Train a kinodynamics model on one vehicle's data (From Scratch baseline, neighbour models)."""
     with user_errors():
         from kinofleet.dataset import FleetDataset
-        from kinofleet.dynamics import TrainConfig, train_vehicle
+        from kinofleet.fleet_models import train_vehicle
+        from kinofleet.supervised import TrainConfig
 
         extended = _parse_state(state)
         _positive(steps, "--steps")

@@ -23,11 +23,8 @@ one-line message naming the file and field.
 from __future__ import annotations
 
 import hashlib
-import json
 import math
-import os
 import shutil
-import tempfile
 from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -35,6 +32,7 @@ from pathlib import Path
 import numpy as np
 
 from kinofleet import __version__
+from kinofleet.checkpoints import atomic_write_bytes, atomic_write_json, read_versioned_json
 from kinofleet.errors import KinofleetError
 from kinofleet.schema import COLUMNS, FLOAT_COLUMNS, INDEX_COLUMNS, NAN_ALLOWED, RATE_HZ
 from kinofleet.transitions import (
@@ -50,50 +48,6 @@ FORMAT = "kinofleet-fleet"
 FORMAT_VERSION = 1
 META_FILE = "fleet.json"
 VEHICLE_DIR = "vehicles"
-
-
-# --- atomic writes ------------------------------------------------------------------------------
-def atomic_write_bytes(path: Path, data: bytes) -> None:
-    """Write ``data`` to ``path`` through a temporary file in the same folder and a rename."""
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-    try:
-        with os.fdopen(fd, "wb") as f:
-            f.write(data)
-            f.flush()
-            os.fsync(f.fileno())
-        umask = os.umask(0)
-        os.umask(umask)
-        os.chmod(tmp, 0o666 & ~umask)  # mkstemp creates 0600; give the file normal permissions
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
-
-
-def atomic_write_json(path: Path, obj: dict) -> None:
-    atomic_write_bytes(path, (json.dumps(obj, indent=2) + "\n").encode())
-
-
-def read_versioned_json(path: Path, fmt: str, version: int, *, reads: str = "format_version", hint: str = "") -> dict:
-    """Read a JSON object whose ``format`` must be ``fmt`` and ``format_version`` ``version``.
-
-    Every self-describing file of kinofleet (fleet.json, a knowledge-base manifest, a model
-    config) is opened through here, so all report bad files with the same one-line errors.
-    """
-    try:
-        meta = json.loads(path.read_text())
-    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as e:
-        raise KinofleetError(f"{path}: not valid JSON ({e})") from None
-    if not isinstance(meta, dict) or meta.get("format") != fmt:
-        raise KinofleetError(f"{path}: field 'format' must be {fmt!r}")
-    found = meta.get("format_version")
-    if found != version:
-        raise KinofleetError(
-            f"{path}: format_version {found!r} is not supported; this kinofleet ({__version__}) reads "
-            f"{reads} {version}{hint}"
-        )
-    return meta
 
 
 # --- tables -------------------------------------------------------------------------------------
@@ -479,15 +433,6 @@ def _entry_json(v: NewVehicle, file: str, data: bytes) -> dict:
         size=len(data),
         sha256=hashlib.sha256(data).hexdigest(),
     ).to_json()
-
-
-def read_json_or_empty(path: str | Path) -> dict:
-    """A JSON object from ``path``, or ``{}`` when it is missing or unreadable (caches, logs)."""
-    try:
-        data = json.loads(Path(path).read_text())
-    except (OSError, ValueError):
-        return {}
-    return data if isinstance(data, dict) else {}
 
 
 def simulation_source(seed: int, duration: float) -> dict:

@@ -1,4 +1,4 @@
-"""Kinodynamics model ``f_θ(s_t, u_t) -> y_t``, its H-step rollout, trainer and checkpoints
+"""Kinodynamics model ``f_θ(s_t, u_t) -> y_t``, its H-step rollout, rollout loss and model folder
 (paper §IV-C, docs/protocol.md §6).
 
 The network (:class:`KinodynamicsNet`) works in normalised units: a state branch and an action
@@ -8,8 +8,9 @@ translation-yaw head predicting ``[dx, dy, dz, dyaw]`` and the roll-pitch head p
 :class:`KinodynamicsModel` wraps it with the normalisation of its training data (kept out of the
 network, as mbrl-lib does) and the autoregressive rollout: each predicted target becomes the next
 state through :func:`kinofleet.transitions.next_state`, exactly as the data defines the state
-(docs/protocol.md §3). Training minimises the rollout MSE on normalised targets over ``H = 16`` steps (Adam
-1e-3) with validation-based early stopping; a checkpoint folder holds ``model.safetensors`` and a
+(docs/protocol.md §3). The training loss (:func:`rollout_sample_losses`) is the rollout MSE on
+normalised targets over ``H = 16`` steps; :mod:`kinofleet.supervised` trains the model on one
+vehicle. A model folder (:mod:`kinofleet.checkpoints`) holds ``model.safetensors`` and a
 ``config.json`` with the format version, kinofleet version, architecture, normalisation, state kind
 and training record, and :meth:`KinodynamicsModel.load` rebuilds the model from it alone.
 
@@ -22,16 +23,12 @@ and training record, and :meth:`KinodynamicsModel.load` rebuilds the model from 
 Speed (docs/protocol.md §7: one rollout step is dominated by per-operation overhead): the two heads are
 evaluated as one block-diagonal network — the same maths in a third of the kernel launches — the
 action branch runs once over all H steps, the next-state map is a single ``addmm`` and training
-gathers windows from flat preloaded tensors with preallocated index tensors.
+gathers windows from flat preloaded tensors (:class:`kinofleet.windows.WindowStore`).
 """
 
 from __future__ import annotations
 
-import hashlib
 import math
-import time
-from collections.abc import Callable, Iterator, Sequence
-from contextlib import contextmanager
 from dataclasses import asdict, dataclass
 from pathlib import Path
 
@@ -40,22 +37,13 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
-from kinofleet import __version__
+from kinofleet.checkpoints import CONFIG_FILE, load_weights, read_model_config, save_model_folder
 from kinofleet.errors import KinofleetError
-from kinofleet.transitions import (
-    ACTION_NAMES,
-    TARGET_NAMES,
-    Normalization,
-    Transitions,
-    next_state,
-    state_names,
-)
+from kinofleet.transitions import ACTION_NAMES, TARGET_NAMES, Normalization, next_state, state_names
+from kinofleet.windows import HORIZON, WindowStore
 
 FORMAT = "kinofleet-kinodynamics-model"
 FORMAT_VERSION = 1
-CONFIG_FILE = "config.json"
-WEIGHTS_FILE = "model.safetensors"
-HORIZON = 16
 
 # Target columns (TARGET_NAMES = dx, dy, dz, roll, pitch, dyaw) of the two heads' outputs.
 TRANSLATION_YAW_COLUMNS: tuple[int, ...] = (0, 1, 2, 5)  # dx, dy, dz, dyaw
@@ -313,34 +301,11 @@ class KinodynamicsModel(nn.Module):
         return model
 
 
-def read_model_config(
-    model_dir: str | Path,
-    fmt: str = FORMAT,
-    version: int = FORMAT_VERSION,
-    required: Sequence[str] = ("model", "normalization", "weights", "state_kind"),
-    kind: str = "a kinodynamics model",
-) -> dict:
-    """The validated ``config.json`` of a model folder (format, version and ``required`` fields checked)."""
-    model_dir = Path(model_dir)
-    path = model_dir / CONFIG_FILE
-    if not model_dir.is_dir():
-        why = "it is a file" if model_dir.exists() else "it does not exist"
-        raise KinofleetError(f"{model_dir}: not {kind} folder ({why})")
-    if not path.is_file():
-        raise KinofleetError(f"{path}: missing; {kind} folder holds {CONFIG_FILE} and {WEIGHTS_FILE}")
-    from kinofleet.dataset import read_versioned_json
-
-    meta = read_versioned_json(path, fmt, version)
-    for key in required:
-        if key not in meta:
-            raise KinofleetError(f"{path}: missing field {key!r}")
-    return meta
-
-
 def load_model(model_dir: str | Path) -> tuple[KinodynamicsModel, dict]:
     """``(model in eval mode, config.json contents)`` of a saved model folder."""
     model_dir = Path(model_dir)
-    meta = read_model_config(model_dir)
+    meta = read_model_config(model_dir, FORMAT, FORMAT_VERSION, ("model", "normalization", "weights", "state_kind"),
+                             "a kinodynamics model")  # fmt: skip
     path = model_dir / CONFIG_FILE
     what = "field 'model' is malformed"
     try:
@@ -357,122 +322,6 @@ def load_model(model_dir: str | Path) -> tuple[KinodynamicsModel, dict]:
         )
     load_weights(model, model_dir, meta)
     return model, meta
-
-
-def save_model_folder(model: nn.Module, model_dir: str | Path, fmt: str, version: int, fields: dict) -> Path:
-    """Write ``model``'s weights (safetensors) then ``config.json`` (format, versions, ``fields``), atomically.
-
-    Every model folder kinofleet writes goes through here; :func:`load_weights` reads the weights back.
-    """
-    from safetensors.torch import save as st_save
-
-    from kinofleet.dataset import atomic_write_bytes, atomic_write_json
-
-    model_dir = Path(model_dir)
-    tensors = {k: v.detach().contiguous().clone() for k, v in model.state_dict().items()}
-    blob = st_save(tensors, metadata={"format": fmt, "format_version": str(version)})
-    atomic_write_bytes(model_dir / WEIGHTS_FILE, blob)
-    meta = {
-        "format": fmt,
-        "format_version": version,
-        "kinofleet_version": __version__,
-        **fields,
-        "weights": {"file": WEIGHTS_FILE, "sha256": hashlib.sha256(blob).hexdigest(), "tensors": len(tensors)},
-    }
-    atomic_write_json(model_dir / CONFIG_FILE, meta)
-    return model_dir
-
-
-def load_weights(model: nn.Module, model_dir: str | Path, meta: dict) -> None:
-    """Load ``meta["weights"]`` (safetensors, sha256-checked) of a model folder into ``model``, then eval mode.
-
-    Shared by every model folder kinofleet writes; :class:`KinofleetError` names the file and what is wrong.
-    """
-    from safetensors import SafetensorError
-    from safetensors.torch import load as st_load
-
-    config_path = Path(model_dir) / CONFIG_FILE
-    if not isinstance(meta.get("weights"), dict):
-        raise KinofleetError(f"{config_path}: field 'weights' must be an object with 'file' and 'sha256'")
-    wpath = Path(model_dir) / str(meta["weights"].get("file", WEIGHTS_FILE))
-    if not wpath.is_file():
-        raise KinofleetError(f"{wpath}: missing weights file of the model")
-    blob = wpath.read_bytes()
-    sha = meta["weights"].get("sha256")
-    if sha is not None and hashlib.sha256(blob).hexdigest() != sha:
-        raise KinofleetError(
-            f"{wpath}: sha256 differs from the one in {CONFIG_FILE}; the file was replaced or is corrupt"
-        )
-    try:
-        tensors = st_load(blob)
-    except (SafetensorError, ValueError, OSError) as e:
-        raise KinofleetError(f"{wpath}: not a readable safetensors file ({e})") from None
-    expected = model.state_dict()
-    missing = sorted(set(expected) - set(tensors))
-    extra = sorted(set(tensors) - set(expected))
-    if missing or extra:
-        raise KinofleetError(
-            f"{wpath}: tensors do not match the architecture (missing {missing[:3]}, unexpected {extra[:3]})"
-        )
-    for k, v in tensors.items():
-        if v.shape != expected[k].shape:
-            raise KinofleetError(
-                f"{wpath}: tensor {k!r} has shape {tuple(v.shape)}, expected {tuple(expected[k].shape)}"
-            )
-    model.load_state_dict(tensors)
-    model.eval()
-
-
-# --- data: flat window store ----------------------------------------------------------------
-@dataclass(frozen=True)
-class WindowStore:
-    """H-step windows of a set of trajectories, as flat normalised tensors plus window starts.
-
-    Storing transitions once (N rows) instead of materialised windows (W × H rows) keeps a
-    400-trajectory vehicle at a few MB; :meth:`gather` builds a batch of windows with three
-    ``index_select``-like operations.
-    """
-
-    states: Tensor  # (N, S) normalised
-    actions: Tensor  # (N, A) normalised
-    targets: Tensor  # (N, 6) normalised
-    starts: Tensor  # (W,) int64: row of each window's first transition
-    window_traj: Tensor  # (W,) int64: index (in the given list) of each window's trajectory
-    horizon: int
-    offsets: Tensor  # (H,) int64: 0..H-1
-
-    @classmethod
-    def build(cls, trajs: Sequence[Transitions], norm: Normalization, horizon: int = HORIZON, stride: int = 1):
-        s, a, y, starts, owner = [], [], [], [], []
-        row = 0
-        for i, tr in enumerate(trajs):
-            n = len(tr)
-            if n >= horizon:
-                st = np.arange(0, n - horizon + 1, stride) + row
-                starts.append(st)
-                owner.append(np.full(len(st), i))
-            s.append((tr.states - norm.state_mean) / norm.state_std)
-            a.append((tr.actions - norm.action_mean) / norm.action_std)
-            y.append((tr.targets - norm.target_mean) / norm.target_std)
-            row += n
-        if not starts:
-            raise KinofleetError(f"no trajectory has the {horizon + 2} logged steps one {horizon}-step window needs")
-        f32 = lambda x: torch.as_tensor(np.concatenate(x), dtype=torch.float32)  # noqa: E731
-        return cls(
-            f32(s), f32(a), f32(y),
-            torch.as_tensor(np.concatenate(starts), dtype=torch.int64),
-            torch.as_tensor(np.concatenate(owner), dtype=torch.int64),
-            horizon, torch.arange(horizon),
-        )  # fmt: skip
-
-    def __len__(self) -> int:
-        return len(self.starts)
-
-    def gather(self, windows: Tensor) -> tuple[Tensor, Tensor, Tensor]:
-        """Window indices (B,) -> s0 (B, S), actions (B, H, A), targets (B, H, 6), normalised."""
-        first = self.starts[windows]  # (B,)
-        rows = first[:, None] + self.offsets  # (B, H)
-        return self.states[first], self.actions[rows], self.targets[rows]
 
 
 def rollout_sample_losses(model: KinodynamicsModel, s0: Tensor, actions: Tensor, targets: Tensor) -> Tensor:
@@ -493,326 +342,3 @@ def evaluate_loss(
         total += float(rollout_sample_losses(model, *store.gather(idx[i : i + chunk])).sum())
     model.train(was)
     return total / len(idx)
-
-
-# --- training -------------------------------------------------------------------------------
-class BestWeights:
-    """Early-stopping bookkeeping shared by every trainer: the weights at the best held-out score.
-
-    :meth:`update` is called at each evaluation with the score; it keeps a copy of the module's
-    state when the score improves (lower, or higher with ``maximize``; by more than ``min_delta``)
-    and counts the evaluations since. :attr:`exhausted` says when ``patience`` evaluations in a
-    row have not improved (never, for ``patience=None``); :meth:`restore` loads the kept weights.
-    ``keep_weights=False`` tracks the best score and step only (e.g. adaptation without
-    selecting the best checkpoint).
-    """
-
-    def __init__(
-        self, *, patience: int | None = None, maximize: bool = False, min_delta: float = 0.0, keep_weights: bool = True
-    ) -> None:
-        self.patience, self.maximize, self.min_delta, self.keep_weights = patience, maximize, min_delta, keep_weights
-        self.value = -math.inf if maximize else math.inf
-        self.step = 0
-        self.state: dict[str, Tensor] | None = None
-        self.since = 0  # evaluations since the best
-
-    def update(self, step: int, value: float, module: nn.Module, *, force: bool = False) -> bool:
-        """Record the score at ``step``; True (and a copy of ``module``'s state) when it is the best.
-
-        ``force`` makes it the best whatever its value (the starting point of a fine-tuning, which
-        is returned if nothing beats it — even when its score is not finite).
-        """
-        better = value > self.value + self.min_delta if self.maximize else value < self.value - self.min_delta
-        if better or force:
-            self.value, self.step, self.since = value, step, 0
-            if self.keep_weights:
-                self.state = {k: v.detach().clone() for k, v in module.state_dict().items()}
-        else:
-            self.since += 1
-        return better
-
-    @property
-    def exhausted(self) -> bool:
-        return self.patience is not None and self.since >= self.patience
-
-    def restore(self, module: nn.Module) -> bool:
-        """Load the kept weights into ``module``; False when none were kept (no evaluation improved)."""
-        if self.state is None:
-            return False
-        module.load_state_dict(self.state)
-        return True
-
-
-@contextmanager
-def torch_threads(n: int | None) -> Iterator[None]:
-    """Run the block with ``n`` torch threads (None: leave as is), restoring the count afterwards.
-
-    The rollout is a long chain of small operations (docs/protocol.md §7): one thread per process is as fast
-    as two on an idle machine and many times faster on a busy one (measured: 60 training steps,
-    batch 32, took 1.4 s with one thread and 24 s with two on a loaded 2-core machine).
-    """
-    if n is None:
-        yield
-        return
-    before = torch.get_num_threads()
-    torch.set_num_threads(n)
-    try:
-        yield
-    finally:
-        torch.set_num_threads(before)
-
-
-@dataclass(frozen=True)
-class TrainConfig:
-    """Settings of :func:`train_model` (docs/protocol.md §6); recorded in the checkpoint."""
-
-    steps: int = 3000  # maximum gradient steps (docs/protocol.md §6 prototype: 3000 at batch 256)
-    batch_size: int = 256  # windows per step
-    lr: float = 1e-3  # Adam (paper §IV-C)
-    horizon: int = HORIZON  # rollout steps of the loss (paper: T_pred = 16)
-    eval_every: int = 100  # steps between validation evaluations
-    patience: int = 10  # evaluations without improvement before stopping early
-    val_fraction: float = 0.1  # share of trajectories held out for validation (at least one)
-    val_windows: int = 4096  # at most this many validation windows (evenly spaced, for speed)
-
-    def to_json(self) -> dict:
-        return asdict(self)
-
-
-@dataclass(frozen=True)
-class TrainResult:
-    model: KinodynamicsModel
-    record: dict  # training record, stored under "training" in config.json
-
-
-def split_trajectories(n: int, val_fraction: float, rng: np.random.Generator) -> tuple[list[int], list[int]]:
-    """Seeded split of trajectory indices 0..n-1 into (train, validation); no validation if n < 2."""
-    if n < 2:
-        return list(range(n)), []
-    n_val = min(n - 1, max(1, round(n * val_fraction)))
-    perm = rng.permutation(n)
-    return sorted(perm[n_val:].tolist()), sorted(perm[:n_val].tolist())
-
-
-def torch_seed(seed: int, *key: int) -> int:
-    """A 63-bit torch seed from ``seed`` and an optional key (independent streams per purpose)."""
-    return int(np.random.SeedSequence([seed, *key]).generate_state(2, np.uint64)[0] >> np.uint64(1))
-
-
-def train_model(
-    train_trajs: Sequence[Transitions],
-    val_trajs: Sequence[Transitions] = (),
-    *,
-    seed: int,
-    config: TrainConfig = TrainConfig(),  # noqa: B008
-    model_config: KinodynamicsConfig | None = None,
-    progress: Callable[[int], None] | None = None,
-    threads: int | None = 1,
-) -> TrainResult:
-    """Train a kinodynamics model on one vehicle's trajectories (paper §IV-C, docs/protocol.md §6).
-
-    Minimises the H-step rollout MSE on targets normalised by the training data's statistics, with
-    Adam; every ``eval_every`` steps the validation rollout loss is measured, the best parameters
-    are kept and training stops after ``patience`` evaluations without improvement (without
-    validation trajectories it runs all ``steps``). Runs on ``threads`` torch threads (see
-    :func:`torch_threads`); deterministic for a given ``seed`` and thread count, and the caller's
-    global torch RNG is left untouched. ``progress(n)`` gets step counts.
-    """
-    train_trajs = list(train_trajs)
-    val_trajs = list(val_trajs)
-    if not train_trajs:
-        raise KinofleetError("no training trajectories")
-    extended = train_trajs[0].states.shape[1] == 5
-    model_config = model_config or KinodynamicsConfig.for_state(extended)
-    if model_config.state_dim != train_trajs[0].states.shape[1]:
-        raise ValueError(
-            f"model expects {model_config.state_dim} state features, data has {train_trajs[0].states.shape[1]}"
-        )
-    t0 = time.perf_counter()
-    norm = Normalization.fit(train_trajs)
-    store = WindowStore.build(train_trajs, norm, config.horizon)
-    val_store = val_idx = None
-    if val_trajs:
-        val_store = WindowStore.build(val_trajs, norm, config.horizon)
-        val_idx = evenly_spaced(len(val_store), config.val_windows)
-    gen = torch.Generator().manual_seed(torch_seed(seed, 1))
-    with torch.random.fork_rng(devices=[]), torch_threads(threads):
-        torch.manual_seed(torch_seed(seed, 0))  # initial weights and dropout masks
-        model = KinodynamicsModel(model_config, norm)
-        model.train()
-        opt = torch.optim.Adam(model.parameters(), lr=config.lr, fused=True)
-        grad = flat_grad_buffer(model)
-        best = BestWeights(patience=config.patience)
-        curve: list[dict] = []
-        running, n_run, reported = 0.0, 0, 0
-        step = 0
-        for step in range(1, config.steps + 1):
-            windows = torch.randint(len(store), (config.batch_size,), generator=gen)
-            loss = rollout_sample_losses(model, *store.gather(windows)).mean()
-            grad.zero_()
-            loss.backward()
-            opt.step()
-            running += float(loss.detach())
-            n_run += 1
-            if step % config.eval_every == 0 or step == config.steps:
-                point = {"step": step, "train_loss": running / n_run}
-                running, n_run = 0.0, 0
-                if val_store is not None:
-                    point["val_loss"] = val = evaluate_loss(model, val_store, val_idx)
-                    best.update(step, val, model)
-                curve.append(point)
-                if progress:
-                    progress(step - reported)
-                    reported = step
-                if best.exhausted:
-                    break
-    kept = best.restore(model)
-    model.eval()
-    record = {
-        "training": {
-            "kind": "supervised",
-            "seed": seed,
-            "settings": config.to_json(),
-            "steps_run": step,
-            "best_step": best.step if kept else step,
-            "best_val_loss": best.value if kept else None,
-            "train_trajectories": len(train_trajs),
-            "val_trajectories": len(val_trajs),
-            "train_windows": len(store),
-            "wall_s": time.perf_counter() - t0,
-            "curve": curve,
-        }
-    }
-    return TrainResult(model, record)
-
-
-def flat_grad_buffer(model: nn.Module) -> Tensor:
-    """One flat (P,) gradient tensor whose slices are every parameter's ``.grad``.
-
-    Backward accumulates into existing ``.grad`` tensors in place, so after ``buffer.zero_()`` and
-    ``loss.backward()`` the buffer is the whole gradient: zeroing is one operation and the gradient
-    projection of adaptation works on it directly, with no flatten/unflatten copies.
-    """
-    params = [p for p in model.parameters() if p.requires_grad]
-    buffer = torch.zeros(sum(p.numel() for p in params), dtype=params[0].dtype)
-    offset = 0
-    for p in params:
-        p.grad = buffer[offset : offset + p.numel()].view_as(p)
-        offset += p.numel()
-    return buffer
-
-
-def evenly_spaced(n: int, k: int) -> Tensor:
-    """At most ``k`` indices spread evenly over 0..n-1 (all of them if n <= k)."""
-    if n <= k:
-        return torch.arange(n)
-    return torch.as_tensor(np.linspace(0, n - 1, k).round().astype(np.int64))
-
-
-# --- one model per fleet vehicle (the knowledge base's "mobility neighbour models") ----------
-def vehicle_seed(seed: int, name: str) -> int:
-    """Seed of one vehicle's model: independent of worker count and of the order of vehicles."""
-    return int.from_bytes(hashlib.sha256(f"{seed}:{name}".encode()).digest()[:4], "little")
-
-
-def train_vehicle(
-    fleet_root: str | Path,
-    name: str,
-    out_dir: str | Path,
-    *,
-    seed: int,
-    config: TrainConfig = TrainConfig(),  # noqa: B008
-    extended: bool = False,
-    trajectories: int | None = None,
-    progress: Callable[[int], None] | None = None,
-) -> dict:
-    """Train the model of vehicle ``name`` of the fleet at ``fleet_root`` and save it to ``out_dir``.
-
-    Uses the first ``trajectories`` trajectories (default all), of which a seeded ``val_fraction``
-    is held out for early stopping. Returns the training record.
-    """
-    from kinofleet.dataset import FleetDataset
-
-    fleet = FleetDataset.open(fleet_root)
-    entry = fleet.vehicle(name)
-    n = entry.trajectories if trajectories is None else trajectories
-    if not 1 <= n <= entry.trajectories:
-        raise KinofleetError(
-            f"{Path(fleet_root) / 'fleet.json'}: vehicle {name!r} has {entry.trajectories} trajectories, "
-            f"--trajectories asks for {n}"
-        )
-    trajs = fleet.transitions(name, list(range(n)), extended=extended)
-    vseed = vehicle_seed(seed, name)
-    tr_idx, val_idx = split_trajectories(n, config.val_fraction, np.random.default_rng(vseed))
-    try:
-        result = train_model(
-            [trajs[i] for i in tr_idx], [trajs[i] for i in val_idx], seed=vseed, config=config,
-            model_config=KinodynamicsConfig.for_state(extended), progress=progress,
-        )  # fmt: skip
-    except KinofleetError as e:  # e.g. trajectories too short for one window: say whose
-        raise KinofleetError(f"{Path(fleet_root)}: vehicle {name!r}: {e}") from None
-    rec = result.record
-    rec["training"].update(seed=seed, vehicle_seed=vseed)
-    rec["vehicle"] = {
-        "name": name,
-        "embodiment": entry.spec.embodiment,
-        "configuration": None if entry.spec.configuration is None else list(entry.spec.configuration),
-    }
-    rec["data"] = {
-        "dataset": str(Path(fleet_root).resolve()),
-        "dataset_sha256": entry.sha256,
-        "vehicle": name,
-        "train_trajectories": tr_idx,
-        "val_trajectories": val_idx,
-    }
-    rec["metric_scales"] = {k: float(v) for k, v in zip(TARGET_NAMES, fleet.metric_scales)}
-    rec["metric_scales_source"] = f"fleet {Path(fleet_root).resolve()}"
-    result.model.save(out_dir, record=rec)
-    return rec
-
-
-def _train_vehicle_unit(args: tuple) -> dict:
-    """One unit of work for a backend: train one vehicle's model on one torch thread."""
-    fleet_root, name, out_dir, seed, config, extended = args
-    with torch_threads(1):
-        return train_vehicle(fleet_root, name, out_dir, seed=seed, config=config, extended=extended)
-
-
-def train_fleet_models(
-    fleet,
-    out_dir: str | Path,
-    *,
-    seed: int,
-    steps: int | None = None,
-    extended: bool = False,
-    workers: int | None = None,
-    config: TrainConfig | None = None,
-    progress: Callable[[int], None] | None = None,
-    backend=None,
-    address: str | None = None,
-) -> dict[str, dict]:
-    """Train one model per vehicle of ``fleet`` (a FleetDataset) into ``out_dir/NAME/``.
-
-    Each vehicle's model sees only its own trajectories (a seeded validation split held out for
-    early stopping) — the knowledge base's mobility-neighbour models (docs/protocol.md §6). Vehicles are the
-    units of work of ``backend`` (:func:`kinofleet.backends.map_on`: an open backend, ``"local"``
-    — default, a process pool of ``workers`` — or ``"ray"`` at ``address``), one torch thread each
-    (docs/protocol.md §6: faster than two threads in one process), so results are identical for any
-    ``workers`` and backend; a vehicle whose worker dies is retried, then named. Workers read the
-    fleet and write the models at these paths (on a cluster: storage every node mounts).
-    ``progress(n)`` is called with 1 after each finished vehicle. Returns ``{name: record}``.
-    """
-    from kinofleet.backends import map_on
-
-    config = config or TrainConfig()
-    if steps is not None:
-        if steps < 1:
-            raise KinofleetError(f"--steps: expected a positive count, got {steps}")
-        config = TrainConfig(**{**config.to_json(), "steps": steps})
-    out_dir = Path(out_dir)
-    tasks = [(str(fleet.root), name, str(out_dir / name), seed, config, extended) for name in fleet.names]
-    records = map_on(
-        backend, _train_vehicle_unit, tasks, workers=workers, address=address, preload=["kinofleet.dynamics"],
-        describe=lambda t: f"vehicle {t[1]} (model training)", progress=(lambda _i: progress(1)) if progress else None,
-    )  # fmt: skip
-    return dict(zip(fleet.names, records))

@@ -33,11 +33,11 @@ import torch
 import torch.nn.functional as F
 
 from kinofleet import __version__
-from kinofleet.dataset import atomic_write_bytes, atomic_write_json
-from kinofleet.dynamics import BestWeights
+from kinofleet.checkpoints import atomic_write_bytes, atomic_write_json
 from kinofleet.encoder import MobilityEncoder, MobilityEncoderConfig
 from kinofleet.errors import KinofleetError
 from kinofleet.neighbors import cosine_distance_matrix
+from kinofleet.training import Evaluation, FitSettings, Task, fit
 from kinofleet.transitions import Transitions
 from kinofleet.vehicle import NOMINAL_CONFIGURATION
 
@@ -340,51 +340,43 @@ def train_encoder(
     if len(train) < 2:
         raise KinofleetError(f"the encoder needs at least two training vehicles, got {len(train)}")
     architecture = architecture or MobilityEncoderConfig()
-    torch.manual_seed(seed)  # parameter initialisation
-    gen = torch.Generator().manual_seed(seed)
     mean, std = fit_token_normalization(train)
-    encoder = MobilityEncoder(architecture)
-    embedder = TrajectoryEmbedder(encoder, mean, std, cfg.window)
-    sampler = _TripletSampler(train, mean, std, cfg.window, gen)
-    opt = torch.optim.Adam(encoder.parameters(), lr=cfg.lr)
-    conditioning = architecture.conditioning
     b = cfg.triplets
-    curves: list[dict] = []
-    best = BestWeights(patience=cfg.patience, maximize=True, min_delta=1e-4)
-    losses: list[float] = []
     t0 = time.perf_counter()
-    for it in range(1, cfg.iterations + 1):
-        encoder.train()
-        tokens, config, known = sampler.sample(b)  # (3B, L, 12), (3B, 3), (3B,)
-        if conditioning:
+
+    def build(gen: torch.Generator) -> Task:
+        encoder = MobilityEncoder(architecture)  # initial weights from the seeded RNG
+        embedder = TrajectoryEmbedder(encoder, mean, std, cfg.window)
+        sampler = _TripletSampler(train, mean, std, cfg.window, gen)
+
+        def loss() -> torch.Tensor:
+            encoder.train()
+            tokens, config, known = sampler.sample(b)  # (3B, L, 12), (3B, 3), (3B,)
+            if not architecture.conditioning:
+                return _triplet(encoder(tokens), cfg.margin)
             use_null = dual_path_null_mask(known, architecture.null_prob, gen)  # (6B,)
             z = encoder(tokens.repeat(2, 1, 1), config.repeat(2, 1), use_null)  # (6B, d): one call, both paths
-            loss = _triplet(z[: 3 * b], cfg.margin) + _triplet(z[3 * b :], cfg.margin)
-        else:
-            loss = _triplet(encoder(tokens), cfg.margin)
-        opt.zero_grad(set_to_none=True)
-        loss.backward()
-        opt.step()
-        losses.append(loss.item())
-        record = {"iteration": it, "loss": losses[-1]}
-        if it % cfg.eval_interval == 0 or it == cfg.iterations:
+            return _triplet(z[: 3 * b], cfg.margin) + _triplet(z[3 * b :], cfg.margin)
+
+        def evaluate(step: int, losses: list[float]) -> Evaluation:
             encoder.eval()
             sep = separation(embedder, val)
-            record = {
-                "iteration": it,
-                "loss": float(np.mean(losses)),
-                **sep,
-                "elapsed_s": time.perf_counter() - t0,
-            }
-            losses = []
-            curves.append(record)
-            best.update(it, sep["separation"], encoder)
-        if progress:
-            progress(record)
-        if best.exhausted:
-            break
-    kept = best.restore(encoder)
-    encoder.eval()
+            point = {"iteration": step, "loss": float(np.mean(losses)), **sep, "elapsed_s": time.perf_counter() - t0}
+            return Evaluation(point, sep["separation"])
+
+        return Task(encoder, torch.optim.Adam(encoder.parameters(), lr=cfg.lr), evaluate, loss=loss,
+                    finish=lambda: embedder)  # fmt: skip
+
+    def on_step(step: int, loss: float, point: dict | None) -> None:
+        progress(point if point is not None else {"iteration": step, "loss": loss})
+
+    settings = FitSettings(
+        steps=cfg.iterations, eval_every=cfg.eval_interval, seed=seed, batch_seed=seed, threads=None,
+        patience=cfg.patience, maximize=True, min_delta=1e-4,
+    )  # fmt: skip
+    fitted = fit(build, settings, on_step=on_step if progress else None)
+    embedder, best, kept, curves = fitted.finished, fitted.best, fitted.kept, fitted.curve
+    embedder.encoder.eval()
     embedder.training = {
         **cfg.to_json(),
         "seed": seed,

@@ -177,7 +177,7 @@ def load_scorable(model_dir) -> tuple[Callable, dict, int]:
         except (OSError, ValueError, AttributeError):
             fmt = None  # load_model reports the file's problem in one line
     if fmt == "kinofleet-anycar-model":
-        from kinofleet.baselines.anycar import load_anycar
+        from kinofleet.baselines.anycar_model import load_anycar
 
         model, meta = load_anycar(model_dir)
         return model, meta, int(model.history)

@@ -24,7 +24,8 @@ from pathlib import Path
 import numpy as np
 
 from kinofleet import __version__
-from kinofleet.dataset import FleetDataset, atomic_write_bytes, atomic_write_json, read_versioned_json
+from kinofleet.checkpoints import atomic_write_bytes, atomic_write_json, read_versioned_json
+from kinofleet.dataset import FleetDataset
 from kinofleet.encoder import MobilityEncoderConfig
 from kinofleet.encoder_training import (
     PROFILES,
@@ -35,6 +36,7 @@ from kinofleet.encoder_training import (
 )
 from kinofleet.errors import KinofleetError
 from kinofleet.neighbors import LatentSpace
+from kinofleet.transitions import read_metric_scales
 
 KB_FORMAT = "kinofleet-kb"
 KB_FORMAT_VERSION = 1
@@ -111,8 +113,6 @@ class KnowledgeBase:
 
     @property
     def metric_scales(self) -> np.ndarray:
-        from kinofleet.transitions import read_metric_scales
-
         return read_metric_scales(self.manifest["fleet"].get("metric_scales"), str(self.root / MANIFEST))
 
     def vehicle_configuration(self, name: str):

@@ -60,7 +60,7 @@ def save_figure(fig, out: str | Path) -> Path:
 
     import matplotlib.pyplot as plt
 
-    from kinofleet.dataset import atomic_write_bytes
+    from kinofleet.checkpoints import atomic_write_bytes
 
     out = Path(out)
     try:

@@ -352,7 +352,7 @@ def write_report(root: Path, profile: Profile, seeds, cells: dict, identificatio
     """Write ``results.json``, ``results.md`` and ``figures/`` into ``root``; returns the results."""
     from datetime import UTC, datetime
 
-    from kinofleet.dataset import atomic_write_bytes, atomic_write_json
+    from kinofleet.checkpoints import atomic_write_bytes, atomic_write_json
     from kinofleet.figures import write_figures
     from kinofleet.reproduce import RESULTS_FORMAT, RESULTS_FORMAT_VERSION, versions
 

@@ -116,7 +116,8 @@ def run_cell(task: dict) -> dict:
     """
     import torch
 
-    from kinofleet.dataset import FleetDataset, atomic_write_json
+    from kinofleet.checkpoints import atomic_write_json
+    from kinofleet.dataset import FleetDataset
     from kinofleet.knowledge_base import KnowledgeBase
 
     torch.set_num_threads(1)
@@ -176,7 +177,9 @@ def run_cell(task: dict) -> dict:
                     warm_start_from=a["warm_start_from"],
                 )
             elif cell.kind == "scratch":
-                from kinofleet.dynamics import TrainConfig, load_model, train_vehicle
+                from kinofleet.dynamics import load_model
+                from kinofleet.fleet_models import train_vehicle
+                from kinofleet.supervised import TrainConfig
 
                 rec = train_vehicle(
                     new.root, cell.vehicle, tmp, seed=cell.seed, config=TrainConfig(steps=p["steps"]),
@@ -291,7 +294,7 @@ class StageLog:
     """``stages.json`` (keys and timings) and ``stages.log`` (one line per stage, ran or cached)."""
 
     def __init__(self, root: Path, fresh: bool, profile: str) -> None:
-        from kinofleet.dataset import read_json_or_empty
+        from kinofleet.checkpoints import read_json_or_empty
 
         self.root = root
         self.path = root / "stages.json"
@@ -310,7 +313,7 @@ class StageLog:
         return bool(rec and rec.get("key") == key and (output is None or output.exists()))
 
     def record(self, name: str, key: str, wall: float, ran: bool, detail: str = "") -> None:
-        from kinofleet.dataset import atomic_write_json
+        from kinofleet.checkpoints import atomic_write_json
 
         if ran:
             self.data[name] = {"key": key, "wall_s": wall, "finished": _now(), "detail": detail}
@@ -450,7 +453,7 @@ def reproduce(
         return r
 
     def build_kb(variant: str, path: Path, models: bool) -> str:
-        from kinofleet.dynamics import train_fleet_models
+        from kinofleet.fleet_models import train_fleet_models
         from kinofleet.knowledge_base import build_knowledge_base
 
         def train_models(ds, tmp: Path) -> None:
@@ -482,7 +485,8 @@ def reproduce(
     ident_path = st / "identify.json"
 
     def identify_all() -> str:
-        from kinofleet.dataset import FleetDataset, atomic_write_json
+        from kinofleet.checkpoints import atomic_write_json
+        from kinofleet.dataset import FleetDataset
         from kinofleet.knowledge_base import KnowledgeBase
         from kinofleet.neighbors import identify
 
@@ -557,7 +561,7 @@ def reproduce(
 
 def _cell_seconds(root: Path, cells: Sequence[Cell]) -> float:
     """Total wall time of the finished cells (each on one worker): the stage's compute, whichever run did it."""
-    from kinofleet.dataset import read_json_or_empty
+    from kinofleet.checkpoints import read_json_or_empty
 
     return sum(float(read_json_or_empty(root / "cells" / f"{c.folder}.json").get("wall_s", 0.0)) for c in cells)
 

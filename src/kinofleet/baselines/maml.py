@@ -38,33 +38,29 @@ from pathlib import Path
 
 import numpy as np
 import torch
-from torch import Tensor, nn
-from torch.func import functional_call, grad, grad_and_value, vmap
+from torch import Tensor
 
-from kinofleet.dynamics import (
-    CONFIG_FILE,
-    HORIZON,
-    BestWeights,
-    KinodynamicsConfig,
-    KinodynamicsModel,
-    WindowStore,
-    evaluate_loss,
-    evenly_spaced,
-    flat_grad_buffer,
-    load_model,
-    rollout_sample_losses,
-    split_trajectories,
-    torch_seed,
-    torch_threads,
+from kinofleet.baselines.maml_functional import (
+    RolloutLoss,
+    TaskSampler,
+    meta_gradient,
+    meta_learning_copy,
+    meta_loss,
+    recompute_batch_norm,
+    split_state,
+    stack_batches,
 )
+from kinofleet.checkpoints import CONFIG_FILE
+from kinofleet.dataset import FleetDataset
+from kinofleet.dynamics import KinodynamicsConfig, KinodynamicsModel, evaluate_loss, load_model, rollout_sample_losses
 from kinofleet.errors import KinofleetError
+from kinofleet.training import Evaluation, FitSettings, Task, fit, torch_seed
 from kinofleet.transitions import TARGET_NAMES, Normalization, Transitions
+from kinofleet.windows import HORIZON, WindowStore, evenly_spaced, split_trajectories
 
 META_KIND = "maml-meta-training"  # training.kind of a meta-initialisation folder
 FINETUNE_KIND = "maml-finetune"  # training.kind of a fine-tuned folder
 OPTIMIZERS = ("sgd", "adam")
-
-Batch = tuple[Tensor, Tensor, Tensor]  # s0 (..., B, S), actions (..., B, H, A), targets (..., B, H, 6)
 
 
 @dataclass(frozen=True)
@@ -165,234 +161,6 @@ PROFILES: dict[str, MAMLConfig] = {
 }
 
 
-# --- the functional core (pure functions of explicit parameters) -------------------------------
-class RolloutLoss(nn.Module):
-    """The H-step rollout loss of a :class:`KinodynamicsModel` as a module, the entry point of
-    :func:`torch.func.functional_call`: ``(s0 (B, S), actions (B, H, A), targets (B, H, 6)) ->
-    mean rollout MSE`` on normalised targets (docs/protocol.md §6). Parameter names are the model's with the
-    prefix ``model.``.
-
-        >>> learner = RolloutLoss(meta_learning_copy(model))          # doctest: +SKIP
-        >>> params, buffers = split_state(learner)                        # doctest: +SKIP
-        >>> loss = functional_call(learner, (params, buffers), support)   # doctest: +SKIP
-    """
-
-    def __init__(self, model: KinodynamicsModel) -> None:
-        super().__init__()
-        self.model = model
-
-    def forward(self, s0: Tensor, actions: Tensor, targets: Tensor) -> Tensor:
-        return rollout_sample_losses(self.model, s0, actions, targets).mean()
-
-
-class BatchStatisticsNorm(nn.Module):
-    """BatchNorm that always normalises by the batch's own statistics (no running statistics),
-    written in primitive operations: ``(x - mean_B(x)) / sqrt(var_B(x) + eps) * weight + bias``,
-    x (B, D)."""
-
-    def __init__(self, bn: nn.BatchNorm1d) -> None:
-        super().__init__()
-        self.eps = bn.eps
-        self.weight = nn.Parameter(bn.weight.detach().clone())
-        self.bias = nn.Parameter(bn.bias.detach().clone())
-
-    def forward(self, x: Tensor) -> Tensor:
-        mean = x.mean(0)  # (D,)
-        var = (x - mean).pow(2).mean(0)  # (D,) biased, as BatchNorm normalises
-        return (x - mean) * torch.rsqrt(var + self.eps) * self.weight + self.bias  # (B, D)
-
-
-class PrimitiveLayerNorm(nn.Module):
-    """``nn.LayerNorm`` over the last dimension in primitive operations (same parameters)."""
-
-    def __init__(self, ln: nn.LayerNorm) -> None:
-        super().__init__()
-        self.eps = ln.eps
-        self.weight = nn.Parameter(ln.weight.detach().clone())
-        self.bias = nn.Parameter(ln.bias.detach().clone())
-
-    def forward(self, x: Tensor) -> Tensor:
-        mean = x.mean(-1, keepdim=True)  # (..., 1)
-        var = (x - mean).pow(2).mean(-1, keepdim=True)  # (..., 1)
-        return (x - mean) * torch.rsqrt(var + self.eps) * self.weight + self.bias  # (..., D)
-
-
-def meta_learning_copy(model: KinodynamicsModel) -> KinodynamicsModel:
-    """A copy of ``model`` for the functional inner loop: the same parameters under the same names,
-    its BatchNorm layers normalising by each batch's own statistics and keeping none.
-
-    Under ``vmap`` every task is then normalised by its own batch and nothing is written in place
-    (what ``torch.func.replace_all_batch_norm_modules_`` is for). BatchNorm and LayerNorm are
-    re-expressed in primitive operations because in torch 2.13 the second-order gradient of the
-    fused ``batch_norm``/``layer_norm`` kernels with respect to their *bias* is wrong under
-    ``vmap`` (measured: relative error 75-220 against the same computation looped over tasks; the
-    finite-difference test of :func:`meta_gradient` catches it). The copy's forward equals the
-    model's in training mode. The original keeps its running statistics.
-    """
-    twin = copy.deepcopy(model)
-    for parent in list(twin.modules()):
-        for name, child in list(parent.named_children()):
-            if isinstance(child, nn.BatchNorm1d):
-                setattr(parent, name, BatchStatisticsNorm(child))
-            elif isinstance(child, nn.LayerNorm):
-                if len(child.normalized_shape) != 1 or not child.elementwise_affine:
-                    raise ValueError(f"unsupported LayerNorm {child}")
-                setattr(parent, name, PrimitiveLayerNorm(child))
-    return twin
-
-
-def split_state(learner: nn.Module) -> tuple[dict[str, Tensor], dict[str, Tensor]]:
-    """Detached ``(parameters, buffers)`` dicts of ``learner`` for :func:`functional_call`."""
-    params = {k: v.detach() for k, v in learner.named_parameters()}
-    buffers = {k: v.detach() for k, v in learner.named_buffers()}
-    return params, buffers
-
-
-def task_loss(learner: nn.Module, params: dict[str, Tensor], buffers: dict[str, Tensor], batch: Batch) -> Tensor:
-    """Rollout loss of ``learner`` with ``params``/``buffers`` on one task's ``batch`` (a scalar)."""
-    return functional_call(learner, (params, buffers), batch)
-
-
-def inner_adapt(
-    learner: nn.Module,
-    params: dict[str, Tensor],
-    buffers: dict[str, Tensor],
-    support: Batch,
-    *,
-    steps: int,
-    lr: float,
-    create_graph: bool = True,
-) -> dict[str, Tensor]:
-    """The MAML inner loop (pure): ``steps`` SGD steps ``θ ← θ - lr ∇θ L_support(θ)`` from ``params``.
-
-    With ``create_graph`` the adapted parameters stay differentiable functions of ``params``
-    through the inner gradients (second-order MAML); without it the inner gradients are detached,
-    so the adapted parameters depend on ``params`` only through the identity (first-order MAML).
-    """
-    loss_grad = grad(task_loss, argnums=1)
-    for _ in range(steps):
-        g = loss_grad(learner, params, buffers, support)
-        if not create_graph:
-            g = {k: v.detach() for k, v in g.items()}
-        params = {k: params[k] - lr * g[k] for k in params}
-    return params
-
-
-def adapted_query_loss(
-    learner: nn.Module,
-    params: dict[str, Tensor],
-    buffers: dict[str, Tensor],
-    support: Batch,
-    query: Batch,
-    *,
-    steps: int,
-    lr: float,
-    first_order: bool = False,
-) -> Tensor:
-    """One task's meta-objective: the query loss after the inner loop on its support batch."""
-    adapted = inner_adapt(learner, params, buffers, support, steps=steps, lr=lr, create_graph=not first_order)
-    return task_loss(learner, adapted, buffers, query)
-
-
-def meta_loss(
-    learner: nn.Module,
-    params: dict[str, Tensor],
-    buffers: dict[str, Tensor],
-    support: Batch,
-    query: Batch,
-    *,
-    steps: int,
-    lr: float,
-    first_order: bool = False,
-) -> Tensor:
-    """Mean over tasks of :func:`adapted_query_loss`; ``support``/``query`` carry a leading task
-    dimension T (``s0 (T, B, S)``, ``actions (T, B, H, A)``, ``targets (T, B, H, 6)``), mapped by
-    ``vmap`` (each task gets its own dropout masks and BatchNorm batch statistics)."""
-
-    def one(sup: Batch, qry: Batch) -> Tensor:
-        return adapted_query_loss(learner, params, buffers, sup, qry, steps=steps, lr=lr, first_order=first_order)
-
-    return vmap(one, randomness="different")(support, query).mean()
-
-
-def meta_gradient(
-    learner: nn.Module,
-    params: dict[str, Tensor],
-    buffers: dict[str, Tensor],
-    support: Batch,
-    query: Batch,
-    *,
-    steps: int,
-    lr: float,
-    first_order: bool = False,
-) -> tuple[dict[str, Tensor], Tensor]:
-    """``(∇θ meta_loss, meta_loss)`` at ``params`` (Finn et al. 2017, eq. 1; FOMAML with ``first_order``)."""
-
-    def objective(p: dict[str, Tensor]) -> Tensor:
-        return meta_loss(learner, p, buffers, support, query, steps=steps, lr=lr, first_order=first_order)
-
-    return grad_and_value(objective)(params)
-
-
-@torch.no_grad()
-def recompute_batch_norm(model: KinodynamicsModel, stores: Sequence[WindowStore], *, batches: int, batch: int,
-                         generator: torch.Generator) -> None:  # fmt: skip
-    """Reset ``model``'s BatchNorm running statistics to the cumulative average over ``batches``
-    training-mode rollouts of ``batch`` windows each (drawn evenly from ``stores``), as ordinary
-    training would estimate them; the layers' momentum is restored afterwards."""
-    bns = [m for m in model.modules() if isinstance(m, nn.BatchNorm1d)]
-    momenta = [m.momentum for m in bns]
-    was = model.training
-    for m in bns:
-        m.reset_running_stats()
-        m.momentum = None  # cumulative moving average
-    model.train()
-    try:
-        per_store = max(1, batch // len(stores))
-        for _ in range(batches):
-            parts = [st.gather(torch.randint(len(st), (per_store,), generator=generator)) for st in stores]
-            s0, actions, _ = (torch.cat(x) for x in zip(*parts))  # (B, S), (B, H, A)
-            model.rollout_normalized(s0, actions)
-    finally:
-        for m, mom in zip(bns, momenta):
-            m.momentum = mom
-        model.train(was)
-
-
-# --- task sampling -----------------------------------------------------------------------------
-class TaskSampler:
-    """Support and query windows of one vehicle, from disjoint sets of its trajectories.
-
-    Each draw picks ``support_trajectories`` of the vehicle's trajectories at random; support
-    windows are drawn uniformly from those, query windows uniformly from the windows of the rest.
-    """
-
-    def __init__(self, trajs: Sequence[Transitions], norm: Normalization, horizon: int, support_trajectories: int):
-        self.store = WindowStore.build(trajs, norm, horizon)
-        counts = torch.bincount(self.store.window_traj, minlength=len(trajs))  # (N,)
-        if (counts == 0).any():
-            raise KinofleetError(f"every trajectory needs at least {horizon + 2} logged steps for a window")
-        self.first = torch.cumsum(counts, 0) - counts  # (N,) first window of each trajectory
-        self.counts = counts
-        self.n = len(trajs)
-        self.k = min(support_trajectories, self.n - 1)
-
-    def _windows(self, trajs: Tensor, size: int, gen: torch.Generator) -> Tensor:
-        t = trajs[torch.randint(len(trajs), (size,), generator=gen)]  # (B,) trajectory of each window
-        offset = (torch.rand(size, generator=gen, dtype=torch.float64) * self.counts[t]).long()
-        return self.first[t] + offset  # (B,)
-
-    def draw(self, n_support: int, n_query: int, gen: torch.Generator) -> tuple[Batch, Batch]:
-        perm = torch.randperm(self.n, generator=gen)
-        sup = self.store.gather(self._windows(perm[: self.k], n_support, gen))
-        qry = self.store.gather(self._windows(perm[self.k :], n_query, gen))
-        return sup, qry
-
-
-def _stack(batches: Sequence[Batch]) -> Batch:
-    return tuple(torch.stack(x) for x in zip(*batches))  # type: ignore[return-value]
-
-
 def _val_split(n: int, fraction: float, rng: np.random.Generator) -> tuple[list[int], list[int]]:
     """(train, validation) trajectories of one vehicle: validation needs 2 (support + query), and
     training keeps at least 2; too few trajectories -> no validation for that vehicle."""
@@ -448,69 +216,66 @@ def meta_train(
         for n in val_names
     ]
     meta_batch = min(config.meta_batch, len(names))
-    gen = torch.Generator().manual_seed(torch_seed(seed, 1))
     step_kw = {"steps": config.inner_steps, "lr": config.inner_lr}
-    with torch.random.fork_rng(devices=[]), torch_threads(threads):
-        torch.manual_seed(torch_seed(seed, 0))  # initial weights, dropout masks
-        model = KinodynamicsModel(KinodynamicsConfig.for_state(dims.pop() == 5), norm)
+
+    def build(gen: torch.Generator) -> Task:
+        model = KinodynamicsModel(KinodynamicsConfig.for_state(dims.pop() == 5), norm)  # seeded initial weights
         learner = RolloutLoss(meta_learning_copy(model))
         opt = torch.optim.Adam(learner.parameters(), lr=config.meta_lr)
         _, buffers = split_state(learner)
         val_batches = None
-        if val_samplers:
+        if val_samplers:  # fixed support/query batches of the held-out trajectories
             vgen = torch.Generator().manual_seed(torch_seed(seed, 3))
             drawn = [s.draw(config.support_windows, config.val_query_windows, vgen) for s in val_samplers]
-            val_batches = (_stack([d[0] for d in drawn]), _stack([d[1] for d in drawn]))
-
-        def validate() -> float:
-            learner.eval()  # no dropout; BatchNorm keeps using batch statistics
-            params, _ = split_state(learner)
-            with torch.no_grad():
-                v = float(meta_loss(learner, params, buffers, *val_batches, first_order=True, **step_kw))
-            learner.train()
-            return v
-
+            val_batches = (stack_batches([d[0] for d in drawn]), stack_batches([d[1] for d in drawn]))
         learner.train()
-        best = BestWeights(patience=config.patience)
-        curve: list[dict] = []
-        running, n_run, reported, it = 0.0, 0, 0, 0
-        if val_batches is not None:
-            v = validate()
-            best.update(0, v, learner, force=True)
-            curve.append({"iteration": 0, "val_loss": v})
-        for it in range(1, config.meta_iterations + 1):
+
+        def gradient() -> Tensor:
             tasks = torch.randperm(len(names), generator=gen)[:meta_batch].tolist()
             drawn = [samplers[k].draw(config.support_windows, config.query_windows, gen) for k in tasks]
             params, _ = split_state(learner)
             grads, loss = meta_gradient(
-                learner, params, buffers, _stack([d[0] for d in drawn]), _stack([d[1] for d in drawn]),
+                learner, params, buffers, stack_batches([d[0] for d in drawn]), stack_batches([d[1] for d in drawn]),
                 first_order=config.first_order, **step_kw,
             )  # fmt: skip
             for k, p in learner.named_parameters():
                 p.grad = grads[k]
-            opt.step()
-            running += float(loss)
-            n_run += 1
-            if it % config.eval_every == 0 or it == config.meta_iterations:
-                point = {"iteration": it, "train_meta_loss": running / n_run}
-                running, n_run = 0.0, 0
-                if val_batches is not None:
-                    point["val_loss"] = v = validate()
-                    best.update(it, v, learner)
-                curve.append(point)
-                if progress:
-                    progress(it - reported)
-                    reported = it
-                if best.exhausted:
-                    break
-        kept = best.restore(learner)
-        prefix = "model."
-        weights = {k[len(prefix) :]: v for k, v in learner.state_dict().items() if k.startswith(prefix)}
-        missing, unexpected = model.load_state_dict(weights, strict=False)
-        if unexpected or not all("running_" in k or "num_batches" in k for k in missing):
-            raise RuntimeError(f"meta-learned weights do not map onto the model: {missing[:3]}, {unexpected[:3]}")
-        recompute_batch_norm(model, [s.store for s in samplers], batches=config.bn_batches, batch=config.bn_batch,
-                             generator=gen)  # fmt: skip
+            return loss
+
+        def evaluate(step: int, losses: list[float]) -> Evaluation:
+            point: dict = {"iteration": step}
+            if losses:
+                point["train_meta_loss"] = sum(losses) / len(losses)
+            if val_batches is None:
+                return Evaluation(point)
+            learner.eval()  # no dropout; BatchNorm keeps using batch statistics
+            params, _ = split_state(learner)
+            with torch.no_grad():
+                point["val_loss"] = v = float(meta_loss(learner, params, buffers, *val_batches, first_order=True,
+                                                        **step_kw))  # fmt: skip
+            learner.train()
+            return Evaluation(point, v)
+
+        def finish() -> KinodynamicsModel:
+            """The (best) meta-learned weights in ``model``, BatchNorm statistics recomputed on fleet windows."""
+            prefix = "model."
+            weights = {k[len(prefix) :]: v for k, v in learner.state_dict().items() if k.startswith(prefix)}
+            missing, unexpected = model.load_state_dict(weights, strict=False)
+            if unexpected or not all("running_" in k or "num_batches" in k for k in missing):
+                raise RuntimeError(f"meta-learned weights do not map onto the model: {missing[:3]}, {unexpected[:3]}")
+            recompute_batch_norm(model, [s.store for s in samplers], batches=config.bn_batches, batch=config.bn_batch,
+                                 generator=gen)  # fmt: skip
+            return model
+
+        return Task(learner, opt, evaluate, gradient=gradient, finish=finish)
+
+    settings = FitSettings(
+        steps=config.meta_iterations, eval_every=config.eval_every, seed=torch_seed(seed, 0),
+        batch_seed=torch_seed(seed, 1), threads=threads, evaluate_start=bool(val_samplers), start_is_baseline=True,
+        patience=config.patience,
+    )  # fmt: skip
+    fitted = fit(build, settings, progress=progress)
+    model, best, it, kept = fitted.finished, fitted.best, fitted.steps_run, fitted.kept
     model.eval()
     record = {
         "kind": META_KIND,
@@ -525,7 +290,7 @@ def meta_train(
         "val_trajectories": {n: splits[n][1] for n in names},
         "batch_norm": f"running statistics recomputed on {config.bn_batches} x {config.bn_batch} fleet windows",
         "wall_s": time.perf_counter() - t0,
-        "curve": curve,
+        "curve": fitted.curve,
     }
     return model, record
 
@@ -593,41 +358,37 @@ def finetune(
     store = WindowStore.build(train, norm, config.horizon)
     val_store = WindowStore.build(val, norm, config.horizon)
     val_idx = evenly_spaced(len(val_store), config.finetune_val_windows)
-    gen = torch.Generator().manual_seed(torch_seed(seed, 1))
-    with torch.random.fork_rng(devices=[]), torch_threads(threads):
-        torch.manual_seed(torch_seed(seed, 0))  # dropout masks
-        model = copy.deepcopy(model)
-        recompute_batch_norm(model, [store], batches=config.bn_batches, batch=config.bn_batch, generator=gen)
-        model.train()
-        grad_buf = flat_grad_buffer(model)
+
+    def build(gen: torch.Generator) -> Task:
+        tuned = copy.deepcopy(model)
+        recompute_batch_norm(tuned, [store], batches=config.bn_batches, batch=config.bn_batch, generator=gen)
+        tuned.train()
         if config.finetune_optimizer == "adam":
-            opt = torch.optim.Adam(model.parameters(), lr=config.finetune_lr)
+            opt = torch.optim.Adam(tuned.parameters(), lr=config.finetune_lr)
         else:
-            opt = torch.optim.SGD(model.parameters(), lr=config.finetune_lr)
-        initial = evaluate_loss(model, val_store, val_idx)
-        best = BestWeights(patience=config.finetune_patience)
-        best.update(0, initial, model, force=True)  # the meta-learned model is the one to beat
-        curve: list[dict] = [{"step": 0, "val_loss": initial}]
-        running, n_run, reported, step = 0.0, 0, 0, 0
-        for step in range(1, config.finetune_steps + 1):
+            opt = torch.optim.SGD(tuned.parameters(), lr=config.finetune_lr)
+
+        def loss() -> Tensor:
             windows = torch.randint(len(store), (config.finetune_batch,), generator=gen)
-            loss = rollout_sample_losses(model, *store.gather(windows)).mean()
-            grad_buf.zero_()
-            loss.backward()
-            opt.step()
-            running += float(loss.detach())
-            n_run += 1
-            if step % config.finetune_eval_every == 0 or step == config.finetune_steps:
-                v = evaluate_loss(model, val_store, val_idx)
-                curve.append({"step": step, "train_loss": running / n_run, "val_loss": v})
-                running, n_run = 0.0, 0
-                best.update(step, v, model)
-                if progress:
-                    progress(step - reported)
-                    reported = step
-                if best.exhausted:
-                    break
-        best.restore(model)
+            return rollout_sample_losses(tuned, *store.gather(windows)).mean()
+
+        def evaluate(step: int, losses: list[float]) -> Evaluation:
+            point: dict = {"step": step}
+            if losses:
+                point["train_loss"] = sum(losses) / len(losses)
+            point["val_loss"] = v = evaluate_loss(tuned, val_store, val_idx)
+            return Evaluation(point, v)
+
+        return Task(tuned, opt, evaluate, loss=loss)
+
+    settings = FitSettings(
+        steps=config.finetune_steps, eval_every=config.finetune_eval_every, seed=torch_seed(seed, 0),  # dropout masks
+        batch_seed=torch_seed(seed, 1), threads=threads, evaluate_start=True,
+        start_is_baseline=True,  # the meta-learned model is the one to beat
+        patience=config.finetune_patience,
+    )  # fmt: skip
+    fitted = fit(build, settings, progress=progress)
+    model, best, step = fitted.module, fitted.best, fitted.steps_run
     model.eval()
     record = {
         "kind": FINETUNE_KIND,
@@ -639,11 +400,11 @@ def finetune(
         "val_windows": len(val_idx),
         "steps_run": step,
         "best_step": best.step,
-        "initial_val_loss": initial,
+        "initial_val_loss": fitted.curve[0]["val_loss"],
         "best_val_loss": best.value,
         "batch_norm": "running statistics recomputed on the training windows, then updated by training",
         "wall_s": time.perf_counter() - t0,
-        "curve": curve,
+        "curve": fitted.curve,
     }
     return model, record
 
@@ -663,8 +424,6 @@ def pretrain(
     """Meta-train on the fleet at ``fleet_dir`` (``vehicles``, default all) and save the
     meta-initialisation to ``out_dir`` as an ordinary kinodynamics model folder (method
     ``maml``). ``config`` overrides ``profile``. Returns the record stored in ``config.json``."""
-    from kinofleet.dataset import FleetDataset
-
     if config is None:
         if profile not in PROFILES:
             raise KinofleetError(f"--profile: unknown MAML profile {profile!r}; expected one of {', '.join(PROFILES)}")
