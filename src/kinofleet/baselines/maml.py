@@ -7,15 +7,14 @@ vehicle brings) and a query batch from its *other* trajectories (disjoint, so th
 measures generalisation to new driving of the same vehicle). The inner loop takes
 ``inner_steps`` plain SGD steps (``inner_lr``) on the support rollout loss; the meta-objective is
 the query rollout loss at the adapted parameters, averaged over tasks, minimised by Adam
-(``meta_lr``). Everything is :mod:`torch.func`: :func:`torch.func.functional_call` runs the same
-:class:`~kinofleet.dynamics.KinodynamicsModel` with explicit parameters, :func:`torch.func.grad`
-gives the inner gradient (differentiable: second-order MAML; detached with ``first_order``: the
-meta-gradient is then the query gradient at the adapted parameters, FOMAML), and
-:func:`torch.func.vmap` runs the tasks side by side.
+(``meta_lr``). The inner loop and meta-gradient are pure :mod:`torch.func` functions
+(:mod:`kinofleet.baselines.maml_functional`: second-order MAML, or FOMAML with ``first_order``);
+this module holds the settings and the meta-training and fine-tuning loops, both run by
+:func:`kinofleet.training.fit`, and the model folders.
 
 BatchNorm (see docs/decisions.md): while meta-learning, the network's BatchNorm layers use the
-statistics of each task's batch and track none (:func:`meta_learning_copy`), so under ``vmap`` every task is normalised by its own batch and no running statistic is
-written in place. The saved meta-initialisation is an ordinary ``KinodynamicsModel`` whose
+statistics of each task's batch and track none (:func:`~kinofleet.baselines.maml_functional.meta_learning_copy`),
+so under ``vmap`` every task is normalised by its own batch and no running statistic is written in place. The saved meta-initialisation is an ordinary ``KinodynamicsModel`` whose
 running statistics are recomputed afterwards on fleet windows (cumulative average, train mode);
 fine-tuning recomputes them on the new vehicle's training windows before its first step and then
 trains as ordinary training does, so every saved model works in eval mode.
