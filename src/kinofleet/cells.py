@@ -25,7 +25,8 @@ from pathlib import Path
 import torch
 
 from kinofleet import methods
-from kinofleet.dataset import FleetDataset, atomic_write_json, read_json_or_empty
+from kinofleet.checkpoints import atomic_write_json, read_json_or_empty
+from kinofleet.dataset import FleetDataset
 from kinofleet.evaluate import evaluate_model
 from kinofleet.experiments import Profile
 from kinofleet.knowledge_base import KnowledgeBase

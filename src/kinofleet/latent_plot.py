@@ -11,7 +11,7 @@ from pathlib import Path
 
 import numpy as np
 
-from kinofleet.dataset import atomic_write_bytes
+from kinofleet.checkpoints import atomic_write_bytes
 from kinofleet.errors import KinofleetError
 from kinofleet.neighbors import identify
 

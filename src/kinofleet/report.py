@@ -26,7 +26,7 @@ import numpy as np
 import torch
 
 from kinofleet import __version__
-from kinofleet.dataset import atomic_write_bytes, atomic_write_json
+from kinofleet.checkpoints import atomic_write_bytes, atomic_write_json
 from kinofleet.experiments import HERE, Profile, paper_results
 from kinofleet.figures import write_figures
 

@@ -41,10 +41,11 @@ from pathlib import Path
 
 from kinofleet.backends import check_backend, open_backend
 from kinofleet.cells import cell_done, cell_seconds, fresh_dir, key_of, now, plan_cells, replace_dir, run_cell
-from kinofleet.dataset import FleetDataset, add_vehicles, atomic_write_json, read_json_or_empty, simulated_vehicles
-from kinofleet.dynamics import train_fleet_models
+from kinofleet.checkpoints import atomic_write_json, read_json_or_empty
+from kinofleet.dataset import FleetDataset, add_vehicles, simulated_vehicles
 from kinofleet.errors import KinofleetError
 from kinofleet.experiments import TABLES, Profile
+from kinofleet.fleet_models import train_fleet_models
 from kinofleet.knowledge_base import KnowledgeBase, build_knowledge_base
 from kinofleet.neighbors import identify
 from kinofleet.report import write_report

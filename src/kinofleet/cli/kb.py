@@ -13,9 +13,9 @@ from rich.table import Table
 from kinofleet.backends import check_backend
 from kinofleet.cli.common import app, console, err_console, progress_bar, stop, user_errors
 from kinofleet.dataset import FleetDataset
-from kinofleet.dynamics import train_fleet_models
 from kinofleet.encoder_training import PROFILES
 from kinofleet.errors import KinofleetError
+from kinofleet.fleet_models import train_fleet_models
 from kinofleet.knowledge_base import KnowledgeBase, build_knowledge_base
 from kinofleet.latent_plot import plot_kb_latent
 from kinofleet.neighbors import identify

@@ -27,11 +27,11 @@ from kinofleet.cli.common import (
     user_errors,
 )
 from kinofleet.dataset import FleetDataset
-from kinofleet.dynamics import TrainConfig
 from kinofleet.errors import KinofleetError
 from kinofleet.evaluate import evaluate_folder
 from kinofleet.knowledge_base import KnowledgeBase
 from kinofleet.methods import NewVehicle, car, check_model_out, kinodynamics, pretrained_methods
+from kinofleet.supervised import TrainConfig
 
 
 @app.command()

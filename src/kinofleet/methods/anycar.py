@@ -10,11 +10,12 @@ from collections.abc import Callable, Mapping
 from pathlib import Path
 
 from kinofleet.baselines import anycar as baseline
+from kinofleet.baselines.anycar_model import FORMAT, load_anycar
 from kinofleet.errors import KinofleetError
 from kinofleet.methods.base import Adapted, CellInputs, Loaded, NewVehicle, Pretraining, without_curve
 
 name = "anycar"
-formats = (baseline.FORMAT,)
+formats = (FORMAT,)
 pretraining = Pretraining(
     label="pre-trained AnyCar",
     profiles=baseline.PROFILES,
@@ -37,7 +38,7 @@ def adapt(
         raise KinofleetError("AnyCar fine-tunes a pre-trained model (make one with kinofleet baseline anycar)")
     trajs = new.transitions()
     rec = baseline.finetune_dir(new.pretrained, trajs, out_dir, seed=seed, data=new.provenance(), progress=progress)
-    model, _ = baseline.load_anycar(out_dir)
+    model, _ = load_anycar(out_dir)
     return Adapted(model, rec, {"finetuning": without_curve(rec.get("finetuning") or rec.get("training"))})
 
 
@@ -48,5 +49,5 @@ def cell(vehicle: str, params: Mapping, inputs: CellInputs) -> tuple[NewVehicle,
 
 
 def load(model_dir: Path) -> Loaded:
-    model, meta = baseline.load_anycar(model_dir)
+    model, meta = load_anycar(model_dir)
     return Loaded(model, meta, int(model.history))

@@ -8,8 +8,8 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Protocol
 
+from kinofleet.checkpoints import CONFIG_FILE
 from kinofleet.dataset import FleetDataset
-from kinofleet.dynamics import CONFIG_FILE
 from kinofleet.errors import KinofleetError
 from kinofleet.knowledge_base import KnowledgeBase
 from kinofleet.transitions import Transitions

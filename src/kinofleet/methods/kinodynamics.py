@@ -10,8 +10,10 @@ from collections.abc import Callable, Mapping
 from dataclasses import dataclass
 from pathlib import Path
 
-from kinofleet.dynamics import FORMAT, TrainConfig, load_model, train_vehicle
+from kinofleet.dynamics import FORMAT, load_model
+from kinofleet.fleet_models import train_vehicle
 from kinofleet.methods.base import Adapted, CellInputs, Loaded, NewVehicle, without_curve
+from kinofleet.supervised import TrainConfig
 
 name = "kinodynamics"
 formats = (FORMAT,)
