@@ -185,11 +185,20 @@ def test_schema_validator_rejects_what_it_should():
     }  # fmt: skip
     assert validate_results({"a": 2, "rows": [{"x": 1.5}, {"x": None, "k": "I"}]}, schema) == []
     errors = validate_results({"a": 0, "rows": [{"x": "1"}, {"y": 1}, {"x": 1, "k": "V"}, {"x": float("nan")}]}, schema)
-    assert any("results.a: 0 < minimum 1" in e for e in errors)
-    assert any("results.rows[0].x: expected number or null" in e for e in errors)
-    assert any("missing 'x'" in e for e in errors) and any("unexpected field 'y'" in e for e in errors)
-    assert any("'V' not one of" in e for e in errors) and any("not a finite number" in e for e in errors)
+    assert errors == [
+        "results.a: 0 is less than the minimum of 1",
+        "results.rows[0].x: expected number or null, got str",
+        "results.rows[1]: 'x' is a required property",
+        "results.rows[1]: Additional properties are not allowed ('y' was unexpected)",
+        "results.rows[2].k: 'V' is not one of ['I', 'II']",
+        "results.rows[3].x: not a finite number",
+    ]
     assert validate_results({"rows": [], "a": True}, schema) == ["results.a: expected integer, got bool"]
+    # the shipped schema: a missing top-level field and a negative MSE, each one line naming the field
+    errors = validate_results({"format": "kinofleet-results", "tables": {"I": [{"mse": -1.0}]}})
+    assert "results: 'format_version' is a required property" in errors
+    assert "results.tables.I[0].mse: -1.0 is less than the minimum of 0" in errors
+    assert all("\n" not in e and e.startswith("results") for e in errors)
 
 
 # --- runs ---------------------------------------------------------------------------------------------

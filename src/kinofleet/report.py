@@ -10,16 +10,18 @@ difference smaller than the seed spreads is flagged. The paper's numbers come fr
 simulator: compare orders and ratios, never absolute values (docs/protocol.md §10).
 
 ``results.json`` follows ``kinofleet/experiments/results.schema.json`` (a JSON Schema);
-:func:`validate_results` checks a document against it without extra dependencies.
+:func:`validate_results` checks a document against it with ``jsonschema``.
 """
 
 from __future__ import annotations
 
+import functools
 import json
 import math
 from pathlib import Path
 
 import numpy as np
+from jsonschema import Draft202012Validator
 
 from kinofleet.experiments import HERE, Profile, paper_results
 
@@ -302,50 +304,45 @@ def render_markdown(results: dict) -> str:
 
 # --- schema -----------------------------------------------------------------------------------
 def validate_results(doc, schema: dict | None = None) -> list[str]:
-    """Errors of ``doc`` against the results JSON Schema (subset: type, required, properties,
-    additionalProperties, items, enum, minimum); empty when it validates."""
-    schema = schema if schema is not None else json.loads(SCHEMA_PATH.read_text())
-    errors: list[str] = []
-    types = {
-        "object": dict, "array": list, "string": str, "boolean": bool, "null": type(None),
-        "integer": int, "number": (int, float),
-    }  # fmt: skip
-
-    def check(x, s: dict, where: str) -> None:
-        t = s.get("type")
-        if t is not None:
-            names = t if isinstance(t, list) else [t]
-            ok = any(
-                isinstance(x, types[n]) and not (n in ("integer", "number") and isinstance(x, bool)) for n in names
-            )
-            if not ok:
-                errors.append(f"{where}: expected {' or '.join(names)}, got {type(x).__name__}")
-                return
-            if isinstance(x, float) and not math.isfinite(x):
-                errors.append(f"{where}: not a finite number")
-        if "enum" in s and x not in s["enum"]:
-            errors.append(f"{where}: {x!r} not one of {s['enum']}")
-        if "minimum" in s and isinstance(x, (int, float)) and not isinstance(x, bool) and x < s["minimum"]:
-            errors.append(f"{where}: {x} < minimum {s['minimum']}")
-        if isinstance(x, dict):
-            for k in s.get("required", []):
-                if k not in x:
-                    errors.append(f"{where}: missing {k!r}")
-            props = s.get("properties", {})
-            extra = s.get("additionalProperties", True)
-            for k, v in x.items():
-                if k in props:
-                    check(v, props[k], f"{where}.{k}")
-                elif extra is False:
-                    errors.append(f"{where}: unexpected field {k!r}")
-                elif isinstance(extra, dict):
-                    check(v, extra, f"{where}.{k}")
-        if isinstance(x, list) and "items" in s:
-            for i, v in enumerate(x):
-                check(v, s["items"], f"{where}[{i}]")
-
-    check(doc, schema, "results")
+    """Errors of ``doc`` against the results JSON Schema (``jsonschema``, draft 2020-12), one line each
+    naming the field (``results.tables.I[0].mse: -1 is less than the minimum of 0``); empty when it
+    validates. Non-finite floats are errors too: JSON has no NaN or infinity, JSON Schema does not
+    see them."""
+    validator = _results_validator() if schema is None else Draft202012Validator(schema)
+    errors = []
+    for e in validator.iter_errors(doc):
+        where = _json_path(e.absolute_path)
+        if e.validator == "type":  # the instance's type, not its (possibly huge) repr
+            names = e.validator_value if isinstance(e.validator_value, list) else [e.validator_value]
+            errors.append(f"{where}: expected {' or '.join(names)}, got {type(e.instance).__name__}")
+        else:
+            errors.append(f"{where}: {' '.join(e.message.split())}")
+    errors += [f"{where}: not a finite number" for where in _non_finite(doc, "results")]
     return errors
+
+
+@functools.cache
+def _results_validator() -> Draft202012Validator:
+    schema = json.loads(SCHEMA_PATH.read_text())
+    Draft202012Validator.check_schema(schema)
+    return Draft202012Validator(schema)
+
+
+def _json_path(path) -> str:
+    """``results.rows[0].x`` from a jsonschema error path (``deque(['rows', 0, 'x'])``)."""
+    return "results" + "".join(f"[{p}]" if isinstance(p, int) else f".{p}" for p in path)
+
+
+def _non_finite(x, where: str):
+    """Paths of the NaN and infinite floats in a JSON-like document."""
+    if isinstance(x, float) and not math.isfinite(x):
+        yield where
+    elif isinstance(x, dict):
+        for k, v in x.items():
+            yield from _non_finite(v, f"{where}.{k}")
+    elif isinstance(x, list):
+        for i, v in enumerate(x):
+            yield from _non_finite(v, f"{where}[{i}]")
 
 
 def write_report(root: Path, profile: Profile, seeds, cells: dict, identification: dict, timing, stages) -> dict:
