@@ -1,3 +1,5 @@
+import warnings
+
 import numpy as np
 
 from kinofleet.frames import quat_to_rpy, rpy_to_quat, world_to_yaw_frame, wrap_angle, yaw_frame_to_world
@@ -50,3 +52,31 @@ def test_yaw_frame_round_trip_and_reference():
     # a vehicle heading +90 degrees that moves along world +y moves forward in its own frame
     fx, fy = world_to_yaw_frame(np.array([0.0]), np.array([1.0]), np.array([np.pi / 2]))
     assert np.allclose([fx[0], fy[0]], [1.0, 0.0])
+
+
+def test_known_rotations():
+    """Hand-derived: a quarter turn about z; and the 120° turn about (1, 1, 1) (x → y → z → x), which
+    is Rz(π/2) · Rx(π/2), quaternion (½, ½, ½, ½)."""
+    h = np.sqrt(0.5)
+    rpy = np.array(
+        [[0.0, 0.0, np.pi / 2], [np.pi / 2, 0.0, 0.0], [0.0, np.pi / 2 - 1e-9, 0.0], [np.pi / 2, 0.0, np.pi / 2]]
+    )
+    want = np.array([[h, 0, 0, h], [h, h, 0, 0], [h, 0, h, 0], [0.5, 0.5, 0.5, 0.5]])
+    np.testing.assert_allclose(rpy_to_quat(rpy), want, atol=1e-9)
+    np.testing.assert_allclose(quat_to_rpy(want[[0, 1, 3]]), rpy[[0, 1, 3]], atol=1e-12)
+    assert np.allclose(_quat_matrix(want[3]) @ [1, 0, 0], [0, 1, 0]) and np.allclose(
+        _quat_matrix(want[3]) @ [0, 1, 0], [0, 0, 1]
+    )
+    # any scale and sign of the quaternion, and any leading shape
+    np.testing.assert_allclose(quat_to_rpy(-3.0 * want[3]), rpy[3], atol=1e-12)
+    assert quat_to_rpy(np.tile(want, (2, 1, 1))).shape == (2, 4, 3) and rpy_to_quat(rpy[3]).shape == (4,)
+
+
+def test_gimbal_lock_is_silent_and_keeps_the_rotation():
+    """At pitch = ±π/2 roll and yaw are not separable: the decomposition must still give the same rotation."""
+    q = rpy_to_quat(np.array([[0.3, np.pi / 2, -0.4], [0.2, -np.pi / 2, 1.0]]))
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        rpy = quat_to_rpy(q)
+    for i in range(2):
+        np.testing.assert_allclose(_rot(rpy[i]), _quat_matrix(q[i]), atol=1e-9)

@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 from hypothesis import event, given, settings
 from hypothesis import strategies as st
-from scipy.spatial.transform import Rotation, Slerp
+from scipy.spatial.transform import Rotation
 
 from kinofleet.frames import quat_to_rpy, rpy_to_quat
 from kinofleet.importers.commands import SteerOptions, steer_command
@@ -16,7 +16,7 @@ from kinofleet.importers.resample import (
     ResampleOptions,
     quat_rotate,
     resample,
-    slerp,
+    sample_poses,
 )
 from kinofleet.schema import COL
 
@@ -42,26 +42,56 @@ def _cmds(t_ns, steer=0.1, speed=2.0):
     return CommandStream(np.asarray(t_ns, np.int64), np.tile([steer, speed], (n, 1)))
 
 
-# --- quaternion maths against scipy ---------------------------------------------------------------
-def test_slerp_matches_scipy_and_returns_the_ends():
-    rng = np.random.default_rng(0)
-    r0, r1 = Rotation.random(200, random_state=1), Rotation.random(200, random_state=2)
-    u = rng.uniform(0, 1, 200)
-    got = slerp(_wxyz(r0), _wxyz(r1), u)
-    want = np.array([_wxyz(Slerp([0, 1], Rotation.concatenate([a, b]))([x]))[0] for a, b, x in zip(r0, r1, u)])
-    # Same rotation: q and -q agree.
-    np.testing.assert_allclose(np.abs(np.einsum("ij,ij->i", got, want)), 1.0, atol=1e-12)
-    np.testing.assert_allclose(slerp(_wxyz(r0), _wxyz(r1), np.zeros(200)), _wxyz(r0), rtol=0, atol=1e-15)
-    end = slerp(_wxyz(r0), _wxyz(r1), np.ones(200))
-    np.testing.assert_allclose(np.abs(np.einsum("ij,ij->i", end, _wxyz(r1))), 1.0, atol=1e-12)
+# --- quaternion maths against hand-built references ----------------------------------------------
+def _textbook_slerp(q0, q1, u):
+    """sin((1-u)θ)/sin θ · q0 + sin(uθ)/sin θ · q1 on the short arc (Shoemake 1985), one pair at a time."""
+    if q0 @ q1 < 0:
+        q1 = -q1
+    theta = np.arccos(min(1.0, q0 @ q1))
+    if theta < 1e-12:
+        return q0
+    return (np.sin((1 - u) * theta) * q0 + np.sin(u * theta) * q1) / np.sin(theta)
+
+
+def _orientation_at(pose: PoseStream, t_ns) -> np.ndarray:
+    return sample_poses(pose, np.asarray(t_ns, np.int64))[1]
+
+
+def test_orientation_is_the_slerp_of_the_two_poses_around_each_time():
+    r = Rotation.random(201, random_state=1)
+    t = np.cumsum(np.random.default_rng(0).integers(5, 30, 201)) * MS
+    pose = PoseStream(t, np.zeros((201, 3)), _wxyz(r))
+    rng = np.random.default_rng(2)
+    i = rng.integers(0, 200, 300)
+    u = rng.uniform(0, 1, 300)
+    at = t[i] + np.round(u * (t[i + 1] - t[i])).astype(np.int64)
+    u = (at - t[i]) / (t[i + 1] - t[i])
+    got = _orientation_at(pose, at)
+    want = np.array([_textbook_slerp(pose.quat[a], pose.quat[a + 1], x) for a, x in zip(i, u)])
+    np.testing.assert_allclose(got, want, rtol=0, atol=1e-12)  # same sign too: the earlier pose's
+    # at its own poses the stream is returned (to rounding); the last one in the sign of the one before
+    own = _orientation_at(pose, t)
+    np.testing.assert_allclose(own[:-1], pose.quat[:-1], rtol=0, atol=1e-12)
+    np.testing.assert_allclose(own[-1] * np.sign(own[-1] @ pose.quat[-1]), pose.quat[-1], rtol=0, atol=1e-12)
+
+
+def test_orientation_of_a_constant_rate_turn_is_exact():
+    """About a fixed axis at a constant rate, slerp between samples is the motion itself."""
+    axis = np.array([1.0, -2.0, 0.5]) / np.linalg.norm([1.0, -2.0, 0.5])
+    rate = 2.5  # rad/s: 0.075 rad between poses 30 ms apart
+    t = np.arange(0, 3001, 30) * MS
+    quat_at = lambda tt: np.column_stack([np.cos(rate * tt / NS / 2), np.outer(np.sin(rate * tt / NS / 2), axis)])
+    got = _orientation_at(PoseStream(t, np.zeros((len(t), 3)), quat_at(t)), np.arange(0, 3000, 7) * MS)
+    np.testing.assert_allclose(got, quat_at(np.arange(0, 3000, 7) * MS), rtol=0, atol=1e-12)
 
 
 def test_slerp_takes_the_short_way_and_handles_identical_quaternions():
     a = rpy_to_quat(np.array([[0.0, 0.0, 3.1]]))
     b = rpy_to_quat(np.array([[0.0, 0.0, -3.1]]))  # 0.083 rad away across ±π
-    mid = quat_to_rpy(slerp(a, b, np.array([0.5])))
+    t = np.array([0, 1000]) * MS
+    mid = quat_to_rpy(_orientation_at(PoseStream(t, np.zeros((2, 3)), np.concatenate([a, b])), [500 * MS]))
     assert abs(abs(mid[0, 2]) - np.pi) < 1e-9
-    same = slerp(a, a.copy(), np.array([0.3]))
+    same = _orientation_at(PoseStream(t, np.zeros((2, 3)), np.concatenate([a, a])), [300 * MS])
     np.testing.assert_allclose(same, a, atol=1e-15)
 
 

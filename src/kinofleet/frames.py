@@ -2,8 +2,10 @@
 
 Orientation is logged as roll, pitch, yaw in the intrinsic z-y'-x'' convention (yaw about the
 world z axis, then pitch, then roll), i.e. ``R = Rz(yaw) · Ry(pitch) · Rx(roll)`` — the ROS
-``tf`` RPY convention. Quaternions are ``(w, x, y, z)`` as in MuJoCo. The *gravity-aligned body
-frame* at step t (docs/protocol.md §3) is the frame at the vehicle's position rotated by its yaw only.
+``tf`` RPY convention and scipy's intrinsic ``"ZYX"`` Euler sequence. Quaternions are
+``(w, x, y, z)`` as in MuJoCo. The *gravity-aligned body frame* at step t (docs/protocol.md §3) is
+the frame at the vehicle's position rotated by its yaw only; the planar rotations into and out of
+it stay hand-written (two multiply-adds per vector on the transition hot path, docs/decisions.md).
 
     >>> import numpy as np
     >>> rpy = np.array([[0.1, -0.2, 3.0]])
@@ -13,7 +15,10 @@ frame* at step t (docs/protocol.md §3) is the frame at the vehicle's position r
 
 from __future__ import annotations
 
+import warnings
+
 import numpy as np
+from scipy.spatial.transform import Rotation
 
 
 def wrap_angle(a: np.ndarray) -> np.ndarray:
@@ -22,29 +27,24 @@ def wrap_angle(a: np.ndarray) -> np.ndarray:
 
 
 def quat_to_rpy(q: np.ndarray) -> np.ndarray:
-    """``(..., 4)`` quaternions (w, x, y, z) to ``(..., 3)`` roll, pitch, yaw."""
-    q = q / np.linalg.norm(q, axis=-1, keepdims=True)
-    w, x, y, z = q[..., 0], q[..., 1], q[..., 2], q[..., 3]
-    roll = np.arctan2(2 * (w * x + y * z), 1 - 2 * (x * x + y * y))
-    pitch = np.arcsin(np.clip(2 * (w * y - z * x), -1.0, 1.0))
-    yaw = np.arctan2(2 * (w * z + x * y), 1 - 2 * (y * y + z * z))
-    return np.stack([roll, pitch, yaw], axis=-1)
+    """``(..., 4)`` quaternions (w, x, y, z), any norm > 0, to ``(..., 3)`` roll, pitch, yaw.
+
+    ``scipy.spatial.transform.Rotation`` (intrinsic ``"ZYX"`` = yaw, pitch, roll). At gimbal lock
+    (pitch = ±π/2, a vehicle standing on its nose or tail) roll is set to 0 and yaw carries the
+    rotation about the vertical; scipy's warning about it is silenced (the library never prints).
+    """
+    q = np.asarray(q, dtype=np.float64)
+    with warnings.catch_warnings():
+        warnings.filterwarnings("ignore", message="Gimbal lock detected", category=UserWarning)
+        ypr = Rotation.from_quat(q.reshape(-1, 4), scalar_first=True).as_euler("ZYX")  # (N, 3) yaw, pitch, roll
+    return ypr[:, ::-1].reshape(q.shape[:-1] + (3,))
 
 
 def rpy_to_quat(rpy: np.ndarray) -> np.ndarray:
-    """``(..., 3)`` roll, pitch, yaw to ``(..., 4)`` unit quaternions (w, x, y, z), w >= 0."""
-    hr, hp, hy = (rpy[..., i] / 2 for i in range(3))
-    cr, sr, cp, sp, cy, sy = np.cos(hr), np.sin(hr), np.cos(hp), np.sin(hp), np.cos(hy), np.sin(hy)
-    q = np.stack(
-        [
-            cr * cp * cy + sr * sp * sy,
-            sr * cp * cy - cr * sp * sy,
-            cr * sp * cy + sr * cp * sy,
-            cr * cp * sy - sr * sp * cy,
-        ],
-        axis=-1,
-    )
-    return np.where(q[..., :1] < 0, -q, q)
+    """``(..., 3)`` roll, pitch, yaw to ``(..., 4)`` unit quaternions (w, x, y, z), w >= 0 (scipy)."""
+    rpy = np.asarray(rpy, dtype=np.float64)
+    q = Rotation.from_euler("ZYX", rpy.reshape(-1, 3)[:, ::-1]).as_quat(canonical=True, scalar_first=True)  # (N, 4)
+    return q.reshape(rpy.shape[:-1] + (4,))
 
 
 def world_to_yaw_frame(dx: np.ndarray, dy: np.ndarray, yaw: np.ndarray) -> tuple[np.ndarray, np.ndarray]:

@@ -30,6 +30,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
+from scipy.spatial.transform import Rotation, Slerp
 
 from kinofleet.frames import quat_to_rpy
 from kinofleet.schema import FLOAT_COLUMNS, RATE_HZ
@@ -107,35 +108,13 @@ class Resampled:
 
 
 # --- quaternion maths ---------------------------------------------------------------------------
-def slerp(q0: np.ndarray, q1: np.ndarray, u: np.ndarray) -> np.ndarray:
-    """Spherical linear interpolation of unit quaternions (w, x, y, z), vectorised.
-
-    ``q0``, ``q1`` (N, 4), ``u`` (N,) in [0, 1]; takes the short way (flips ``q1`` when the dot
-    product is negative) and falls back to normalised linear interpolation below 1e-6 rad, where
-    slerp and lerp agree to rounding. Returns ``q0`` (to rounding) at ``u = 0``.
-    """
-    dot = np.einsum("ij,ij->i", q0, q1)  # (N,)
-    q1 = np.where(dot[:, None] < 0, -q1, q1)
-    dot = np.abs(dot)
-    theta = np.arccos(np.clip(dot, -1.0, 1.0))  # (N,) half the rotation angle between them
-    small = theta < 1e-6
-    sin_t = np.where(small, 1.0, np.sin(theta))
-    w0 = np.where(small, 1.0 - u, np.sin((1.0 - u) * theta) / sin_t)
-    w1 = np.where(small, u, np.sin(u * theta) / sin_t)
-    q = w0[:, None] * q0 + w1[:, None] * q1
-    return q / np.linalg.norm(q, axis=1, keepdims=True)
-
-
 def quat_rotate(q: np.ndarray, v: np.ndarray, inverse: bool = False) -> np.ndarray:
     """Rotate vectors ``v`` (N, 3) by unit quaternions ``q`` (N, 4, w first); ``inverse`` applies q⁻¹.
 
     With ``q`` a body orientation this maps body-frame vectors to the world frame (``R v``), or
     world to body with ``inverse=True`` (``Rᵀ v``).
     """
-    w = q[:, :1]
-    u = -q[:, 1:] if inverse else q[:, 1:]
-    t = 2.0 * np.cross(u, v)
-    return v + w * t + np.cross(u, t)
+    return Rotation.from_quat(q, scalar_first=True).apply(v, inverse=inverse)
 
 
 def normalize_quats(quat: np.ndarray) -> np.ndarray:
@@ -155,18 +134,29 @@ def sample_poses(pose: PoseStream, t_ns: np.ndarray) -> tuple[np.ndarray, np.nda
     """Interpolate ``pose`` at times ``t_ns`` (G,) inside its span.
 
     Returns position (G, 3), quaternion (G, 4) and velocity (G, 6) (NaN without velocities).
-    Assumes strictly increasing ``pose.t_ns`` with at least one sample.
+    Orientation is ``scipy.spatial.transform.Slerp`` of the pose quaternions: the shortest arc
+    between the two poses around each time. Assumes strictly increasing ``pose.t_ns`` with at
+    least one sample.
     """
     t = pose.t_ns
     if len(t) == 1:
         i0 = np.zeros(len(t_ns), dtype=np.int64)
         i1, u = i0, np.zeros(len(t_ns))
+        quat = np.repeat(pose.quat, len(t_ns), axis=0)
     else:
         i0 = np.clip(np.searchsorted(t, t_ns, side="right") - 1, 0, len(t) - 2)  # (G,)
         i1 = i0 + 1
         u = np.clip((t_ns - t[i0]).astype(np.float64) / (t[i1] - t[i0]), 0.0, 1.0)  # (G,)
+        # Slerp over only the poses that bracket a sample (a long mocap log has far more poses than
+        # grid steps), on nanoseconds from the first pose: exact in float64 for logs up to 104 days.
+        keys = np.unique(np.concatenate([i0, i1]))  # (K,)
+        key_t = (t[keys] - t[0]).astype(np.float64)  # (K,)
+        at = np.clip(t_ns - t[0], 0, t[-1] - t[0]).astype(np.float64)  # (G,)
+        rot = Rotation.from_quat(pose.quat[keys], scalar_first=True)
+        quat = Slerp(key_t, rot)(at).as_quat(scalar_first=True)  # (G, 4)
+        # the sign of the earlier pose's quaternion (scipy ends an interval at its later pose's sign or not)
+        quat *= np.where(np.einsum("ij,ij->i", quat, pose.quat[i0]) < 0, -1.0, 1.0)[:, None]
     position = pose.position[i0] + u[:, None] * (pose.position[i1] - pose.position[i0])
-    quat = slerp(pose.quat[i0], pose.quat[i1], u)
     if pose.velocity is None:
         velocity = np.full((len(t_ns), 6), np.nan)
     else:
