@@ -1,22 +1,84 @@
-"""Shared fixtures: small simulated fleets, built once per test session."""
+"""Shared fixtures: small fleets built once per test session, and the test tiers.
+
+Two kinds of fleet data:
+
+- *synthetic* fleets (``small_fleet_dir``, :func:`write_synthetic_fleet`): a kinematic car driven
+  by the simulator's exploration commands, integrated in closed form, written as a real Parquet
+  fleet dataset — no MuJoCo, milliseconds to build. For tests of maths, IO, training and the CLI.
+- *simulated* fleets (``sim_fleet_dir``, ``adapt_dirs``, :func:`write_fleet`): MuJoCo. For tests of
+  the simulator and of results that need its physics; every test that requests them is ``slow``.
+
+``pytest -m "not slow"`` is the fast tier and runs no MuJoCo at all: a test outside ``slow`` that
+builds a MuJoCo model fails, naming this file. ``make test`` runs both tiers.
+"""
 
 from __future__ import annotations
 
+import functools
+import math
 import shutil
 from pathlib import Path
 
+import mujoco
+import numpy as np
 import pytest
 
+from kinofleet import simulator
 from kinofleet.dataset import FleetDataset, NewVehicle, add_vehicles
-from kinofleet.simulator import simulate_fleet
+from kinofleet.driver import ExplorationDriver
+from kinofleet.schema import COL, DT, FLOAT_COLUMNS, RATE_HZ
+from kinofleet.simulator import RUNUP_S, VehicleResult, simulate_fleet, trajectory_rng
 from kinofleet.vehicle import VehicleSpec
 
 SMALL_FLEET = (
     VehicleSpec.create("light", [0.8, 0.85, 1.0]),
     VehicleSpec.create("heavy", [3.5, 0.65, 1.5]),
 )
+# fixtures that run MuJoCo: a test requesting one is marked slow (pytest_collection_modifyitems)
+MUJOCO_FIXTURES = frozenset({"sim_fleet_dir", "sim_fleet", "adapt_dirs"})
 
 
+def pytest_collection_modifyitems(config, items):
+    for item in items:
+        if MUJOCO_FIXTURES & set(item.fixturenames):
+            item.add_marker(pytest.mark.slow)
+
+
+# The fast-tier guard: while a test outside ``slow`` runs (its fixtures included), compiling a
+# MuJoCo model or sending trajectories to be simulated raises. Both are caught in this process,
+# before any pool worker would simulate.
+_FAST_TEST: list[str | None] = [None]
+
+
+@pytest.hookimpl(wrapper=True)
+def pytest_runtest_protocol(item, nextitem):
+    _FAST_TEST[0] = None if item.get_closest_marker("slow") else item.nodeid
+    try:
+        return (yield)
+    finally:
+        _FAST_TEST[0] = None
+
+
+def _refused_in_the_fast_tier(real):
+    @functools.wraps(real)
+    def guarded(*args, **kwargs):
+        if _FAST_TEST[0] is not None:
+            raise AssertionError(
+                f"{_FAST_TEST[0]} runs MuJoCo but is not marked slow: mark it @pytest.mark.slow, "
+                "or give it a synthetic fleet (tests/conftest.py)"
+            )
+        return real(*args, **kwargs)
+
+    return guarded
+
+
+def pytest_configure(config):
+    mujoco.MjModel.from_xml_string = _refused_in_the_fast_tier(mujoco.MjModel.from_xml_string)
+    mujoco.MjModel.from_xml_path = _refused_in_the_fast_tier(mujoco.MjModel.from_xml_path)
+    simulator.map_on = _refused_in_the_fast_tier(simulator.map_on)  # simulate_fleet's dispatch
+
+
+# --- simulated fleets (MuJoCo, slow) -------------------------------------------------------------
 def write_fleet(root: Path, specs, n_traj: int, *, seed: int = 0, duration: float = 10.0, workers: int = 1):
     results = simulate_fleet(specs, n_traj, seed=seed, duration=duration, workers=workers)
     source = {"kind": "simulated", "seed": seed}
@@ -30,10 +92,97 @@ def write_fleet(root: Path, specs, n_traj: int, *, seed: int = 0, duration: floa
 
 
 @pytest.fixture(scope="session")
-def small_fleet_dir(tmp_path_factory) -> Path:
-    """A two-vehicle dataset, 3 trajectories of 10 s each (read-only: copy it before changing it)."""
-    root = tmp_path_factory.mktemp("fleet") / "fleet"
+def sim_fleet_dir(tmp_path_factory) -> Path:
+    """``small_fleet_dir``'s two vehicles simulated by MuJoCo, 3 trajectories of 10 s (read-only)."""
+    root = tmp_path_factory.mktemp("simfleet") / "fleet"
     write_fleet(root, SMALL_FLEET, 3)
+    return root
+
+
+@pytest.fixture(scope="session")
+def sim_fleet(sim_fleet_dir) -> FleetDataset:
+    return FleetDataset.open(sim_fleet_dir)
+
+
+# --- synthetic fleets (a kinematic car, no MuJoCo) -----------------------------------------------
+WHEELBASE = 0.34  # m, the simulated chassis' (kinofleet.mjcf.VehicleGeometry)
+STEER_LOCK = 0.45  # rad at a normalised command of 1
+GRAVITY = 9.81
+SUBSTEPS = 10  # integration steps per logged step
+
+
+def kinematic_car_rows(spec: VehicleSpec, traj: int, *, seed: int, duration: float) -> np.ndarray:
+    """(T, 15) FLOAT_COLUMNS rows of trajectory ``traj``: a kinematic bicycle on a sprung body whose
+    behaviour depends on the configuration, driven by the exploration commands the simulator would
+    draw for it (same seed, same commands and start heading).
+
+    Mass scale ``alpha_m``: slower speed response, less drive acceleration, more understeer, a
+    lower body frequency; friction ``mu_f``: the yaw rate saturates at ``mu_f g / v``; spring scale
+    ``alpha_s``: roll and pitch (damped second-order responses to lateral and longitudinal
+    acceleration), ride height. Commands are held over each logged step, the state integrated on
+    a finer grid; logged velocities are the instantaneous ones (world linear, body angular).
+    """
+    alpha_m, mu_f, alpha_s = spec.configuration
+    rng = trajectory_rng(seed, spec.name, traj, 0)
+    driver = ExplorationDriver.sample(rng)
+    yaw0 = float(rng.uniform(-math.pi, math.pi))
+    n_runup, n_log = round(RUNUP_S * RATE_HZ), round(duration * RATE_HZ)
+    steer, speed = driver.commands((np.arange(n_runup + n_log) - n_runup) * DT)
+    h = DT / SUBSTEPS
+    tau_v, a_max, understeer = 0.3 * alpha_m, 8.0 / alpha_m, 0.004 * alpha_m
+    k_steer = 1.0 - math.exp(-h / 0.08)
+    w_body = 12.0 * math.sqrt(alpha_s / alpha_m)  # rad/s, body roll/pitch frequency; damping ratio 0.3
+    x = y = v = delta = roll = pitch = droll = dpitch = 0.0
+    yaw = yaw0
+    out = np.empty((n_runup + n_log, 10))  # x, y, yaw, v, yaw rate, roll, pitch, their rates, z
+    for k in range(n_runup + n_log):
+        for _ in range(SUBSTEPS):
+            accel = min(max((speed[k] - v) / tau_v, -2 * a_max), a_max)
+            delta += (STEER_LOCK * steer[k] - delta) * k_steer
+            cap = mu_f * GRAVITY / max(v, 0.5)
+            omega = cap * math.tanh(v * math.tan(delta) / (WHEELBASE * (1 + understeer * v * v)) / cap)
+            roll_ss, pitch_ss = -0.06 * v * omega / (GRAVITY * alpha_s), -0.04 * accel / (GRAVITY * alpha_s)
+            droll += h * (w_body**2 * (roll_ss - roll) - 0.6 * w_body * droll)
+            dpitch += h * (w_body**2 * (pitch_ss - pitch) - 0.6 * w_body * dpitch)
+            roll, pitch = roll + h * droll, pitch + h * dpitch
+            x += h * v * math.cos(yaw + 0.5 * h * omega)
+            y += h * v * math.sin(yaw + 0.5 * h * omega)
+            yaw += h * omega
+            v += h * accel
+        out[k] = (x, y, yaw, v, omega, roll, pitch, droll, dpitch, 0.08 - 0.005 * alpha_m / alpha_s)
+    log = out[n_runup:]
+    rows = np.empty((len(log), len(FLOAT_COLUMNS)))
+    rows[:, COL["t"]] = np.arange(len(log)) * DT
+    rows[:, COL["x"]], rows[:, COL["y"]], rows[:, COL["z"]] = log[:, 0], log[:, 1], log[:, 9]
+    rows[:, COL["roll"]], rows[:, COL["pitch"]] = log[:, 5], log[:, 6]
+    rows[:, COL["yaw"]] = np.pi - np.mod(np.pi - log[:, 2], 2 * np.pi)  # wrapped to (-π, π]
+    rows[:, COL["vx"]], rows[:, COL["vy"]] = log[:, 3] * np.cos(log[:, 2]), log[:, 3] * np.sin(log[:, 2])
+    rows[:, COL["vz"]] = 0.0
+    rows[:, COL["wx"]], rows[:, COL["wy"]], rows[:, COL["wz"]] = log[:, 7], log[:, 8], log[:, 4]
+    rows[:, COL["steer_cmd"]], rows[:, COL["speed_cmd"]] = steer[n_runup:], speed[n_runup:]
+    return rows
+
+
+def synthetic_vehicle(spec: VehicleSpec, n_traj: int, *, seed: int = 0, duration: float = 10.0) -> VehicleResult:
+    """:func:`kinofleet.simulator.simulate_vehicle`'s result, from the kinematic car (no MuJoCo)."""
+    trajs = [kinematic_car_rows(spec, i, seed=seed, duration=duration) for i in range(n_traj)]
+    return VehicleResult(spec, np.concatenate(trajs), n_traj, len(trajs[0]))
+
+
+def write_synthetic_fleet(root: Path, specs, n_traj: int, *, seed: int = 0, duration: float = 10.0) -> FleetDataset:
+    """:func:`write_fleet` from the kinematic car: a real Parquet fleet dataset, no MuJoCo."""
+    source = {"kind": "synthetic", "model": "kinematic car (tests/conftest.py)", "seed": seed}
+    results = [synthetic_vehicle(s, n_traj, seed=seed, duration=duration) for s in specs]
+    return add_vehicles(
+        root, [NewVehicle(r.spec, r.rows, (r.steps_per_trajectory,) * r.n_trajectories, source) for r in results]
+    )
+
+
+@pytest.fixture(scope="session")
+def small_fleet_dir(tmp_path_factory) -> Path:
+    """A synthetic two-vehicle dataset, 3 trajectories of 10 s each (read-only: copy it before changing it)."""
+    root = tmp_path_factory.mktemp("fleet") / "fleet"
+    write_synthetic_fleet(root, SMALL_FLEET, 3)
     return root
 
 

@@ -213,10 +213,11 @@ def _tiny_adaptation(small_fleet, seed: int, **cfg):
     return adapt(neighbours, heavy[2:], seed=seed, config=config, initial_model=init)
 
 
-def test_same_seed_same_adapted_weights(small_fleet):
-    a = _tiny_adaptation(small_fleet, 5)
-    b = _tiny_adaptation(small_fleet, 5)
-    c = _tiny_adaptation(small_fleet, 6)
+def test_same_seed_same_adapted_weights(sim_fleet):
+    """On MuJoCo data (slow): on the synthetic fleet 12 steps never beat the start, so every seed keeps it."""
+    a = _tiny_adaptation(sim_fleet, 5)
+    b = _tiny_adaptation(sim_fleet, 5)
+    c = _tiny_adaptation(sim_fleet, 6)
     sa, sb, sc = a.model.state_dict(), b.model.state_dict(), c.model.state_dict()
     assert all(torch.equal(sa[k], sb[k]) for k in sa)
     assert any(not torch.equal(sa[k], sc[k]) for k in sa)

@@ -18,6 +18,7 @@ def _run(*args):
     return runner.invoke(app, [str(a) for a in args])
 
 
+@pytest.mark.slow
 def test_simulate_inspect_and_append(tmp_path):
     out = tmp_path / "fleet"
     r = _run("simulate", out, "--vehicle", "a=1.0,0.75,1.0", "--trajectories", 2, "--duration", 3, "--workers", 1)
@@ -40,6 +41,7 @@ def test_simulate_inspect_and_append(tmp_path):
     assert r.exit_code == 0 and "b" in r.stdout
 
 
+@pytest.mark.slow
 def test_simulate_named_and_yaml_fleets(tmp_path):
     fleet_file = tmp_path / "fleet.yaml"
     fleet_file.write_text("vehicles:\n  - name: y1\n    configuration: [1.5, 0.8, 1.2]\n")
@@ -99,6 +101,7 @@ def test_console_entry_point_exit_code(tmp_path):
     assert len(p.stderr.strip().splitlines()) == 1
 
 
+@pytest.mark.slow  # `simulate` checks only fleet.json before simulating: MuJoCo runs before the error
 @pytest.mark.parametrize(
     "how, fragment",
     [

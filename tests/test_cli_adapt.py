@@ -9,7 +9,7 @@ from pathlib import Path
 import pytest
 from typer.testing import CliRunner
 
-from conftest import assert_user_error, write_fleet
+from conftest import assert_user_error, write_synthetic_fleet
 from kinofleet.cli import app
 from kinofleet.vehicle import VehicleSpec
 
@@ -33,8 +33,8 @@ def trained_model(small_fleet_dir, tmp_path_factory) -> Path:
 def new_dirs(tmp_path_factory) -> dict[str, Path]:
     root = tmp_path_factory.mktemp("newveh")
     spec = (VehicleSpec.create("newbie", [2.0, 0.75, 1.2]),)
-    write_fleet(root / "new", spec, 3, seed=1)
-    write_fleet(root / "test", spec, 2, seed=2)
+    write_synthetic_fleet(root / "new", spec, 3, seed=1)
+    write_synthetic_fleet(root / "test", spec, 2, seed=2)
     return {"new": root / "new", "test": root / "test"}
 
 

@@ -38,11 +38,9 @@ def test_baseline_then_finetune_then_evaluate(adapt_dirs, tmp_path, method):
         assert_user_error(_run("evaluate", tuned, adapt_dirs["test"], "--min-start", 5), "needs")
 
 
-def test_baseline_bad_arguments_are_one_line_errors(adapt_dirs, tmp_path):
+def test_baseline_bad_arguments_are_one_line_errors(small_fleet_dir, tmp_path):
+    assert_user_error(_run("baseline", "reptile", small_fleet_dir, "--out", tmp_path / "x"), "expected maml or anycar")
     assert_user_error(
-        _run("baseline", "reptile", adapt_dirs["fleet"], "--out", tmp_path / "x"), "expected maml or anycar"
-    )
-    assert_user_error(
-        _run("baseline", "maml", adapt_dirs["fleet"], "--out", tmp_path / "x", "--profile", "huge"), "--profile 'huge'"
+        _run("baseline", "maml", small_fleet_dir, "--out", tmp_path / "x", "--profile", "huge"), "--profile 'huge'"
     )
     assert not (tmp_path / "x").exists()

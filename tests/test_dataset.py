@@ -8,18 +8,17 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 import pytest
 
-from conftest import SMALL_FLEET, snapshot, write_fleet
+from conftest import SMALL_FLEET, snapshot, synthetic_vehicle, write_fleet
 from kinofleet.dataset import FORMAT_VERSION, FleetDataset, NewVehicle, add_vehicles
 from kinofleet.errors import KinofleetError
 from kinofleet.schema import COLUMNS, FLOAT_COLUMNS
-from kinofleet.simulator import simulate_fleet, simulate_vehicle
 from kinofleet.transitions import TARGET_NAMES
 from kinofleet.vehicle import VehicleSpec
 
 
 def test_round_trip_rows_and_metadata(tmp_path):
     spec = VehicleSpec.create("rt", [1.2, 0.8, 1.1])
-    res = simulate_vehicle(spec, 2, seed=1, duration=2.0, workers=1)
+    res = synthetic_vehicle(spec, 2, seed=1, duration=2.0)
     ds = add_vehicles(tmp_path / "f", [NewVehicle(spec, res.rows, (40, 40), {"kind": "simulated"}, {"rollover": 1})])
     assert ds.names == ["rt"]
     entry = ds.vehicle("rt")
@@ -36,6 +35,7 @@ def test_round_trip_rows_and_metadata(tmp_path):
     assert not list((tmp_path / "f").rglob("*.tmp"))  # no temporary files left behind
 
 
+@pytest.mark.slow
 def test_same_seed_identical_tables_any_worker_count(tmp_path):
     specs = SMALL_FLEET
     a = write_fleet(tmp_path / "a", specs, 4, seed=7, duration=3.0, workers=1)
@@ -48,7 +48,7 @@ def test_same_seed_identical_tables_any_worker_count(tmp_path):
 
 def test_append_and_name_clash(fleet_copy):
     before = FleetDataset.open(fleet_copy)
-    res = simulate_vehicle(VehicleSpec.create("extra", [2.0, 0.7, 1.0]), 1, seed=0, duration=2.0, workers=1)
+    res = synthetic_vehicle(VehicleSpec.create("extra", [2.0, 0.7, 1.0]), 1, seed=0, duration=2.0)
     after = add_vehicles(fleet_copy, [NewVehicle(res.spec, res.rows, (40,), {"kind": "simulated"})])
     assert after.names == before.names + ["extra"]
     for name in before.names:
@@ -140,7 +140,7 @@ def test_broken_datasets_give_one_line_errors(fleet_copy, how, fragment):
 
 def test_velocities_may_be_nan_for_imported_logs(tmp_path):
     spec = VehicleSpec.create("imported", None)
-    res = simulate_vehicle(VehicleSpec.create("imported", [1, 0.75, 1]), 1, seed=0, duration=2.0, workers=1)
+    res = synthetic_vehicle(VehicleSpec.create("imported", [1, 0.75, 1]), 1, seed=0, duration=2.0)
     rows = res.rows.copy()
     rows[:, FLOAT_COLUMNS.index("vx") : FLOAT_COLUMNS.index("wz") + 1] = np.nan
     ds = add_vehicles(tmp_path / "f", [NewVehicle(spec, rows, (40,), {"kind": "csv"})])
@@ -152,7 +152,7 @@ def test_velocities_may_be_nan_for_imported_logs(tmp_path):
 def test_failed_write_leaves_no_trace(tmp_path, monkeypatch):
     import kinofleet.dataset as dataset
 
-    res = simulate_fleet(SMALL_FLEET, 1, seed=0, duration=2.0, workers=1)
+    res = [synthetic_vehicle(s, 1, seed=0, duration=2.0) for s in SMALL_FLEET]
     vehicles = [NewVehicle(r.spec, r.rows, (40,), {"kind": "simulated"}) for r in res]
 
     def boom(path, obj):

@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 from typer.testing import CliRunner
 
-from conftest import assert_user_error, snapshot, write_fleet
+from conftest import assert_user_error, snapshot, write_fleet, write_synthetic_fleet
 from kinofleet.cli import app
 from kinofleet.dataset import FleetDataset
 from kinofleet.encoder_training import EncoderTrainingConfig
@@ -222,14 +222,14 @@ def test_short_new_vehicle_is_a_clear_error(small_fleet_dir, tmp_path):
     from kinofleet.encoder import MobilityEncoder, MobilityEncoderConfig
     from kinofleet.encoder_training import TrajectoryEmbedder
 
-    short = write_fleet(tmp_path / "short", [VehicleSpec.create("stub", [1, 0.75, 1])], 1, duration=1.0)
+    short = write_synthetic_fleet(tmp_path / "short", [VehicleSpec.create("stub", [1, 0.75, 1])], 1, duration=1.0)
     emb = TrajectoryEmbedder(MobilityEncoder(MobilityEncoderConfig()), np.zeros(12), np.ones(12), window=32)
     with pytest.raises(KinofleetError, match="fewer than one encoder window of 32"):
         emb.embed(short.transitions("stub"), where="new trajectory")
 
 
 def test_build_kb_needs_two_vehicles_and_writes_nothing(small_fleet_dir, tmp_path):
-    one = write_fleet(tmp_path / "one", [VehicleSpec.create("solo", [1, 0.75, 1])], 2, duration=3.0)
+    one = write_synthetic_fleet(tmp_path / "one", [VehicleSpec.create("solo", [1, 0.75, 1])], 2, duration=3.0)
     out = tmp_path / "kb"
     r = runner.invoke(app, ["build-kb", str(one.root), "--out", str(out), "--max-iters", "5"])
     assert_user_error(r, "at least two")

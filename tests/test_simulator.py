@@ -19,6 +19,7 @@ def _spec(c, name="v"):
     return VehicleSpec.create(name, c)
 
 
+@pytest.mark.slow
 def test_stable_names_in_every_model():
     for c in [BOX_CORNERS[0], BOX_CORNERS[-1]]:
         m = build_model(_spec(c))
@@ -30,6 +31,7 @@ def test_stable_names_in_every_model():
         assert m.nu == 6
 
 
+@pytest.mark.slow
 def test_configuration_enters_the_model():
     base = build_model(_spec(NOMINAL_CONFIGURATION))
     heavy = build_model(_spec((2.0, 0.75, 1.0)))
@@ -66,6 +68,7 @@ def test_every_corner_drives_20s_cleanly(config):
     assert np.allclose(np.diff(out.rows[:, 0]), DT)
 
 
+@pytest.mark.slow
 def test_logged_commands_are_the_zero_order_held_samples():
     sim = VehicleSimulator(_spec(NOMINAL_CONFIGURATION))
     res = simulate_trajectory(sim, 0, seed=3, duration=2.0)
@@ -146,6 +149,7 @@ def test_softer_springs_roll_more():
     assert rms[0] > 1.5 * rms[2]
 
 
+@pytest.mark.slow
 def test_same_seed_same_rows_and_seed_matters():
     spec = _spec(NOMINAL_CONFIGURATION, "det")
     a = simulate_fleet([spec], 2, seed=5, duration=3.0, workers=1)[0].rows
@@ -155,6 +159,7 @@ def test_same_seed_same_rows_and_seed_matters():
     assert not np.allclose(a, c)
 
 
+@pytest.mark.slow
 def test_rollover_is_discarded_and_redrawn(monkeypatch):
     """A run flagged as a rollover is re-drawn with the next attempt's seed and counted."""
     sim = VehicleSimulator(_spec(NOMINAL_CONFIGURATION))
