@@ -10,6 +10,7 @@ import pytest
 from typer.testing import CliRunner
 
 from conftest import assert_user_error, write_synthetic_fleet
+from kinofleet import knowledge_base as kbm
 from kinofleet.cli import app
 from kinofleet.vehicle import VehicleSpec
 
@@ -41,7 +42,6 @@ def new_dirs(tmp_path_factory) -> dict[str, Path]:
 @pytest.fixture(scope="module")
 def tiny_kb(small_fleet_dir, tmp_path_factory) -> Path:
     """A knowledge base of the two-vehicle fleet: a barely trained encoder and two small models."""
-    kbm = pytest.importorskip("kinofleet.knowledge_base")
     from kinofleet.dynamics import TrainConfig, train_fleet_models
 
     out = tmp_path_factory.mktemp("kb") / "kb"
@@ -203,7 +203,6 @@ def test_adapt_refuses_an_out_of_distribution_vehicle_unless_forced(tiny_kb, new
 
 @pytest.mark.slow
 def test_adapt_needs_the_knowledge_base_models(small_fleet_dir, new_dirs, tmp_path):
-    kbm = pytest.importorskip("kinofleet.knowledge_base")
     kb = tmp_path / "kb"
     kbm.build_knowledge_base(small_fleet_dir, kb, profile="quick", max_iters=5, seed=0)
     r = _run("adapt", kb, new_dirs["new"], "--out", tmp_path / "m", "--steps", 5, "--force")

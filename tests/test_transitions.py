@@ -2,6 +2,7 @@
 
 import numpy as np
 import pytest
+import torch
 
 from kinofleet.errors import KinofleetError
 from kinofleet.frames import wrap_angle, yaw_frame_to_world
@@ -65,7 +66,6 @@ def test_next_state_of_each_target_is_the_following_state():
 
 
 def test_next_state_works_on_torch_tensors():
-    torch = pytest.importorskip("torch")
     y = torch.tensor([[0.2, 0.01, 0.0, 0.05, -0.02, 0.1]])
     s = next_state(y)
     assert torch.allclose(s, torch.tensor([[0.05, -0.02, 0.1 / DT, 0.2 / DT]]))
