@@ -9,7 +9,8 @@ from pathlib import Path
 import pytest
 from typer.testing import CliRunner
 
-from conftest import assert_user_error, write_fleet
+from conftest import assert_user_error, write_synthetic_fleet
+from kinofleet import knowledge_base as kbm
 from kinofleet.cli import app
 from kinofleet.vehicle import VehicleSpec
 
@@ -33,15 +34,14 @@ def trained_model(small_fleet_dir, tmp_path_factory) -> Path:
 def new_dirs(tmp_path_factory) -> dict[str, Path]:
     root = tmp_path_factory.mktemp("newveh")
     spec = (VehicleSpec.create("newbie", [2.0, 0.75, 1.2]),)
-    write_fleet(root / "new", spec, 3, seed=1)
-    write_fleet(root / "test", spec, 2, seed=2)
+    write_synthetic_fleet(root / "new", spec, 3, seed=1)
+    write_synthetic_fleet(root / "test", spec, 2, seed=2)
     return {"new": root / "new", "test": root / "test"}
 
 
 @pytest.fixture(scope="module")
 def tiny_kb(small_fleet_dir, tmp_path_factory) -> Path:
     """A knowledge base of the two-vehicle fleet: a barely trained encoder and two small models."""
-    kbm = pytest.importorskip("kinofleet.knowledge_base")
     from kinofleet.fleet_models import train_fleet_models
     from kinofleet.supervised import TrainConfig
 
@@ -204,7 +204,6 @@ def test_adapt_refuses_an_out_of_distribution_vehicle_unless_forced(tiny_kb, new
 
 @pytest.mark.slow
 def test_adapt_needs_the_knowledge_base_models(small_fleet_dir, new_dirs, tmp_path):
-    kbm = pytest.importorskip("kinofleet.knowledge_base")
     kb = tmp_path / "kb"
     kbm.build_knowledge_base(small_fleet_dir, kb, profile="quick", max_iters=5, seed=0)
     r = _run("adapt", kb, new_dirs["new"], "--out", tmp_path / "m", "--steps", 5, "--force")
