@@ -11,6 +11,7 @@ import torch
 from kinofleet import methods
 from kinofleet.baselines import anycar as anycar_baseline
 from kinofleet.baselines import maml as maml_baseline
+from kinofleet.baselines.anycar_model import FORMAT as ANYCAR_FORMAT
 from kinofleet.dynamics import FORMAT, KinodynamicsConfig, KinodynamicsModel
 from kinofleet.errors import KinofleetError
 from kinofleet.evaluate import load_scorable
@@ -56,12 +57,12 @@ def test_pretraining_steps_are_the_profiles_budgets():
 
 
 def test_folder_dispatch_by_recorded_method_then_format(tmp_path):
-    assert methods.method_of_folder(_config(tmp_path, "a", format=anycar_baseline.FORMAT)) is anycar
+    assert methods.method_of_folder(_config(tmp_path, "a", format=ANYCAR_FORMAT)) is anycar
     assert methods.method_of_folder(_config(tmp_path, "m", format=FORMAT, method="maml")) is maml
     # CAR folders record "CAR (paper §III-D)": not a registry name, so the first method reading the format
     assert methods.method_of_folder(_config(tmp_path, "c", format=FORMAT, method="CAR (paper §III-D)")) is kinodynamics
     # a recorded method that does not read the folder's format does not get it
-    assert methods.method_of_folder(_config(tmp_path, "x", format=anycar_baseline.FORMAT, method="maml")) is anycar
+    assert methods.method_of_folder(_config(tmp_path, "x", format=ANYCAR_FORMAT, method="maml")) is anycar
     assert methods.method_of_folder(tmp_path / "missing") is kinodynamics
     (tmp_path / "bad").mkdir()
     (tmp_path / "bad" / "config.json").write_text("{not json")
@@ -71,7 +72,7 @@ def test_folder_dispatch_by_recorded_method_then_format(tmp_path):
 def test_load_reports_a_missing_or_malformed_folder(tmp_path):
     with pytest.raises(KinofleetError, match="does not exist"):
         methods.load(tmp_path / "missing")
-    folder = _config(tmp_path, "a", format=anycar_baseline.FORMAT, format_version=1)
+    folder = _config(tmp_path, "a", format=ANYCAR_FORMAT, format_version=1)
     with pytest.raises(KinofleetError, match=str(folder / "config.json")):
         methods.load(folder)
 
