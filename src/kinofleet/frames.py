@@ -18,7 +18,6 @@ from __future__ import annotations
 import warnings
 
 import numpy as np
-from scipy.spatial.transform import Rotation
 
 
 def wrap_angle(a: np.ndarray) -> np.ndarray:
@@ -33,6 +32,8 @@ def quat_to_rpy(q: np.ndarray) -> np.ndarray:
     (pitch = ±π/2, a vehicle standing on its nose or tail) roll is set to 0 and yaw carries the
     rotation about the vertical; scipy's warning about it is silenced (the library never prints).
     """
+    from scipy.spatial.transform import Rotation  # lazy: scipy.spatial adds ~0.1-0.3 s to every process start
+
     q = np.asarray(q, dtype=np.float64)
     with warnings.catch_warnings():
         warnings.filterwarnings("ignore", message="Gimbal lock detected", category=UserWarning)
@@ -42,6 +43,8 @@ def quat_to_rpy(q: np.ndarray) -> np.ndarray:
 
 def rpy_to_quat(rpy: np.ndarray) -> np.ndarray:
     """``(..., 3)`` roll, pitch, yaw to ``(..., 4)`` unit quaternions (w, x, y, z), w >= 0 (scipy)."""
+    from scipy.spatial.transform import Rotation  # lazy: scipy.spatial adds ~0.1-0.3 s to every process start
+
     rpy = np.asarray(rpy, dtype=np.float64)
     q = Rotation.from_euler("ZYX", rpy.reshape(-1, 3)[:, ::-1]).as_quat(canonical=True, scalar_first=True)  # (N, 4)
     return q.reshape(rpy.shape[:-1] + (4,))

@@ -21,7 +21,6 @@ import math
 from pathlib import Path
 
 import numpy as np
-from jsonschema import Draft202012Validator
 
 from kinofleet.experiments import HERE, Profile, paper_results
 
@@ -308,6 +307,8 @@ def validate_results(doc, schema: dict | None = None) -> list[str]:
     naming the field (``results.tables.I[0].mse: -1 is less than the minimum of 0``); empty when it
     validates. Non-finite floats are errors too: JSON has no NaN or infinity, JSON Schema does not
     see them."""
+    from jsonschema import Draft202012Validator  # lazy: ~0.1 s of imports, needed only when a run ends
+
     validator = _results_validator() if schema is None else Draft202012Validator(schema)
     errors = []
     for e in validator.iter_errors(doc):
@@ -322,7 +323,9 @@ def validate_results(doc, schema: dict | None = None) -> list[str]:
 
 
 @functools.cache
-def _results_validator() -> Draft202012Validator:
+def _results_validator():
+    from jsonschema import Draft202012Validator
+
     schema = json.loads(SCHEMA_PATH.read_text())
     Draft202012Validator.check_schema(schema)
     return Draft202012Validator(schema)

@@ -30,7 +30,6 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
-from scipy.spatial.transform import Rotation, Slerp
 
 from kinofleet.frames import quat_to_rpy
 from kinofleet.schema import FLOAT_COLUMNS, RATE_HZ
@@ -114,6 +113,8 @@ def quat_rotate(q: np.ndarray, v: np.ndarray, inverse: bool = False) -> np.ndarr
     With ``q`` a body orientation this maps body-frame vectors to the world frame (``R v``), or
     world to body with ``inverse=True`` (``Rᵀ v``).
     """
+    from scipy.spatial.transform import Rotation  # lazy, as in kinofleet.frames
+
     return Rotation.from_quat(q, scalar_first=True).apply(v, inverse=inverse)
 
 
@@ -138,6 +139,8 @@ def sample_poses(pose: PoseStream, t_ns: np.ndarray) -> tuple[np.ndarray, np.nda
     between the two poses around each time. Assumes strictly increasing ``pose.t_ns`` with at
     least one sample.
     """
+    from scipy.spatial.transform import Rotation, Slerp  # lazy, as in kinofleet.frames
+
     t = pose.t_ns
     if len(t) == 1:
         i0 = np.zeros(len(t_ns), dtype=np.int64)
