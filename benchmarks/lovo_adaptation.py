@@ -85,9 +85,13 @@ def run_vehicle(kb, fleet, held_out, variants, args, log, out: dict, save) -> No
     base_mse = score(base)
     log(f"{held_out}: neighbours {[(n, round(w, 2)) for n, _, w in chosen]}, untouched {top} {base_mse:.4f}")
     nb_data = [NeighborData(n, w, fleet.transitions(n), d) for n, d, w in chosen]
-    out.update(neighbors=chosen, out_of_distribution=ood, warm_start=top, untouched_mse=base_mse, runs={})
+    out.update(neighbors=chosen, out_of_distribution=ood, warm_start=top, untouched_mse=base_mse)
+    out.setdefault("runs", {})
     default = AdaptationConfig(steps=args.steps)
     for name in variants:
+        if name in out["runs"]:
+            log(f"{held_out} {name}: finished in an earlier run (--resume)")
+            continue
         t0 = time.perf_counter()
         if name == "finetune":
             cfg = replace(default, gradient_regulation=False, select_best=False)
@@ -109,10 +113,15 @@ def run_vehicle(kb, fleet, held_out, variants, args, log, out: dict, save) -> No
         save()
 
 
-def table(results: dict) -> str:
+def table(results: dict, every: int = 200) -> str:
     """Markdown: mean over held-out vehicles of MSE / untouched-neighbour MSE, per step and variant."""
-    vehicles = [h for h, r in results["vehicles"].items() if r.get("runs")]
-    variants = [v for v in VARIANTS if all(v in results["vehicles"][h]["runs"] for h in vehicles)]
+    # the variants every vehicle has finished, then the vehicles that have finished all of them
+    done = {h: set(r.get("runs", {})) for h, r in results["vehicles"].items() if r.get("runs")}
+    wanted = results.get("settings", {}).get("variants")
+    variants = [
+        v for v in VARIANTS if (wanted is None or v in wanted.split(",")) and any(v in d for d in done.values())
+    ]
+    vehicles = [h for h, d in done.items() if all(v in d for v in variants)]
     steps = sorted({int(s) for h in vehicles for r in results["vehicles"][h]["runs"].values() for s in r["curve"]})
 
     def ratio(h, v, s):
@@ -121,6 +130,8 @@ def table(results: dict) -> str:
 
     lines = ["| step | " + " | ".join(variants) + " |", "| --- |" + " --- |" * len(variants)]
     for s in steps:
+        if s % every and s != steps[-1]:
+            continue
         lines.append(
             f"| {s} | " + " | ".join(f"{np.mean([ratio(h, v, s) for h in vehicles]):.3f}" for v in variants) + " |"
         )
@@ -150,13 +161,17 @@ def main() -> None:
     ap.add_argument("--stride", type=int, default=4, help="test windows start every N steps")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--out", default="lovo-adaptation.json")
+    ap.add_argument("--rows-every", type=int, default=200, help="print every N-th step of the curves")
+    ap.add_argument("--resume", action="store_true", help="keep the finished runs in --out and do the rest")
     ap.add_argument("--report", nargs="+", metavar="JSON", help="print the table of finished result files and exit")
     args = ap.parse_args()
     if args.report:
         merged = {"vehicles": {}}
         for f in args.report:
-            merged["vehicles"].update(json.loads(Path(f).read_text())["vehicles"])
-        print(table(merged))
+            doc = json.loads(Path(f).read_text())
+            merged["vehicles"].update(doc["vehicles"])
+            merged.setdefault("settings", doc.get("settings", {}))
+        print(table(merged, args.rows_every))
         return
     if not args.kb:
         ap.error("give the knowledge base folder (or --report)")
@@ -167,6 +182,8 @@ def main() -> None:
     kb = KnowledgeBase.open(args.kb)
     fleet = FleetDataset.open(kb.fleet_path)
     results = {"settings": vars(args), "knowledge_base": str(Path(args.kb).resolve()), "vehicles": {}}
+    if args.resume and Path(args.out).is_file():
+        results["vehicles"] = json.loads(Path(args.out).read_text())["vehicles"]
     t0 = time.perf_counter()
 
     def log(msg: str) -> None:
@@ -178,9 +195,9 @@ def main() -> None:
         os.replace(tmp, args.out)
 
     for held_out in args.held_out.split(","):
-        results["vehicles"][held_out] = {}
+        results["vehicles"].setdefault(held_out, {})
         run_vehicle(kb, fleet, held_out, variants, args, log, results["vehicles"][held_out], save)
-    print(table(json.loads(Path(args.out).read_text())))
+    print(table(json.loads(Path(args.out).read_text()), args.rows_every))
 
 
 if __name__ == "__main__":
