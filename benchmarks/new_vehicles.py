@@ -39,6 +39,8 @@ from kinofleet.dataset import FleetDataset
 from kinofleet.evaluate import evaluate_model, load_scorable
 from kinofleet.knowledge_base import KnowledgeBase
 
+FIELDS = ("rollout_mse", "rollout_mse_std", "rollout_mse_5d", "horizon_position_error_m")
+
 
 def extended_of(model) -> bool:
     """Whether a loaded model uses the extended state (history models have no state kind: False)."""
@@ -47,8 +49,8 @@ def extended_of(model) -> bool:
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("kb", help="knowledge base folder (with its models)")
-    ap.add_argument("new", help="fleet dataset of the new vehicles")
+    ap.add_argument("kb", nargs="?", help="knowledge base folder (with its models)")
+    ap.add_argument("new", nargs="?", help="fleet dataset of the new vehicles")
     ap.add_argument("--vehicles", default="new1,new2,new3")
     ap.add_argument("--adapt", type=int, default=3, help="first N trajectories adapt")
     ap.add_argument("--test-from", type=int, default=40, help="first test trajectory")
@@ -60,7 +62,13 @@ def main() -> None:
     ap.add_argument("--min-start", type=int, default=100)
     ap.add_argument("--score", action="append", default=[], metavar="VEHICLE:LABEL:MODEL_DIR")
     ap.add_argument("--out", default="new-vehicles.json")
+    ap.add_argument("--report", nargs="+", metavar="JSON", help="print the table of finished result files and exit")
     args = ap.parse_args()
+    if args.report:
+        print(table(merge(args.report)))
+        return
+    if not (args.kb and args.new):
+        ap.error("give the knowledge base and the new vehicles' dataset (or --report)")
     kb, new = KnowledgeBase.open(args.kb), FleetDataset.open(args.new)
     scales = kb.metric_scales
     seeds = [int(s) for s in args.seeds.split(",")]
@@ -79,7 +87,6 @@ def main() -> None:
         Path(tmp).write_text(json.dumps(results, indent=1))
         os.replace(tmp, args.out)
 
-    rows = []
     for vehicle in args.vehicles.split(","):
         ext: dict[bool, list] = {}
 
@@ -91,9 +98,15 @@ def main() -> None:
             trajs = ext[extended]
             return evaluate_model(model, trajs, scales, stride=args.stride, min_start=args.min_start).to_json()
 
-        res: dict = {"car": {}, "car_new_weight": {}, "neighbors": {}, "extra": {}}
-        results["vehicles"][vehicle] = res
         configuration = new.vehicle(vehicle).spec.configuration
+        res: dict = {
+            "configuration": None if configuration is None else list(configuration),
+            "car": {},
+            "car_new_weight": {},
+            "neighbors": {},
+            "extra": {},
+        }
+        results["vehicles"][vehicle] = res
         for key, cfg in (
             ("car", AdaptationConfig(steps=args.steps)),
             ("car_new_weight", replace(AdaptationConfig(steps=args.steps), new_data_weight=args.new_weight)),
@@ -110,32 +123,62 @@ def main() -> None:
             model, _, _ = load_scorable(model_dir)
             res["extra"][label] = score(model, extended_of(model))
         save()
-        first = vehicle + ("" if configuration is None else f" `{list(configuration)}`")
-        for key, label in (("car", "CAR"), ("car_new_weight", f"CAR `--new-weight {args.new_weight}`")):
-            s = res[key]
-            mean = lambda f, s=s: np.mean([s[k][f] for k in seeds])  # noqa: E731
-            per = ", ".join(f"{s[k]['rollout_mse']:.3f}" for k in seeds)
-            rows.append(
-                f"| {first} | {label} (seeds {args.seeds}) | {mean('rollout_mse'):.3f} ± "
-                f"{mean('rollout_mse_std'):.3f} [{per}] | {mean('rollout_mse_5d'):.3f} | "
-                f"{mean('horizon_position_error_m'):.2f} m |"
-            )
+    print(table(json.loads(Path(args.out).read_text())))
+
+
+def _row(first: str, label: str, s: dict) -> str:
+    return (
+        f"| {first} | {label} | {s['rollout_mse']:.3f} ± {s['rollout_mse_std']:.3f} | {s['rollout_mse_5d']:.3f} | "
+        f"{s['horizon_position_error_m']:.2f} m |"
+    )
+
+
+def table(results: dict) -> str:
+    """Markdown table of a result file (CAR rows: the mean over the seeds it holds, each seed's MSE in brackets)."""
+    rows = []
+    new_weight = results["settings"]["new_weight"]
+    for vehicle, res in results["vehicles"].items():
+        conf = res.get("configuration")
+        first = vehicle + ("" if conf is None else f" `{conf}`")
+        for key, label in (("car", "CAR"), ("car_new_weight", f"CAR `--new-weight {new_weight}`")):
+            runs = res[key]
+            if not runs:
+                continue
+            seeds = sorted(runs, key=int)
+            mean = {f: float(np.mean([runs[k][f] for k in seeds])) for f in next(iter(runs.values())) if f in FIELDS}
+            per = ", ".join(f"{runs[k]['rollout_mse']:.3f}" for k in seeds)
+            rows.append(_row(first, f"{label} (seeds {', '.join(seeds)}: {per})", mean))
             first = ""
-        for name, s in res["neighbors"].items():
-            rows.append(
-                f"| | neighbour {name} (d {s['distance']:.3f}, w {s['weight']:.2f}) | {s['rollout_mse']:.3f} ± "
-                f"{s['rollout_mse_std']:.3f} | {s['rollout_mse_5d']:.3f} | {s['horizon_position_error_m']:.2f} m |"
+        for name, sc in res["neighbors"].items():
+            rows.append(_row(first, f"neighbour {name} (d {sc['distance']:.3f}, w {sc['weight']:.2f})", sc))
+            first = ""
+        for label, sc in res["extra"].items():
+            rows.append(_row(first, label, sc))
+            first = ""
+    windows = {r["windows"] for res in results["vehicles"].values() for r in res["car"].values()}
+    head = [
+        f"windows per vehicle: {', '.join(str(w) for w in sorted(windows))}",
+        "",
+        "| new vehicle | model | rollout MSE | 5 dims | position error at 16 steps |",
+        "| --- | --- | --- | --- | --- |",
+    ]
+    return "\n".join(head + rows)
+
+
+def merge(files: list[str]) -> dict:
+    """Several result files (e.g. one process per vehicle or per seed) as one."""
+    merged: dict = {"vehicles": {}}
+    for f in files:
+        doc = json.loads(Path(f).read_text())
+        merged.setdefault("settings", doc["settings"])
+        for vehicle, res in doc["vehicles"].items():
+            into = merged["vehicles"].setdefault(
+                vehicle, {"car": {}, "car_new_weight": {}, "neighbors": {}, "extra": {}}
             )
-        for label, s in res["extra"].items():
-            rows.append(
-                f"| | {label} | {s['rollout_mse']:.3f} ± {s['rollout_mse_std']:.3f} | {s['rollout_mse_5d']:.3f} | "
-                f"{s['horizon_position_error_m']:.2f} m |"
-            )
-    windows = next(iter(next(iter(results["vehicles"].values()))["car"].values()))["windows"]
-    print(f"\n{windows} windows per vehicle\n")
-    print("| new vehicle | model | rollout MSE | 5 dims | position error at 16 steps |")
-    print("| --- | --- | --- | --- | --- |")
-    print("\n".join(rows))
+            into.setdefault("configuration", res.get("configuration"))
+            for key in ("car", "car_new_weight", "neighbors", "extra"):
+                into[key].update(res.get(key, {}))
+    return merged
 
 
 if __name__ == "__main__":
