@@ -58,6 +58,7 @@ def main() -> None:
     ap.add_argument("--seeds", default="0,1")
     ap.add_argument("--steps", type=int, default=2000)
     ap.add_argument("--new-weight", type=float, default=0.2)
+    ap.add_argument("--methods", default="car,car_new_weight", help="which CAR rows to run: car, car_new_weight")
     ap.add_argument("--stride", type=int, default=4)
     ap.add_argument("--min-start", type=int, default=100)
     ap.add_argument("--score", action="append", default=[], metavar="VEHICLE:LABEL:MODEL_DIR")
@@ -107,10 +108,12 @@ def main() -> None:
             "extra": {},
         }
         results["vehicles"][vehicle] = res
-        for key, cfg in (
-            ("car", AdaptationConfig(steps=args.steps)),
-            ("car_new_weight", replace(AdaptationConfig(steps=args.steps), new_data_weight=args.new_weight)),
-        ):
+        configs = {
+            "car": AdaptationConfig(steps=args.steps),
+            "car_new_weight": replace(AdaptationConfig(steps=args.steps), new_data_weight=args.new_weight),
+        }
+        for key in args.methods.split(","):
+            cfg = configs[key]
             for seed in seeds:
                 run = adapt_new_vehicle(kb, new, vehicle, trajectories=args.adapt, seed=seed, config=cfg, force=True)
                 res[key][seed] = score(run.model, extended_of(run.model))
