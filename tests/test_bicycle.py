@@ -164,7 +164,7 @@ def test_fit_from_trajectories_with_extended_state_fixes_the_unused_parameter():
     fit = fit_bicycle([_as_trajectory(w)], SCALES, stride=16, substeps=2, starts=1, start_nfev=100, max_nfev=100)
     rec = fit.record
     assert rec["fit"]["windows"] == 150 and rec["fit"]["trajectories"] == 1 and rec["fit"]["stride"] == 16
-    assert rec["fit"]["fixed"] == ["vy_per_yaw_rate"]
+    assert rec["fit"]["fixed"] == ["vy_per_yaw_rate"] and fit.model.config.extended
     assert fit.model.params["vy_per_yaw_rate"] == pytest.approx(NOMINAL[PARAM_NAMES.index("vy_per_yaw_rate")])
     for k in PARAM_NAMES[:13]:  # the planar parameters
         assert fit.model.params[k] == pytest.approx(TRUE[k], rel=1e-3), k
@@ -235,7 +235,7 @@ def test_checkpoint_round_trip_gives_identical_predictions(tmp_path):
     fit.model.save(tmp_path / "bike", record=fit.record)
     assert sorted(p.name for p in (tmp_path / "bike").iterdir()) == ["config.json"]  # JSON only, no pickle
     model, meta = load_bicycle(tmp_path / "bike")
-    assert meta["format"] == FORMAT and meta["format_version"] == 1 and meta["state_kind"] == "any"
+    assert meta["format"] == FORMAT and meta["format_version"] == 1 and meta["state_kind"] == "paper"
     assert meta["nfev"] == fit.record["nfev"] and meta["model"]["substeps"] == 2
     assert model.params == fit.model.params
     np.testing.assert_array_equal(model.metric_scales, SCALES)
@@ -260,6 +260,7 @@ def test_load_reports_malformed_folders(tmp_path):
         ({"model": {"params": {**TRUE, "iz": math.inf}, "substeps": 5, "dt": 0.05}}, "parameter iz=inf"),
         ({"model": {"params": TRUE, "substeps": 5, "dt": 0.1}}, "model.dt"),
         ({"model": [1, 2]}, "field 'model' must be an object"),
+        ({"state_kind": "any"}, "state_kind must be 'paper' or 'extended'"),
         ({"metric_scales": {"dx": 1.0}}, "field 'metric_scales'"),
     ):
         path.write_text(json.dumps({**meta, **change}))

@@ -205,6 +205,25 @@ def simulate(x: np.ndarray, state0: np.ndarray, actions: np.ndarray, *, substeps
     return out
 
 
+@dataclass(frozen=True)
+class BicycleConfig:
+    """How a bicycle model runs: integration substeps per 50 ms step, and the state kind it was
+    fitted on (``paper`` or ``extended``; it runs on either, this is the kind to score it on)."""
+
+    substeps: int = 5
+    state_kind: str = "paper"
+
+    def __post_init__(self) -> None:
+        if not (isinstance(self.substeps, int) and self.substeps >= 1):
+            raise ValueError(f"substeps must be a positive integer, got {self.substeps!r}")
+        if self.state_kind not in ("paper", "extended"):
+            raise ValueError(f"state_kind must be 'paper' or 'extended', got {self.state_kind!r}")
+
+    @property
+    def extended(self) -> bool:
+        return self.state_kind == "extended"
+
+
 class BicycleModel:
     """The fitted dynamic bicycle model as a kinofleet kinodynamics model (docs/protocol.md §12).
 
@@ -218,11 +237,11 @@ class BicycleModel:
         torch.Size([1, 16, 6])
     """
 
-    def __init__(self, params: Mapping[str, float], *, substeps: int = 5, metric_scales=None) -> None:
+    def __init__(
+        self, params: Mapping[str, float], *, substeps: int = 5, state_kind: str = "paper", metric_scales=None
+    ) -> None:
         self.x = params_array(params)  # validated (n_params,)
-        if not (isinstance(substeps, int) and substeps >= 1):
-            raise ValueError(f"substeps must be a positive integer, got {substeps!r}")
-        self.substeps = substeps
+        self.config = BicycleConfig(substeps=substeps, state_kind=state_kind)
         self.metric_scales = None if metric_scales is None else np.asarray(metric_scales, dtype=np.float64)
 
     @property
@@ -231,7 +250,7 @@ class BicycleModel:
 
     def predict(self, state0: np.ndarray, actions: np.ndarray) -> np.ndarray:
         """numpy (W, S), (W, H, 2) -> (W, H, 6) predicted targets."""
-        return simulate(self.x, state0, actions, substeps=self.substeps)[0]
+        return simulate(self.x, state0, actions, substeps=self.config.substeps)[0]
 
     def rollout(self, state0, actions) -> torch.Tensor:
         s0 = torch.as_tensor(state0).detach().double().cpu().numpy()
@@ -256,9 +275,9 @@ class BicycleModel:
             "format": FORMAT,
             "format_version": FORMAT_VERSION,
             "kinofleet_version": __version__,
-            "model": {"kind": "dynamic-bicycle", "substeps": self.substeps, "dt": DT, "params": self.params},
-            "state_kind": "any",  # paper or extended: v_lat is read when the state has it
-            "state_names": list(state_names(True)),
+            "model": {"kind": "dynamic-bicycle", "substeps": self.config.substeps, "dt": DT, "params": self.params},
+            "state_kind": self.config.state_kind,  # fitted on; runs on both (v_lat is read when present)
+            "state_names": list(state_names(self.config.extended)),
             "action_names": list(ACTION_NAMES),
             "target_names": list(TARGET_NAMES),
             "parameter_docs": {k: s.doc for k, s in PARAMS.items()},
@@ -297,7 +316,9 @@ def load_bicycle(model_dir: str | Path) -> tuple[BicycleModel, dict]:
     if "metric_scales" in meta:
         scales = read_metric_scales(meta["metric_scales"], str(path))
     try:
-        model = BicycleModel(spec["params"], substeps=spec.get("substeps"), metric_scales=scales)
+        model = BicycleModel(
+            spec["params"], substeps=spec.get("substeps"), state_kind=meta.get("state_kind"), metric_scales=scales
+        )
     except (TypeError, ValueError) as e:
         raise KinofleetError(f"{path}: field 'model' is malformed ({e})") from None
     return model, meta

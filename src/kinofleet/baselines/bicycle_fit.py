@@ -12,7 +12,11 @@ Jacobian evaluates all perturbed parameter vectors in one vectorised rollout
 
 Multi-start: the nominal parameters (with roll and pitch offsets from the data's means) and
 ``starts - 1`` seeded perturbations of them each get ``start_nfev`` evaluations; the best is then
-continued up to ``max_nfev``. A ``time_limit_s`` stops new starts once spent.
+continued up to ``max_nfev``. The evaluation caps bound the work (and keep a fit deterministic);
+an optional ``time_limit_s`` also stops new starts after half of it and skips the continuation
+after all of it (then the result depends on the machine's speed). With the defaults, a fit of 3
+trajectories of 20 s (575 windows at stride 2) is at most about 100 + 125 Jacobians of about
+0.15 s each on one core.
 
     >>> fit = fit_bicycle(new_trajs[:3], fleet.metric_scales, seed=0)   # doctest: +SKIP
     >>> fit.record["fit_mse_5d"], fit.record["nfev"], fit.record["wall_s"]  # doctest: +SKIP
@@ -72,7 +76,7 @@ def fit_bicycle(
     scales: Sequence[float],
     *,
     horizon: int = 16,
-    stride: int = 1,
+    stride: int = 2,
     min_start: int = 0,
     **settings,
 ) -> BicycleFit:
@@ -80,7 +84,8 @@ def fit_bicycle(
     ``min_start``) of ``trajectories``, minimising the rollout error in units of ``scales`` (6,).
 
     Windows from transition 0 by default: the model needs no history, so every window of the few
-    adaptation trajectories is data. ``settings`` go to :func:`fit_windows`. Same seed, same fit.
+    adaptation trajectories is data; stride 2 halves the cost of a fit at almost no loss (windows
+    one step apart overlap in 15 of their 16 steps). ``settings`` go to :func:`fit_windows`. Same seed, same fit.
     """
     trajectories = list(trajectories)
     fit = fit_windows(make_windows(trajectories, horizon, stride, min_start), scales, **settings)
@@ -96,7 +101,7 @@ def fit_windows(
     start_nfev: int = 25,
     max_nfev: int = 150,
     substeps: int = 5,
-    time_limit_s: float = 45.0,
+    time_limit_s: float | None = None,
     seed: int = 0,
     fd_step: float = 1e-4,
     x0: Mapping[str, float] | None = None,
@@ -150,7 +155,7 @@ def fit_windows(
     ]
     runs, nfev, njev = [], 0, 0
     for i, u_init in enumerate(inits):
-        if i > 0 and time.perf_counter() - t0 > time_limit_s / 2:
+        if i > 0 and time_limit_s is not None and time.perf_counter() - t0 > time_limit_s / 2:
             break  # keep the rest of the budget for continuing the best start
         res = least_squares(fun, u_init, jac=jac, bounds=(0.0, 1.0), method="trf", max_nfev=start_nfev)
         nfev, njev = nfev + res.nfev, njev + (res.njev or 0)
@@ -158,7 +163,8 @@ def fit_windows(
     best_i = int(np.argmin([c for c, _ in runs]))
     best = runs[best_i][1]
     polished = False
-    if max_nfev > start_nfev and best.status == 0 and time.perf_counter() - t0 < time_limit_s:
+    in_time = time_limit_s is None or time.perf_counter() - t0 < time_limit_s
+    if max_nfev > start_nfev and best.status == 0 and in_time:
         res = least_squares(fun, best.x, jac=jac, bounds=(0.0, 1.0), method="trf", max_nfev=max_nfev - start_nfev)
         nfev, njev = nfev + res.nfev, njev + (res.njev or 0)
         if res.cost <= best.cost:
@@ -166,13 +172,15 @@ def fit_windows(
     u_best = u_start.copy()
     u_best[free] = best.x
     x = from_unit(u_best)
-    model = BicycleModel(dict(zip(PARAM_NAMES, x)), substeps=substeps, metric_scales=scales)
+    state_kind = "extended" if win.state0.shape[1] == 5 else "paper"
+    model = BicycleModel(dict(zip(PARAM_NAMES, x)), substeps=substeps, state_kind=state_kind, metric_scales=scales)
     fit_mse_5d = float(2 * best.cost / n_res)
     dz_mse = float(((win.targets[..., 2] / scales[2]) ** 2).mean())  # dz predicted as 0
     record = {
         "fit": {
             "method": "scipy.optimize.least_squares (trf, bounded, unit box, batched finite-difference Jacobian)",
             "objective": "16-step rollout squared error in metric-scale units (dx, dy, roll, pitch, dyaw)",
+            "state_kind": state_kind,
             "windows": len(win),
             "horizon": int(win.actions.shape[1]),
             "substeps": substeps,
@@ -180,6 +188,7 @@ def fit_windows(
             "start_nfev": start_nfev,
             "max_nfev": max_nfev,
             "seed": seed,
+            "time_limit_s": time_limit_s,
             "fixed": [k for k, f in zip(PARAM_NAMES, free) if not f],
         },
         "params": model.params,
