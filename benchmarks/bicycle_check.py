@@ -8,7 +8,8 @@ simulated here), each new vehicle's first ``adapt_trajectories`` trajectories to
 reproduce run's ``stages/new``, or only those trajectories simulated here). Scored on the
 profile's windows (horizon 16, windows every ``stride`` from transition ``min_start``), for the
 paper state and the extended state (``v_lat``), beside a constant-velocity model (speed, yaw rate
-and ``v_lat`` held). Fit wall times are printed but, on a shared machine, are not a benchmark.
+and ``v_lat`` held). Each fit's CPU time is reported (its cost on one free core; wall time on a
+shared machine is not a benchmark).
 
 Usage: ``python -m benchmarks.bicycle_check [--profile quick] [--fleet DIR] [--new DIR] [--out FILE]``
 """
@@ -115,14 +116,15 @@ def run(profile_name: str, fleet_dir: Path | None, new_dir: Path | None, seed: i
             entry[state] = {
                 "bicycle": _score(fit.model, test, scales, profile),
                 "constant_velocity": _score(ConstantVelocity(), test, scales, profile),
-                "fit": {k: fit.record[k] for k in ("fit_mse_5d", "nfev", "njev", "start_costs_5d", "params")},
+                "fit": {k: fit.record[k] for k in ("fit_mse_5d", "nfev", "njev", "start_costs_5d", "params", "cpu_s")},
                 "fit_wall_s": wall,
             }
             b, c = entry[state]["bicycle"], entry[state]["constant_velocity"]
             print(
                 f"{name} {state:8s} bicycle MSE {b['rollout_mse']:.3f} 5-d {b['rollout_mse_5d']:.3f} "
                 f"pos {b['position_error_m']:.3f} m | constant velocity {c['rollout_mse']:.3f} / "
-                f"{c['rollout_mse_5d']:.3f} / {c['position_error_m']:.3f} m | fit {wall:.1f} s, "
+                f"{c['rollout_mse_5d']:.3f} / {c['position_error_m']:.3f} m | fit {wall:.1f} s "
+                f"({fit.record['cpu_s']:.1f} s CPU), "
                 f"{fit.record['nfev']} evaluations, {b['windows']} windows",
                 file=sys.stderr,
                 flush=True,
@@ -134,14 +136,14 @@ def run(profile_name: str, fleet_dir: Path | None, new_dir: Path | None, seed: i
 def format_table(doc: dict) -> str:
     lines = [
         f"profile {doc['profile']}; scales: {doc['scales']}; windows {doc['windows']}",
-        "| vehicle | state | model | rollout MSE | 5-d MSE | position error at 16 steps (m) | fit (s) |",
+        "| vehicle | state | model | rollout MSE | 5-d MSE | position error at 16 steps (m) | fit CPU (s) |",
         "| --- | --- | --- | --- | --- | --- | --- |",
     ]
     for name, entry in doc["vehicles"].items():
         for state, e in entry.items():
             for model in ("bicycle", "constant_velocity"):
                 s = e[model]
-                wall = f"{e['fit_wall_s']:.1f}" if model == "bicycle" else "–"
+                wall = f"{e['fit']['cpu_s']:.1f}" if model == "bicycle" else "–"
                 lines.append(
                     f"| {name} | {state} | {model.replace('_', ' ')} | {s['rollout_mse']:.3f} | "
                     f"{s['rollout_mse_5d']:.3f} | {s['position_error_m']:.3f} | {wall} |"

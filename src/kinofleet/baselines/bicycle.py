@@ -24,8 +24,9 @@ state for). Roll and pitch use the first-order fit rather than zero because both
 lateral and longitudinal acceleration closely on this fleet and cost almost nothing to fit.
 
 A lateral tyre force is also limited to what stops that axle's lateral sliding within one
-substep (``|F_y,i| ≤ |v_lat,i| / (h (1 + l_i²/i_z))``): without it the explicit integration
-chatters at low speed, where the slip dynamics are faster than any affordable substep.
+substep (``|F_y,i| ≤ |v_lat,i| / (h (1 + l_i²/i_z))``), so that the explicit integration cannot
+overshoot at low speed, where the slip dynamics are faster than an affordable substep (the
+simulated light vehicles spin, and their forward speed passes through zero).
 
 **Lateral velocity through a rollout.** The model keeps its own ``vy`` from step to step (it
 never re-reads it from its predicted targets). It starts from the extended state's ``v_lat``

@@ -116,7 +116,7 @@ def fit_windows(
             raise KinofleetError(f"{name}: expected a positive integer, got {v!r}")
     if len(win) == 0:
         raise KinofleetError("no windows to fit the bicycle model on")
-    t0 = time.perf_counter()
+    t0, c0 = time.perf_counter(), time.process_time()
     dims = list(FIT_DIMS)
     true = win.targets[..., dims] / scales[dims]  # (W, H, 5)
     n_res = true.size
@@ -201,5 +201,6 @@ def fit_windows(
         "njev": int(njev),
         "status": int(best.status),
         "wall_s": time.perf_counter() - t0,
+        "cpu_s": time.process_time() - c0,  # this process's CPU time: the cost on one free core
     }
     return BicycleFit(model=model, record=record)
