@@ -236,7 +236,7 @@ def test_checkpoint_round_trip_gives_identical_predictions(tmp_path):
     assert sorted(p.name for p in (tmp_path / "bike").iterdir()) == ["config.json"]  # JSON only, no pickle
     model, meta = load_bicycle(tmp_path / "bike")
     assert meta["format"] == FORMAT and meta["format_version"] == 1 and meta["state_kind"] == "paper"
-    assert meta["nfev"] == fit.record["nfev"] and meta["model"]["substeps"] == 2
+    assert meta["nfev"] == fit.record["nfev"] and meta["model"]["substeps"] == 2 and meta["method"] == "bicycle"
     assert model.params == fit.model.params
     np.testing.assert_array_equal(model.metric_scales, SCALES)
     for ext in (False, True):

@@ -276,6 +276,7 @@ class BicycleModel:
             "format": FORMAT,
             "format_version": FORMAT_VERSION,
             "kinofleet_version": __version__,
+            "method": "bicycle",
             "model": {"kind": "dynamic-bicycle", "substeps": self.config.substeps, "dt": DT, "params": self.params},
             "state_kind": self.config.state_kind,  # fitted on; runs on both (v_lat is read when present)
             "state_names": list(state_names(self.config.extended)),
