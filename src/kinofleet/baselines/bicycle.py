@@ -20,8 +20,11 @@ semi-implicit Euler steps of
 with ``a_x, a_y`` the body accelerations the tyres produce. The pose change over the step
 (``dx, dy, dyaw`` in the yaw frame at t) is integrated with the velocities; ``dz`` is predicted
 as 0 (flat ground: per-step ``dz`` is suspension noise with zero mean that a planar model has no
-state for). Roll and pitch use the first-order fit rather than zero because both follow the
-lateral and longitudinal acceleration closely on this fleet and cost almost nothing to fit.
+state for). Roll and pitch use the first-order fit rather than zero or the held value: both follow
+the lateral and longitudinal acceleration, and on the quick profile's new vehicles the fit gives
+per-dimension MSEs of 0.03–0.10 (roll) and 0.06–0.22 (pitch) against 0.15–1.17 and 0.73–1.39 with
+roll and pitch held (``python -m benchmarks.bicycle_check``). The fitted parameters are
+effective values of this simple model (several end on a bound), not the vehicle's geometry.
 
 A lateral tyre force is also limited to what stops that axle's lateral sliding within one
 substep (``|F_y,i| ≤ |v_lat,i| / (h (1 + l_i²/i_z))``), so that the explicit integration cannot
@@ -79,16 +82,16 @@ class ParamSpec:
 PARAMS: dict[str, ParamSpec] = {
     "steer_gain": ParamSpec(0.05, 1.0, 0.4, False, "wheel angle per unit steer_cmd (rad)"),
     "steer_tau": ParamSpec(0.005, 0.5, 0.05, True, "steering servo time constant (s)"),
-    "lf": ParamSpec(0.03, 0.5, 0.17, True, "centre of gravity to front axle (m)"),
-    "lr": ParamSpec(0.03, 0.5, 0.17, True, "centre of gravity to rear axle (m)"),
+    "lf": ParamSpec(0.01, 0.5, 0.17, True, "centre of gravity to front axle (m)"),
+    "lr": ParamSpec(0.01, 0.5, 0.17, True, "centre of gravity to rear axle (m)"),
     "iz": ParamSpec(0.002, 0.2, 0.02, True, "yaw inertia / mass (m^2)"),
     "mu": ParamSpec(0.1, 2.5, 0.8, False, "peak tyre force / weight"),
-    "b_front": ParamSpec(0.5, 60.0, 8.0, True, "front tyre stiffness factor B (1/rad)"),
-    "b_rear": ParamSpec(0.5, 60.0, 8.0, True, "rear tyre stiffness factor B (1/rad)"),
+    "b_front": ParamSpec(0.3, 100.0, 8.0, True, "front tyre stiffness factor B (1/rad)"),
+    "b_rear": ParamSpec(0.3, 100.0, 8.0, True, "rear tyre stiffness factor B (1/rad)"),
     "c_shape": ParamSpec(1.0, 2.0, 1.4, False, "tyre shape factor C (above 1: force falls past the peak)"),
     "speed_tau": ParamSpec(0.05, 5.0, 0.5, True, "speed response time constant (s)"),
-    "accel_max": ParamSpec(0.3, 40.0, 6.0, True, "largest drive acceleration (m/s^2)"),
-    "brake_max": ParamSpec(0.3, 40.0, 6.0, True, "largest braking deceleration (m/s^2)"),
+    "accel_max": ParamSpec(0.1, 40.0, 6.0, True, "largest drive acceleration (m/s^2)"),
+    "brake_max": ParamSpec(0.01, 40.0, 6.0, True, "largest braking deceleration (m/s^2)"),
     "drag": ParamSpec(0.0, 2.0, 0.05, False, "linear drag / mass (1/s)"),
     "vy_per_yaw_rate": ParamSpec(-1.0, 1.0, 0.1, False, "initial v_lat per yaw rate, paper state only (m)"),
     "roll0": ParamSpec(-0.1, 0.1, 0.0, False, "roll offset (rad)"),

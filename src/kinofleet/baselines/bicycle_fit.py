@@ -15,8 +15,8 @@ Multi-start: the nominal parameters (with roll and pitch offsets from the data's
 continued up to ``max_nfev``. The evaluation caps bound the work (and keep a fit deterministic);
 an optional ``time_limit_s`` also stops new starts after half of it and skips the continuation
 after all of it (then the result depends on the machine's speed). With the defaults, a fit of 3
-trajectories of 20 s (575 windows at stride 2) is at most about 100 + 125 Jacobians of about
-0.15 s each on one core.
+trajectories of 20 s (568 windows at stride 2) took 96–129 evaluations and 14–18 s of CPU on the
+quick profile's new vehicles (``python -m benchmarks.bicycle_check``).
 
     >>> fit = fit_bicycle(new_trajs[:3], fleet.metric_scales, seed=0)   # doctest: +SKIP
     >>> fit.record["fit_mse_5d"], fit.record["nfev"], fit.record["wall_s"]  # doctest: +SKIP
