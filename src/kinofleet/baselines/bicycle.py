@@ -54,14 +54,13 @@ import numpy as np
 import torch
 
 from kinofleet import __version__
-from kinofleet.dataset import atomic_write_json, read_versioned_json
+from kinofleet.checkpoints import CONFIG_FILE, atomic_write_json, read_versioned_json
 from kinofleet.errors import KinofleetError
 from kinofleet.schema import DT
 from kinofleet.transitions import ACTION_NAMES, TARGET_NAMES, read_metric_scales, state_names
 
 FORMAT = "kinofleet-bicycle-model"
 FORMAT_VERSION = 1
-CONFIG_FILE = "config.json"
 GRAVITY = 9.81
 V_EPS = 0.5  # m/s, floor of the longitudinal wheel speed in the slip angle (atan2 regularisation)
 

@@ -28,9 +28,9 @@ from kinofleet.cli.common import (
 )
 from kinofleet.dataset import FleetDataset
 from kinofleet.errors import KinofleetError
-from kinofleet.evaluate import evaluate_folder
+from kinofleet.evaluate import evaluate_folder, metric_scales_of
 from kinofleet.knowledge_base import KnowledgeBase
-from kinofleet.methods import NewVehicle, car, check_model_out, kinodynamics, pretrained_methods
+from kinofleet.methods import NewVehicle, bicycle, car, check_model_out, kinodynamics, pretrained_methods
 from kinofleet.supervised import TrainConfig
 
 
@@ -272,4 +272,45 @@ def finetune(
             f"{out}: {method} fine-tuned on {trajectories} trajectories of {entry.name} "
             f"({ft.get('steps_run', '?')} steps, best at {ft.get('best_step', '?')}, {ft.get('wall_s', float('nan')):.1f} s). "
             f"Score it: kinofleet evaluate {out} TEST_DIR --min-start 100"
+        )
+
+
+@app.command()
+def fit(
+    method: Annotated[str, typer.Argument(help="bicycle (a dynamic bicycle model, least squares).")],
+    new_dir: Annotated[Path, typer.Argument(help="Fleet dataset holding the new vehicle.")],
+    out: Annotated[Path, typer.Option("--out", help="Model folder to create (new or empty).")],
+    trajectories: Annotated[int, typer.Option(help="Fit to its first N trajectories.")] = 3,
+    vehicle: Annotated[str | None, typer.Option(help="The new vehicle (default: the dataset's only one).")] = None,
+    scales: Annotated[
+        Path | None,
+        typer.Option(help="Fleet dataset or knowledge base whose metric scales the fit uses (default: NEW_DIR's)."),
+    ] = None,
+    state: Annotated[
+        str, typer.Option(help=STATE_HELP + " The bicycle model reads v_lat from the extended one.")
+    ] = "extended",
+    seed: Annotated[int, typer.Option(help="Seed of every random draw.", min=0)] = 0,
+) -> None:
+    """Fit a physics baseline to a new vehicle's first N trajectories (no fleet; docs/protocol.md §12)."""
+    with user_errors():
+        if method != "bicycle":
+            raise KinofleetError(f"fit {method!r}: expected bicycle")
+        positive(trajectories, "--trajectories")
+        extended = parse_state(state)
+        check_model_out(out)
+        new = FleetDataset.open(new_dir)
+        entry = new.resolve_vehicle(vehicle)
+        given = None if scales is None else tuple(float(x) for x in metric_scales_of(scales))
+        settings = bicycle.Settings(
+            extended=extended, metric_scales=given, metric_scales_source=None if scales is None else str(scales)
+        )
+        with step_progress(f"fitting a bicycle model to {entry.name}", None) as on_steps:
+            adapted = methods.get("bicycle").adapt(
+                NewVehicle(new, entry.name, trajectories), out, seed=seed, settings=settings, progress=on_steps
+            )
+        f = adapted.summary["fit"]
+        console.print(
+            f"{out}: bicycle model of {entry.name} fitted on {trajectories} trajectories ({f['state_kind']} state, "
+            f"{f['windows']} windows, {f['nfev']} evaluations, {f['wall_s']:.1f} s; fit 5-D MSE {f['fit_mse_5d']:.4f}). "
+            f"Score it: kinofleet evaluate {out} TEST_DIR"
         )

@@ -1,0 +1,70 @@
+"""Dynamic bicycle baseline: a planar single-track model fitted to the new vehicle's few trajectories.
+
+The practitioner's physics baseline (docs/protocol.md §12): no fleet, no learning, a handful of
+physical parameters identified by least squares on the 16-step rollout error in the metric's own
+standardised units (:mod:`kinofleet.baselines.bicycle_fit`). It is fitted on the extended state by
+default: lateral velocity is one of the model's states, so it starts each window from the logged
+``v_lat`` instead of guessing it (docs/decisions.md, "Bicycle baseline").
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable, Mapping
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from kinofleet.baselines.bicycle import FORMAT, load_bicycle
+from kinofleet.baselines.bicycle_fit import fit_bicycle
+from kinofleet.methods.base import Adapted, CellInputs, Loaded, NewVehicle
+
+name = "bicycle"
+formats = (FORMAT,)
+pretraining = None
+
+
+@dataclass(frozen=True)
+class Settings:
+    extended: bool = True  # fit (and score) on the extended state: the model's v_lat starts from the log
+    metric_scales: tuple[float, ...] | None = None  # (6,) units of the fit; None: the new dataset's own
+    metric_scales_source: str | None = None  # where they came from (recorded in the folder)
+
+
+def adapt(
+    new: NewVehicle,
+    out_dir: Path,
+    *,
+    seed: int,
+    settings: Settings | None = None,
+    progress: Callable[[int], None] | None = None,
+    warn: Callable[[str], None] | None = None,
+) -> Adapted:
+    """Fit the bicycle model to ``new``'s first trajectories; saved to ``out_dir`` (one config.json)."""
+    s = settings or Settings()
+    if s.metric_scales is None:
+        scales, source = new.dataset.metric_scales, str(Path(new.dataset.root))
+    else:
+        scales, source = np.asarray(s.metric_scales, dtype=np.float64), s.metric_scales_source or "given"
+    fit = fit_bicycle(new.transitions(s.extended), scales, seed=seed)
+    fit.model.metric_scales = np.asarray(scales, dtype=np.float64)
+    record = {**fit.record, "metric_scales_source": source, "data": new.provenance()}
+    fit.model.save(out_dir, record=record)
+    if progress is not None:
+        progress(1)
+    r = fit.record
+    summary = {"fit": {**r["fit"], **{k: r[k] for k in ("fit_mse_5d", "nfev", "wall_s", "cpu_s")}}}
+    return Adapted(fit.model, record, summary)
+
+
+def cell(vehicle: str, params: Mapping, inputs: CellInputs) -> tuple[NewVehicle, Settings]:
+    """A reproduce ``bicycle`` cell: fitted on ``trajectories`` trajectories in the knowledge base's scales."""
+    scales = tuple(float(x) for x in inputs.kb.metric_scales)
+    return NewVehicle(inputs.new, vehicle, params["trajectories"]), Settings(
+        metric_scales=scales, metric_scales_source="the knowledge base's training fleet"
+    )
+
+
+def load(model_dir: Path) -> Loaded:
+    model, meta = load_bicycle(model_dir)
+    return Loaded(model, meta, 0)
