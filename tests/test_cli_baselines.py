@@ -44,3 +44,21 @@ def test_baseline_bad_arguments_are_one_line_errors(small_fleet_dir, tmp_path):
         _run("baseline", "maml", small_fleet_dir, "--out", tmp_path / "x", "--profile", "huge"), "--profile 'huge'"
     )
     assert not (tmp_path / "x").exists()
+
+
+def test_fit_bicycle_then_evaluate(small_fleet_dir, tmp_path):
+    """`fit bicycle` writes a bicycle folder the registry loads; `evaluate` scores it on the extended state."""
+    out = tmp_path / "bike"
+    r = _run("fit", "bicycle", small_fleet_dir, "--vehicle", "light", "--trajectories", 1, "--out", out)
+    assert r.exit_code == 0, r.output
+    meta = json.loads((out / "config.json").read_text())
+    assert meta["format"] == "kinofleet-bicycle-model" and meta["method"] == "bicycle"
+    assert meta["state_kind"] == "extended" and meta["data"]["trajectories"] == [0]
+    assert meta["metric_scales_source"] == str(small_fleet_dir)
+    r = _run("evaluate", out, small_fleet_dir, "--vehicle", "light", "--json")
+    assert r.exit_code == 0, r.output
+    score = json.loads(r.stdout)
+    assert score["method"] == "bicycle" and 0 < score["rollout_mse"] < 10
+    assert_user_error(_run("fit", "pacejka", small_fleet_dir, "--out", tmp_path / "x"), "expected bicycle")
+    assert_user_error(_run("fit", "bicycle", small_fleet_dir, "--out", out), "not empty")
+    assert not (tmp_path / "x").exists()

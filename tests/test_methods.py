@@ -31,11 +31,13 @@ def _config(tmp_path, name: str, **meta):
 
 
 def test_registry_names_and_order():
-    assert list(methods.METHODS) == ["kinodynamics", "car", "maml", "anycar"]
+    assert list(methods.METHODS) == ["kinodynamics", "car", "maml", "anycar", "bicycle"]
     assert methods.pretrained_methods() == ("maml", "anycar")
     assert methods.get("scratch") is kinodynamics and methods.get("anycar") is anycar
-    with pytest.raises(KinofleetError, match="method 'bicycle': expected one of kinodynamics, car, maml, anycar"):
-        methods.get("bicycle")
+    with pytest.raises(
+        KinofleetError, match="method 'reptile': expected one of kinodynamics, car, maml, anycar, bicycle"
+    ):
+        methods.get("reptile")
 
 
 @pytest.mark.parametrize("method", list(methods.METHODS.values()), ids=list(methods.METHODS))
