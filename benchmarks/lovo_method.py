@@ -1,0 +1,266 @@
+"""Leave-one-vehicle-out (LOVO) choice of kinofleet's method, and its measurement on the new vehicles.
+
+``python -m benchmarks.lovo_method STAGE --run RUN --work WORK [...]`` where ``RUN`` is a finished
+``kinofleet reproduce`` folder of a profile (its ``stages/fleet``, ``stages/kb`` with the paper
+models, ``stages/new`` and ``cells/``) and ``WORK`` a folder for this benchmark's models and logs:
+
+- ``pretrain [--held-out NAME ...]``: for each held-out training vehicle, the fleet-wide plain MLP
+  on the other vehicles (``WORK/pretrain/lovo-NAME``); ``--vehicles`` the per-vehicle plain MLPs;
+  ``--full`` the fleet model on the whole fleet (for the new vehicles);
+- ``grid [--held-out NAME ...] [--seed S] [--recipes R ...]``: every recipe of :data:`RECIPES` on
+  each held-out vehicle (its first 3 trajectories are the new data, the rest are scored), the
+  held-out score recorded along the adaptation steps; one JSON line per trial in ``WORK/trials.jsonl``;
+- ``table``: the LOVO table (mean over held-out vehicles and seeds) -> ``--out`` (markdown);
+- ``new [--seed S]``: the default method on the run's new vehicles, scored like the run's cells,
+  with the run's neighbour / CAR / AnyCar scores beside it -> ``WORK/new.jsonl``.
+
+Protocol (docs/protocol.md §12): scores are docs/protocol.md §8 rollout scores (16 steps, windows
+every 4 steps from transition 100, the training fleet's metric scales). For speed the knowledge
+base's encoder is the one trained on the whole fleet (it saw the held-out vehicle's trajectories
+during training); the neighbours' latent space (PCA, centroids, threshold) is refitted without
+the held-out vehicle, and neither the neighbours nor the fleet model ever include it.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from kinofleet.adaptation import AdaptationConfig, NeighborData
+from kinofleet.adaptation import adapt as car_adapt
+from kinofleet.dataset import FleetDataset
+from kinofleet.dynamics import load_model
+from kinofleet.evaluate import evaluate_model
+from kinofleet.kinofleet_method import (
+    FLEET_MODEL,
+    VEHICLE_MODELS,
+    MethodConfig,
+    Neighbour,
+    PretrainConfig,
+    adapt,
+    adapt_new_vehicle,
+    kb_embeddings,
+    load_pretrained,
+    pretrain_fleet_model,
+    pretrain_vehicle_model,
+)
+from kinofleet.knowledge_base import KnowledgeBase
+from kinofleet.method_model import load_plain_mlp
+from kinofleet.neighbors import LatentSpace, inverse_square_weights, select_cumulative
+
+NEW = 3  # trajectories of the held-out vehicle given as new data
+HORIZON, STRIDE, MIN_START = 16, 4, 100
+CHECKPOINTS = (0, 50, 100, 200, 300, 400)
+RECIPES: dict[str, dict] = {
+    "fleet-l0.5": dict(start="fleet", new_share=0.5),
+    "fleet-l1.0": dict(start="fleet", new_share=1.0),
+    "fleet-l0.25": dict(start="fleet", new_share=0.25),
+    "fleet-l0.5-head": dict(start="fleet", new_share=0.5, finetune="head"),
+    "fleet-l0.5-lr3e-4": dict(start="fleet", new_share=0.5, lr=3e-4),
+    "fleetnull-l0.5": dict(start="fleet-null", new_share=0.5),
+    "neighbor-l0.5": dict(start="neighbor", new_share=0.5),
+    "neighbor-l1.0": dict(start="neighbor", new_share=1.0),
+}
+
+
+def score(model, trajs, scales) -> dict:
+    s = evaluate_model(model, trajs, scales, horizon=HORIZON, stride=STRIDE, min_start=MIN_START)
+    return {"mse": s.rollout_mse, "mse5": s.rollout_mse_5d, "pos": s.horizon_position_error_m, "windows": s.windows}
+
+
+def lovo_neighbours(kb: KnowledgeBase, fleet: FleetDataset, held: str, new_paper) -> list:
+    """CAR's neighbours of ``held`` among the other fleet vehicles (latent space refitted without it)."""
+    arrays = kb.embeddings()
+    names = [n for n in kb.fleet_vehicles if n != held]
+    z, owner = arrays["conditional"], arrays["vehicle"]
+    space = LatentSpace.fit(names, [z[owner == kb.fleet_vehicles.index(n)] for n in names])
+    z_new = kb.embedder.embed(new_paper, kb.vehicle_configuration(held))
+    res = space.identify(z_new)
+    if res.out_of_distribution:  # as CAR with --force: every vehicle weighted 1/d^2, top ones to 0.9
+        d = np.array([res.distances[n] for n in names])
+        w = inverse_square_weights(d)
+        keep = select_cumulative(w)
+        return [(names[i], float(w[i] / w[keep].sum()), float(d[i])) for i in keep], True
+    return [(n.name, n.weight, n.distance) for n in res.neighbors], False
+
+
+def cmd_pretrain(args, kb, fleet) -> None:
+    work = Path(args.work) / "pretrain"
+    cfg = PretrainConfig(**({"steps": args.fleet_steps} if args.fleet_steps else {}),
+                         **({"vehicle_steps": args.vehicle_steps} if args.vehicle_steps else {}))
+    emb = kb_embeddings(kb)
+    trajs = {n: fleet.transitions(n, extended=True) for n in fleet.names}
+    log = Path(args.work) / "pretrain.jsonl"
+    jobs = [(h, [n for n in fleet.names if n != h]) for h in (args.held_out or [])]
+    if args.full:
+        jobs.append((None, list(fleet.names)))
+    for held, names in jobs:
+        out = work / ("full" if held is None else f"lovo-{held}") / FLEET_MODEL
+        if (out / "config.json").is_file():
+            continue
+        model, rec = pretrain_fleet_model({n: trajs[n] for n in names}, emb, seed=args.seed, config=cfg)
+        rec["held_out"] = held
+        model.save(out, record=rec)
+        _append(log, {"stage": "pretrain-fleet", "held_out": held, **rec["pretraining"]})
+    if args.vehicles:
+        for n in fleet.names:
+            out = work / VEHICLE_MODELS / n
+            if (out / "config.json").is_file():
+                continue
+            model, rec = pretrain_vehicle_model(trajs[n], seed=args.seed, config=cfg)
+            model.save(out, record={**rec, "vehicle": n})
+            _append(log, {"stage": "pretrain-vehicle", "vehicle": n, **rec["pretraining"]})
+
+
+def _append(path: Path, obj: dict) -> None:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    with open(path, "a") as f:
+        f.write(json.dumps(obj) + "\n")
+
+
+def cmd_grid(args, kb, fleet) -> None:
+    work = Path(args.work)
+    scales = fleet.metric_scales
+    emb = kb_embeddings(kb)
+    log = work / "trials.jsonl"
+    done = set()
+    if log.is_file():
+        for line in log.read_text().splitlines():
+            r = json.loads(line)
+            done.add((r["held_out"], r["recipe"], r["seed"]))
+    for held in args.held_out or fleet.names:
+        n_traj = fleet.vehicle(held).trajectories
+        new_paper = fleet.transitions(held, list(range(NEW)))
+        new_ext = fleet.transitions(held, list(range(NEW)), extended=True)
+        test_ext = fleet.transitions(held, list(range(NEW, n_traj)), extended=True)
+        test_paper = fleet.transitions(held, list(range(NEW, n_traj)))
+        chosen, ood = lovo_neighbours(kb, fleet, held, new_paper)
+        top = max(chosen, key=lambda c: c[1])[0]
+        z_new = kb.embedder.embed(new_paper, unconditional=True)
+        neighbours = [Neighbour(n, w, fleet.transitions(n, extended=True), emb[n], d) for n, w, d in chosen]
+        fleet_model, latent = load_pretrained(work / "pretrain" / f"lovo-{held}")
+        vehicle_model, _ = load_plain_mlp(work / "pretrain" / VEHICLE_MODELS / top)
+        base = {"held_out": held, "seed": args.seed, "neighbours": chosen, "ood": ood}
+        # references: the paper-class neighbour model, and CAR (paper recipe, the run's quick settings)
+        if (held, "paper-neighbour", args.seed) not in done:
+            paper_top, _ = load_model(kb.model_dir(top))
+            _append(log, {**base, "recipe": "paper-neighbour", "curve": [{"step": 0, **score(paper_top, test_paper,
+                                                                                               scales)}]})  # fmt: skip
+        if (held, "car-paper", args.seed) not in done and "car-paper" in (args.recipes or ["car-paper"]):
+            t0 = time.perf_counter()
+            paper_top, _ = load_model(kb.model_dir(top))
+            nd = [NeighborData(n, w, fleet.transitions(n), d) for n, w, d in chosen]
+            res = car_adapt(nd, new_paper, seed=args.seed, config=AdaptationConfig(steps=args.car_steps),
+                            initial_model=paper_top)  # fmt: skip
+            _append(log, {**base, "recipe": "car-paper", "wall_s": time.perf_counter() - t0,
+                          "curve": [{"step": args.car_steps, **score(res.model, test_paper, scales)}]})  # fmt: skip
+        for name, kw in RECIPES.items():
+            if args.recipes and name not in args.recipes or (held, name, args.seed) in done:
+                continue
+            checkpoints = tuple(args.checkpoints or CHECKPOINTS)
+            cfg = MethodConfig(steps=max(checkpoints), **kw)
+            start = vehicle_model if cfg.start == "neighbor" else fleet_model
+            t0 = time.perf_counter()
+            _, rec = adapt(new_ext, neighbours, start, seed=args.seed, config=cfg, latent=latent,
+                           new_embeddings=z_new, checkpoints=checkpoints,
+                           on_checkpoint=lambda step, m: score(m, test_ext, scales))  # fmt: skip
+            curve = [{k: v for k, v in p.items()} for p in rec["adaptation"]["curve"]]
+            _append(log, {**base, "recipe": name, "settings": cfg.to_json(), "wall_s": time.perf_counter() - t0,
+                          "curve": curve})  # fmt: skip
+
+
+def cmd_table(args, kb, fleet) -> None:
+    rows = [json.loads(x) for x in (Path(args.work) / "trials.jsonl").read_text().splitlines()]
+    vehicles = sorted({r["held_out"] for r in rows})
+    cells: dict[tuple[str, int], list] = {}
+    for r in rows:
+        for p in r["curve"]:
+            if "mse5" in p:
+                cells.setdefault((r["recipe"], p["step"]), []).append((r["held_out"], r["seed"], p))
+    lines = [
+        "| recipe | steps | vehicles × seeds | rollout MSE | 5-D MSE | position error at 16 steps (m) |",
+        "| --- | --- | --- | --- | --- | --- |",
+    ]
+    ranked = []
+    for (recipe, step), pts in cells.items():
+        complete = {v for v, _, _ in pts} == set(vehicles)
+        m = lambda k: float(np.mean([p[k] for _, _, p in pts]))  # noqa: E731
+        seeds = len({s for _, s, _ in pts})
+        ranked.append((m("mse5"), recipe, step, len(pts), seeds, m("mse"), m("pos"), complete))
+    ranked.sort()
+    for mse5, recipe, step, n, seeds, mse, pos, complete in ranked:
+        mark = "" if complete else " (not all vehicles)"
+        lines.append(f"| {recipe}{mark} | {step} | {n // seeds} × {seeds} | {mse:.3f} | {mse5:.3f} | {pos:.3f} |")
+    per = ["", "Per held-out vehicle (5-D MSE / position error, seed mean), best steps of each recipe:", "",
+           "| recipe | steps | " + " | ".join(vehicles) + " |", "| --- | --- |" + " --- |" * len(vehicles)]  # fmt: skip
+    best = {}
+    for mse5, recipe, step, *_ in ranked:
+        best.setdefault(recipe, step)
+    for recipe, step in best.items():
+        pts = cells[(recipe, step)]
+        vals = []
+        for v in vehicles:
+            ps = [p for vv, _, p in pts if vv == v]
+            vals.append(f"{np.mean([p['mse5'] for p in ps]):.3f} / {np.mean([p['pos'] for p in ps]):.2f}" if ps else "–")
+        per.append(f"| {recipe} | {step} | " + " | ".join(vals) + " |")
+    text = "\n".join(lines + per) + "\n"
+    Path(args.out).parent.mkdir(parents=True, exist_ok=True)
+    Path(args.out).write_text(text)
+
+
+def cmd_new(args, kb, fleet) -> None:
+    run = Path(args.run)
+    new = FleetDataset.open(run / "stages" / "new")
+    scales = kb.metric_scales
+    cfg = MethodConfig(**json.loads(args.config)) if args.config else MethodConfig()
+    for entry in new.vehicles:
+        name = entry.name
+        test = list(range(entry.trajectories - args.test, entry.trajectories))
+        t0 = time.perf_counter()
+        model, rec = adapt_new_vehicle(kb, Path(args.work) / "pretrain" / "full", new, name, trajectories=NEW,
+                                       seed=args.seed, config=cfg, force=True)  # fmt: skip
+        wall = time.perf_counter() - t0
+        out = {"vehicle": name, "seed": args.seed, "settings": cfg.to_json(), "adapt_wall_s": wall,
+               "adapt_loop_wall_s": rec["adaptation"]["wall_s"], "test_trajectories": test,
+               "neighbours": [(n["name"], n["weight"]) for n in rec["adaptation"]["neighbors"]],
+               "kinofleet": score(model, new.transitions(name, test, extended=True), scales)}  # fmt: skip
+        for cell in sorted((run / "cells").glob(f"*_at_{name}*.json")):
+            c = json.loads(cell.read_text())
+            s = c.get("score") or {}
+            if "rollout_mse" in s:
+                out[cell.stem] = {"mse": s["rollout_mse"], "mse5": s["rollout_mse_5d"],
+                                  "pos": s["horizon_position_error_m"], "windows": s["windows"]}  # fmt: skip
+        _append(Path(args.work) / "new.jsonl", out)
+
+
+def main() -> None:
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("stage", choices=["pretrain", "grid", "table", "new"])
+    p.add_argument("--run", required=True, help="a finished kinofleet reproduce folder (quick profile)")
+    p.add_argument("--work", required=True)
+    p.add_argument("--held-out", nargs="*")
+    p.add_argument("--vehicles", action="store_true")
+    p.add_argument("--full", action="store_true")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--recipes", nargs="*")
+    p.add_argument("--fleet-steps", type=int, help="override PretrainConfig.steps (smoke tests)")
+    p.add_argument("--vehicle-steps", type=int, help="override PretrainConfig.vehicle_steps (smoke tests)")
+    p.add_argument("--car-steps", type=int, default=300)
+    p.add_argument("--checkpoints", type=int, nargs="*", help=f"steps scored along each adaptation {CHECKPOINTS}")
+    p.add_argument("--test", type=int, default=8)
+    p.add_argument("--config", help="JSON of MethodConfig fields for the new stage (default: the defaults)")
+    p.add_argument("--out", default="docs/results/lovo-method/table.md")
+    args = p.parse_args()
+    torch.set_num_threads(1)
+    kb = KnowledgeBase.open(Path(args.run) / "stages" / "kb")
+    fleet = FleetDataset.open(Path(args.run) / "stages" / "fleet")
+    {"pretrain": cmd_pretrain, "grid": cmd_grid, "table": cmd_table, "new": cmd_new}[args.stage](args, kb, fleet)
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,175 @@
+"""kinofleet's own method: the plain-MLP model class and the fleet-model adaptation (docs/protocol.md §12)."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+import torch
+import torch.nn.functional as F
+
+from kinofleet.dataset import FleetDataset
+from kinofleet.errors import KinofleetError
+from kinofleet.evaluate import evaluate_model
+from kinofleet.kinofleet_method import (
+    LatentCondition,
+    MethodConfig,
+    Neighbour,
+    PretrainConfig,
+    adapt,
+    pretrain_fleet_model,
+    pretrain_vehicle_model,
+    subset_conditions,
+)
+from kinofleet.method_model import PlainMLP, PlainMLPConfig, load_plain_mlp
+from kinofleet.transitions import Normalization, next_state
+
+SMALL = PretrainConfig(width=32, steps=300, vehicle_steps=200, batch_size=64, subsets=4)
+
+
+def _model(trajs, cond_dim=3, seed=0) -> PlainMLP:
+    torch.manual_seed(seed)
+    return PlainMLP(PlainMLPConfig(state_dim=trajs[0].states.shape[1], width=16, cond_dim=cond_dim),
+                    Normalization.fit(trajs))  # fmt: skip
+
+
+def test_rollout_equals_a_step_by_step_reference(small_fleet):
+    trajs = small_fleet.transitions("light", extended=True)
+    model = _model(trajs).eval()
+    model.set_condition([0.5, -1.0, 2.0])
+    tr = trajs[0]
+    s0 = torch.tensor(tr.states[:7], dtype=torch.float32)  # (B, S)
+    acts = torch.tensor(np.stack([tr.actions[i : i + 5] for i in range(7)]), dtype=torch.float32)  # (B, H, A)
+    got = model.rollout(s0, acts)
+    # reference: concatenate [s_n, u_n, c] at every step, three layers, denormalise, physical next state
+    n = model.normalization
+    f = lambda x: torch.tensor(x, dtype=torch.float32)  # noqa: E731
+    s, ys = s0, []
+    for h in range(5):
+        x = torch.cat([(s - f(n.state_mean)) / f(n.state_std), (acts[:, h] - f(n.action_mean)) / f(n.action_std),
+                       model.condition.expand(7, -1)], dim=1)  # fmt: skip
+        y = model.out(F.gelu(model.fc2(F.gelu(model.fc1(x))))) * f(n.target_std) + f(n.target_mean)
+        ys.append(y)
+        s = next_state(y, extended=True)
+    torch.testing.assert_close(got, torch.stack(ys, 1), rtol=1e-4, atol=1e-5)
+    torch.testing.assert_close(model(s0, acts[:, 0]), ys[0], rtol=1e-4, atol=1e-5)
+
+
+def test_checkpoint_round_trip_keeps_weights_and_condition(small_fleet, tmp_path):
+    trajs = small_fleet.transitions("heavy", extended=True)
+    model = _model(trajs)
+    model.set_condition([1.0, 2.0, 3.0])
+    model.save(tmp_path / "m", record={"note": "x"})
+    back, meta = load_plain_mlp(tmp_path / "m")
+    assert meta["note"] == "x" and meta["model"]["cond_dim"] == 3
+    s0 = torch.tensor(trajs[0].states[:4], dtype=torch.float32)
+    acts = torch.tensor(np.stack([trajs[0].actions[i : i + 3] for i in range(4)]), dtype=torch.float32)
+    torch.testing.assert_close(back.rollout(s0, acts), model.eval().rollout(s0, acts))
+    assert back.condition.tolist() == [1.0, 2.0, 3.0]
+    (tmp_path / "m" / "model.safetensors").write_bytes(b"junk")
+    with pytest.raises(KinofleetError, match="sha256"):
+        load_plain_mlp(tmp_path / "m")
+
+
+def test_condition_of_the_wrong_length_is_refused(small_fleet):
+    with pytest.raises(KinofleetError, match="2 values, the model takes 3"):
+        _model(small_fleet.transitions("light", extended=True), cond_dim=3).set_condition([1.0, 2.0])
+
+
+def test_latent_condition_and_subsets():
+    z = np.arange(12, dtype=float).reshape(6, 2)
+    lat = LatentCondition.fit(z)
+    np.testing.assert_allclose(lat.vector(z), [0.0, 0.0], atol=1e-6)  # the fleet mean maps to the null vector
+    np.testing.assert_allclose(lat.vector(z[:1]), (z[0] - z.mean(0)) / z.std(0), rtol=1e-6)
+    bank = subset_conditions(lat, z, 3, 5, np.random.default_rng(0))
+    assert bank.shape == (5, 2)
+    # every row is the standardised mean of three distinct trajectories
+    means = {tuple(np.round(lat.vector(z[list(c)]), 5)) for c in __import__("itertools").combinations(range(6), 3)}
+    assert all(tuple(np.round(r, 5)) in means for r in bank)
+    assert LatentCondition.from_json(json.loads(json.dumps(lat.to_json()))).mean.tolist() == lat.mean.tolist()
+
+
+def test_method_config_is_checked():
+    with pytest.raises(KinofleetError, match="start"):
+        MethodConfig(start="scratch")
+    with pytest.raises(KinofleetError, match="new_share"):
+        MethodConfig(new_share=0.0)
+    with pytest.raises(KinofleetError, match="rehearsal"):
+        MethodConfig(new_share=0.5, rehearsal=False)
+    with pytest.raises(KinofleetError, match="finetune"):
+        MethodConfig(finetune="half")
+
+
+@pytest.fixture(scope="module")
+def fleet_setup(adapt_dirs):
+    fleet = FleetDataset.open(adapt_dirs["fleet"])
+    trajs = {n: fleet.transitions(n, extended=True) for n in fleet.names}
+    rng = np.random.default_rng(0)
+    # synthetic trajectory embeddings: one direction per vehicle plus noise (stands in for the encoder)
+    emb = {n: np.eye(2)[i] + 0.05 * rng.standard_normal((len(trajs[n]), 2)) for i, n in enumerate(fleet.names)}
+    model, rec = pretrain_fleet_model(trajs, emb, seed=0, config=SMALL)
+    new = FleetDataset.open(adapt_dirs["new"]).transitions("mid", extended=True)
+    test = FleetDataset.open(adapt_dirs["test"]).transitions("mid", extended=True)
+    z_new = np.array([0.5, 0.5]) + 0.05 * rng.standard_normal((len(new), 2))
+    neighbours = [Neighbour(n, w, trajs[n], emb[n], 0.1) for n, w in zip(fleet.names, (0.6, 0.4))]
+    latent = LatentCondition.from_json(rec["conditioning"])
+    return dict(fleet=fleet, trajs=trajs, model=model, rec=rec, new=new, test=test, z_new=z_new,
+                neighbours=neighbours, latent=latent, scales=fleet.metric_scales)  # fmt: skip
+
+
+def _adapt(s, seed=0, **kw):
+    cfg = MethodConfig(**{"steps": 100, "batch_size": 64, **kw})
+    return adapt(s["new"], s["neighbours"], s["model"], seed=seed, config=cfg, latent=s["latent"],
+                 new_embeddings=s["z_new"])  # fmt: skip
+
+
+def test_adaptation_improves_the_held_out_score_over_its_start(fleet_setup):
+    s = fleet_setup
+    start = s["model"]
+    start.set_condition(s["latent"].vector(s["z_new"]))
+    before = evaluate_model(start, s["test"], s["scales"]).rollout_mse_5d
+    model, _ = _adapt(s)
+    after = evaluate_model(model, s["test"], s["scales"]).rollout_mse_5d
+    assert after < 0.9 * before, (before, after)
+    head, _ = _adapt(s, finetune="head")  # head-only fine-tuning changes only the output layer
+    for name, p in head.named_parameters():
+        same = torch.equal(p, dict(start.named_parameters())[name])
+        assert same == (not name.startswith("out."))
+
+
+def test_record_is_complete_and_json(fleet_setup):
+    _, rec = _adapt(fleet_setup, steps=20)
+    a = json.loads(json.dumps(rec))["adaptation"]
+    assert a["settings"]["steps"] == 20 and a["seed"] == 0 and a["conditioned"] is True
+    assert a["new_trajectories"] == 3 and len(a["condition"]) == 2
+    assert [g["name"] for g in a["groups"]] == ["new", "nb_light", "nb_heavy"]
+    assert sum(g["batch_share"] for g in a["groups"]) == pytest.approx(1.0)
+    assert [g["batch_share"] for g in a["groups"]] == pytest.approx([0.5, 0.3, 0.2])
+    assert [n["weight"] for n in a["neighbors"]] == pytest.approx([0.6, 0.4])
+    assert a["wall_s"] > 0 and isinstance(a["curve"], list)
+    assert fleet_setup["rec"]["pretraining"]["vehicles"] == ["nb_light", "nb_heavy"]
+
+
+def test_same_seed_same_model_other_seed_other_model(fleet_setup):
+    a, _ = _adapt(fleet_setup, steps=15)
+    b, _ = _adapt(fleet_setup, steps=15)
+    c, _ = _adapt(fleet_setup, seed=1, steps=15)
+    for (k, x), y, z in zip(a.state_dict().items(), b.state_dict().values(), c.state_dict().values()):
+        assert torch.equal(x, y), k
+    assert any(not torch.equal(x, z) for x, z in zip(a.parameters(), c.parameters()))
+    assert not any(torch.equal(x, y) for x, y in zip(a.parameters(), fleet_setup["model"].parameters()))
+
+
+def test_new_data_only_and_unconditioned_starts(fleet_setup):
+    s = fleet_setup
+    _, rec = _adapt(s, steps=5, new_share=1.0)
+    assert [g["name"] for g in rec["adaptation"]["groups"]] == ["new"]
+    null, rec = _adapt(s, steps=5, start="fleet-null")
+    assert rec["adaptation"]["conditioned"] is False and not null.condition.any()
+    vmodel, vrec = pretrain_vehicle_model(s["trajs"]["nb_light"], seed=0, config=SMALL)
+    assert vmodel.config.cond_dim == 0 and vrec["pretraining"]["trajectories"] == 8
+    m, _ = adapt(s["new"], s["neighbours"], vmodel, seed=0, config=MethodConfig(start="neighbor", steps=5))
+    assert np.isfinite(evaluate_model(m, s["test"], s["scales"]).rollout_mse)
+    with pytest.raises(KinofleetError, match="latent"):
+        adapt(s["new"], s["neighbours"], s["model"], seed=0, config=MethodConfig(steps=1))
