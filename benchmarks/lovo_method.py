@@ -55,13 +55,12 @@ from kinofleet.neighbors import LatentSpace, inverse_square_weights, select_cumu
 
 NEW = 3  # trajectories of the held-out vehicle given as new data
 HORIZON, STRIDE, MIN_START = 16, 4, 100
-CHECKPOINTS = (0, 50, 100, 200, 300, 400)
+CHECKPOINTS = (0, 50, 100, 200, 300)
 RECIPES: dict[str, dict] = {
     "fleet-l0.5": dict(start="fleet", new_share=0.5),
     "fleet-l1.0": dict(start="fleet", new_share=1.0),
     "fleet-l0.25": dict(start="fleet", new_share=0.25),
     "fleet-l0.5-head": dict(start="fleet", new_share=0.5, finetune="head"),
-    "fleet-l0.5-lr3e-4": dict(start="fleet", new_share=0.5, lr=3e-4),
     "fleetnull-l0.5": dict(start="fleet-null", new_share=0.5),
     "neighbor-l0.5": dict(start="neighbor", new_share=0.5),
     "neighbor-l1.0": dict(start="neighbor", new_share=1.0),
@@ -91,8 +90,10 @@ def lovo_neighbours(kb: KnowledgeBase, fleet: FleetDataset, held: str, new_paper
 
 def cmd_pretrain(args, kb, fleet) -> None:
     work = Path(args.work) / "pretrain"
-    cfg = PretrainConfig(**({"steps": args.fleet_steps} if args.fleet_steps else {}),
-                         **({"vehicle_steps": args.vehicle_steps} if args.vehicle_steps else {}))
+    cfg = PretrainConfig(
+        **({"steps": args.fleet_steps} if args.fleet_steps else {}),
+        **({"vehicle_steps": args.vehicle_steps} if args.vehicle_steps else {}),
+    )
     emb = kb_embeddings(kb)
     trajs = {n: fleet.transitions(n, extended=True) for n in fleet.names}
     log = Path(args.work) / "pretrain.jsonl"
@@ -168,7 +169,7 @@ def cmd_grid(args, kb, fleet) -> None:
             t0 = time.perf_counter()
             _, rec = adapt(new_ext, neighbours, start, seed=args.seed, config=cfg, latent=latent,
                            new_embeddings=z_new, checkpoints=checkpoints,
-                           on_checkpoint=lambda step, m: score(m, test_ext, scales))  # fmt: skip
+                           on_checkpoint=lambda step, m, t=test_ext: score(m, t, scales))  # fmt: skip
             curve = [{k: v for k, v in p.items()} for p in rec["adaptation"]["curve"]]
             _append(log, {**base, "recipe": name, "settings": cfg.to_json(), "wall_s": time.perf_counter() - t0,
                           "curve": curve})  # fmt: skip
@@ -189,7 +190,7 @@ def cmd_table(args, kb, fleet) -> None:
     ranked = []
     for (recipe, step), pts in cells.items():
         complete = {v for v, _, _ in pts} == set(vehicles)
-        m = lambda k: float(np.mean([p[k] for _, _, p in pts]))  # noqa: E731
+        m = lambda k, pts=pts: float(np.mean([p[k] for _, _, p in pts]))  # noqa: E731
         seeds = len({s for _, s, _ in pts})
         ranked.append((m("mse5"), recipe, step, len(pts), seeds, m("mse"), m("pos"), complete))
     ranked.sort()
@@ -199,14 +200,16 @@ def cmd_table(args, kb, fleet) -> None:
     per = ["", "Per held-out vehicle (5-D MSE / position error, seed mean), best steps of each recipe:", "",
            "| recipe | steps | " + " | ".join(vehicles) + " |", "| --- | --- |" + " --- |" * len(vehicles)]  # fmt: skip
     best = {}
-    for mse5, recipe, step, *_ in ranked:
+    for _mse5, recipe, step, *_ in ranked:
         best.setdefault(recipe, step)
     for recipe, step in best.items():
         pts = cells[(recipe, step)]
         vals = []
         for v in vehicles:
             ps = [p for vv, _, p in pts if vv == v]
-            vals.append(f"{np.mean([p['mse5'] for p in ps]):.3f} / {np.mean([p['pos'] for p in ps]):.2f}" if ps else "–")
+            vals.append(
+                f"{np.mean([p['mse5'] for p in ps]):.3f} / {np.mean([p['pos'] for p in ps]):.2f}" if ps else "–"
+            )
         per.append(f"| {recipe} | {step} | " + " | ".join(vals) + " |")
     text = "\n".join(lines + per) + "\n"
     Path(args.out).parent.mkdir(parents=True, exist_ok=True)
@@ -229,6 +232,19 @@ def cmd_new(args, kb, fleet) -> None:
                "adapt_loop_wall_s": rec["adaptation"]["wall_s"], "test_trajectories": test,
                "neighbours": [(n["name"], n["weight"]) for n in rec["adaptation"]["neighbors"]],
                "kinofleet": score(model, new.transitions(name, test, extended=True), scales)}  # fmt: skip
+        test_paper = new.transitions(name, test)
+        top = max(rec["adaptation"]["neighbors"], key=lambda n: n["weight"])["name"]
+        out["best-neighbour-paper (re-scored)"] = score(load_model(kb.model_dir(top))[0], test_paper, scales)
+        if args.anycar:  # AnyCar (3): the run's pre-trained AnyCar fine-tuned as reproduce does
+            import tempfile
+
+            from kinofleet.baselines import anycar
+
+            with tempfile.TemporaryDirectory() as tmp:
+                data = {"dataset": str(new.root), "vehicle": name, "trajectories": list(range(NEW))}
+                anycar.finetune_dir(run / "models" / "anycar-pretrain", new.transitions(name, list(range(NEW))),
+                                    Path(tmp) / "m", seed=args.seed, data=data)  # fmt: skip
+                out["anycar-3 (re-run)"] = score(anycar.load_anycar(Path(tmp) / "m")[0], test_paper, scales)
         for cell in sorted((run / "cells").glob(f"*_at_{name}*.json")):
             c = json.loads(cell.read_text())
             s = c.get("score") or {}
@@ -252,6 +268,7 @@ def main() -> None:
     p.add_argument("--vehicle-steps", type=int, help="override PretrainConfig.vehicle_steps (smoke tests)")
     p.add_argument("--car-steps", type=int, default=300)
     p.add_argument("--checkpoints", type=int, nargs="*", help=f"steps scored along each adaptation {CHECKPOINTS}")
+    p.add_argument("--anycar", action="store_true", help="new: also fine-tune the run's AnyCar on 3 trajectories")
     p.add_argument("--test", type=int, default=8)
     p.add_argument("--config", help="JSON of MethodConfig fields for the new stage (default: the defaults)")
     p.add_argument("--out", default="docs/results/lovo-method/table.md")

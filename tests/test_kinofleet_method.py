@@ -155,7 +155,7 @@ def test_same_seed_same_model_other_seed_other_model(fleet_setup):
     a, _ = _adapt(fleet_setup, steps=15)
     b, _ = _adapt(fleet_setup, steps=15)
     c, _ = _adapt(fleet_setup, seed=1, steps=15)
-    for (k, x), y, z in zip(a.state_dict().items(), b.state_dict().values(), c.state_dict().values()):
+    for (k, x), y in zip(a.state_dict().items(), b.state_dict().values()):
         assert torch.equal(x, y), k
     assert any(not torch.equal(x, z) for x, z in zip(a.parameters(), c.parameters()))
     assert not any(torch.equal(x, y) for x, y in zip(a.parameters(), fleet_setup["model"].parameters()))

@@ -54,9 +54,9 @@ class PretrainConfig:
     """Settings of :func:`pretrain` (recorded in the models)."""
 
     width: int = 128  # hidden width of the plain MLP (two layers)
-    steps: int = 1500  # fleet model: Adam steps, cosine decay
-    vehicle_steps: int = 1000  # per-vehicle models
-    batch_size: int = 256
+    steps: int = 1000  # fleet model: Adam steps, cosine decay
+    vehicle_steps: int = 500  # per-vehicle models
+    batch_size: int = 128
     lr: float = 1e-3
     horizon: int = HORIZON
     null_prob: float = 0.2  # share of windows whose condition is the null vector
@@ -269,7 +269,10 @@ def pretrain_fleet_model(
 
 
 def pretrain_vehicle_model(
-    trajectories: Sequence[Transitions], *, seed: int, config: PretrainConfig = PretrainConfig(),  # noqa: B008
+    trajectories: Sequence[Transitions],
+    *,
+    seed: int,
+    config: PretrainConfig = PretrainConfig(),  # noqa: B008
     threads: int | None = 1,
 ) -> tuple[PlainMLP, dict]:
     """One vehicle's unconditioned plain MLP from its own (extended-state) trajectories."""
@@ -358,8 +361,9 @@ def adapt(
             "condition": cond_new[0].tolist(),
             "new_trajectories": len(new_trajectories),
             "groups": [{"name": g.name, "batch_share": g.share} for g in groups],
-            "neighbors": [{"name": n.name, "weight": float(w), "distance": n.distance}
-                          for n, w in zip(neighbours, weights)],  # fmt: skip
+            "neighbors": [
+                {"name": n.name, "weight": float(w), "distance": n.distance} for n, w in zip(neighbours, weights)
+            ],  # fmt: skip
             "wall_s": time.perf_counter() - t0,
             "curve": curve,
         }
@@ -376,7 +380,12 @@ def kb_embeddings(kb) -> dict[str, np.ndarray]:
 
 
 def pretrain(
-    fleet, kb, out_dir: str | Path, *, seed: int, config: PretrainConfig = PretrainConfig(),  # noqa: B008
+    fleet,
+    kb,
+    out_dir: str | Path,
+    *,
+    seed: int,
+    config: PretrainConfig = PretrainConfig(),  # noqa: B008
     threads: int | None = 1,
 ) -> Path:
     """Train the fleet-wide model (and per-vehicle models) of ``fleet`` into ``out_dir`` (fleet/, vehicles/NAME/)."""
@@ -401,13 +410,23 @@ def load_pretrained(folder: str | Path) -> tuple[PlainMLP, LatentCondition]:
     try:
         latent = LatentCondition.from_json(meta["conditioning"])
     except (KeyError, TypeError, ValueError) as e:
-        raise KinofleetError(f"{Path(folder) / FLEET_MODEL / 'config.json'}: field 'conditioning' is malformed ({e})")
+        raise KinofleetError(
+            f"{Path(folder) / FLEET_MODEL / 'config.json'}: field 'conditioning' is malformed ({e})"
+        ) from None
     return model, latent
 
 
 def adapt_new_vehicle(
-    kb, pretrained: str | Path, new, vehicle: str | None, *, trajectories: int = 3, seed: int,
-    config: MethodConfig = MethodConfig(), force: bool = False, threads: int | None = 1,  # noqa: B008
+    kb,
+    pretrained: str | Path,
+    new,
+    vehicle: str | None,
+    *,
+    trajectories: int = 3,
+    seed: int,
+    config: MethodConfig = MethodConfig(),  # noqa: B008
+    force: bool = False,
+    threads: int | None = 1,
 ) -> tuple[PlainMLP, dict]:
     """kinofleet's method for vehicle ``vehicle`` of dataset ``new`` from its first ``trajectories``.
 
@@ -435,8 +454,11 @@ def adapt_new_vehicle(
     model, record = adapt(new_ext, neighbours, start, seed=seed, config=config, latent=latent,
                           new_embeddings=z_new, threads=threads)  # fmt: skip
     record["identification"] = None if result is None else result.to_json()
-    record["vehicle"] = {"name": entry.name, "embodiment": entry.spec.embodiment,
-                         "configuration": None if entry.spec.configuration is None else list(entry.spec.configuration)}
+    record["vehicle"] = {
+        "name": entry.name,
+        "embodiment": entry.spec.embodiment,
+        "configuration": None if entry.spec.configuration is None else list(entry.spec.configuration),
+    }
     record["data"] = {"dataset": str(Path(new.root).resolve()), "dataset_sha256": entry.sha256,
                       "vehicle": entry.name, "trajectories": list(range(trajectories))}  # fmt: skip
     record["pretrained"] = str(Path(pretrained).resolve())
