@@ -37,13 +37,14 @@ from kinofleet.dataset import FleetDataset
 from kinofleet.dynamics import load_model
 from kinofleet.evaluate import evaluate_model
 from kinofleet.kinofleet_method import (
-    FLEET_MODEL,
     VEHICLE_MODELS,
     MethodConfig,
     Neighbour,
     PretrainConfig,
     adapt,
     adapt_new_vehicle,
+    configuration_rows,
+    fleet_model_folder,
     kb_embeddings,
     load_pretrained,
     pretrain_fleet_model,
@@ -62,6 +63,9 @@ RECIPES: dict[str, dict] = {
     "fleet-l0.25": dict(start="fleet", new_share=0.25),
     "fleet-l0.5-head": dict(start="fleet", new_share=0.5, finetune="head"),
     "fleetnull-l0.5": dict(start="fleet-null", new_share=0.5),
+    "fleetcfg-l0.5": dict(start="fleet", new_share=0.5, condition="configuration"),
+    "fleetcfg-l1.0": dict(start="fleet", new_share=1.0, condition="configuration"),
+    "fleetcfg-l0.25": dict(start="fleet", new_share=0.25, condition="configuration"),
     "neighbor-l0.5": dict(start="neighbor", new_share=0.5),
     "neighbor-l1.0": dict(start="neighbor", new_share=1.0),
 }
@@ -93,21 +97,22 @@ def cmd_pretrain(args, kb, fleet) -> None:
     cfg = PretrainConfig(
         **({"steps": args.fleet_steps} if args.fleet_steps else {}),
         **({"vehicle_steps": args.vehicle_steps} if args.vehicle_steps else {}),
+        condition=args.condition,
     )
-    emb = kb_embeddings(kb)
+    emb = kb_embeddings(kb) if args.condition == "latent" else configuration_rows(kb, fleet.names)
     trajs = {n: fleet.transitions(n, extended=True) for n in fleet.names}
     log = Path(args.work) / "pretrain.jsonl"
     jobs = [(h, [n for n in fleet.names if n != h]) for h in (args.held_out or [])]
     if args.full:
         jobs.append((None, list(fleet.names)))
     for held, names in jobs:
-        out = work / ("full" if held is None else f"lovo-{held}") / FLEET_MODEL
+        out = work / ("full" if held is None else f"lovo-{held}") / fleet_model_folder(args.condition)
         if (out / "config.json").is_file():
             continue
         model, rec = pretrain_fleet_model({n: trajs[n] for n in names}, emb, seed=args.seed, config=cfg)
         rec["held_out"] = held
         model.save(out, record=rec)
-        _append(log, {"stage": "pretrain-fleet", "held_out": held, **rec["pretraining"]})
+        _append(log, {"stage": "pretrain-fleet", "held_out": held, "condition": args.condition, **rec["pretraining"]})
     if args.vehicles:
         for n in fleet.names:
             out = work / VEHICLE_MODELS / n
@@ -165,10 +170,18 @@ def cmd_grid(args, kb, fleet) -> None:
                 continue
             checkpoints = tuple(args.checkpoints or CHECKPOINTS)
             cfg = MethodConfig(steps=max(checkpoints), **kw)
-            start = vehicle_model if cfg.start == "neighbor" else fleet_model
+            start, lat, z, nbs = vehicle_model if cfg.start == "neighbor" else fleet_model, latent, z_new, neighbours
+            if cfg.condition == "configuration" and cfg.start == "fleet":
+                folder = work / "pretrain" / f"lovo-{held}"
+                if not (folder / fleet_model_folder(cfg.condition) / "config.json").is_file():
+                    continue  # not pretrained yet: a later run of the grid fills it in
+                start, lat = load_pretrained(folder, cfg.condition)
+                z = np.asarray(kb.vehicle_configuration(held), dtype=np.float64)[None]
+                rows = configuration_rows(kb, [n for n, _, _ in chosen])
+                nbs = [Neighbour(nb.name, nb.weight, nb.trajectories, rows[nb.name], nb.distance) for nb in neighbours]
             t0 = time.perf_counter()
-            _, rec = adapt(new_ext, neighbours, start, seed=args.seed, config=cfg, latent=latent,
-                           new_embeddings=z_new, checkpoints=checkpoints,
+            _, rec = adapt(new_ext, nbs, start, seed=args.seed, config=cfg, latent=lat,
+                           new_embeddings=z, checkpoints=checkpoints,
                            on_checkpoint=lambda step, m, t=test_ext: score(m, t, scales))  # fmt: skip
             curve = [{k: v for k, v in p.items()} for p in rec["adaptation"]["curve"]]
             _append(log, {**base, "recipe": name, "settings": cfg.to_json(), "wall_s": time.perf_counter() - t0,
@@ -263,6 +276,9 @@ def main() -> None:
     p.add_argument("--vehicles", action="store_true")
     p.add_argument("--full", action="store_true")
     p.add_argument("--seed", type=int, default=0)
+    p.add_argument(
+        "--condition", default="latent", help="pretrain: the fleet model's condition (latent, configuration)"
+    )
     p.add_argument("--recipes", nargs="*")
     p.add_argument("--fleet-steps", type=int, help="override PretrainConfig.steps (smoke tests)")
     p.add_argument("--vehicle-steps", type=int, help="override PretrainConfig.vehicle_steps (smoke tests)")

@@ -44,7 +44,8 @@ from kinofleet.errors import KinofleetError
 from kinofleet.method_model import PlainMLP, PlainMLPConfig, load_plain_mlp
 from kinofleet.transitions import TARGET_NAMES, Normalization, Transitions
 
-FLEET_MODEL = "fleet"  # sub-folder of the pretrained folder holding the fleet-wide model
+FLEET_MODEL = "fleet"  # sub-folder of the pretrained folder holding the fleet-wide model (latent-conditioned)
+CONDITIONS = ("latent", "configuration")  # what a fleet model is conditioned on
 VEHICLE_MODELS = "vehicles"  # sub-folder with one plain MLP per fleet vehicle (optional)
 LATENT_MODE = "unconditional"  # encoder mode of the conditioning latent: needs trajectories only
 
@@ -63,6 +64,11 @@ class PretrainConfig:
     subset_size: int = 3  # trajectories per conditioning subset (the few a new vehicle brings)
     subsets: int = 16  # conditioning subsets drawn per vehicle
     vehicle_models: bool = True  # also train one plain MLP per fleet vehicle
+    condition: str = "latent"  # latent (trajectory embeddings) | configuration (alpha_m, mu_f, alpha_s)
+
+    def __post_init__(self) -> None:
+        if self.condition not in CONDITIONS:
+            raise KinofleetError(f"pretraining condition {self.condition!r}: expected one of {', '.join(CONDITIONS)}")
 
     def to_json(self) -> dict:
         return asdict(self)
@@ -80,8 +86,11 @@ class MethodConfig:
     batch_size: int = 128
     finetune: str = "all"  # all parameters | head (output layer only)
     horizon: int = HORIZON
+    condition: str = "latent"  # which fleet model (its conditioning): latent | configuration
 
     def __post_init__(self) -> None:
+        if self.condition not in CONDITIONS:
+            raise KinofleetError(f"method condition {self.condition!r}: expected one of {', '.join(CONDITIONS)}")
         if self.start not in ("fleet", "fleet-null", "neighbor"):
             raise KinofleetError(f"method start {self.start!r}: expected fleet, fleet-null or neighbor")
         if self.finetune not in ("all", "head"):
@@ -242,10 +251,17 @@ def pretrain_fleet_model(
     config: PretrainConfig = PretrainConfig(),  # noqa: B008
     threads: int | None = 1,
 ) -> tuple[PlainMLP, dict]:
-    """The fleet-wide conditioned model from each vehicle's (extended-state) trajectories and embeddings."""
+    """The fleet-wide conditioned model from each vehicle's (extended-state) trajectories and condition rows.
+
+    ``embeddings[name]`` (n, D): the vehicle's trajectory embeddings (``config.condition`` latent;
+    each window sees the standardised mean of a random ``subset_size`` of them) or its
+    configuration as one row (``configuration``).
+    """
     t0 = time.perf_counter()
     names = list(trajectories)
     latent, bank, _ = fleet_condition_bank({n: embeddings[n] for n in names}, config, seed)
+    if config.condition == "configuration":  # one row per vehicle: its configuration
+        latent = LatentCondition(latent.mean, latent.std, "configuration")
     flat = [t for n in names for t in trajectories[n]]
     norm = Normalization.fit(flat)
     sizes = [sum(max(0, len(t) - config.horizon + 1) for t in trajectories[n]) for n in names]
@@ -372,6 +388,22 @@ def adapt(
 
 
 # --- folders: what the CLI calls ------------------------------------------------------------
+def fleet_model_folder(condition: str) -> str:
+    """Sub-folder of a :func:`pretrain` folder with the fleet model conditioned on ``condition``."""
+    return FLEET_MODEL if condition == "latent" else f"{FLEET_MODEL}-{condition}"
+
+
+def configuration_rows(kb, names: Sequence[str]) -> dict[str, np.ndarray]:
+    """Each fleet vehicle's configuration as a (1, 3) row (the ``configuration`` condition)."""
+    rows = {}
+    for n in names:
+        c = kb.vehicle_configuration(n)
+        if c is None:
+            raise KinofleetError(f"{kb.root}: fleet vehicle {n!r} has no configuration to condition on")
+        rows[n] = np.asarray(c, dtype=np.float64)[None]
+    return rows
+
+
 def kb_embeddings(kb) -> dict[str, np.ndarray]:
     """Per-vehicle trajectory embeddings (n, D) of the knowledge base's fleet in :data:`LATENT_MODE`."""
     arrays = kb.embeddings()
@@ -391,12 +423,12 @@ def pretrain(
     """Train the fleet-wide model (and per-vehicle models) of ``fleet`` into ``out_dir`` (fleet/, vehicles/NAME/)."""
     out_dir = Path(out_dir)
     trajs = {n: fleet.transitions(n, extended=True) for n in fleet.names}
-    emb = kb_embeddings(kb)
+    emb = kb_embeddings(kb) if config.condition == "latent" else configuration_rows(kb, fleet.names)
     missing = [n for n in fleet.names if n not in emb]
     if missing:
         raise KinofleetError(f"{kb.root}: no embeddings of fleet vehicle(s) {', '.join(missing)}")
     model, rec = pretrain_fleet_model(trajs, emb, seed=seed, config=config, threads=threads)
-    model.save(out_dir / FLEET_MODEL, record=rec)
+    model.save(out_dir / fleet_model_folder(config.condition), record=rec)
     if config.vehicle_models:
         for n in fleet.names:
             m, r = pretrain_vehicle_model(trajs[n], seed=seed, config=config, threads=threads)
@@ -404,14 +436,14 @@ def pretrain(
     return out_dir
 
 
-def load_pretrained(folder: str | Path) -> tuple[PlainMLP, LatentCondition]:
-    """The fleet model of a :func:`pretrain` folder and its latent standardisation."""
-    model, meta = load_plain_mlp(Path(folder) / FLEET_MODEL)
+def load_pretrained(folder: str | Path, condition: str = "latent") -> tuple[PlainMLP, LatentCondition]:
+    """The fleet model of a :func:`pretrain` folder conditioned on ``condition``, and its standardisation."""
+    model, meta = load_plain_mlp(Path(folder) / fleet_model_folder(condition))
     try:
         latent = LatentCondition.from_json(meta["conditioning"])
     except (KeyError, TypeError, ValueError) as e:
         raise KinofleetError(
-            f"{Path(folder) / FLEET_MODEL / 'config.json'}: field 'conditioning' is malformed ({e})"
+            f"{Path(folder) / fleet_model_folder(condition) / 'config.json'}: field 'conditioning' is malformed ({e})"
         ) from None
     return model, latent
 
@@ -441,7 +473,14 @@ def adapt_new_vehicle(
     new_ext = new.first_transitions(entry.name, trajectories, extended=True)
     chosen, result = choose_neighbors(kb, new_paper, entry.spec.configuration, force=force, vehicle=entry.name)
     fleet = FleetDataset.open(kb.fleet_path)
-    emb = kb_embeddings(kb)
+    if config.condition == "configuration" and config.start == "fleet":
+        if entry.spec.configuration is None:
+            raise KinofleetError(
+                f"new vehicle {entry.name!r} has no configuration; the configuration-conditioned fleet model needs it"
+            )
+        emb = configuration_rows(kb, [c.name for c in chosen])
+    else:
+        emb = kb_embeddings(kb)
     neighbours = [Neighbour(n.name, n.weight, fleet.transitions(n.name, extended=True), emb[n.name], n.distance)
                   for n in chosen]  # fmt: skip
     if config.start == "neighbor":
@@ -449,8 +488,11 @@ def adapt_new_vehicle(
         start, _ = load_plain_mlp(Path(pretrained) / VEHICLE_MODELS / top.name)
         latent, z_new = None, None
     else:
-        start, latent = load_pretrained(pretrained)
-        z_new = kb.embedder.embed(new_paper, unconditional=True, where=f"new vehicle {entry.name!r}, trajectory")
+        start, latent = load_pretrained(pretrained, config.condition)
+        if config.condition == "configuration":
+            z_new = np.asarray(entry.spec.configuration, dtype=np.float64)[None]
+        else:
+            z_new = kb.embedder.embed(new_paper, unconditional=True, where=f"new vehicle {entry.name!r}, trajectory")
     model, record = adapt(new_ext, neighbours, start, seed=seed, config=config, latent=latent,
                           new_embeddings=z_new, threads=threads)  # fmt: skip
     record["identification"] = None if result is None else result.to_json()
