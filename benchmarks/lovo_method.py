@@ -166,7 +166,7 @@ def cmd_grid(args, kb, fleet) -> None:
             _append(log, {**base, "recipe": "car-paper", "wall_s": time.perf_counter() - t0,
                           "curve": [{"step": args.car_steps, **score(res.model, test_paper, scales)}]})  # fmt: skip
         for name, kw in RECIPES.items():
-            if args.recipes and name not in args.recipes or (held, name, args.seed) in done:
+            if args.recipes and name not in args.recipes or (held, name + args.tag, args.seed) in done:
                 continue
             checkpoints = tuple(args.checkpoints or CHECKPOINTS)
             cfg = MethodConfig(steps=max(checkpoints), **kw)
@@ -184,7 +184,7 @@ def cmd_grid(args, kb, fleet) -> None:
                            new_embeddings=z, checkpoints=checkpoints,
                            on_checkpoint=lambda step, m, t=test_ext: score(m, t, scales))  # fmt: skip
             curve = [{k: v for k, v in p.items()} for p in rec["adaptation"]["curve"]]
-            _append(log, {**base, "recipe": name, "settings": cfg.to_json(), "wall_s": time.perf_counter() - t0,
+            _append(log, {**base, "recipe": name + args.tag, "settings": cfg.to_json(), "wall_s": time.perf_counter() - t0,
                           "curve": curve})  # fmt: skip
 
 
@@ -282,6 +282,7 @@ def main() -> None:
     p.add_argument("--recipes", nargs="*")
     p.add_argument("--fleet-steps", type=int, help="override PretrainConfig.steps (smoke tests)")
     p.add_argument("--vehicle-steps", type=int, help="override PretrainConfig.vehicle_steps (smoke tests)")
+    p.add_argument("--tag", default="", help="grid: suffix of the recipe names logged (e.g. a longer curve)")
     p.add_argument("--car-steps", type=int, default=300)
     p.add_argument("--checkpoints", type=int, nargs="*", help=f"steps scored along each adaptation {CHECKPOINTS}")
     p.add_argument("--anycar", action="store_true", help="new: also fine-tune the run's AnyCar on 3 trajectories")

@@ -173,3 +173,20 @@ def test_new_data_only_and_unconditioned_starts(fleet_setup):
     assert np.isfinite(evaluate_model(m, s["test"], s["scales"]).rollout_mse)
     with pytest.raises(KinofleetError, match="latent"):
         adapt(s["new"], s["neighbours"], s["model"], seed=0, config=MethodConfig(steps=1))
+
+
+def test_configuration_conditioned_fleet_model(fleet_setup):
+    s = fleet_setup
+    rows = {"nb_light": np.array([[1.0, 0.75, 1.0]]), "nb_heavy": np.array([[3.0, 0.75, 1.0]])}
+    cfg = PretrainConfig(width=16, steps=10, batch_size=32, condition="configuration")
+    model, rec = pretrain_fleet_model(s["trajs"], rows, seed=0, config=cfg)
+    assert rec["conditioning"]["mode"] == "configuration" and model.config.cond_dim == 3
+    lat = LatentCondition.from_json(rec["conditioning"])
+    nbs = [Neighbour(n.name, n.weight, n.trajectories, rows[n.name]) for n in s["neighbours"]]
+    adapted, arec = adapt(s["new"], nbs, model, seed=0, config=MethodConfig(steps=3, condition="configuration"),
+                          latent=lat, new_embeddings=np.array([[2.0, 0.75, 1.0]]))  # fmt: skip
+    # the std floor keeps constant columns finite; the mid vehicle sits at the fleet mean: the null vector
+    np.testing.assert_allclose(adapted.condition.numpy(), np.zeros(3), atol=1e-6)
+    assert arec["adaptation"]["conditioned"] is True
+    with pytest.raises(KinofleetError, match="condition"):
+        PretrainConfig(condition="colour")
