@@ -190,3 +190,33 @@ def test_configuration_conditioned_fleet_model(fleet_setup):
     assert arec["adaptation"]["conditioned"] is True
     with pytest.raises(KinofleetError, match="condition"):
         PretrainConfig(condition="colour")
+
+
+@pytest.mark.slow
+def test_pretrain_and_adapt_new_vehicle_end_to_end(small_fleet_dir, tmp_path):
+    """The folder API the CLI calls: a tiny knowledge base, both fleet models, auto conditioning."""
+    from conftest import write_fleet
+    from kinofleet.kinofleet_method import adapt_new_vehicle, pretrain
+    from kinofleet.knowledge_base import KnowledgeBase, build_knowledge_base
+    from kinofleet.vehicle import VehicleSpec
+
+    kb = build_knowledge_base(small_fleet_dir, tmp_path / "kb", profile="quick", max_iters=5, seed=0)
+    fleet = FleetDataset.open(small_fleet_dir)
+    out = pretrain(fleet, kb, tmp_path / "pre", seed=0, config=PretrainConfig(width=16, steps=5, batch_size=16,
+                                                                                vehicle_models=False))  # fmt: skip
+    assert (out / "fleet" / "config.json").is_file() and (out / "fleet-configuration" / "config.json").is_file()
+    write_fleet(tmp_path / "new", (VehicleSpec.create("newbie", [2.0, 0.75, 1.2]),), 3, seed=1)
+    new = FleetDataset.open(tmp_path / "new")
+    cfg = MethodConfig(steps=3, batch_size=16, condition="auto")
+    model, rec = adapt_new_vehicle(KnowledgeBase.open(tmp_path / "kb"), out, new, "newbie", seed=0, config=cfg,
+                                   force=True)  # fmt: skip
+    assert rec["adaptation"]["settings"]["condition"] == "configuration"
+    assert rec["vehicle"]["configuration"] == [2.0, 0.75, 1.2] and rec["data"]["trajectories"] == [0, 1, 2]
+    assert set(rec["metric_scales"]) == {"dx", "dy", "dz", "roll", "pitch", "dyaw"}
+    json.dumps(rec)
+    model.save(tmp_path / "adapted", record=rec)
+    back, meta = load_plain_mlp(tmp_path / "adapted")
+    assert torch.equal(back.condition, model.condition) and meta["vehicle"]["name"] == "newbie"
+    latent_cfg = MethodConfig(steps=2, batch_size=16)
+    _, rec = adapt_new_vehicle(kb, out, new, "newbie", seed=0, config=latent_cfg, force=True)
+    assert rec["adaptation"]["settings"]["condition"] == "latent" and len(rec["adaptation"]["condition"]) > 3

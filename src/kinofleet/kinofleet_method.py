@@ -32,7 +32,7 @@ import copy
 import json
 import time
 from collections.abc import Callable, Sequence
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, replace
 from pathlib import Path
 
 import numpy as np
@@ -86,10 +86,10 @@ class MethodConfig:
     batch_size: int = 128
     finetune: str = "all"  # all parameters | head (output layer only)
     horizon: int = HORIZON
-    condition: str = "latent"  # which fleet model (its conditioning): latent | configuration
+    condition: str = "latent"  # which fleet model: latent | configuration | auto (configuration if known)
 
     def __post_init__(self) -> None:
-        if self.condition not in CONDITIONS:
+        if self.condition not in (*CONDITIONS, "auto"):
             raise KinofleetError(f"method condition {self.condition!r}: expected one of {', '.join(CONDITIONS)}")
         if self.start not in ("fleet", "fleet-null", "neighbor"):
             raise KinofleetError(f"method start {self.start!r}: expected fleet, fleet-null or neighbor")
@@ -420,15 +420,25 @@ def pretrain(
     config: PretrainConfig = PretrainConfig(),  # noqa: B008
     threads: int | None = 1,
 ) -> Path:
-    """Train the fleet-wide model (and per-vehicle models) of ``fleet`` into ``out_dir`` (fleet/, vehicles/NAME/)."""
+    """Train the fleet-wide models (and per-vehicle models) of ``fleet`` into ``out_dir``.
+
+    ``fleet/``: conditioned on the mobility latent (always); ``fleet-configuration/``: conditioned
+    on the configuration (when every fleet vehicle has one); ``vehicles/NAME/`` with
+    ``config.vehicle_models``. ``config.condition`` is ignored (both are trained).
+    """
     out_dir = Path(out_dir)
     trajs = {n: fleet.transitions(n, extended=True) for n in fleet.names}
-    emb = kb_embeddings(kb) if config.condition == "latent" else configuration_rows(kb, fleet.names)
+    emb = kb_embeddings(kb)
     missing = [n for n in fleet.names if n not in emb]
     if missing:
         raise KinofleetError(f"{kb.root}: no embeddings of fleet vehicle(s) {', '.join(missing)}")
-    model, rec = pretrain_fleet_model(trajs, emb, seed=seed, config=config, threads=threads)
-    model.save(out_dir / fleet_model_folder(config.condition), record=rec)
+    jobs = [("latent", emb)]
+    if all(kb.vehicle_configuration(n) is not None for n in fleet.names):
+        jobs.append(("configuration", configuration_rows(kb, fleet.names)))
+    for condition, rows in jobs:
+        cfg = replace(config, condition=condition)
+        model, rec = pretrain_fleet_model(trajs, rows, seed=seed, config=cfg, threads=threads)
+        model.save(out_dir / fleet_model_folder(condition), record=rec)
     if config.vehicle_models:
         for n in fleet.names:
             m, r = pretrain_vehicle_model(trajs[n], seed=seed, config=config, threads=threads)
@@ -473,7 +483,14 @@ def adapt_new_vehicle(
     new_ext = new.first_transitions(entry.name, trajectories, extended=True)
     chosen, result = choose_neighbors(kb, new_paper, entry.spec.configuration, force=force, vehicle=entry.name)
     fleet = FleetDataset.open(kb.fleet_path)
-    if config.condition == "configuration" and config.start == "fleet":
+    condition = config.condition
+    if condition == "auto":  # the configuration where it is known (and pretrained), else the latent
+        known = entry.spec.configuration is not None
+        condition = (
+            "configuration" if known and (Path(pretrained) / fleet_model_folder("configuration")).is_dir() else "latent"
+        )
+        config = replace(config, condition=condition)
+    if condition == "configuration" and config.start == "fleet":
         if entry.spec.configuration is None:
             raise KinofleetError(
                 f"new vehicle {entry.name!r} has no configuration; the configuration-conditioned fleet model needs it"
