@@ -63,7 +63,7 @@ class PretrainConfig:
     null_prob: float = 0.2  # share of windows whose condition is the null vector
     subset_size: int = 3  # trajectories per conditioning subset (the few a new vehicle brings)
     subsets: int = 16  # conditioning subsets drawn per vehicle
-    vehicle_models: bool = True  # also train one plain MLP per fleet vehicle
+    vehicle_models: bool = False  # also train one plain MLP per fleet vehicle (the neighbor start)
     condition: str = "latent"  # latent (trajectory embeddings) | configuration (alpha_m, mu_f, alpha_s)
 
     def __post_init__(self) -> None:
@@ -81,12 +81,12 @@ class MethodConfig:
     start: str = "fleet"  # fleet (fleet-wide model, conditioned) | fleet-null (unconditioned) | neighbor
     new_share: float = 0.5  # share of every batch drawn from the new trajectories
     rehearsal: bool = True  # the rest from the neighbours' data, in proportion to their weights
-    steps: int = 200
+    steps: int = 600  # constant learning rate
     lr: float = 1e-3
     batch_size: int = 128
     finetune: str = "all"  # all parameters | head (output layer only)
     horizon: int = HORIZON
-    condition: str = "latent"  # which fleet model: latent | configuration | auto (configuration if known)
+    condition: str = "auto"  # which fleet model: latent | configuration | auto (configuration if known)
 
     def __post_init__(self) -> None:
         if self.condition not in (*CONDITIONS, "auto"):
