@@ -217,6 +217,6 @@ def test_pretrain_and_adapt_new_vehicle_end_to_end(small_fleet_dir, tmp_path):
     model.save(tmp_path / "adapted", record=rec)
     back, meta = load_plain_mlp(tmp_path / "adapted")
     assert torch.equal(back.condition, model.condition) and meta["vehicle"]["name"] == "newbie"
-    latent_cfg = MethodConfig(steps=2, batch_size=16)
+    latent_cfg = MethodConfig(steps=2, batch_size=16, condition="latent")
     _, rec = adapt_new_vehicle(kb, out, new, "newbie", seed=0, config=latent_cfg, force=True)
     assert rec["adaptation"]["settings"]["condition"] == "latent" and len(rec["adaptation"]["condition"]) > 3

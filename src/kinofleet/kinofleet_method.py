@@ -5,21 +5,28 @@ model without ever training on the new vehicle's data; where no neighbour has th
 dynamics it cannot move far (docs/protocol.md §12). This method keeps CAR's mobility neighbours
 and their weights (paper §III-C, docs/protocol.md §5) and changes what is adapted and how:
 
-1. **pretraining** (:func:`pretrain`, once per fleet): one fleet-wide :class:`~kinofleet.method_model.PlainMLP`
-   on the extended state, conditioned on the mobility latent of the vehicle's trajectories (the
-   knowledge base's encoder, :class:`kinofleet.encoder_training.TrajectoryEmbedder`): each training
-   window sees the standardised mean embedding of a random few-trajectory subset of its vehicle,
-   replaced by the null vector (zeros) with probability ``null_prob`` so the model also works
-   unconditioned; optionally one plain MLP per fleet vehicle too (the "best neighbour" warm start);
-2. **adaptation** (:func:`adapt`): start from the fleet model with the new vehicle's latent as its
-   condition (or from the best neighbour's model), then fine-tune on a mix of the new trajectories
-   (share ``new_share`` of every batch) and a rehearsal of the neighbours' data, sampled in
-   proportion to their weights (CAR's weighted aggregation, each neighbour under its own latent),
-   with the H-step rollout loss, Adam, for a fixed number of steps.
+1. **pretraining** (:func:`pretrain`, once per fleet): fleet-wide :class:`~kinofleet.method_model.PlainMLP`
+   models on the extended state (with ``v_lat``), one conditioned on the vehicle's configuration
+   ``(alpha_m, mu_f, alpha_s)`` and one on the mobility latent of its trajectories (the knowledge
+   base's encoder, :class:`kinofleet.encoder_training.TrajectoryEmbedder`; each training window sees
+   the standardised mean embedding of a random 3-trajectory subset of its vehicle). The condition
+   is replaced by the null vector with probability ``null_prob``, so the models also work
+   unconditioned. Optionally one plain MLP per fleet vehicle (the ``neighbor`` start);
+2. **adaptation** (:func:`adapt`): start from the fleet model with the new vehicle's condition
+   (``condition="auto"``: its configuration when known, else its latent), then fine-tune all
+   parameters on batches of which half (``new_share``) are windows of the new trajectories and half
+   a rehearsal of the neighbours' data, sampled in proportion to their weights (CAR's weighted
+   aggregation; each neighbour under its own condition), with the 16-step rollout loss and Adam at
+   a constant 1e-3 for 600 steps.
 
-Every choice in :class:`MethodConfig` was made by leave-one-vehicle-out on the training fleet
+Every default of :class:`MethodConfig` was chosen by leave-one-vehicle-out on the training fleet
 (``python -m benchmarks.lovo_method``; docs/results/lovo-method/results.md), never on a new
-vehicle's test data.
+vehicle's test data. On the quick profile's fleet (8 vehicles, 10 trajectories each, one seed) it
+had a mean 5-D rollout MSE of 0.138 and a position error of 0.24 m at 16 steps, against 0.364 /
+0.58 m for the paper's CAR and 0.407 / 0.64 m for the best neighbour's paper model. Training only
+on the new data (``new_share=1``) overfits the 3 trajectories (0.195 at best; from the
+configuration model it never beats its start, 0.165); fine-tuning only the output layer moves too
+little (0.179); the latent-conditioned model is the fallback (0.148 / 0.30 m).
 
     >>> kb = KnowledgeBase.open("kb"); fleet = FleetDataset.open(kb.fleet_path)    # doctest: +SKIP
     >>> pretrain(fleet, kb, "method-models", seed=0)                                 # doctest: +SKIP
