@@ -188,45 +188,139 @@ def cmd_grid(args, kb, fleet) -> None:
                           "curve": curve})  # fmt: skip
 
 
-def cmd_table(args, kb, fleet) -> None:
-    rows = [json.loads(x) for x in (Path(args.work) / "trials.jsonl").read_text().splitlines()]
+HEADER = """# kinofleet's method: leave-one-vehicle-out choice and new-vehicle measurement
+
+Written by `python -m benchmarks.lovo_method table --run RUN --work WORK --out {out}` from the
+trials of the commands below (RUN = a finished `kinofleet reproduce --profile quick` folder: its
+training fleet `paper-train`, 10 trajectories per vehicle, seed 0; its knowledge base, paper models
+and AnyCar pre-training; its new vehicles, seed 1). Model class: `kinofleet.method_model.PlainMLP`
+(two GELU layers of 128, extended state with `v_lat`); pretraining `PretrainConfig()` (seed 0).
+
+    python -m benchmarks.lovo_method pretrain --run RUN --work WORK --vehicles --held-out train1 ... train8 --full
+    python -m benchmarks.lovo_method pretrain --run RUN --work WORK --condition configuration --held-out train1 ... train8 --full
+    python -m benchmarks.lovo_method grid --run RUN --work WORK --held-out NAME --seed 0     # each of train1 ... train8
+    python -m benchmarks.lovo_method grid --run RUN --work WORK --held-out NAME --recipes fleetcfg-l0.5 fleet-l0.5 \\
+        --checkpoints 300 450 600 --tag @600 --seed 0
+    python -m benchmarks.lovo_method grid --run RUN --work WORK --held-out NAME --recipes fleetcfg-l0.5 \\
+        --checkpoints 0 300 600 --tag @600 --seed 1
+    python -m benchmarks.lovo_method new --run RUN --work WORK --anycar --seed S              # S = 0, 1, 2
+
+**Protocol.** Leave-one-vehicle-out on the training fleet only: each training vehicle in turn is
+held out; its first 3 trajectories are the new data, its other 7 the score; the other 7 vehicles
+are the knowledge base (their fleet models are pretrained without the held-out vehicle). CAR's
+mobility neighbours are found in a latent space (PCA, centroids, threshold) refitted without the
+held-out vehicle; for speed the encoder itself is the knowledge base's, trained on the whole fleet
+(it saw the held-out vehicle's trajectories). Scores: docs/protocol.md §8, 16-step rollouts, windows
+every 4 steps from transition 100, the training fleet's metric scales; 6-D and 5-D (no `dz`) MSE
+and the position error after 16 steps: the mean over held-out vehicles of each vehicle's mean
+over its trials (adaptation seeds; "trials (seeds)" counts them). Every
+adaptation recipe is scored along its steps (constant learning rate, so the score at step N is
+that of an N-step run). The new vehicles' test data were never used to choose anything.
+
+Recipes: start `fleet` (fleet model conditioned on the latent of the 3 trajectories), `fleetcfg`
+(conditioned on the configuration), `fleetnull` (the fleet model's null condition), `neighbor`
+(the best neighbour's own plain MLP); `l` = share of every batch from the new trajectories, the
+rest a rehearsal of the neighbours' data in proportion to their weights; `head` = output layer
+only; `car-paper` = the paper's CAR (`kinofleet.adaptation.adapt`, the paper MLP, 300 steps as
+in the quick profile); `paper-neighbour` = the best neighbour's paper model, untouched.
+"""
+
+
+def _recipe_rows(rows: list[dict]) -> tuple[list[str], dict, list]:
     vehicles = sorted({r["held_out"] for r in rows})
     cells: dict[tuple[str, int], list] = {}
     for r in rows:
         for p in r["curve"]:
             if "mse5" in p:
                 cells.setdefault((r["recipe"], p["step"]), []).append((r["held_out"], r["seed"], p))
-    lines = [
-        "| recipe | steps | vehicles × seeds | rollout MSE | 5-D MSE | position error at 16 steps (m) |",
-        "| --- | --- | --- | --- | --- | --- |",
-    ]
     ranked = []
     for (recipe, step), pts in cells.items():
-        complete = {v for v, _, _ in pts} == set(vehicles)
-        m = lambda k, pts=pts: float(np.mean([p[k] for _, _, p in pts]))  # noqa: E731
+        present = sorted({v for v, _, _ in pts})
+
+        def m(k, pts=pts, present=present) -> float:  # mean over vehicles of the mean over seeds
+            return float(np.mean([np.mean([p[k] for v, _, p in pts if v == u]) for u in present]))
+
         seeds = len({s for _, s, _ in pts})
-        ranked.append((m("mse5"), recipe, step, len(pts), seeds, m("mse"), m("pos"), complete))
+        ranked.append((m("mse5"), recipe, step, len(pts), seeds, m("mse"), m("pos"), present == vehicles))
     ranked.sort()
-    for mse5, recipe, step, n, seeds, mse, pos, complete in ranked:
-        mark = "" if complete else " (not all vehicles)"
-        lines.append(f"| {recipe}{mark} | {step} | {n // seeds} × {seeds} | {mse:.3f} | {mse5:.3f} | {pos:.3f} |")
-    per = ["", "Per held-out vehicle (5-D MSE / position error, seed mean), best steps of each recipe:", "",
-           "| recipe | steps | " + " | ".join(vehicles) + " |", "| --- | --- |" + " --- |" * len(vehicles)]  # fmt: skip
-    best = {}
-    for _mse5, recipe, step, *_ in ranked:
-        best.setdefault(recipe, step)
-    for recipe, step in best.items():
-        pts = cells[(recipe, step)]
+    return vehicles, cells, ranked
+
+
+def _fmt(values: list[float], digits: int = 3) -> str:
+    if len(values) == 1:
+        return f"{values[0]:.{digits}f}"
+    return f"{np.mean(values):.{digits}f} ± {np.std(values):.{digits}f}"
+
+
+def cmd_table(args, kb, fleet) -> None:
+    work = Path(args.work)
+    rows = [json.loads(x) for x in (work / "trials.jsonl").read_text().splitlines()]
+    vehicles, cells, ranked = _recipe_rows(rows)
+    head = "| recipe | steps | trials (seeds) | rollout MSE | 5-D MSE | position error at 16 steps (m) |"
+    rule = "| --- | --- | --- | --- | --- | --- |"
+    best: dict[str, tuple] = {}
+    for r in ranked:
+        if r[7]:
+            best.setdefault(r[1], r)
+    top = min(best.values())
+    out = [HEADER.format(out=args.out), "## Leave-one-vehicle-out: the best step count of each recipe", "",
+           f"Lowest mean 5-D MSE over all {len(vehicles)} held-out vehicles: **{top[1]} at {top[2]} steps**.", "",
+           head, rule]  # fmt: skip
+    for mse5, recipe, step, n, seeds, mse, pos, _ in sorted(best.values()):
+        out.append(f"| {recipe} | {step} | {n} ({seeds}) | {mse:.3f} | {mse5:.3f} | {pos:.3f} |")
+    out += ["", "Per held-out vehicle (5-D MSE / position error in m, seed mean), at those step counts:", "",
+            "| recipe | steps | " + " | ".join(vehicles) + " |", "| --- | --- |" + " --- |" * len(vehicles)]  # fmt: skip
+    for _m, recipe, step, *_ in sorted(best.values()):
         vals = []
         for v in vehicles:
-            ps = [p for vv, _, p in pts if vv == v]
-            vals.append(
-                f"{np.mean([p['mse5'] for p in ps]):.3f} / {np.mean([p['pos'] for p in ps]):.2f}" if ps else "–"
-            )
-        per.append(f"| {recipe} | {step} | " + " | ".join(vals) + " |")
-    text = "\n".join(lines + per) + "\n"
+            ps = [p for vv, _, p in cells[(recipe, step)] if vv == v]
+            vals.append(f"{np.mean([p['mse5'] for p in ps]):.3f} / {np.mean([p['pos'] for p in ps]):.2f}")
+        out.append(f"| {recipe} | {step} | " + " | ".join(vals) + " |")
+    out += ["", "## Leave-one-vehicle-out: every recipe at every measured step", "", head, rule]
+    for mse5, recipe, step, n, seeds, mse, pos, complete in ranked:
+        mark = "" if complete else " (not all vehicles)"
+        out.append(f"| {recipe}{mark} | {step} | {n} ({seeds}) | {mse:.3f} | {mse5:.3f} | {pos:.3f} |")
+    new_log = work / "new.jsonl"
+    if new_log.is_file():
+        out += _new_section([json.loads(x) for x in new_log.read_text().splitlines()])
     Path(args.out).parent.mkdir(parents=True, exist_ok=True)
-    Path(args.out).write_text(text)
+    Path(args.out).write_text("\n".join(out) + "\n")
+
+
+NEW_ROWS = (
+    ("kinofleet", "kinofleet (3 traj.), the chosen defaults"),
+    ("best-neighbour-paper (re-scored)", "best neighbour's paper model, untouched"),
+    ("car_at_{v}_s0", "CAR, the paper's method (3 traj.; reproduce cell)"),
+    ("anycar-3 (re-run)", "AnyCar (3 traj.; the run's pre-training, fine-tuned here)"),
+    ("anycar-3_at_{v}_s0", "AnyCar (3 traj.; reproduce cell)"),
+    ("scratch_at_{v}_s0", "From Scratch (40 traj.), the paper MLP (reproduce cell)"),
+)
+
+
+def _new_section(rows: list[dict]) -> list[str]:
+    seeds = sorted({r["seed"] for r in rows})
+    out = ["", "## The new vehicles (quick profile: new1, new2, new3)", "",
+           f"The chosen defaults (`MethodConfig()`) pretrained on the whole training fleet and adapted on each new "
+           f"vehicle's first 3 trajectories, seeds {seeds}; scored on the profile's 8 test trajectories (the same "
+           "windows and scales as the reproduce cells, whose scores are copied; the neighbour model is re-scored "
+           "here as a check). Mean ± std over seeds where there are several.", "",
+           "| vehicle | model | seeds | rollout MSE | 5-D MSE | position error at 16 steps (m) | windows |",
+           "| --- | --- | --- | --- | --- | --- | --- |"]  # fmt: skip
+    for v in sorted({r["vehicle"] for r in rows}):
+        rs = [r for r in rows if r["vehicle"] == v]
+        for key, label in NEW_ROWS:
+            k = key.format(v=v)
+            pts = [r[k] for r in rs if k in r]
+            if not pts:
+                continue
+            if key.startswith(("best", "car_", "anycar-3_", "scratch")):
+                pts = pts[:1]  # deterministic or a single recorded cell
+            out.append(f"| {v} | {label} | {len(pts)} | {_fmt([p['mse'] for p in pts])} | "
+                       f"{_fmt([p['mse5'] for p in pts])} | {_fmt([p['pos'] for p in pts], 2)} | {pts[0]['windows']} |")  # fmt: skip
+    walls = [r["adapt_wall_s"] for r in rows]
+    out += ["", f"Wall time of `adapt_new_vehicle` (identification + 600 steps) on this shared, loaded 2-core "
+            f"machine: {min(walls):.0f}–{max(walls):.0f} s per run (not a benchmark: the load varied)."]  # fmt: skip
+    return out
 
 
 def cmd_new(args, kb, fleet) -> None:
@@ -288,7 +382,7 @@ def main() -> None:
     p.add_argument("--anycar", action="store_true", help="new: also fine-tune the run's AnyCar on 3 trajectories")
     p.add_argument("--test", type=int, default=8)
     p.add_argument("--config", help="JSON of MethodConfig fields for the new stage (default: the defaults)")
-    p.add_argument("--out", default="docs/results/lovo-method/table.md")
+    p.add_argument("--out", default="docs/results/lovo-method/results.md")
     args = p.parse_args()
     torch.set_num_threads(1)
     kb = KnowledgeBase.open(Path(args.run) / "stages" / "kb")
