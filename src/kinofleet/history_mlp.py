@@ -566,8 +566,12 @@ class MLPTrainResult:
     record: dict  # training record, stored with the model by ``model.save(dir, record=record)``
 
 
-def fit_condition_normalization(conditions: Sequence, min_std: float = 1e-6) -> tuple[np.ndarray, np.ndarray]:
-    """Mean/std of the per-trajectory conditioning vectors (one per trajectory, so weighted by trajectories)."""
+def fit_condition_normalization(conditions: Sequence, min_std: float = 0.1) -> tuple[np.ndarray, np.ndarray]:
+    """Mean/std of the per-trajectory conditioning vectors (one per trajectory, so weighted by trajectories).
+
+    The std floor ``min_std`` keeps a feature that barely varies over the training vehicles (one
+    vehicle, or a fleet sharing a value) from blowing up another vehicle's normalised input.
+    """
     c = np.asarray(conditions, dtype=np.float64)
     return c.mean(0), np.maximum(c.std(0), min_std)
 
