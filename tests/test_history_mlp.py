@@ -233,3 +233,15 @@ def test_training_data_must_fit_the_model(small_fleet):
         train_history_mlp(trajs, seed=0, model_config=HistoryMLPConfig(condition_dim=3), config=TINY)
     with pytest.raises(KinofleetError, match="hidden"):
         HistoryMLPConfig(hidden=())
+
+
+def test_fine_tuning_only_some_layers_leaves_the_others_untouched(small_fleet):
+    trajs = _fleet_trajs(small_fleet)["light"]
+    base = train_history_mlp(trajs[:2], seed=0, model_config=HistoryMLPConfig(hidden=(16, 16)), config=TINY).model
+    tuned, rec = finetune_history_mlp(base, trajs[2:], seed=1, config=TINY, trainable=("net.out",))
+    assert rec["trainable"] == ["net.out"]
+    for (name, p), q in zip(base.named_parameters(), tuned.parameters()):
+        assert torch.equal(p, q) != name.startswith("net.out"), name
+    assert all(q.requires_grad for q in tuned.parameters())
+    with pytest.raises(KinofleetError, match="no parameter name starts with"):
+        finetune_history_mlp(base, trajs[2:], seed=1, config=TINY, trainable=("head",))

@@ -586,7 +586,7 @@ def _run(
     n_reh = round(config.batch_size * config.rehearsal_share) if rehearsal is not None and len(rehearsal) else 0
     n_new = config.batch_size - n_reh
     gen = torch.Generator().manual_seed(torch_seed(seed, 1))
-    opt = torch.optim.Adam(model.parameters(), lr=config.lr)
+    opt = torch.optim.Adam([q for q in model.parameters() if q.requires_grad], lr=config.lr)
     grad = flat_grad_buffer(model)
     best = BestWeights(patience=config.patience)
     curve: list[dict] = []
@@ -702,6 +702,7 @@ def finetune_history_mlp(
     condition=None,
     rehearsal: Sequence[Transitions] = (),
     rehearsal_conditions: Sequence | None = None,
+    trainable: Sequence[str] | None = None,
     threads: int | None = 1,
     progress: Callable[[int], None] | None = None,
 ) -> tuple[HistoryMLP, dict]:
@@ -712,8 +713,9 @@ def finetune_history_mlp(
     ``rehearsal`` (e.g. the fleet the model was trained on, with ``rehearsal_conditions``), the rest
     from the new trajectories; Adam at ``config.lr`` with cosine decay. With ``val_trajs`` the
     starting model is scored first and the best parameters on them are returned (never worse there
-    than the start), stopping after ``patience`` evaluations without improvement. Returns
-    ``(model, record)``.
+    than the start), stopping after ``patience`` evaluations without improvement. ``trainable``:
+    prefixes of the parameter names to train (e.g. ``("net.out",)`` for the output layer only, or
+    ``("net.layers.0",)``); the others stay frozen; None trains all. Returns ``(model, record)``.
     """
     trajs = list(trajectories)
     if not trajs:
@@ -722,6 +724,13 @@ def finetune_history_mlp(
         raise KinofleetError("fine-tuning a conditioned model with rehearsal needs rehearsal_conditions")
     t0 = time.perf_counter()
     model = model.with_condition(condition) if condition is not None else copy.deepcopy(model)
+    if trainable is not None:
+        names = [name for name, _ in model.named_parameters()]
+        chosen = [name for name in names if name.startswith(tuple(trainable))]
+        if not chosen:
+            raise KinofleetError(f"fine-tuning: no parameter name starts with {list(trainable)}; names: {names}")
+        for name, q in model.named_parameters():
+            q.requires_grad_(name in chosen)
     with torch.random.fork_rng(devices=[]), torch_threads(threads):
         store = HistoryStore.build(model, trajs, config.horizon)
         val_store = HistoryStore.build(model, list(val_trajs), config.horizon, strict=False) if val_trajs else None
@@ -736,8 +745,11 @@ def finetune_history_mlp(
         "seed": seed,
         "settings": config.to_json(),
         **rec,
+        "trainable": None if trainable is None else list(trainable),
         "new_trajectories": len(trajs),
         "val_trajectories": len(val_trajs),
         "wall_s": time.perf_counter() - t0,
     }
+    for q in model.parameters():
+        q.requires_grad_(True)  # the returned model trains as a whole again
     return model, record
