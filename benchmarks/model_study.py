@@ -466,8 +466,9 @@ def figure(results: list[dict], profile: StudyProfile, classes: Sequence[ModelCl
 
 # --- entry point --------------------------------------------------------------------------------
 def run_study(profile: StudyProfile, seeds: Sequence[int], out: Path, classes: Sequence[ModelClass],
-              command: str, log=print, report_only: bool = False) -> list[dict]:  # fmt: skip
-    """Run every missing cell (or none, ``report_only``), then write results.json, results.md and the figure."""
+              command: str, log=print, report_only: bool = False, only_n: Sequence[int] | None = None) -> list[dict]:  # fmt: skip
+    """Run every missing cell (or none, ``report_only``; or those of ``only_n`` trajectories), then write
+    results.json, results.md and the figure."""
     out.mkdir(parents=True, exist_ok=True)
     t0 = time.perf_counter()
     torch.set_num_threads(1)
@@ -480,7 +481,7 @@ def run_study(profile: StudyProfile, seeds: Sequence[int], out: Path, classes: S
             if path.is_file():
                 results.append(json.loads(path.read_text()))
                 continue
-            if report_only:
+            if report_only or (only_n is not None and case.n not in only_n):
                 missing += 1
                 continue
             rec = run_cell(data, cls, case, seed, out)
@@ -507,12 +508,14 @@ def main(argv: Sequence[str] | None = None) -> int:
     ap.add_argument("--classes", nargs="+", choices=[c.name for c in CLASSES], default=None,
                     help="model classes to run (default: all)")  # fmt: skip
     ap.add_argument("--report-only", action="store_true", help="write the report from the cells already run")
+    ap.add_argument("--only-n", type=int, nargs="+", default=None,
+                    help="run only the cells of these trajectory counts (e.g. a second process for N = 10)")  # fmt: skip
     args = ap.parse_args(argv)
     profile = PROFILES[args.profile]
     classes = [BY_NAME[c] for c in (args.classes or profile.classes)]
     command = "python -m benchmarks.model_study " + " ".join(sys.argv[1:] if argv is None else argv)
     run_study(profile, args.seeds, args.out, classes, command, log=lambda m: print(m, flush=True),
-              report_only=args.report_only)  # fmt: skip
+              report_only=args.report_only, only_n=args.only_n)  # fmt: skip
     print(f"wrote {args.out / 'results.md'} and {args.out / 'model-study.png'}")
     return 0
 

@@ -66,3 +66,9 @@ def test_tiny_study_runs_end_to_end_and_reuses_its_cells(tmp_path, monkeypatch):
     monkeypatch.setattr(ms, "simulate_fleet", boom)
     assert ms.main(["--profile", "tiny", "--seeds", "0", "--out", str(out)]) == 0
     assert json.loads((out / "results.json").read_text())["cells"] == cells
+    # the report alone, from the cells of one trajectory count: the others are shown missing
+    for f in (out / "cells").glob("*-n2-*.json"):
+        f.unlink()
+    assert ms.main(["--profile", "tiny", "--seeds", "0", "--out", str(out), "--report-only"]) == 0
+    n_missing = sum(c["n"] == 2 for c in cells)
+    assert f"{n_missing} of {len(cells)} cells were not run" in (out / "results.md").read_text()
