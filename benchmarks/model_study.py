@@ -440,7 +440,7 @@ def figure(results: list[dict], profile: StudyProfile, classes: Sequence[ModelCl
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    fig, axes = plt.subplots(1, 3, figsize=(15, 4.6))
+    fig, axes = plt.subplots(1, 3, figsize=(15, 5.4))
     for ax, (metric, title) in zip(axes, METRICS):
         for i, cls in enumerate(classes):
             xs, ys = [], []
@@ -457,16 +457,18 @@ def figure(results: list[dict], profile: StudyProfile, classes: Sequence[ModelCl
         ax.set_xlabel("trajectories of the new vehicle")
         ax.set_title(title)
         ax.grid(True, which="both", alpha=0.3)
-    axes[0].legend(fontsize=7)
-    fig.suptitle(f"Model study, {profile.name} profile: mean over the new vehicles")
-    fig.tight_layout()
+    handles, labels = axes[0].get_legend_handles_labels()
+    fig.legend(handles, labels, loc="lower center", ncol=4, fontsize=8, frameon=False)
+    fig.suptitle(f"Model study, {profile.name} profile: mean over the new vehicles (dashed: fleet-wide, fine-tuned)")
+    fig.tight_layout(rect=(0, 0.16, 1, 1))
     fig.savefig(path, dpi=110)
     plt.close(fig)
 
 
 # --- entry point --------------------------------------------------------------------------------
 def run_study(profile: StudyProfile, seeds: Sequence[int], out: Path, classes: Sequence[ModelClass],
-              command: str, log=print, report_only: bool = False, only_n: Sequence[int] | None = None) -> list[dict]:  # fmt: skip
+              command: str, log=print, report_only: bool = False, only_n: Sequence[int] | None = None,
+              reverse: bool = False) -> list[dict]:  # fmt: skip
     """Run every missing cell (or none, ``report_only``; or those of ``only_n`` trajectories), then write
     results.json, results.md and the figure."""
     out.mkdir(parents=True, exist_ok=True)
@@ -476,7 +478,7 @@ def run_study(profile: StudyProfile, seeds: Sequence[int], out: Path, classes: S
     cells = plan(profile, classes)
     results, missing = [], 0
     for seed in seeds:
-        for i, (cls, case) in enumerate(cells):
+        for i, (cls, case) in (reversed if reverse else iter)(list(enumerate(cells))):
             path = _cell_path(out, profile, cls, case, seed)
             if path.is_file():
                 results.append(json.loads(path.read_text()))
@@ -510,12 +512,15 @@ def main(argv: Sequence[str] | None = None) -> int:
     ap.add_argument("--report-only", action="store_true", help="write the report from the cells already run")
     ap.add_argument("--only-n", type=int, nargs="+", default=None,
                     help="run only the cells of these trajectory counts (e.g. a second process for N = 10)")  # fmt: skip
+    ap.add_argument(
+        "--reverse", action="store_true", help="run the cells last first (a second process meets the first)"
+    )
     args = ap.parse_args(argv)
     profile = PROFILES[args.profile]
     classes = [BY_NAME[c] for c in (args.classes or profile.classes)]
     command = "python -m benchmarks.model_study " + " ".join(sys.argv[1:] if argv is None else argv)
     run_study(profile, args.seeds, args.out, classes, command, log=lambda m: print(m, flush=True),
-              report_only=args.report_only, only_n=args.only_n)  # fmt: skip
+              report_only=args.report_only, only_n=args.only_n, reverse=args.reverse)  # fmt: skip
     print(f"wrote {args.out / 'results.md'} and {args.out / 'model-study.png'}")
     return 0
 
