@@ -380,10 +380,12 @@ def _agg(cells: list[dict], metric: str) -> tuple[float, float] | None:
     return float(np.mean(per_seed)), float(np.std(per_seed))
 
 
-def _fmt(v: tuple[float, float] | None, seeds: int) -> str:
+def _fmt(v: tuple[float, float] | None, seeds: int, cells: int = 0, expected: int = 0) -> str:
+    """``mean`` (± std over seeds); ``(k/n)`` when only k of the n vehicle-seed cells were run."""
     if v is None:
         return "—"
-    return f"{v[0]:.3f} ± {v[1]:.3f}" if seeds > 1 else f"{v[0]:.3f}"
+    text = f"{v[0]:.3f} ± {v[1]:.3f}" if seeds > 1 else f"{v[0]:.3f}"
+    return text + (f" ({cells}/{expected})" if cells < expected else "")
 
 
 def report(results: list[dict], profile: StudyProfile, classes: Sequence[ModelClass], seeds: Sequence[int],
@@ -413,7 +415,8 @@ def report(results: list[dict], profile: StudyProfile, classes: Sequence[ModelCl
             row = []
             for kind, n in cols:
                 sel = [r for r in results if r["class"] == cls.name and r["n"] == n and r["lovo"] == (kind == "lovo")]
-                row.append(_fmt(_agg(sel, metric), len(seeds)))
+                expected = len(seeds) * (len(profile.lovo) if kind == "lovo" else len(profile.new))
+                row.append(_fmt(_agg(sel, metric), len(seeds), len(sel), expected))
             lines.append(f"| {cls.label} | " + " | ".join(row) + " |")
         lines.append("")
     amounts = (0,) + profile.amounts
@@ -430,7 +433,9 @@ def report(results: list[dict], profile: StudyProfile, classes: Sequence[ModelCl
                 a, b = _agg(sel, "rollout_mse_5d"), _agg(sel, "horizon_position_error_m")
                 row.append("—" if a is None else f"{a[0]:.3f} / {b[0]:.2f}")
             lines.append(f"| {cls.label} | {'LOVO ' if lovo else ''}{name} | " + " | ".join(row) + " |")
-    lines += ["", "Figure: `model-study.png` (error against number of trajectories, one line per class).", ""]
+    lines += ["", "`(k/n)`: only k of the n vehicle cells of that column were run (the mean is over those).",
+              "Figure: `model-study.png` (error against number of trajectories, one line per class; points with "
+              "every vehicle only).", ""]  # fmt: skip
     return "\n".join(lines)
 
 
@@ -440,13 +445,15 @@ def figure(results: list[dict], profile: StudyProfile, classes: Sequence[ModelCl
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
+    n_seeds = len({r["seed"] for r in results})
     fig, axes = plt.subplots(1, 3, figsize=(15, 5.4))
     for ax, (metric, title) in zip(axes, METRICS):
         for i, cls in enumerate(classes):
             xs, ys = [], []
             for n in profile.amounts:
-                v = _agg([r for r in results if r["class"] == cls.name and r["n"] == n and not r["lovo"]], metric)
-                if v is not None:
+                sel = [r for r in results if r["class"] == cls.name and r["n"] == n and not r["lovo"]]
+                v = _agg(sel, metric)
+                if v is not None and len({(r["vehicle"], r["seed"]) for r in sel}) == len(profile.new) * n_seeds:
                     xs.append(n)
                     ys.append(v[0])
             style = "--" if cls.fleet_wide else "-"
