@@ -255,7 +255,7 @@ def _fmt(values: list[float], digits: int = 3) -> str:
 def cmd_table(args, kb, fleet) -> None:
     work = Path(args.work)
     rows = [json.loads(x) for x in (work / "trials.jsonl").read_text().splitlines()]
-    vehicles, cells, ranked = _recipe_rows(rows)
+    vehicles, cells, ranked = _recipe_rows([r for r in rows if r["seed"] == args.seed])  # like for like
     head = "| recipe | steps | trials (seeds) | rollout MSE | 5-D MSE | position error at 16 steps (m) |"
     rule = "| --- | --- | --- | --- | --- | --- |"
     best: dict[str, tuple] = {}
@@ -264,7 +264,8 @@ def cmd_table(args, kb, fleet) -> None:
             best.setdefault(r[1], r)
     top = min(best.values())
     out = [HEADER.format(out=args.out), "## Leave-one-vehicle-out: the best step count of each recipe", "",
-           f"Lowest mean 5-D MSE over all {len(vehicles)} held-out vehicles: **{top[1]} at {top[2]} steps**.", "",
+           f"Adaptation seed {args.seed} (every recipe has it). Lowest mean 5-D MSE over all {len(vehicles)} "
+           f"held-out vehicles: **{top[1]} at {top[2]} steps**.", "",
            head, rule]  # fmt: skip
     for mse5, recipe, step, n, seeds, mse, pos, _ in sorted(best.values()):
         out.append(f"| {recipe} | {step} | {n} ({seeds}) | {mse:.3f} | {mse5:.3f} | {pos:.3f} |")
@@ -276,7 +277,13 @@ def cmd_table(args, kb, fleet) -> None:
             ps = [p for vv, _, p in cells[(recipe, step)] if vv == v]
             vals.append(f"{np.mean([p['mse5'] for p in ps]):.3f} / {np.mean([p['pos'] for p in ps]):.2f}")
         out.append(f"| {recipe} | {step} | " + " | ".join(vals) + " |")
-    out += ["", "## Leave-one-vehicle-out: every recipe at every measured step", "", head, rule]
+    _v, _c, all_seeds = _recipe_rows(rows)
+    multi = sorted((r for r in all_seeds if r[4] > 1 and r[1] != "paper-neighbour"), key=lambda r: (r[1], r[2]))
+    if multi:
+        out += ["", "Recipes and step counts run with more than one adaptation seed (all seeds):", "", head, rule]
+        for mse5, recipe, step, n, seeds, mse, pos, _ in multi:
+            out.append(f"| {recipe} | {step} | {n} ({seeds}) | {mse:.3f} | {mse5:.3f} | {pos:.3f} |")
+    out += ["", f"## Leave-one-vehicle-out: every recipe at every measured step (seed {args.seed})", "", head, rule]
     for mse5, recipe, step, n, seeds, mse, pos, complete in ranked:
         mark = "" if complete else " (not all vehicles)"
         out.append(f"| {recipe}{mark} | {step} | {n} ({seeds}) | {mse:.3f} | {mse5:.3f} | {pos:.3f} |")
