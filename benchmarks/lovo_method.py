@@ -4,13 +4,14 @@
 ``kinofleet reproduce`` folder of a profile (its ``stages/fleet``, ``stages/kb`` with the paper
 models, ``stages/new`` and ``cells/``) and ``WORK`` a folder for this benchmark's models and logs:
 
-- ``pretrain [--held-out NAME ...]``: for each held-out training vehicle, the fleet-wide plain MLP
-  on the other vehicles (``WORK/pretrain/lovo-NAME``); ``--vehicles`` the per-vehicle plain MLPs;
+- ``pretrain [--held-out NAME ...] [--condition latent|configuration]``: for each held-out training
+  vehicle, the fleet-wide plain MLP on the other vehicles (``WORK/pretrain/lovo-NAME``), conditioned
+  on the mobility latent or on the configuration; ``--vehicles`` the per-vehicle plain MLPs;
   ``--full`` the fleet model on the whole fleet (for the new vehicles);
 - ``grid [--held-out NAME ...] [--seed S] [--recipes R ...]``: every recipe of :data:`RECIPES` on
   each held-out vehicle (its first 3 trajectories are the new data, the rest are scored), the
   held-out score recorded along the adaptation steps; one JSON line per trial in ``WORK/trials.jsonl``;
-- ``table``: the LOVO table (mean over held-out vehicles and seeds) -> ``--out`` (markdown);
+- ``table``: the LOVO tables and the new-vehicle table -> ``--out`` (docs/results/lovo-method/results.md);
 - ``new [--seed S]``: the default method on the run's new vehicles, scored like the run's cells,
   with the run's neighbour / CAR / AnyCar scores beside it -> ``WORK/new.jsonl``.
 
@@ -290,6 +291,9 @@ def cmd_table(args, kb, fleet) -> None:
     new_log = work / "new.jsonl"
     if new_log.is_file():
         out += _new_section([json.loads(x) for x in new_log.read_text().splitlines()])
+    out += ["", "The trial logs behind these tables (one JSON line per pretraining, LOVO trial and new-vehicle run,",
+            "with settings, neighbours, curves and wall times) are in `logs/`; `table --work` on a folder holding",
+            "them as `trials.jsonl` and `new.jsonl` rewrites this file."]  # fmt: skip
     Path(args.out).parent.mkdir(parents=True, exist_ok=True)
     Path(args.out).write_text("\n".join(out) + "\n")
 
