@@ -37,9 +37,11 @@ import numpy as np
 import torch
 
 from kinofleet.baselines import anycar
-from kinofleet.dataset import FleetDataset, add_vehicles, atomic_write_json, simulated_vehicles
-from kinofleet.dynamics import KinodynamicsConfig, TrainConfig, split_trajectories, train_model, vehicle_seed
+from kinofleet.checkpoints import atomic_write_json
+from kinofleet.dataset import FleetDataset, add_vehicles, simulated_vehicles
+from kinofleet.dynamics import KinodynamicsConfig
 from kinofleet.evaluate import evaluate_model
+from kinofleet.fleet_models import vehicle_seed
 from kinofleet.history_mlp import (
     HistoryMLPConfig,
     MLPTrainConfig,
@@ -48,7 +50,9 @@ from kinofleet.history_mlp import (
     train_history_mlp,
 )
 from kinofleet.simulator import simulate_fleet
+from kinofleet.supervised import TrainConfig, train_model
 from kinofleet.vehicle import CONFIG_RANGES, PAPER_NEW, PAPER_TRAIN, VehicleSpec
+from kinofleet.windows import split_trajectories
 
 
 # --- model classes ------------------------------------------------------------------------------

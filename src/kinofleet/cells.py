@@ -83,10 +83,10 @@ class Cell:
         return {"id": self.id, "kind": self.kind, "vehicle": self.vehicle, "seed": self.seed, "params": self.params}
 
 
-def test_trajectories(new: FleetDataset, vehicle: str, profile_new: dict):
+def test_trajectories(new: FleetDataset, vehicle: str, profile_new: dict, extended: bool = False):
     """The new vehicle's held-out test trajectories: the ``test_trajectories`` after its From Scratch ones."""
     first = profile_new["scratch_trajectories"]
-    return new.transitions(vehicle, list(range(first, first + profile_new["test_trajectories"])))
+    return new.transitions(vehicle, list(range(first, first + profile_new["test_trajectories"])), extended)
 
 
 def _score(model, trajs, scales, ev: dict) -> dict:
@@ -113,12 +113,11 @@ def run_cell(task: dict) -> dict:
         score = None
         if cell.kind.endswith(PRETRAIN):
             pre = methods.get(cell.kind.removesuffix(PRETRAIN)).pretraining
-            rec = pre.run(root / "stages" / "fleet", tmp, profile=p["profile"], seed=cell.seed)
+            rec = pre.run(root / "stages" / pre.inputs, tmp, profile=p["profile"], seed=cell.seed)
             info["training"] = without_curve(rec.get("training"))
         else:
             kb = KnowledgeBase.open(root / "stages" / "kb")
             new = FleetDataset.open(root / "stages" / "new")
-            test = test_trajectories(new, cell.vehicle, p["new"])
             if cell.kind == "neighbor":  # a knowledge-base model, scored as it is
                 model = methods.load(kb.model_dir(p["neighbor"])).model
                 shutil.rmtree(tmp)
@@ -131,6 +130,8 @@ def run_cell(task: dict) -> dict:
                 adapted = method.adapt(target, tmp, seed=cell.seed, settings=settings)
                 model = adapted.model
                 info.update(adapted.summary)
+            extended = bool(getattr(getattr(model, "config", None), "extended", False))  # the model's state kind
+            test = test_trajectories(new, cell.vehicle, p["new"], extended)
             score = _score(model, test, kb.metric_scales, p["evaluation"])
         if tmp is not None:
             replace_dir(tmp, model_dir)
@@ -171,12 +172,19 @@ def plan_cells(profile: Profile, seeds: Sequence[int], identification: dict, key
     adapt: dict[str, Cell] = {}
     tables = profile.tables
     pre = {}
-    if "II" in tables:
+    beyond = tables.get("beyond", ())  # beyond the paper: every few-shot method on each vehicle
+    if "II" in tables or beyond:
         for method, prof in (("anycar", profile.anycar), ("maml", profile.maml)):
             c = Cell(f"{method}-pretrain", f"{method}-pretrain", None, profile.kb_seed,
                      {"profile": prof, "upstream": {"fleet": keys["fleet"]}})  # fmt: skip
             train[c.id] = c
             pre[method] = c.key
+    if beyond:  # kinofleet's fleet models, from the knowledge base (its fleet and embeddings)
+        c = Cell("kinofleet-pretrain", "kinofleet-pretrain", None, profile.kb_seed,
+                 {"profile": profile.name if profile.name in ("quick", "paper") else "paper",
+                  "upstream": {"kb": keys["kb"]}})  # fmt: skip
+        train[c.id] = c
+        pre["kinofleet"] = c.key
 
     def add(cells: dict, c: Cell) -> None:
         cells.setdefault(c.id, c)
@@ -192,6 +200,16 @@ def plan_cells(profile: Profile, seeds: Sequence[int], identification: dict, key
                 for label, n in (("3", profile.new.adapt_trajectories), ("400", profile.new.scratch_trajectories)):
                     params = {**common, "trajectories": n, "pretrain": pre[method]}
                     add(adapt, Cell(f"{method}-{label}@{v}#s{s}", method, v, s, params))
+        for v in beyond:
+            add(train, Cell(f"scratch@{v}#s{s}", "scratch", v, s, {**common, "steps": profile.scratch_steps}))
+            add(adapt, Cell(f"car@{v}#s{s}", "car", v, s, {**common, **car}))
+            n3 = profile.new.adapt_trajectories
+            for method in ("maml", "anycar"):
+                params = {**common, "trajectories": n3, "pretrain": pre[method]}
+                add(adapt, Cell(f"{method}-3@{v}#s{s}", method, v, s, params))
+            add(adapt, Cell(f"bicycle-3@{v}#s{s}", "bicycle", v, s, {**common, "trajectories": n3}))
+            params = {**common, "trajectories": n3, "pretrain": pre["kinofleet"]}
+            add(adapt, Cell(f"kinofleet-3@{v}#s{s}", "kinofleet", v, s, params))
         for v in tables.get("III", ()):
             add(adapt, Cell(f"car@{v}#s{s}", "car", v, s, {**common, **car}))
             for w in ABLATIONS:
@@ -206,7 +224,7 @@ def plan_cells(profile: Profile, seeds: Sequence[int], identification: dict, key
                 "upstream": {**common["upstream"], "kb-simple": keys["kb-simple"]},
             }
             add(adapt, Cell(f"car-simple@{v}#s{s}", "car", v, s, simple))
-    for v in tables.get("I", ()):  # neighbour models: deterministic, no seed
+    for v in dict.fromkeys((*tables.get("I", ()), *beyond)):  # neighbour models: deterministic, no seed
         for n in identification[v]["conditional"]["neighbors"]:
             add(adapt, Cell(f"neighbor-{n['name']}@{v}", "neighbor", v, 0, {**common, "neighbor": n["name"]}))
     return list(train.values()), list(adapt.values())

@@ -38,17 +38,9 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
-from kinofleet.dynamics import (
-    BestWeights,
-    evenly_spaced,
-    flat_grad_buffer,
-    load_weights,
-    read_model_config,
-    save_model_folder,
-    torch_seed,
-    torch_threads,
-)
+from kinofleet.checkpoints import load_weights, read_model_config, save_model_folder
 from kinofleet.errors import KinofleetError
+from kinofleet.training import BestWeights, flat_grad_buffer, torch_seed, torch_threads
 from kinofleet.transitions import (
     ACTION_NAMES,
     TARGET_NAMES,
@@ -58,6 +50,7 @@ from kinofleet.transitions import (
     state_names,
     window_starts,
 )
+from kinofleet.windows import evenly_spaced
 
 FORMAT = "kinofleet-mlp-model"
 FORMAT_VERSION = 1

@@ -46,10 +46,11 @@ import numpy as np
 import torch
 
 from kinofleet.adaptation import largest_remainder
-from kinofleet.dynamics import HORIZON, WindowStore, torch_seed, torch_threads
 from kinofleet.errors import KinofleetError
 from kinofleet.method_model import PlainMLP, PlainMLPConfig, load_plain_mlp
+from kinofleet.training import torch_seed, torch_threads
 from kinofleet.transitions import TARGET_NAMES, Normalization, Transitions
+from kinofleet.windows import HORIZON, WindowStore
 
 FLEET_MODEL = "fleet"  # sub-folder of the pretrained folder holding the fleet-wide model (latent-conditioned)
 CONDITIONS = ("latent", "configuration")  # what a fleet model is conditioned on

@@ -29,9 +29,10 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
-from kinofleet.dynamics import CONFIG_FILE, HORIZON, load_weights, read_model_config, save_model_folder
+from kinofleet.checkpoints import CONFIG_FILE, load_weights, read_model_config, save_model_folder
 from kinofleet.errors import KinofleetError
 from kinofleet.transitions import ACTION_NAMES, TARGET_NAMES, Normalization, next_state, state_names
+from kinofleet.windows import HORIZON
 
 FORMAT = "kinofleet-plain-mlp-model"
 FORMAT_VERSION = 1
@@ -162,7 +163,9 @@ class PlainMLP(nn.Module):
 
 def load_plain_mlp(model_dir: str | Path) -> tuple[PlainMLP, dict]:
     """``(model in eval mode, config.json contents)`` of a saved :class:`PlainMLP` folder."""
-    meta = read_model_config(model_dir, FORMAT, FORMAT_VERSION, kind="a plain-MLP model")
+    meta = read_model_config(
+        model_dir, FORMAT, FORMAT_VERSION, ("model", "normalization", "weights"), "a plain-MLP model"
+    )
     path = Path(model_dir) / CONFIG_FILE
     try:
         model = PlainMLP(PlainMLPConfig.from_json(meta["model"]), Normalization.from_json(meta["normalization"]))

@@ -128,7 +128,70 @@ def build_tables(profile: Profile, cells: dict, identification: dict) -> dict[st
             )
             rows.append(_row("IV", v, "car-simple", "Simple", _group(cells, "car-simple", v), p4["simple"]))
         tables["IV"] = rows
+    if "beyond" in profile.tables:
+        tables["beyond"] = _beyond_rows(profile, cells, identification)
     return tables
+
+
+BEYOND_METHODS = (  # (cell prefix, label): the few-shot comparison beyond the paper, best tool first
+    ("kinofleet-3", "kinofleet ({n3} traj.)"),
+    ("car", "CAR, the paper's method ({n3} traj.)"),
+    ("anycar-3", "AnyCar ({n3} traj.)"),
+    ("maml-3", "MAML ({n3} traj.)"),
+    ("bicycle-3", "Dynamic bicycle, fitted ({n3} traj.)"),
+)
+
+
+def _beyond_rows(profile: Profile, cells: dict, identification: dict) -> list[dict]:
+    """Every few-shot method on each vehicle, its best neighbour (lowest MSE, untouched) and From Scratch."""
+    n3, n_many = profile.new.adapt_trajectories, profile.new.scratch_trajectories
+    rows = []
+    for v in profile.tables["beyond"]:
+        for prefix, label in BEYOND_METHODS:
+            recs = _group(cells, prefix, v)
+            if recs:  # kinofleet's own method is absent from runs made before it existed
+                rows.append(_row("beyond", v, prefix, label.format(n3=n3), recs, None))
+        nbrs = []
+        for n in identification[v]["conditional"]["neighbors"]:
+            recs = _group(cells, f"neighbor-{n['name']}", v)
+            if recs:
+                nbrs.append(_row("beyond", v, f"neighbor-{n['name']}", f"Best neighbour ({n['name']}), untouched",
+                                 recs, None, distance=n["distance"]))  # fmt: skip
+        if nbrs:
+            rows.append(min(nbrs, key=lambda r: r["mse"]))
+        rows.append(
+            _row("beyond", v, "scratch", f"From Scratch, paper MLP ({n_many} traj.)", _group(cells, "scratch", v), None)
+        )
+    return rows
+
+
+# kinofleet's targets on each vehicle (issue: "the most accurate model from one minute of driving")
+BEYOND_TARGETS = (
+    ("anycar-3", "AnyCar (3)", 1.0),
+    ("neighbor-", "its best neighbour", 0.6),
+    ("scratch", "From Scratch (many)", 1.5),
+)
+
+
+def beyond_targets(rows: list[dict]) -> list[str]:
+    """One line per vehicle and target: kinofleet's MSE (6-D and 5-D) as a ratio of the reference's, met or missed."""
+    lines = []
+    for v in dict.fromkeys(r["vehicle"] for r in rows):
+        mine = next((r for r in rows if r["vehicle"] == v and r["method"] == "kinofleet-3"), None)
+        if mine is None:
+            continue
+        for prefix, name, bound in BEYOND_TARGETS:
+            ref = next((r for r in rows if r["vehicle"] == v and r["method"].startswith(prefix)), None)
+            if ref is None:
+                continue
+            r6, r5 = mine["mse"] / ref["mse"], mine["mse_5d"] / ref["mse_5d"]
+            both = prefix == "anycar-3"  # AnyCar's target holds in both metrics; the others in the 6-D MSE
+            met = r6 <= bound and (r5 <= bound or not both)
+            lines.append(
+                f"{v}: kinofleet / {name} = {r6:.2f} (6-D), {r5:.2f} (5-D); target <= {bound:g}"
+                f"{' in both' if both else ''} — {'met' if met else 'missed'}"
+            )
+    return lines
 
 
 # --- claims ---------------------------------------------------------------------------------------
@@ -257,6 +320,7 @@ TITLES = {
     "II": "Table II — few-shot generalisation against MAML and AnyCar",
     "III": "Table III — ablation of the adaptation mechanism",
     "IV": "Table IV — ablation of the encoder",
+    "beyond": "Beyond the paper: few-shot accuracy (every method from the same few trajectories)",
 }
 
 
@@ -295,6 +359,8 @@ def render_markdown(results: dict) -> str:
     )
     for t, rows in results["tables"].items():
         lines += [f"## {TITLES[t]}", "", header, *(_fmt_row(r) for r in rows), ""]
+        if t == "beyond" and (targets := beyond_targets(rows)):
+            lines += ["Targets of kinofleet's method:", "", *(f"- {x}" for x in targets), ""]
         claims = [c for c in results["claims"] if c["table"] == t]
         if claims:
             lines += [f"Claims of Table {t}:", ""]

@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import json
 import sys
+from dataclasses import replace
 from pathlib import Path
 from typing import Annotated
 
@@ -30,7 +31,7 @@ from kinofleet.dataset import FleetDataset
 from kinofleet.errors import KinofleetError
 from kinofleet.evaluate import evaluate_folder, metric_scales_of
 from kinofleet.knowledge_base import KnowledgeBase
-from kinofleet.methods import NewVehicle, bicycle, car, check_model_out, kinodynamics, pretrained_methods
+from kinofleet.methods import NewVehicle, bicycle, car, check_model_out, kinodynamics, kinofleet, pretrained_methods
 from kinofleet.supervised import TrainConfig
 
 
@@ -156,9 +157,28 @@ def adapt(
     ] = 0.0,
     state: Annotated[str, typer.Option(help=STATE_HELP + " auto: the knowledge base's models'.")] = "auto",
     seed: Annotated[int, typer.Option(help="Seed of every random draw.", min=0)] = 0,
+    method: Annotated[
+        str,
+        typer.Option(
+            help="kinofleet (default: kinofleet's own method, the most accurate measured) or paper (the paper's CAR)."
+        ),
+    ] = "kinofleet",
+    pretrained: Annotated[
+        Path | None,
+        typer.Option(help="kinofleet's pretrained fleet models (default: KB_DIR/kinofleet, trained on first use)."),
+    ] = None,
 ) -> None:
-    """CAR adaptation (paper §III-D): neighbours, then weighted aggregation, weighted loss and GR."""
+    """Adapt a model to a new vehicle from its few trajectories: kinofleet's method, or the paper's CAR (§III-D)."""
     with user_errors():
+        if method not in ("kinofleet", "paper"):
+            raise KinofleetError(f"--method {method!r}: expected kinofleet or paper")
+        if method == "kinofleet":
+            _adapt_kinofleet(kb_dir, new_dir, out, vehicle=vehicle, trajectories=trajectories, steps=steps,
+                             batch=batch, force=force, pretrained=pretrained, seed=seed,
+                             paper_only={"--no-mn": no_mn, "--no-wd": no_wd, "--no-wl": no_wl, "--no-gr": no_gr,
+                                         "--cold-start": cold_start, "--unconditional": unconditional,
+                                         "--new-weight": new_weight != 0.0, "--state": state != "auto"})  # fmt: skip
+            return
         steps = DEFAULT_STEPS if steps is None else steps
         batch = DEFAULT_BATCH if batch is None else batch
         positive(steps, "--steps")
@@ -213,6 +233,46 @@ def adapt(
         ]
         table.caption = "; ".join(parts)
         console.print(table)
+
+
+def _adapt_kinofleet(kb_dir, new_dir, out, *, vehicle, trajectories, steps, batch, force, pretrained, seed, paper_only):
+    """``adapt --method kinofleet``: the fleet model fine-tuned with rehearsal (kinofleet.methods.kinofleet)."""
+    given = [opt for opt, on in paper_only.items() if on]
+    if given:
+        raise KinofleetError(f"{', '.join(given)}: options of the paper's CAR; add --method paper")
+    base = kinofleet.Settings().config
+    config = replace(
+        base, steps=base.steps if steps is None else steps, batch_size=base.batch_size if batch is None else batch
+    )
+    positive(config.steps, "--steps")
+    positive(trajectories, "--trajectories")
+    check_model_out(out)
+    new = FleetDataset.open(new_dir)
+    entry = new.resolve_vehicle(vehicle)
+    if trajectories > entry.trajectories:
+        new.first_transitions(entry.name, trajectories)
+    kb = KnowledgeBase.open(kb_dir)
+    if pretrained is None and not (kb_dir / kinofleet.PRETRAINED).is_dir():
+        err_console.print(
+            f"pretraining kinofleet's fleet models into {kb_dir / kinofleet.PRETRAINED} (once per knowledge base)"
+        )
+    with step_progress(f"adapting to {entry.name}", config.steps) as on_steps:
+        adapted = methods.get("kinofleet").adapt(
+            NewVehicle(new, entry.name, trajectories, kb=kb, pretrained=pretrained), out, seed=seed,
+            settings=kinofleet.Settings(config=config, force=force), progress=on_steps,
+        )  # fmt: skip
+    a = adapted.record["adaptation"]
+    table = Table(title=f"{out}: {entry.name} adapted by kinofleet's method from {len(a['neighbors'])} neighbour(s)")
+    for col in ("neighbour", "distance", "weight"):
+        table.add_column(col)
+    for n in a["neighbors"]:
+        table.add_row(n["name"], "-" if n["distance"] is None else f"{n['distance']:.4f}", f"{n['weight']:.3f}")
+    cond = "configuration" if a["settings"]["condition"] == "configuration" else "mobility latent"
+    table.caption = (
+        f"fleet model conditioned on the {cond}; {a['settings']['steps']} steps in {a['wall_s']:.1f} s, "
+        f"half of each batch from the {trajectories} new trajectories, half rehearsing the neighbours"
+    )
+    console.print(table)
 
 
 @app.command()

@@ -20,7 +20,7 @@ from kinofleet.errors import KinofleetError
 
 HERE = Path(__file__).parent
 PROFILE_NAMES = ("quick", "paper")
-TABLES = ("I", "II", "III", "IV")
+TABLES = ("I", "II", "III", "IV", "beyond")  # beyond: the few-shot comparison beyond the paper
 
 
 @dataclass(frozen=True)

@@ -38,3 +38,4 @@ tables:                        # new vehicles of each table (paper: Table I all 
   II: [new2]
   III: [new2]
   IV: [new2]
+  beyond: [new1, new2, new3]   # beyond the paper: kinofleet, CAR, AnyCar, MAML, bicycle (3 traj.), best neighbour, From Scratch

@@ -25,7 +25,7 @@ from __future__ import annotations
 from pathlib import Path
 
 from kinofleet.errors import KinofleetError
-from kinofleet.methods import anycar, bicycle, car, kinodynamics, maml
+from kinofleet.methods import anycar, bicycle, car, kinodynamics, kinofleet, maml
 from kinofleet.methods.base import (
     Adapted,
     CellInputs,
@@ -37,7 +37,7 @@ from kinofleet.methods.base import (
     peek_folder,
 )
 
-METHODS: dict[str, Method] = {m.name: m for m in (kinodynamics, car, maml, anycar, bicycle)}
+METHODS: dict[str, Method] = {m.name: m for m in (kinodynamics, car, maml, anycar, bicycle, kinofleet)}
 ALIASES = {"scratch": "kinodynamics"}  # the paper's name of the method (reproduce's cell kind)
 
 __all__ = [
@@ -55,8 +55,8 @@ def get(name: str) -> Method:
 
 
 def pretrained_methods() -> tuple[str, ...]:
-    """Names of the methods with a fleet-wide pretraining (the ``kinofleet baseline`` ones), in registry order."""
-    return tuple(n for n, m in METHODS.items() if m.pretraining is not None)
+    """Names of the methods pretrained on a fleet dataset (the ``kinofleet baseline`` ones), in registry order."""
+    return tuple(n for n, m in METHODS.items() if m.pretraining is not None and m.pretraining.inputs == "fleet")
 
 
 def method_of_folder(model_dir: str | Path) -> Method:

@@ -74,7 +74,8 @@ class Pretraining:
     label: str  # what the folder holds, e.g. "MAML meta-initialisation"
     profiles: Mapping[str, Any]  # budget name -> the method's config
     steps: Callable[[str], int]  # progress total of a profile
-    run: Callable[..., dict]  # (fleet_dir, out_dir, *, profile, seed, progress) -> record
+    run: Callable[..., dict]  # (source_dir, out_dir, *, profile, seed, progress) -> record
+    inputs: str = "fleet"  # what source_dir is: the training fleet dataset, or a knowledge base ("kb")
 
 
 @dataclass(frozen=True)

@@ -1,0 +1,109 @@
+"""kinofleet's own method, the default of ``kinofleet adapt`` (beyond the paper; docs/adaptation.md).
+
+A fleet-wide plain MLP on the extended state, conditioned on the vehicle (its configuration where
+known, else the mobility latent of its trajectories), pretrained once per knowledge base; for a new
+vehicle it starts from the fleet model with the new vehicle's condition and fine-tunes on the few
+new trajectories, rehearsing CAR's mobility neighbours' data in proportion to their weights
+(:mod:`kinofleet.kinofleet_method`). Every default was chosen by leave-one-vehicle-out on the
+training fleet (docs/results/lovo-method/results.md).
+"""
+
+from __future__ import annotations
+
+import shutil
+from collections.abc import Callable, Mapping
+from dataclasses import dataclass
+from pathlib import Path
+
+from kinofleet.dataset import FleetDataset
+from kinofleet.errors import KinofleetError
+from kinofleet.kinofleet_method import MethodConfig, PretrainConfig, adapt_new_vehicle, pretrain
+from kinofleet.knowledge_base import KnowledgeBase
+from kinofleet.method_model import FORMAT, load_plain_mlp
+from kinofleet.methods.base import Adapted, CellInputs, Loaded, NewVehicle, Pretraining
+
+name = "kinofleet"
+formats = (FORMAT,)
+PRETRAINED = "kinofleet"  # the pretraining folder inside a knowledge base (made on first use)
+
+
+def _pretrain_kb(kb_dir: Path, out_dir: Path, *, profile: str, seed: int, progress=None) -> dict:
+    """The fleet-wide models of the knowledge base ``kb_dir`` (its fleet and embeddings) into ``out_dir``."""
+    kb = KnowledgeBase.open(kb_dir)
+    pretrain(FleetDataset.open(kb.fleet_path), kb, out_dir, seed=seed, config=PROFILES[profile])
+    if progress is not None:
+        progress(PROFILES[profile].steps)
+    return {"training": {"steps_run": PROFILES[profile].steps, "profile": profile, "seed": seed}}
+
+
+# one budget for both profiles: the one leave-one-vehicle-out measured (larger ones were not tried)
+PROFILES = {"quick": PretrainConfig(), "paper": PretrainConfig()}
+pretraining = Pretraining(
+    label="kinofleet fleet models",
+    profiles=PROFILES,
+    steps=lambda profile: PROFILES[profile].steps,
+    run=_pretrain_kb,
+    inputs="kb",
+)
+
+
+@dataclass(frozen=True)
+class Settings:
+    config: MethodConfig = MethodConfig()  # noqa: RUF009 (frozen)
+    force: bool = False  # adapt an out-of-distribution vehicle anyway
+
+
+def ensure_pretrained(kb: KnowledgeBase, *, seed: int = 0) -> Path:
+    """``KB_DIR/kinofleet``: the knowledge base's pretrained fleet models, trained (atomically) on first use."""
+    folder = Path(kb.root) / PRETRAINED
+    if not folder.is_dir():
+        tmp = folder.with_name(f".{PRETRAINED}.tmp")
+        if tmp.exists():
+            shutil.rmtree(tmp)
+        _pretrain_kb(Path(kb.root), tmp, profile="paper", seed=seed)
+        tmp.rename(folder)
+    return folder
+
+
+def adapt(
+    new: NewVehicle,
+    out_dir: Path,
+    *,
+    seed: int,
+    settings: Settings | None = None,
+    progress: Callable[[int], None] | None = None,
+    warn: Callable[[str], None] | None = None,
+) -> Adapted:
+    """Adapt the pretrained fleet model to ``new`` (needs ``new.kb``; ``new.pretrained`` or the KB's own)."""
+    s = settings or Settings()
+    if new.kb is None:
+        raise KinofleetError("kinofleet's method adapts from a knowledge base (make one with kinofleet build-kb)")
+    pretrained = new.pretrained if new.pretrained is not None else ensure_pretrained(new.kb)
+    model, record = adapt_new_vehicle(
+        new.kb, pretrained, new.dataset, new.vehicle, trajectories=new.trajectories, seed=seed, config=s.config,
+        force=s.force,
+    )  # fmt: skip
+    record["method"] = name
+    model.save(out_dir, record=record)
+    if progress is not None:
+        progress(s.config.steps)
+    a = record.get("adaptation", {})
+    summary = {
+        "neighbors": [
+            {"name": n["name"], "distance": n.get("distance"), "weight": n["weight"]} for n in a.get("neighbors", [])
+        ],
+        "adaptation": {k: v for k, v in a.items() if k not in ("curve", "neighbors")},
+    }
+    return Adapted(model, record, summary)
+
+
+def cell(vehicle: str, params: Mapping, inputs: CellInputs) -> tuple[NewVehicle, Settings]:
+    """A reproduce ``kinofleet`` cell: ``trajectories`` trajectories, from ``models/kinofleet-pretrain``."""
+    pretrained = inputs.models_dir / f"{name}-pretrain"
+    new = NewVehicle(inputs.new, vehicle, params["trajectories"], kb=inputs.kb, pretrained=pretrained)
+    return new, Settings(force=True)
+
+
+def load(model_dir: Path) -> Loaded:
+    model, meta = load_plain_mlp(model_dir)
+    return Loaded(model, meta, 0)
