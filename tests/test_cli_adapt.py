@@ -158,7 +158,9 @@ def test_adapt_refuses_a_new_dir_with_fewer_trajectories_than_asked(new_dirs, tm
 @pytest.mark.slow
 def test_adapt_end_to_end_records_neighbours_weights_and_trajectories(tiny_kb, new_dirs, tmp_path):
     out = tmp_path / "car"
-    r = _run("adapt", tiny_kb, new_dirs["new"], "--out", out, "--steps", 30, "--batch", 32, "--force")
+    r = _run(
+        "adapt", tiny_kb, new_dirs["new"], "--out", out, "--steps", 30, "--batch", 32, "--force", "--method", "paper"
+    )
     assert r.exit_code == 0, r.output
     meta = json.loads((out / "config.json").read_text())
     a = meta["adaptation"]
@@ -173,7 +175,7 @@ def test_adapt_end_to_end_records_neighbours_weights_and_trajectories(tiny_kb, n
     # ablations: all fleet vehicles with uniform weights, no projection, a cold start
     out2 = tmp_path / "abl"
     r = _run("adapt", tiny_kb, new_dirs["new"], "--out", out2, "--steps", 10, "--batch", 32, "--no-mn", "--no-gr",
-             "--cold-start", "--no-wd", "--no-wl", "--trajectories", 2, "--new-weight", 0.25)  # fmt: skip
+             "--cold-start", "--no-wd", "--no-wl", "--trajectories", 2, "--new-weight", 0.25, "--method", "paper")  # fmt: skip
     assert r.exit_code == 0, r.output
     a = json.loads((out2 / "config.json").read_text())["adaptation"]
     assert [(n["name"], n["weight"]) for n in a["neighbors"]] == [("light", 0.5), ("heavy", 0.5)]
@@ -193,10 +195,14 @@ def test_adapt_refuses_an_out_of_distribution_vehicle_unless_forced(tiny_kb, new
         return nb.NeighborResult([], res.threshold, res.pca_dim, True, far, mode=res.mode, vehicle=res.vehicle)
 
     monkeypatch.setattr(nb, "identify", ood)
-    r = _run("adapt", tiny_kb, new_dirs["new"], "--out", tmp_path / "m", "--steps", 5, "--batch", 16)
-    assert_user_error(r, "is out of distribution")
+    for method in ("paper", "kinofleet"):  # both methods refuse it in one line
+        r = _run(
+            "adapt", tiny_kb, new_dirs["new"], "--out", tmp_path / "m", "--steps", 5, "--batch", 16, "--method", method
+        )
+        assert_user_error(r, "is out of distribution")
     assert "--force" in r.stderr and not (tmp_path / "m").exists()
-    r = _run("adapt", tiny_kb, new_dirs["new"], "--out", tmp_path / "m", "--steps", 5, "--batch", 16, "--force")
+    r = _run("adapt", tiny_kb, new_dirs["new"], "--out", tmp_path / "m", "--steps", 5, "--batch", 16, "--force",
+             "--method", "paper")  # fmt: skip
     assert r.exit_code == 0, r.output
     a = json.loads((tmp_path / "m" / "config.json").read_text())["adaptation"]
     assert a["forced_out_of_distribution"] is True and a["neighbors"][0]["name"] == "light"  # the nearer one
@@ -206,5 +212,37 @@ def test_adapt_refuses_an_out_of_distribution_vehicle_unless_forced(tiny_kb, new
 def test_adapt_needs_the_knowledge_base_models(small_fleet_dir, new_dirs, tmp_path):
     kb = tmp_path / "kb"
     kbm.build_knowledge_base(small_fleet_dir, kb, profile="quick", max_iters=5, seed=0)
-    r = _run("adapt", kb, new_dirs["new"], "--out", tmp_path / "m", "--steps", 5, "--force")
+    r = _run("adapt", kb, new_dirs["new"], "--out", tmp_path / "m", "--steps", 5, "--force", "--method", "paper")
     assert_user_error(r, "no kinodynamics model for light, heavy")
+
+
+@pytest.mark.slow
+def test_adapt_default_is_kinofleets_method(tiny_kb, new_dirs, tmp_path, monkeypatch):
+    """The default `adapt` pretrains the KB's fleet models on first use, adapts them and records the neighbours."""
+    from kinofleet.kinofleet_method import PretrainConfig
+    from kinofleet.methods import kinofleet as kinofleet_method
+
+    monkeypatch.setitem(kinofleet_method.PROFILES, "paper", PretrainConfig(steps=20, batch_size=16))
+    kb = tmp_path / "kb"
+    shutil.copytree(tiny_kb, kb)
+    out = tmp_path / "kf"
+    r = _run("adapt", kb, new_dirs["new"], "--out", out, "--steps", 12, "--batch", 16, "--force")
+    assert r.exit_code == 0, r.output
+    assert "pretraining kinofleet's fleet models" in r.stderr and (kb / "kinofleet" / "fleet").is_dir()
+    meta = json.loads((out / "config.json").read_text())
+    assert meta["format"] == "kinofleet-plain-mlp-model" and meta["method"] == "kinofleet"
+    a = meta["adaptation"]
+    assert a["settings"]["steps"] == 12 and a["settings"]["condition"] == "configuration"  # newbie's is known
+    assert {n["name"] for n in a["neighbors"]} <= {"light", "heavy"} and meta["data"]["trajectories"] == [0, 1, 2]
+    r = _run("evaluate", out, new_dirs["test"], "--json")
+    assert r.exit_code == 0, r.output
+    score = json.loads(r.stdout)
+    assert score["method"] == "kinofleet" and score["state_kind"] == "extended" and score["rollout_mse"] > 0
+    # a second adaptation reuses the pretrained models; CAR-only options are refused in one line
+    r = _run("adapt", kb, new_dirs["new"], "--out", tmp_path / "kf2", "--steps", 3, "--batch", 16, "--force")
+    assert r.exit_code == 0 and "pretraining" not in r.stderr, r.output
+    assert_user_error(_run("adapt", kb, new_dirs["new"], "--out", tmp_path / "x", "--no-gr"), "--method paper")
+    assert_user_error(
+        _run("adapt", kb, new_dirs["new"], "--out", tmp_path / "x", "--method", "maml"), "expected kinofleet or paper"
+    )
+    assert not (tmp_path / "x").exists()

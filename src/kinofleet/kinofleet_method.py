@@ -468,7 +468,7 @@ def load_pretrained(folder: str | Path, condition: str = "latent") -> tuple[Plai
 
 def adapt_new_vehicle(
     kb,
-    pretrained: str | Path,
+    pretrained: str | Path | Callable[[], Path],
     new,
     vehicle: str | None,
     *,
@@ -481,7 +481,8 @@ def adapt_new_vehicle(
     """kinofleet's method for vehicle ``vehicle`` of dataset ``new`` from its first ``trajectories``.
 
     Neighbours as CAR identifies them (:func:`kinofleet.car.choose_neighbors`, out of distribution
-    refused unless ``force``); the start model from ``pretrained`` (a :func:`pretrain` folder).
+    refused unless ``force``); the start model from ``pretrained`` (a :func:`pretrain` folder, or a
+    callable giving one, called once the vehicle is known not to be refused).
     """
     from kinofleet.car import choose_neighbors
     from kinofleet.dataset import FleetDataset
@@ -490,6 +491,8 @@ def adapt_new_vehicle(
     new_paper = new.first_transitions(entry.name, trajectories)
     new_ext = new.first_transitions(entry.name, trajectories, extended=True)
     chosen, result = choose_neighbors(kb, new_paper, entry.spec.configuration, force=force, vehicle=entry.name)
+    if callable(pretrained):
+        pretrained = pretrained()
     fleet = FleetDataset.open(kb.fleet_path)
     condition = config.condition
     if condition == "auto":  # the configuration where it is known (and pretrained), else the latent

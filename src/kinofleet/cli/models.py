@@ -252,14 +252,11 @@ def _adapt_kinofleet(kb_dir, new_dir, out, *, vehicle, trajectories, steps, batc
     if trajectories > entry.trajectories:
         new.first_transitions(entry.name, trajectories)
     kb = KnowledgeBase.open(kb_dir)
-    if pretrained is None and not (kb_dir / kinofleet.PRETRAINED).is_dir():
-        err_console.print(
-            f"pretraining kinofleet's fleet models into {kb_dir / kinofleet.PRETRAINED} (once per knowledge base)"
-        )
     with step_progress(f"adapting to {entry.name}", config.steps) as on_steps:
         adapted = methods.get("kinofleet").adapt(
             NewVehicle(new, entry.name, trajectories, kb=kb, pretrained=pretrained), out, seed=seed,
             settings=kinofleet.Settings(config=config, force=force), progress=on_steps,
+            warn=lambda w: err_console.print(w, highlight=False),
         )  # fmt: skip
     a = adapted.record["adaptation"]
     table = Table(title=f"{out}: {entry.name} adapted by kinofleet's method from {len(a['neighbors'])} neighbour(s)")

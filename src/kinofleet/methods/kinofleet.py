@@ -53,10 +53,12 @@ class Settings:
     force: bool = False  # adapt an out-of-distribution vehicle anyway
 
 
-def ensure_pretrained(kb: KnowledgeBase, *, seed: int = 0) -> Path:
+def ensure_pretrained(kb: KnowledgeBase, *, seed: int = 0, announce: Callable[[str], None] | None = None) -> Path:
     """``KB_DIR/kinofleet``: the knowledge base's pretrained fleet models, trained (atomically) on first use."""
     folder = Path(kb.root) / PRETRAINED
     if not folder.is_dir():
+        if announce is not None:
+            announce(f"pretraining kinofleet's fleet models into {folder} (once per knowledge base)")
         tmp = folder.with_name(f".{PRETRAINED}.tmp")
         if tmp.exists():
             shutil.rmtree(tmp)
@@ -74,11 +76,13 @@ def adapt(
     progress: Callable[[int], None] | None = None,
     warn: Callable[[str], None] | None = None,
 ) -> Adapted:
-    """Adapt the pretrained fleet model to ``new`` (needs ``new.kb``; ``new.pretrained`` or the KB's own)."""
+    """Adapt the pretrained fleet model to ``new`` (needs ``new.kb``; ``new.pretrained`` or the KB's own,
+    pretrained on first use once the vehicle is known not to be out of distribution; ``warn`` hears of it)."""
     s = settings or Settings()
     if new.kb is None:
         raise KinofleetError("kinofleet's method adapts from a knowledge base (make one with kinofleet build-kb)")
-    pretrained = new.pretrained if new.pretrained is not None else ensure_pretrained(new.kb)
+    kb = new.kb
+    pretrained = new.pretrained if new.pretrained is not None else (lambda: ensure_pretrained(kb, announce=warn))
     model, record = adapt_new_vehicle(
         new.kb, pretrained, new.dataset, new.vehicle, trajectories=new.trajectories, seed=seed, config=s.config,
         force=s.force,
