@@ -10,12 +10,7 @@ import kinofleet
 
 ROOT = Path(kinofleet.__file__).parent
 # modules whose project imports are all at the top (extend as the other modules are moved over)
-TOP_LEVEL_ONLY = [
-    "cli/__init__.py", "cli/common.py", "cli/data.py", "cli/kb.py", "cli/models.py", "cli/reproduce.py",
-    "methods/__init__.py", "methods/base.py", "methods/kinodynamics.py", "methods/car.py", "methods/maml.py",
-    "methods/anycar.py", "cells.py", "reproduce.py", "evaluate.py", "report.py", "figures.py", "latent_plot.py",
-    "car.py",
-]  # fmt: skip
+TOP_LEVEL_ONLY = sorted(str(p.relative_to(ROOT)) for p in ROOT.rglob("*.py"))  # every module of the package
 
 
 def _module_name(path: Path) -> str:

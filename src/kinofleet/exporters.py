@@ -30,8 +30,10 @@ from pathlib import Path
 
 import numpy as np
 
+from kinofleet.dataset import FleetDataset
 from kinofleet.errors import KinofleetError
 from kinofleet.frames import rpy_to_quat
+from kinofleet.importers.bag import typestore
 from kinofleet.importers.resample import NS, CommandStream, PoseStream, quat_rotate, sample_poses
 from kinofleet.schema import DT
 
@@ -111,8 +113,6 @@ def write_bag(
     folder). The bag is written under a temporary name beside ``path`` and renamed into place, so
     ``path`` never holds a partial bag. Returns the number of messages written.
     """
-    from kinofleet.importers.bag import typestore
-
     path = Path(path)
     if fmt not in EXPORT_FORMATS:
         raise KinofleetError(f"--format {fmt!r}: expected one of {', '.join(EXPORT_FORMATS)}")
@@ -215,8 +215,6 @@ def export_vehicle_bag(
     ``fmt`` None picks ``ros1`` for a path ending in ``.bag`` and ``mcap`` otherwise.
     """
     import json
-
-    from kinofleet.dataset import FleetDataset
 
     out = Path(out)
     if fmt is None:

@@ -46,6 +46,8 @@ import numpy as np
 import torch
 
 from kinofleet.adaptation import largest_remainder
+from kinofleet.car import choose_neighbors
+from kinofleet.dataset import FleetDataset
 from kinofleet.errors import KinofleetError
 from kinofleet.method_model import PlainMLP, PlainMLPConfig, load_plain_mlp
 from kinofleet.training import torch_seed, torch_threads
@@ -484,9 +486,6 @@ def adapt_new_vehicle(
     refused unless ``force``); the start model from ``pretrained`` (a :func:`pretrain` folder, or a
     callable giving one, called once the vehicle is known not to be refused).
     """
-    from kinofleet.car import choose_neighbors
-    from kinofleet.dataset import FleetDataset
-
     entry = new.resolve_vehicle(vehicle)
     new_paper = new.first_transitions(entry.name, trajectories)
     new_ext = new.first_transitions(entry.name, trajectories, extended=True)

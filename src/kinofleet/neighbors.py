@@ -29,6 +29,7 @@ from dataclasses import asdict, dataclass, field
 import numpy as np
 
 from kinofleet.errors import KinofleetError
+from kinofleet.vehicle import CONFIG_RANGES, in_nominal_ranges, validate_configuration
 
 VARIANCE_KEPT = 0.9
 CUMULATIVE_WEIGHT = 0.9
@@ -197,8 +198,6 @@ def identify(kb, transitions, configuration=None, unconditional: bool = False, v
     unconditional mode (null embedding, compared with the fleet's unconditional centroids)
     otherwise; a ``simple`` encoder has only its one mode.
     """
-    from kinofleet.vehicle import CONFIG_RANGES, in_nominal_ranges, validate_configuration
-
     configuration = validate_configuration(configuration, "new vehicle configuration")
     embedder = kb.embedder
     if embedder.variant == "simple":

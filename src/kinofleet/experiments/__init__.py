@@ -16,7 +16,11 @@ from __future__ import annotations
 from dataclasses import asdict, dataclass, replace
 from pathlib import Path
 
+from kinofleet.baselines.anycar import PROFILES as anycar_profiles
+from kinofleet.baselines.maml import PROFILES as maml_profiles
+from kinofleet.encoder_training import PROFILES as encoder_profiles
 from kinofleet.errors import KinofleetError
+from kinofleet.vehicle import read_yaml
 
 HERE = Path(__file__).parent
 PROFILE_NAMES = ("quick", "paper")
@@ -85,8 +89,6 @@ class Profile:
 
 
 def _read_yaml(path: Path) -> dict:
-    from kinofleet.vehicle import read_yaml
-
     data = read_yaml(path, "profile")
     if not isinstance(data, dict):
         raise KinofleetError(f"{path}: a profile is a YAML mapping of sections (see kinofleet/experiments/quick.yaml)")
@@ -152,10 +154,6 @@ def load_profile(name_or_path: str | Path) -> Profile:
         if value not in options:
             raise KinofleetError(f"{path}: field '{section}.{key}' must be one of {', '.join(options)}, got {value!r}")
         return value
-
-    from kinofleet.baselines.anycar import PROFILES as anycar_profiles
-    from kinofleet.baselines.maml import PROFILES as maml_profiles
-    from kinofleet.encoder_training import PROFILES as encoder_profiles
 
     tables_raw = d.get("tables")
     if not isinstance(tables_raw, dict) or not tables_raw:
