@@ -50,7 +50,7 @@ from kinofleet.car import choose_neighbors
 from kinofleet.dataset import FleetDataset
 from kinofleet.errors import KinofleetError
 from kinofleet.method_model import PlainMLP, PlainMLPConfig, load_plain_mlp
-from kinofleet.training import torch_seed, torch_threads
+from kinofleet.training import Evaluation, FitSettings, Task, cosine_schedule, fit, torch_seed, torch_threads
 from kinofleet.transitions import TARGET_NAMES, Normalization, Transitions
 from kinofleet.windows import HORIZON, WindowStore
 
@@ -191,52 +191,45 @@ def train_groups(
     c_dim = model.config.cond_dim
     if any(c.shape[1] != c_dim for c in conds):
         raise KinofleetError(f"conditioning vectors must have {c_dim} values, the model's cond_dim")
-    gen = torch.Generator().manual_seed(torch_seed(seed, 11))
-    opt = torch.optim.Adam(list(params) if params is not None else model.parameters(), lr=lr)
-    curve: list[dict] = []
-    marks = set(checkpoints)
-    running, n_run = 0.0, 0
 
-    def mark(step: int) -> None:
-        nonlocal running, n_run
-        point = {"step": step}
-        if n_run:
-            point["train_loss"] = running / n_run
-        if on_checkpoint is not None:
-            model.eval()
-            with torch.no_grad(), torch.random.fork_rng(devices=[]):
-                point.update(on_checkpoint(step, model) or {})
-        curve.append(point)
-        running, n_run = 0.0, 0
+    def build(gen: torch.Generator) -> Task:
+        opt = torch.optim.Adam(list(params) if params is not None else model.parameters(), lr=lr)
 
-    model.train()
-    for step in range(steps):
-        if step in marks:
-            mark(step)
-            model.train()
-        if cosine:
-            opt.param_groups[0]["lr"] = 0.5 * lr * (1.0 + np.cos(np.pi * step / steps))
-        s0, acts, ys, cs = [], [], [], []
-        for store, cond, n in zip(stores, conds, counts):
-            if n == 0:
-                continue
-            s, a, y = store.gather(torch.randint(len(store), (int(n),), generator=gen))
-            s0.append(s)
-            acts.append(a)
-            ys.append(y)
-            cs.append(cond[torch.randint(len(cond), (int(n),), generator=gen)])  # (n, C)
-        c = torch.cat(cs)  # (B, C)
-        if null_prob > 0 and c_dim:
-            c = c * (torch.rand(len(c), 1, generator=gen) >= null_prob)
-        pred = model.rollout_normalized(torch.cat(s0), torch.cat(acts), c if c_dim else None)  # (B, H, 6)
-        loss = (pred - torch.cat(ys)).pow(2).mean()
-        opt.zero_grad(set_to_none=False)
-        loss.backward()
-        opt.step()
-        running += float(loss.detach())
-        n_run += 1
-    if steps in marks:
-        mark(steps)
+        def loss() -> torch.Tensor:
+            s0, acts, ys, cs = [], [], [], []
+            for store, cond, n in zip(stores, conds, counts):
+                if n == 0:
+                    continue
+                s, a, y = store.gather(torch.randint(len(store), (int(n),), generator=gen))
+                s0.append(s)
+                acts.append(a)
+                ys.append(y)
+                cs.append(cond[torch.randint(len(cond), (int(n),), generator=gen)])  # (n, C)
+            c = torch.cat(cs)  # (B, C)
+            if null_prob > 0 and c_dim:
+                c = c * (torch.rand(len(c), 1, generator=gen) >= null_prob)
+            pred = model.rollout_normalized(torch.cat(s0), torch.cat(acts), c if c_dim else None)  # (B, H, 6)
+            return (pred - torch.cat(ys)).pow(2).mean()
+
+        def evaluate(step: int, losses: list[float]) -> Evaluation:
+            point: dict = {"step": step}
+            if losses:
+                point["train_loss"] = sum(losses) / len(losses)
+            if on_checkpoint is not None:
+                model.eval()
+                with torch.no_grad(), torch.random.fork_rng(devices=[]):
+                    point.update(on_checkpoint(step, model) or {})
+                model.train()
+            return Evaluation(point)
+
+        model.train()
+        return Task(model, opt, evaluate, loss=loss)
+
+    settings = FitSettings(
+        steps=steps, eval_every=max(1, steps), seed=torch_seed(seed, 12), batch_seed=torch_seed(seed, 11),
+        threads=None, schedule=cosine_schedule(lr, steps) if cosine else None, eval_steps=frozenset(checkpoints),
+    )  # fmt: skip
+    curve = fit(build, settings).curve
     model.eval()
     return curve
 

@@ -1,8 +1,9 @@
 """The training engine: one gradient-descent loop, :func:`fit`, under every trainer of kinofleet.
 
 The kinodynamics model (:mod:`kinofleet.supervised`), CAR's adaptation (:mod:`kinofleet.adaptation`),
-the MAML and AnyCar baselines (meta-training, pre-training and their fine-tunings) and the mobility
-encoder (:mod:`kinofleet.encoder_training`) all train through :func:`fit`. It owns what they share:
+the MAML and AnyCar baselines (meta-training, pre-training and their fine-tunings), the mobility
+encoder (:mod:`kinofleet.encoder_training`) and kinofleet's own method (:mod:`kinofleet.kinofleet_method`:
+pretraining and adaptation) all train through :func:`fit`. It owns what they share:
 
 - **seeding**: the caller's global torch RNG is forked (left untouched), re-seeded with
   ``settings.seed`` (initial weights, dropout masks) and a separate generator seeded with
@@ -191,6 +192,13 @@ class FitSettings:
     maximize: bool = False  # a higher score is better
     min_delta: float = 0.0  # smallest improvement that counts
     keep_best: bool = True  # restore the best weights at the end (else track the best score only)
+    eval_steps: frozenset[int] | None = None  # evaluate exactly at these steps instead (0: before the first)
+
+    def evaluates(self, step: int) -> bool:
+        """Whether ``step`` (0: before the first update) is an evaluation step."""
+        if self.eval_steps is not None:
+            return step in self.eval_steps
+        return step == 0 or step % self.eval_every == 0 or step == self.steps
 
 
 @dataclass(frozen=True)
@@ -231,12 +239,13 @@ def fit(
         curve: list[dict] = []
         losses: list[float] = []  # step losses since the last evaluation
         reported = step = 0
-        for step in range(0 if s.evaluate_start else 1, s.steps + 1):
+        first = 0 if s.evaluate_start or (s.eval_steps is not None and 0 in s.eval_steps) else 1
+        for step in range(first, s.steps + 1):
             if step > 0:
                 value = _train_step(task, grad, None if s.schedule is None else s.schedule(step))
                 losses.append(value)
             point = None
-            if step == 0 or step % s.eval_every == 0 or step == s.steps:
+            if s.evaluates(step):
                 evaluation = task.evaluate(step, losses)
                 point, losses = evaluation.point, []
                 curve.append(point)
