@@ -461,6 +461,7 @@ def figure(results: list[dict], profile: StudyProfile, classes: Sequence[ModelCl
         ax.set_xscale("log")
         ax.set_yscale("log")
         ax.set_xticks(list(profile.amounts), [str(n) for n in profile.amounts])
+        ax.xaxis.set_minor_formatter(matplotlib.ticker.NullFormatter())
         ax.set_xlabel("trajectories of the new vehicle")
         ax.set_title(title)
         ax.grid(True, which="both", alpha=0.3)
