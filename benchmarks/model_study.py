@@ -73,6 +73,7 @@ CLASSES: tuple[ModelClass, ...] = (
     ModelClass("paper-mlp", "paper MLP, paper state", "paper", extended=False),
     ModelClass("paper-mlp-ext", "paper MLP, extended state", "paper"),
     ModelClass("mlp64", "MLP 2x64, ext", "mlp", hidden=(64, 64)),
+    ModelClass("mlp256-paper", "MLP 2x256, paper state", "mlp", extended=False, hidden=(256, 256)),
     ModelClass("mlp256", "MLP 2x256, ext", "mlp", hidden=(256, 256)),
     ModelClass("mlp256-k2", "MLP 2x256, ext, K=2", "mlp", hidden=(256, 256), history=2),
     ModelClass("mlp256-k4", "MLP 2x256, ext, K=4", "mlp", hidden=(256, 256), history=4),
