@@ -77,6 +77,7 @@ CLASSES: tuple[ModelClass, ...] = (
     ModelClass("paper-mlp", "paper MLP, paper state", "paper", extended=False),
     ModelClass("paper-mlp-ext", "paper MLP, extended state", "paper"),
     ModelClass("mlp64", "MLP 2x64, ext", "mlp", hidden=(64, 64)),
+    ModelClass("mlp256-paper", "MLP 2x256, paper state", "mlp", extended=False, hidden=(256, 256)),
     ModelClass("mlp256", "MLP 2x256, ext", "mlp", hidden=(256, 256)),
     ModelClass("mlp256-k2", "MLP 2x256, ext, K=2", "mlp", hidden=(256, 256), history=2),
     ModelClass("mlp256-k4", "MLP 2x256, ext, K=4", "mlp", hidden=(256, 256), history=4),
@@ -465,6 +466,7 @@ def figure(results: list[dict], profile: StudyProfile, classes: Sequence[ModelCl
         ax.set_xscale("log")
         ax.set_yscale("log")
         ax.set_xticks(list(profile.amounts), [str(n) for n in profile.amounts])
+        ax.xaxis.set_minor_formatter(matplotlib.ticker.NullFormatter())
         ax.set_xlabel("trajectories of the new vehicle")
         ax.set_title(title)
         ax.grid(True, which="both", alpha=0.3)
