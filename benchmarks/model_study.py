@@ -42,13 +42,8 @@ from kinofleet.dataset import FleetDataset, add_vehicles, simulated_vehicles
 from kinofleet.dynamics import KinodynamicsConfig
 from kinofleet.evaluate import evaluate_model
 from kinofleet.fleet_models import vehicle_seed
-from kinofleet.history_mlp import (
-    HistoryMLPConfig,
-    MLPTrainConfig,
-    finetune_history_mlp,
-    load_history_mlp,
-    train_history_mlp,
-)
+from kinofleet.history_mlp import HistoryMLPConfig, load_history_mlp
+from kinofleet.history_mlp_training import MLPTrainConfig, finetune_history_mlp, train_history_mlp
 from kinofleet.simulator import simulate_fleet
 from kinofleet.supervised import TrainConfig, train_model
 from kinofleet.vehicle import CONFIG_RANGES, PAPER_NEW, PAPER_TRAIN, VehicleSpec

@@ -14,13 +14,11 @@ from kinofleet.history_mlp import (
     HistoryMLP,
     HistoryMLPConfig,
     HistoryStore,
-    MLPTrainConfig,
-    finetune_history_mlp,
     history_window_rows,
     load_history_mlp,
     store_loss,
-    train_history_mlp,
 )
+from kinofleet.history_mlp_training import MLPTrainConfig, finetune_history_mlp, train_history_mlp
 from kinofleet.transitions import Normalization, Transitions, make_windows, next_state
 
 TINY = MLPTrainConfig(steps=80, batch_size=32, lr=3e-3, eval_every=20, patience=100, val_windows=256)
