@@ -62,3 +62,26 @@ def test_fit_bicycle_then_evaluate(small_fleet_dir, tmp_path):
     assert_user_error(_run("fit", "pacejka", small_fleet_dir, "--out", tmp_path / "x"), "expected bicycle")
     assert_user_error(_run("fit", "bicycle", small_fleet_dir, "--out", out), "not empty")
     assert not (tmp_path / "x").exists()
+
+
+def test_a_history_mlp_folder_is_scored_by_evaluate(small_fleet_dir, tmp_path):
+    """The model study's class (format kinofleet-mlp-model) goes through the registry: saved, then scored
+    by `evaluate` from its history on, on the extended state."""
+    from kinofleet import methods
+    from kinofleet.dataset import FleetDataset
+    from kinofleet.history_mlp import HistoryMLPConfig
+    from kinofleet.history_mlp_training import MLPTrainConfig
+    from kinofleet.methods import NewVehicle, mlp
+
+    settings = mlp.Settings(model=HistoryMLPConfig(state_dim=5, hidden=(16, 16), history=3),
+                            config=MLPTrainConfig(steps=10, batch_size=16, eval_every=5))  # fmt: skip
+    out = tmp_path / "mlp"
+    new = NewVehicle(FleetDataset.open(small_fleet_dir), "light", 3)
+    methods.get("mlp").adapt(new, out, seed=0, settings=settings)
+    loaded = methods.load(out)
+    assert loaded.history == 3 and loaded.meta["method"] == "mlp"
+    r = _run("evaluate", out, small_fleet_dir, "--vehicle", "light", "--json")
+    assert r.exit_code == 0, r.output
+    score = json.loads(r.stdout)
+    assert score["method"] == "mlp" and score["min_start"] == 3 and score["state_kind"] == "extended"
+    assert_user_error(_run("evaluate", out, small_fleet_dir, "--vehicle", "light", "--min-start", 1), "needs")

@@ -25,7 +25,7 @@ from __future__ import annotations
 from pathlib import Path
 
 from kinofleet.errors import KinofleetError
-from kinofleet.methods import anycar, bicycle, car, kinodynamics, kinofleet, maml
+from kinofleet.methods import anycar, bicycle, car, kinodynamics, kinofleet, maml, mlp
 from kinofleet.methods.base import (
     Adapted,
     CellInputs,
@@ -37,7 +37,7 @@ from kinofleet.methods.base import (
     peek_folder,
 )
 
-METHODS: dict[str, Method] = {m.name: m for m in (kinodynamics, car, maml, anycar, bicycle, kinofleet)}
+METHODS: dict[str, Method] = {m.name: m for m in (kinodynamics, car, maml, anycar, bicycle, kinofleet, mlp)}
 ALIASES = {"scratch": "kinodynamics"}  # the paper's name of the method (reproduce's cell kind)
 
 __all__ = [
