@@ -23,10 +23,18 @@ from kinofleet.backends import (
     map_on,
     open_backend,
 )
-from kinofleet.cli import app
 from kinofleet.errors import KinofleetError
 from kinofleet.simulator import TrajectoryChunk, simulate_fleet
 from kinofleet.vehicle import VehicleSpec
+
+
+def _cli(args: list[str]):
+    """The CLI on ``args``; imported here, not at the top: pool workers import this module to find
+    their unit functions, and the CLI pulls in torch and every command (seconds of start-up)."""
+    from kinofleet.cli import app
+
+    return CliRunner().invoke(app, args)
+
 
 SPECS = (VehicleSpec.create("v1", [1.0, 0.75, 1.0]), VehicleSpec.create("v2", [2.5, 0.65, 1.4]))
 
@@ -245,15 +253,13 @@ def test_ray_backend_without_ray_says_how_to_install(monkeypatch, tmp_path):
     with pytest.raises(KinofleetError) as e, open_backend("ray"):
         pass
     assert str(e.value) == RAY_MISSING and "pip install ray==2.60.0" in RAY_MISSING
-    r = CliRunner().invoke(app, ["simulate", str(tmp_path / "f"), "--vehicle", "a=1,0.75,1", "--backend", "ray"])
+    r = _cli(["simulate", str(tmp_path / "f"), "--vehicle", "a=1,0.75,1", "--backend", "ray"])
     assert r.exit_code == 2 and r.stderr.strip() == f"error: {RAY_MISSING}"
     assert not (tmp_path / "f").exists()
     # build-kb and reproduce say so before their first (long) stage, not when they reach the backend
-    r = CliRunner().invoke(
-        app, ["build-kb", str(tmp_path / "fleet"), "--out", str(tmp_path / "kb"), "--backend", "ray"]
-    )
+    r = _cli(["build-kb", str(tmp_path / "fleet"), "--out", str(tmp_path / "kb"), "--backend", "ray"])
     assert r.exit_code == 2 and r.stderr.strip() == f"error: {RAY_MISSING}"
-    r = CliRunner().invoke(app, ["reproduce", "--profile", "quick", "--out", str(tmp_path / "r"), "--backend", "ray"])
+    r = _cli(["reproduce", "--profile", "quick", "--out", str(tmp_path / "r"), "--backend", "ray"])
     assert r.exit_code == 2 and r.stderr.strip() == f"error: {RAY_MISSING}"
     assert not (tmp_path / "kb").exists() and not (tmp_path / "r").exists()
 
@@ -283,7 +289,7 @@ def test_cli_simulate_failing_chunk_names_it_and_writes_nothing(tmp_path, monkey
     monkeypatch.setenv(FAULTS_ENV, json.dumps([{"unit": "vehicle b, trajectory 1", "mode": "exit", "runs": 99}]))
     out = tmp_path / "fleet"
     args = ["simulate", str(out), "--vehicle", "a=1,0.75,1", "--vehicle", "b=2,0.7,1.2", "--trajectories", "3"]
-    r = CliRunner().invoke(app, [*args, "--duration", "1", "--workers", "2"])
+    r = _cli([*args, "--duration", "1", "--workers", "2"])
     assert r.exit_code == 2 and "Traceback" not in r.output
     last = r.stderr.strip().splitlines()[-1]
     assert last == "error: vehicle b, trajectory 1 failed after 3 attempts: its worker process died", r.stderr

@@ -51,7 +51,8 @@ def _tiny_profile(tmp_path: Path, seeds: int = 1) -> Path:
 def test_builtin_profiles_load_and_cover_every_table():
     for name in ("quick", "paper"):
         p = load_profile(name)
-        assert set(p.tables) == {"I", "II", "III", "IV"} and p.new_vehicles == ("new1", "new2", "new3")
+        assert set(p.tables) == {"I", "II", "III", "IV", "beyond"} and p.new_vehicles == ("new1", "new2", "new3")
+        assert p.tables["beyond"] == ("new1", "new2", "new3")
         assert p.min_start >= 0 and p.new.adapt_trajectories == 3
     paper = load_profile("paper")
     assert (paper.fleet.trajectories, paper.new.scratch_trajectories, paper.adaptation_steps) == (400, 400, 2000)
@@ -264,7 +265,11 @@ def test_quick_profile_end_to_end_then_the_demo(tmp_path):
     assert validate_results(results) == []
     t = results["tables"]
     methods = {k: [row["method"] for row in rows] for k, rows in t.items()}
-    assert set(methods) == {"I", "II", "III", "IV"}
+    assert set(methods) == {"I", "II", "III", "IV", "beyond"}
+    for v in ("new1", "new2", "new3"):  # beyond the paper: every few-shot method, best neighbour, From Scratch
+        rows = [row["method"] for row in t["beyond"] if row["vehicle"] == v]
+        assert rows[:5] == ["kinofleet-3", "car", "anycar-3", "maml-3", "bicycle-3"] and rows[-1] == "scratch"
+        assert len(rows) == 7 and rows[5].startswith("neighbor-")
     assert methods["II"] == ["car", "maml-3", "maml-400", "anycar-3", "anycar-400"]
     assert methods["III"] == ["car", "car-wo-MN", "car-wo-WD", "car-wo-WL", "car-wo-GR"]
     assert methods["IV"] == ["car", "car-unconditional", "car-simple"]
@@ -275,7 +280,15 @@ def test_quick_profile_end_to_end_then_the_demo(tmp_path):
     assert all(np.isfinite(x) and x >= 0 for x in _numbers(results))
     assert results["claims"] and all(c["verdict"] for c in results["claims"])
     md = (out / "results.md").read_text()
-    for title in ("Table I", "Table II", "Table III", "Table IV", "Where the time went"):
+    for title in (
+        "Table I",
+        "Table II",
+        "Table III",
+        "Table IV",
+        "Beyond the paper",
+        "Targets of kinofleet",
+        "Where the time went",
+    ):
         assert title in md
     figures = [out / f for f in results["figures"]]
     assert {f.name for f in figures} >= {"latent-new1.png", "rollouts-new1.png", "table3-ablations.png"}
