@@ -63,7 +63,12 @@ def ensure_pretrained(kb: KnowledgeBase, *, seed: int = 0, announce: Callable[[s
         if tmp.exists():
             shutil.rmtree(tmp)
         _pretrain_kb(Path(kb.root), tmp, profile="paper", seed=seed)
-        tmp.rename(folder)
+        try:
+            tmp.rename(folder)
+        except OSError:  # another process finished the same (seeded, identical) pretraining first
+            if not folder.is_dir():
+                raise
+            shutil.rmtree(tmp)
     return folder
 
 
