@@ -11,6 +11,7 @@ training fleet (docs/results/lovo-method/results.md).
 from __future__ import annotations
 
 import shutil
+import tempfile
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass
 from pathlib import Path
@@ -59,16 +60,15 @@ def ensure_pretrained(kb: KnowledgeBase, *, seed: int = 0, announce: Callable[[s
     if not folder.is_dir():
         if announce is not None:
             announce(f"pretraining kinofleet's fleet models into {folder} (once per knowledge base)")
-        tmp = folder.with_name(f".{PRETRAINED}.tmp")
-        if tmp.exists():
-            shutil.rmtree(tmp)
-        _pretrain_kb(Path(kb.root), tmp, profile="paper", seed=seed)
+        tmp = Path(tempfile.mkdtemp(prefix=f".{PRETRAINED}.", suffix=".tmp", dir=kb.root))  # one per process
         try:
+            _pretrain_kb(Path(kb.root), tmp, profile="paper", seed=seed)
             tmp.rename(folder)
         except OSError:  # another process finished the same (seeded, identical) pretraining first
             if not folder.is_dir():
                 raise
-            shutil.rmtree(tmp)
+        finally:
+            shutil.rmtree(tmp, ignore_errors=True)  # gone after the rename; a failed run leaves no half folder
     return folder
 
 
