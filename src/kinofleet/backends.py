@@ -31,6 +31,10 @@ Failures (the same rules for both kinds):
   attributed to the unit that caused it.
 - ``KeyboardInterrupt`` (or any exception in the driver) cancels outstanding units, terminates
   the local pool's workers, and shuts Ray down only if this backend started or connected it.
+- A local pool's workers die with the driver (issue 14): each worker watches a pipe whose only
+  writing end the driver holds, and exits when it reads end-of-file, however the driver ended
+  (``kill -9`` included). The forkserver and the resource tracker then exit by themselves: they
+  run only while a driver or a worker holds their pipes.
 
 Fault injection (the test hook): ``faults`` — or, when not given, the environment variable
 ``KINOFLEET_FAULTS`` holding a JSON list of ``{"unit": ..., "mode": "exit"|"raise", "runs": N}`` —
@@ -53,6 +57,7 @@ import logging
 import os
 import pickle
 import sys
+import threading
 from collections import deque
 from collections.abc import Callable, Iterator, Sequence
 from contextlib import contextmanager, suppress
@@ -69,6 +74,7 @@ DEFAULT_RETRIES = 2  # re-runs after a unit's first failure: 3 attempts in all
 FAULTS_ENV = "KINOFLEET_FAULTS"
 FAULT_EXIT_CODE = 70  # exit status of a worker killed by an injected "exit" fault
 FAULT_MODES = ("exit", "raise")
+PARENT_GONE_EXIT_CODE = 71  # exit status of a pool worker that outlived its driver (it exits at once)
 RAY_MISSING = "--backend ray needs Ray, kinofleet's optional 'ray' extra: pip install ray==2.60.0"
 _REASON_CHARS = 300  # longest failure reason quoted in an error message
 
@@ -161,6 +167,31 @@ def _one_torch_thread() -> None:
     torch = sys.modules.get("torch")
     if torch is not None:
         torch.set_num_threads(1)
+
+
+def _exit_with_driver(driver_alive) -> None:
+    """Worker watchdog thread: block until the driver's end of the pipe is closed, then exit now.
+
+    The driver never writes, so the read end becomes ready only at end-of-file: when the driver
+    has died (its descriptors are closed by the kernel, SIGKILL included) or has closed the pool.
+    """
+    from multiprocessing.connection import wait
+
+    wait([driver_alive])
+    os._exit(PARENT_GONE_EXIT_CODE)  # a unit may be running: no clean-up, the driver is gone
+
+
+def _init_worker(driver_alive) -> None:
+    """Pool worker set-up: one torch thread, and exit as soon as the driver is gone (issue 14).
+
+    Without the watchdog a worker outlives a killed driver: it waits for its next unit on a queue
+    whose writing end every worker holds too, so it never sees end-of-file; and while it lives the
+    forkserver and the resource tracker live on, because each stops only at end-of-file on a pipe
+    that every worker holds a writing end of. ``parent_process()`` is no help: under forkserver a
+    worker's parent is the forkserver, and its sentinel is the set-up pipe, closed at start.
+    """
+    _one_torch_thread()
+    threading.Thread(target=_exit_with_driver, args=(driver_alive,), name="kinofleet-driver-watch", daemon=True).start()
 
 
 def run_unit(fn: Callable[[T], R], item: T, inject: str | None) -> R:
@@ -268,13 +299,25 @@ class ProcessPoolBackend:
         if preload:  # takes effect when the forkserver starts (once per driver process)
             self._ctx.set_forkserver_preload(list(preload))
         self._pool = None
+        self._alive_pipe: tuple | None = None  # (read end sent to the workers, write end kept here)
 
     def _get_pool(self):
         from concurrent.futures import ProcessPoolExecutor
 
         if self._pool is None:
-            self._pool = ProcessPoolExecutor(self.workers, mp_context=self._ctx, initializer=_one_torch_thread)
+            # the write end stays in this process only (forkserver workers get just the fds sent to
+            # them, and it is not inheritable by exec'd children): its close is the driver's death
+            self._alive_pipe = self._ctx.Pipe(duplex=False)
+            self._pool = ProcessPoolExecutor(
+                self.workers, mp_context=self._ctx, initializer=_init_worker, initargs=(self._alive_pipe[0],)
+            )
         return self._pool
+
+    def _close_alive_pipe(self) -> None:
+        """Close the driver-alive pipe once its pool is shut down (a straggling worker then exits)."""
+        pipe, self._alive_pipe = self._alive_pipe, None
+        for conn in pipe or ():
+            conn.close()
 
     def _kill_pool(self) -> None:
         """Cancel queued units and terminate the workers now (a running unit may take minutes)."""
@@ -288,6 +331,7 @@ class ProcessPoolBackend:
                 p.terminate()
         for p in processes:
             p.join(timeout=5)
+        self._close_alive_pipe()
 
     def map(self, fn, items, *, describe=str, retries=DEFAULT_RETRIES, progress=None) -> list:
         from concurrent.futures import FIRST_COMPLETED, wait
@@ -346,6 +390,7 @@ class ProcessPoolBackend:
         pool, self._pool = self._pool, None
         if pool is not None:
             pool.shutdown(wait=True)
+        self._close_alive_pipe()
 
 
 # --- Ray --------------------------------------------------------------------------------------
