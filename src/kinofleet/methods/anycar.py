@@ -11,8 +11,7 @@ from pathlib import Path
 
 from kinofleet.baselines import anycar as baseline
 from kinofleet.baselines.anycar_model import FORMAT, load_anycar
-from kinofleet.errors import KinofleetError
-from kinofleet.methods.base import Adapted, CellInputs, Loaded, NewVehicle, Pretraining, without_curve
+from kinofleet.methods.base import Adapted, CellInputs, Loaded, NewVehicle, Pretraining, finetune_pretrained
 
 name = "anycar"
 formats = (FORMAT,)
@@ -34,12 +33,10 @@ def adapt(
     warn: Callable[[str], None] | None = None,
 ) -> Adapted:
     """Fine-tune the pre-trained ``new.pretrained`` (rehearsing its fleet); saved to ``out_dir``."""
-    if new.pretrained is None:
-        raise KinofleetError("AnyCar fine-tunes a pre-trained model (make one with kinofleet baseline anycar)")
-    trajs = new.transitions()
-    rec = baseline.finetune_dir(new.pretrained, trajs, out_dir, seed=seed, data=new.provenance(), progress=progress)
-    model, _ = load_anycar(out_dir)
-    return Adapted(model, rec, {"finetuning": without_curve(rec.get("finetuning") or rec.get("training"))})
+    return finetune_pretrained(
+        new, out_dir, seed=seed, finetune_dir=baseline.finetune_dir, load=load_anycar, progress=progress,
+        missing="AnyCar fine-tunes a pre-trained model (make one with kinofleet baseline anycar)",
+    )  # fmt: skip
 
 
 def cell(vehicle: str, params: Mapping, inputs: CellInputs) -> tuple[NewVehicle, None]:

@@ -140,3 +140,23 @@ def check_model_out(out: Path) -> None:
 def without_curve(record: Mapping | None) -> dict:
     """A training record without its loss curve (what a reproduce cell keeps)."""
     return {k: v for k, v in (record or {}).items() if k != "curve"}
+
+
+def finetune_pretrained(
+    new: NewVehicle,
+    out_dir: Path,
+    *,
+    seed: int,
+    finetune_dir: Callable[..., dict],
+    load: Callable[[Path], tuple[Any, dict]],
+    missing: str,
+    progress: Callable[[int], None] | None = None,
+) -> Adapted:
+    """What MAML and AnyCar share: fine-tune the pretraining folder ``new.pretrained`` on ``new``'s
+    trajectories with the baseline's ``finetune_dir`` into ``out_dir`` and load the result
+    (``missing``: the one-line error when no pretraining folder is given)."""
+    if new.pretrained is None:
+        raise KinofleetError(missing)
+    rec = finetune_dir(new.pretrained, new.transitions(), out_dir, seed=seed, data=new.provenance(), progress=progress)
+    model, _ = load(out_dir)
+    return Adapted(model, rec, {"finetuning": without_curve(rec.get("finetuning") or rec.get("training"))})

@@ -10,8 +10,7 @@ from pathlib import Path
 
 from kinofleet.baselines import maml as baseline
 from kinofleet.dynamics import FORMAT, load_model
-from kinofleet.errors import KinofleetError
-from kinofleet.methods.base import Adapted, CellInputs, Loaded, NewVehicle, Pretraining, without_curve
+from kinofleet.methods.base import Adapted, CellInputs, Loaded, NewVehicle, Pretraining, finetune_pretrained
 
 name = "maml"
 formats = (FORMAT,)
@@ -33,12 +32,10 @@ def adapt(
     warn: Callable[[str], None] | None = None,
 ) -> Adapted:
     """Fine-tune the meta-initialisation ``new.pretrained`` with its recorded settings; saved to ``out_dir``."""
-    if new.pretrained is None:
-        raise KinofleetError("MAML fine-tunes a meta-initialisation (make one with kinofleet baseline maml)")
-    trajs = new.transitions()
-    rec = baseline.finetune_dir(new.pretrained, trajs, out_dir, seed=seed, data=new.provenance(), progress=progress)
-    model, _ = load_model(out_dir)
-    return Adapted(model, rec, {"finetuning": without_curve(rec.get("finetuning") or rec.get("training"))})
+    return finetune_pretrained(
+        new, out_dir, seed=seed, finetune_dir=baseline.finetune_dir, load=load_model, progress=progress,
+        missing="MAML fine-tunes a meta-initialisation (make one with kinofleet baseline maml)",
+    )  # fmt: skip
 
 
 def cell(vehicle: str, params: Mapping, inputs: CellInputs) -> tuple[NewVehicle, None]:
