@@ -5,8 +5,10 @@ training vehicle; the new vehicle supplies a few trajectories (and its configura
 :func:`adapt_new_vehicle` is what ``kinofleet adapt`` and ``kinofleet reproduce`` both run:
 
 1. mobility neighbours from the encoder (docs/protocol.md §5) — or, for the w/o-MN ablation, every fleet
-   vehicle with uniform weights; an out-of-distribution vehicle is refused unless ``force``
-   (then every training vehicle is weighted ``1/d^2`` and the top ones kept up to cumulative 0.9);
+   vehicle with uniform weights; a vehicle the out-of-distribution rule (:mod:`kinofleet.ood`:
+   the calibrated ``predictive`` rule by default, the paper's latent test with ``ood_rule="paper"``)
+   flags is refused unless ``force``; where no centroid lies within the paper's ``eps``, every
+   training vehicle is weighted ``1/d^2`` and the top ones kept up to cumulative 0.9;
 2. the warm start from the highest-weight neighbour's model (docs/protocol.md §7), whose state kind the
    adapted model keeps;
 3. :func:`kinofleet.adaptation.adapt` with weighted aggregation, weighted loss and gradient
@@ -22,18 +24,20 @@ from ``kb`` (the Table IV *simple* encoder is trained separately but adapts the 
 
 from __future__ import annotations
 
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, replace
 from pathlib import Path
 
 import numpy as np
 
 from kinofleet import neighbors as nb
+from kinofleet import ood
 from kinofleet.adaptation import AdaptationConfig, NeighborData, adapt, uniform_neighbors
 from kinofleet.dataset import FleetDataset
 from kinofleet.dynamics import load_model
 from kinofleet.errors import KinofleetError
 from kinofleet.neighbors import Neighbor, NeighborResult, inverse_square_weights, select_cumulative
+from kinofleet.ood import Verdict
 from kinofleet.transitions import TARGET_NAMES
 
 
@@ -75,10 +79,18 @@ def choose_neighbors(
     force: bool = False,
     vehicle: str | None = None,
     identify_kb=None,
-) -> tuple[list[Neighbor], NeighborResult | None]:
-    """The neighbours CAR adapts from (step 1 above): ``(chosen, identification or None)``."""
+    ood_rule: str = ood.DEFAULT_RULE,
+    new_trajectories_of: Callable[[bool], Sequence] | None = None,
+) -> tuple[list[Neighbor], NeighborResult | None, Verdict | None]:
+    """The neighbours CAR adapts from (step 1 above): ``(chosen, identification, verdict)``.
+
+    The out-of-distribution verdict is ``ood_rule``'s (:mod:`kinofleet.ood`; ``new_trajectories_of(extended)``
+    gives the new trajectories in either state kind, default: ``new_trajectories``, paper state); an
+    out-of-distribution vehicle raises :class:`~kinofleet.ood.OutOfDistributionError` unless ``force``.
+    Without mobility neighbours (the w/o-MN ablation) there is no identification and no verdict.
+    """
     if not mobility_neighbors:
-        return [Neighbor(n, None, w) for n, w in uniform_neighbors(kb.fleet_vehicles)], None
+        return [Neighbor(n, None, w) for n, w in uniform_neighbors(kb.fleet_vehicles)], None, None
     source = identify_kb if identify_kb is not None else kb
     if identify_kb is not None and identify_kb.fleet_vehicles != kb.fleet_vehicles:
         raise KinofleetError(
@@ -86,22 +98,29 @@ def choose_neighbors(
             f"{kb.root} ({', '.join(kb.fleet_vehicles)})"
         )
     result = nb.identify(source, new_trajectories, configuration, unconditional, vehicle=vehicle)
+    if new_trajectories_of is None:
+
+        def new_trajectories_of(extended: bool) -> Sequence:
+            if extended:
+                raise KinofleetError(
+                    "the knowledge base's models use the extended state; give the new trajectories in it"
+                )
+            return new_trajectories
+
+    verdict = ood.judge(kb, result, ood_rule, new_trajectories_of)
+    if verdict.out_of_distribution and not force:
+        raise ood.OutOfDistributionError(
+            f"{vehicle or 'the new vehicle'} is out of distribution for the fleet of {kb.root} ({verdict.describe()}); "
+            "adapting from this fleet would likely hurt. Pass --force to adapt anyway"
+        )
     chosen = list(result.neighbors)
-    if result.out_of_distribution:
-        nearest = min(result.distances, key=result.distances.get)
-        if not force:
-            raise KinofleetError(
-                f"{vehicle or 'the new vehicle'} is out of distribution: no training vehicle of {source.root} is "
-                f"within the threshold eps = {result.threshold:.4f} (nearest {nearest}, distance "
-                f"{result.distances[nearest]:.4f}); adapting from this fleet would likely hurt. "
-                "Pass --force to adapt anyway"
-            )
+    if result.out_of_distribution:  # no centroid within eps: the nearest ones, by the same weights
         names = list(result.distances)
         d = np.array([result.distances[n] for n in names])
         w = inverse_square_weights(d)
         keep = select_cumulative(w)
         chosen = [Neighbor(names[i], float(d[i]), float(w[i] / w[keep].sum())) for i in keep]
-    return chosen, result
+    return chosen, result, verdict
 
 
 def adapt_new_vehicle(
@@ -115,6 +134,7 @@ def adapt_new_vehicle(
     mobility_neighbors: bool = True,
     unconditional: bool = False,
     force: bool = False,
+    ood_rule: str = ood.DEFAULT_RULE,
     extended: bool | None = None,
     identify_kb=None,
     warn: Callable[[str], None] | None = None,
@@ -133,9 +153,10 @@ def adapt_new_vehicle(
     new_paper = new.first_transitions(entry.name, trajectories)  # checks the count
     check_kb_models(kb, cold_start)
     fleet = FleetDataset.open(kb.fleet_path)
-    chosen, result = choose_neighbors(
+    chosen, result, verdict = choose_neighbors(
         kb, new_paper, entry.spec.configuration, mobility_neighbors=mobility_neighbors,
-        unconditional=unconditional, force=force, vehicle=entry.name, identify_kb=identify_kb,
+        unconditional=unconditional, force=force, vehicle=entry.name, identify_kb=identify_kb, ood_rule=ood_rule,
+        new_trajectories_of=lambda e: new.first_transitions(entry.name, trajectories, e) if e else new_paper,
     )  # fmt: skip
     if result is not None and warn is not None:
         for w in result.warnings:
@@ -161,8 +182,11 @@ def adapt_new_vehicle(
     )
     rec = res.record
     rec["adaptation"]["mobility_neighbors"] = mobility_neighbors
-    rec["adaptation"]["forced_out_of_distribution"] = bool(result is not None and result.out_of_distribution)
+    rec["adaptation"]["forced_out_of_distribution"] = bool(verdict is not None and verdict.out_of_distribution)
     rec["identification"] = None if result is None else result.to_json()
+    rec["out_of_distribution"] = (
+        None if verdict is None else {**verdict.to_json(), "forced": verdict.out_of_distribution}
+    )
     if identify_kb is not None:
         rec["identification_knowledge_base"] = str(Path(identify_kb.root).resolve())
     rec["vehicle"] = {

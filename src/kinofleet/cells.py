@@ -27,11 +27,11 @@ import torch
 from kinofleet import methods
 from kinofleet.checkpoints import atomic_write_json, read_json_or_empty
 from kinofleet.dataset import FleetDataset
-from kinofleet.evaluate import evaluate_model
 from kinofleet.experiments import Profile
 from kinofleet.knowledge_base import KnowledgeBase
 from kinofleet.methods import CellInputs
 from kinofleet.methods.base import without_curve
+from kinofleet.scoring import evaluate_model
 
 ABLATIONS = ("MN", "WD", "WL", "GR")
 PRETRAIN = "-pretrain"  # suffix of a pretraining cell's kind: maml-pretrain, anycar-pretrain

@@ -20,10 +20,10 @@ import numpy as np
 from kinofleet.cells import test_trajectories
 from kinofleet.dataset import FleetDataset
 from kinofleet.dynamics import load_model
-from kinofleet.evaluate import rollout_predictions
 from kinofleet.knowledge_base import KnowledgeBase
 from kinofleet.latent_plot import plot_latent, save_figure
 from kinofleet.neighbors import Neighbor, NeighborResult
+from kinofleet.scoring import rollout_predictions
 from kinofleet.transitions import make_windows
 
 

@@ -45,6 +45,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from kinofleet import ood
 from kinofleet.adaptation import largest_remainder
 from kinofleet.car import choose_neighbors
 from kinofleet.dataset import FleetDataset
@@ -471,18 +472,22 @@ def adapt_new_vehicle(
     seed: int,
     config: MethodConfig = MethodConfig(),  # noqa: B008
     force: bool = False,
+    ood_rule: str = ood.DEFAULT_RULE,
     threads: int | None = 1,
 ) -> tuple[PlainMLP, dict]:
     """kinofleet's method for vehicle ``vehicle`` of dataset ``new`` from its first ``trajectories``.
 
-    Neighbours as CAR identifies them (:func:`kinofleet.car.choose_neighbors`, out of distribution
-    refused unless ``force``); the start model from ``pretrained`` (a :func:`pretrain` folder, or a
+    Neighbours as CAR identifies them (:func:`kinofleet.car.choose_neighbors`; a vehicle ``ood_rule``
+    flags out of distribution is refused unless ``force``); the start model from ``pretrained`` (a :func:`pretrain` folder, or a
     callable giving one, called once the vehicle is known not to be refused).
     """
     entry = new.resolve_vehicle(vehicle)
     new_paper = new.first_transitions(entry.name, trajectories)
     new_ext = new.first_transitions(entry.name, trajectories, extended=True)
-    chosen, result = choose_neighbors(kb, new_paper, entry.spec.configuration, force=force, vehicle=entry.name)
+    chosen, result, verdict = choose_neighbors(
+        kb, new_paper, entry.spec.configuration, force=force, vehicle=entry.name, ood_rule=ood_rule,
+        new_trajectories_of=lambda e: new_ext if e else new_paper,
+    )  # fmt: skip
     if callable(pretrained):
         pretrained = pretrained()
     fleet = FleetDataset.open(kb.fleet_path)
@@ -516,6 +521,7 @@ def adapt_new_vehicle(
     model, record = adapt(new_ext, neighbours, start, seed=seed, config=config, latent=latent,
                           new_embeddings=z_new, threads=threads)  # fmt: skip
     record["identification"] = None if result is None else result.to_json()
+    record["out_of_distribution"] = {**verdict.to_json(), "forced": verdict.out_of_distribution}
     record["vehicle"] = {
         "name": entry.name,
         "embodiment": entry.spec.embodiment,

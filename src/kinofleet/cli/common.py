@@ -89,6 +89,10 @@ def fmt_config(c) -> str:
     return "unknown" if c is None else ", ".join(f"{x:g}" for x in c)
 
 
+OOD_RULE_HELP = (
+    "Out-of-distribution rule: predictive (default; the fleet's models must predict the new trajectories about "
+    "as well as their own vehicles', calibrated leave-one-vehicle-out) or paper (the paper's latent-distance test)."
+)
 STATE_HELP = "State kind: paper (roll, pitch, yaw rate, v) or extended (adds lateral velocity, docs/protocol.md §3)."
 
 

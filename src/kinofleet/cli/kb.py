@@ -8,10 +8,12 @@ from pathlib import Path
 from typing import Annotated
 
 import typer
+from rich.markup import escape
 from rich.table import Table
 
+from kinofleet import ood
 from kinofleet.backends import check_backend
-from kinofleet.cli.common import app, console, err_console, progress_bar, stop, user_errors
+from kinofleet.cli.common import OOD_RULE_HELP, app, console, err_console, progress_bar, stop, user_errors
 from kinofleet.dataset import FleetDataset
 from kinofleet.encoder_training import PROFILES
 from kinofleet.errors import KinofleetError
@@ -117,17 +119,24 @@ def neighbors(
     vehicle: Annotated[str | None, typer.Option(help="The new vehicle (default: the dataset's only one).")] = None,
     trajectories: Annotated[int, typer.Option(help="How many of its first trajectories to use.")] = 3,
     unconditional: Annotated[bool, typer.Option("--unconditional", help="Ignore the configuration.")] = False,
-    as_json: Annotated[bool, typer.Option("--json", help="Print JSON.")] = False,
+    ood_rule: Annotated[str, typer.Option("--ood-rule", help=OOD_RULE_HELP)] = ood.DEFAULT_RULE,
+    as_json: Annotated[bool, typer.Option("--json", help="Print JSON (with the verdict's evidence).")] = False,
 ) -> None:
-    """Mobility neighbours of a new vehicle, with distances and weights, or out of distribution."""
+    """Mobility neighbours of a new vehicle, with distances and weights, and the out-of-distribution verdict."""
     with user_errors():
+        if ood_rule not in ood.RULES:
+            raise KinofleetError(f"--ood-rule {ood_rule!r}: expected one of {', '.join(ood.RULES)}")
         kb = KnowledgeBase.open(kb_dir)
-        entry, trans = _load_new(new_dir, vehicle, trajectories)
+        ds = FleetDataset.open(new_dir)
+        entry = ds.resolve_vehicle(vehicle)
+        trans = ds.first_transitions(entry.name, trajectories)
         res = identify(kb, trans, entry.spec.configuration, unconditional, vehicle=entry.name)
+        verdict = ood.judge(kb, res, ood_rule, lambda e: ds.first_transitions(entry.name, trajectories, e))
         for w in res.warnings:
             err_console.print(f"[yellow]warning:[/] {w}", highlight=False)
         if as_json:
-            sys.stdout.write(json.dumps(res.to_json(), indent=2) + "\n")
+            doc = {**res.to_json(), "out_of_distribution": verdict.out_of_distribution, "verdict": verdict.to_json()}
+            sys.stdout.write(json.dumps(doc, indent=2) + "\n")
             return
         table = Table(title=f"{entry.name}: {res.mode} encoder, {trajectories} trajectories, {res.pca_dim} PCs")
         for col in ("training vehicle", "cosine distance", "within eps", "weight"):
@@ -139,13 +148,15 @@ def neighbors(
             )
         table.caption = f"threshold eps = {res.threshold:.4f}"
         console.print(table)
-        if res.out_of_distribution:
-            console.print(
-                f"[bold red]{entry.name} is out of distribution[/]: no training vehicle is within eps; "
-                "adapting from this fleet would likely hurt."
-            )
-        else:
+        if res.neighbors:
             console.print(f"neighbours: {', '.join(f'{n.name} (w={n.weight:.2f})' for n in res.neighbors)}")
+        if verdict.out_of_distribution:
+            console.print(
+                f"[bold red]{entry.name} is out of distribution[/] ({escape(verdict.describe())}); "
+                "adapting from this fleet would likely hurt.", highlight=False,
+            )  # fmt: skip
+        else:
+            console.print(f"in distribution ({escape(verdict.describe())})", highlight=False)
 
 
 @app.command("plot-latent")

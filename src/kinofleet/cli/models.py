@@ -14,9 +14,10 @@ from typing import Annotated
 import typer
 from rich.table import Table
 
-from kinofleet import methods
+from kinofleet import methods, ood
 from kinofleet.adaptation import DEFAULT_BATCH, DEFAULT_STEPS, AdaptationConfig
 from kinofleet.cli.common import (
+    OOD_RULE_HELP,
     STATE_HELP,
     app,
     console,
@@ -148,6 +149,7 @@ def adapt(
     ] = False,
     unconditional: Annotated[bool, typer.Option("--unconditional", help="Ignore the configuration.")] = False,
     force: Annotated[bool, typer.Option("--force", help="Adapt an out-of-distribution vehicle anyway.")] = False,
+    ood_rule: Annotated[str, typer.Option("--ood-rule", help=OOD_RULE_HELP)] = ood.DEFAULT_RULE,
     new_weight: Annotated[
         float,
         typer.Option(
@@ -174,7 +176,7 @@ def adapt(
             raise KinofleetError(f"--method {method!r}: expected kinofleet or paper")
         if method == "kinofleet":
             _adapt_kinofleet(kb_dir, new_dir, out, vehicle=vehicle, trajectories=trajectories, steps=steps,
-                             batch=batch, force=force, pretrained=pretrained, seed=seed,
+                             batch=batch, force=force, ood_rule=ood_rule, pretrained=pretrained, seed=seed,
                              paper_only={"--no-mn": no_mn, "--no-wd": no_wd, "--no-wl": no_wl, "--no-gr": no_gr,
                                          "--cold-start": cold_start, "--unconditional": unconditional,
                                          "--new-weight": new_weight != 0.0, "--state": state != "auto"})  # fmt: skip
@@ -202,6 +204,7 @@ def adapt(
             mobility_neighbors=not no_mn,
             unconditional=unconditional,
             force=force,
+            ood_rule=ood_rule,
             extended=want_extended,
         )
         with step_progress(f"adapting to {entry.name}", steps) as on_steps:
@@ -235,7 +238,9 @@ def adapt(
         console.print(table)
 
 
-def _adapt_kinofleet(kb_dir, new_dir, out, *, vehicle, trajectories, steps, batch, force, pretrained, seed, paper_only):
+def _adapt_kinofleet(
+    kb_dir, new_dir, out, *, vehicle, trajectories, steps, batch, force, ood_rule, pretrained, seed, paper_only
+):
     """``adapt --method kinofleet``: the fleet model fine-tuned with rehearsal (kinofleet.methods.kinofleet)."""
     given = [opt for opt, on in paper_only.items() if on]
     if given:
@@ -255,7 +260,7 @@ def _adapt_kinofleet(kb_dir, new_dir, out, *, vehicle, trajectories, steps, batc
     with step_progress(f"adapting to {entry.name}", config.steps) as on_steps:
         adapted = methods.get("kinofleet").adapt(
             NewVehicle(new, entry.name, trajectories, kb=kb, pretrained=pretrained), out, seed=seed,
-            settings=kinofleet.Settings(config=config, force=force), progress=on_steps,
+            settings=kinofleet.Settings(config=config, force=force, ood_rule=ood_rule), progress=on_steps,
             warn=lambda w: err_console.print(w, highlight=False),
         )  # fmt: skip
     a = adapted.record["adaptation"]

@@ -9,6 +9,7 @@ from collections.abc import Callable, Mapping
 from dataclasses import dataclass
 from pathlib import Path
 
+from kinofleet import ood
 from kinofleet.adaptation import AdaptationConfig
 from kinofleet.car import ablation_config, adapt_new_vehicle
 from kinofleet.dynamics import FORMAT, load_model
@@ -27,6 +28,7 @@ class Settings:
     mobility_neighbors: bool = True  # False: the w/o-MN ablation (every fleet vehicle, uniform weights)
     unconditional: bool = False  # identify without the configuration
     force: bool = False  # adapt an out-of-distribution vehicle anyway
+    ood_rule: str = ood.DEFAULT_RULE  # the out-of-distribution rule (kinofleet.ood)
     extended: bool | None = None  # state kind of a cold start (None: the knowledge base models')
     identify_kb: KnowledgeBase | None = None  # another encoder chooses the neighbours (Table IV simple)
 
@@ -46,14 +48,15 @@ def adapt(
         raise KinofleetError("CAR adapts from a knowledge base (build one with kinofleet build-kb)")
     run = adapt_new_vehicle(
         new.kb, new.dataset, new.vehicle, trajectories=new.trajectories, seed=seed, config=s.config,
-        mobility_neighbors=s.mobility_neighbors, unconditional=s.unconditional, force=s.force, extended=s.extended,
+        mobility_neighbors=s.mobility_neighbors, unconditional=s.unconditional, force=s.force, ood_rule=s.ood_rule,
+        extended=s.extended,
         identify_kb=s.identify_kb, warn=warn, progress=progress,
     )  # fmt: skip
     run.model.save(out_dir, record=run.record)
     a = run.record["adaptation"]
     summary = {
         "neighbors": [{"name": n.name, "distance": n.distance, "weight": n.weight} for n in run.neighbors],
-        "out_of_distribution": bool(run.identification and run.identification.out_of_distribution),
+        "out_of_distribution": bool(run.record["adaptation"]["forced_out_of_distribution"]),
         "steps_run": a["steps_run"],
         "best_step": a["best_step"],
         "warm_start_from": a["warm_start_from"],

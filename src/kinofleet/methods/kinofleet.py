@@ -16,6 +16,7 @@ from collections.abc import Callable, Mapping
 from dataclasses import dataclass
 from pathlib import Path
 
+from kinofleet import ood
 from kinofleet.dataset import FleetDataset
 from kinofleet.errors import KinofleetError
 from kinofleet.kinofleet_method import MethodConfig, PretrainConfig, adapt_new_vehicle, pretrain
@@ -52,6 +53,7 @@ pretraining = Pretraining(
 class Settings:
     config: MethodConfig = MethodConfig()  # noqa: RUF009 (frozen)
     force: bool = False  # adapt an out-of-distribution vehicle anyway
+    ood_rule: str = ood.DEFAULT_RULE  # the out-of-distribution rule (kinofleet.ood)
 
 
 def ensure_pretrained(kb: KnowledgeBase, *, seed: int = 0, announce: Callable[[str], None] | None = None) -> Path:
@@ -90,7 +92,7 @@ def adapt(
     pretrained = new.pretrained if new.pretrained is not None else (lambda: ensure_pretrained(kb, announce=warn))
     model, record = adapt_new_vehicle(
         new.kb, pretrained, new.dataset, new.vehicle, trajectories=new.trajectories, seed=seed, config=s.config,
-        force=s.force,
+        force=s.force, ood_rule=s.ood_rule,
     )  # fmt: skip
     record["method"] = name
     model.save(out_dir, record=record)

@@ -1,0 +1,205 @@
+"""False alarms and misses of the out-of-distribution rules (issue: know when not to trust the fleet).
+
+Given a knowledge base (with its fleet models), the harness measures both rules of
+:mod:`kinofleet.ood` — the paper's latent rule (conditional and unconditional encoder) and the
+predictive rule — on:
+
+- **in distribution**: leave-one-vehicle-out on the training fleet (each training vehicle in turn
+  plays the new vehicle with groups of 3 of its held-out trajectories; the paper rule refits the
+  latent space without it, the predictive rule recalibrates without it and uses only the other
+  vehicles' models — the encoder itself is not retrained), and ``--in-box`` vehicles drawn
+  uniformly inside the configuration box;
+- **out of distribution**: ``--far`` vehicles with every parameter far outside the box
+  (``alpha_m`` 6–8, ``mu_f`` 0.3–0.45, ``alpha_s`` 2.5–3), one-parameter-out vehicles (each
+  parameter far out, the others nominal), and vehicles of another geometry (wheelbase, wheel
+  radius, track changed through the MJCF builder's geometry; nominal configuration).
+
+Each probe vehicle drives ``--trajectories`` fresh trajectories (seeded). The predictive
+statistic is reported with the threshold at several margins, so the margin is chosen by the
+measured rates. Writes ``OUT/results.json`` and ``OUT/results.md``.
+
+Usage (the table in docs/decisions.md)::
+
+    kinofleet reproduce --profile quick --out r
+    OMP_NUM_THREADS=1 python -m benchmarks.ood_study r/stages/kb --out ood-study --seed 0
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+from dataclasses import replace
+from pathlib import Path
+
+import numpy as np
+
+from kinofleet import ood
+from kinofleet.dataset import FleetDataset
+from kinofleet.dynamics import load_model
+from kinofleet.knowledge_base import KnowledgeBase
+from kinofleet.mjcf import DEFAULT_GEOMETRY
+from kinofleet.neighbors import LatentSpace, identify
+from kinofleet.simulator import SimulationError, VehicleSimulator, simulate_trajectory
+from kinofleet.transitions import trajectory_transitions
+from kinofleet.vehicle import CONFIG_RANGES, NOMINAL_CONFIGURATION, VehicleSpec
+
+MARGINS = (1.0, 1.25, 1.5, 2.0, 3.0)
+FAR = {"alpha_m": (6.0, 8.0), "mu_f": (0.3, 0.45), "alpha_s": (2.5, 3.0)}
+GEOMETRIES = {
+    "wheelbase x1.5": {"wheelbase": DEFAULT_GEOMETRY.wheelbase * 1.5},
+    "wheel radius x1.5": {"wheel_radius": DEFAULT_GEOMETRY.wheel_radius * 1.5},
+    "track x0.6": {"track": DEFAULT_GEOMETRY.track * 0.6},
+}
+
+
+def probes(seed: int, n_in: int, n_far: int) -> list[dict]:
+    """The probe vehicles: kind, name, configuration, geometry overrides."""
+    rng = np.random.default_rng(seed)
+    out = []
+    for k in range(n_in):
+        c = tuple(round(float(rng.uniform(lo, hi)), 3) for lo, hi in CONFIG_RANGES.values())
+        out.append({"kind": "in-box", "name": f"inbox{k}", "configuration": c, "geometry": {}})
+    for k in range(n_far):
+        c = tuple(round(float(rng.uniform(lo, hi)), 3) for lo, hi in FAR.values())
+        out.append({"kind": "far", "name": f"far{k}", "configuration": c, "geometry": {}})
+    for i, (field, (lo, hi)) in enumerate(FAR.items()):
+        for end, v in (("low", lo), ("high", hi)):
+            c = list(NOMINAL_CONFIGURATION)
+            c[i] = v
+            out.append({"kind": "one-out", "name": f"{field}-{end}", "configuration": tuple(c), "geometry": {}})
+    for label, g in GEOMETRIES.items():
+        out.append({"kind": "geometry", "name": label, "configuration": NOMINAL_CONFIGURATION, "geometry": g})
+    return out
+
+
+def drive(p: dict, n: int, seed: int, duration: float) -> list[np.ndarray] | str:
+    """``n`` seeded trajectories (raw rows) of probe ``p``, or why it could not drive."""
+    spec = VehicleSpec.create(p["name"].replace(" ", "_"), p["configuration"])
+    sim = VehicleSimulator(spec, replace(DEFAULT_GEOMETRY, **p["geometry"]))
+    try:
+        return [simulate_trajectory(sim, i, seed=seed, duration=duration).rows for i in range(n)]
+    except SimulationError as e:
+        return str(e)
+
+
+def predictive_lovo(kb, fleet: FleetDataset, group: int) -> list[dict]:
+    """Per training vehicle j and group: the statistic over the others' models, and the threshold without j."""
+    rows = []
+    for j in kb.fleet_vehicles:
+        cal = ood.calibrate(kb, exclude=[j])
+        _, meta = load_model(kb.model_dir(j))
+        val = ood.held_out(meta, kb.model_dir(j))
+        for g in range(max(1, min(ood.MAX_GROUPS, len(val) // group))):
+            idx = val[g * group : (g + 1) * group]
+            v = ood.predictive_verdict(kb, lambda e, idx=idx, j=j: fleet.transitions(j, idx, extended=e), cal=cal)
+            rows.append({"vehicle": j, "group": g, "statistic": v.statistic, "worst": cal.worst,
+                         "best_model": v.evidence["best_model"]})  # fmt: skip
+    return rows
+
+
+def paper_lovo(kb, group: int) -> list[dict]:
+    """The paper rule with vehicle j's centroid removed from the latent space (both encoder modes)."""
+    emb = kb.embeddings()
+    owner = emb["vehicle"]
+    names = kb.fleet_vehicles
+    rows = []
+    for mode in [m for m in ("conditional", "unconditional", "simple") if m in emb]:
+        z = emb[mode]
+        for j, name in enumerate(names):
+            others = [i for i in range(len(names)) if i != j]
+            space = LatentSpace.fit([names[i] for i in others], [z[owner == i] for i in others])
+            zj = z[owner == j]
+            for g in range(max(1, min(ood.MAX_GROUPS, len(zj) // group))):
+                res = space.identify(zj[len(zj) - (g + 1) * group : len(zj) - g * group])
+                v = ood.paper_verdict(res)
+                rows.append({"vehicle": name, "group": g, "mode": mode, "statistic": v.statistic,
+                             "threshold": v.threshold, "ood": v.out_of_distribution})  # fmt: skip
+    return rows
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("kb", help="knowledge base folder (with its models)")
+    ap.add_argument("--out", required=True, help="folder for results.json and results.md")
+    ap.add_argument("--seed", type=int, default=0, help="seed of the probe draws and their trajectories")
+    ap.add_argument("--in-box", type=int, default=10)
+    ap.add_argument("--far", type=int, default=6)
+    ap.add_argument("--trajectories", type=int, default=ood.GROUP)
+    ap.add_argument("--duration", type=float, default=20.0)
+    a = ap.parse_args()
+    kb = KnowledgeBase.open(a.kb)
+    fleet = FleetDataset.open(kb.fleet_path)
+    cal = ood.calibrate(kb)
+    results = {"kb": str(Path(a.kb).resolve()), "seed": a.seed, "margins": MARGINS,
+               "calibration": cal.to_json(), "lovo_predictive": predictive_lovo(kb, fleet, a.trajectories),
+               "lovo_paper": paper_lovo(kb, a.trajectories), "probes": []}  # fmt: skip
+    for p in probes(a.seed, a.in_box, a.far):
+        rows = drive(p, a.trajectories, a.seed, a.duration)
+        rec = {**p, "configuration": list(p["configuration"])}
+        if isinstance(rows, str):
+            results["probes"].append({**rec, "error": rows})
+            continue
+        trans = {e: [trajectory_transitions(r, e) for r in rows] for e in (False, True)}
+        v = ood.predictive_verdict(kb, lambda e, trans=trans: trans[e], cal=cal)
+        rec["predictive"] = {"statistic": v.statistic, "best_model": v.evidence["best_model"]}
+        for uncond in (False, True):
+            res = identify(kb, trans[False], p["configuration"], unconditional=uncond)
+            pv = ood.paper_verdict(res)
+            rec[f"paper_{res.mode}"] = {"statistic": pv.statistic, "threshold": pv.threshold,
+                                        "ood": pv.out_of_distribution, "nearest": pv.evidence["nearest"]}  # fmt: skip
+        results["probes"].append(rec)
+    out = Path(a.out)
+    out.mkdir(parents=True, exist_ok=True)
+    (out / "results.json").write_text(json.dumps(results, indent=2) + "\n")
+    md = report(results)
+    (out / "results.md").write_text(md)
+    print(md)
+
+
+def _rate(flags: list[bool]) -> str:
+    return f"{sum(flags)}/{len(flags)}" if flags else "-"
+
+
+def report(r: dict) -> str:
+    """Markdown: flagged counts per rule and probe kind, then every probe's statistics."""
+    probes_ok = [p for p in r["probes"] if "error" not in p]
+    kinds = ["in-box", "far", "one-out", "geometry"]
+    lines = [
+        f"# Out-of-distribution rules: flagged / trials (knowledge base {r['kb']}, seed {r['seed']})",
+        "",
+        "In distribution, a flag is a false alarm; out of distribution, a missing flag is a miss.",
+        "",
+        "| rule | LOVO (in) | " + " | ".join(f"{k} ({'in' if k == 'in-box' else 'out'})" for k in kinds) + " |",
+        "| --- | --- | " + " | ".join("---" for _ in kinds) + " |",
+    ]
+    for mode in ("conditional", "unconditional", "simple"):
+        lovo = [x["ood"] for x in r["lovo_paper"] if x["mode"] == mode]
+        if not lovo:
+            continue
+        cells = [_rate([p[f"paper_{mode}"]["ood"] for p in probes_ok if p["kind"] == k and f"paper_{mode}" in p])
+                 for k in kinds]  # fmt: skip
+        lines.append(f"| paper ({mode}) | {_rate(lovo)} | " + " | ".join(cells) + " |")
+    worst = r["calibration"]["worst"]
+    for m in r["margins"]:
+        lovo = [x["statistic"] > m * x["worst"] for x in r["lovo_predictive"]]
+        cells = [_rate([p["predictive"]["statistic"] > m * worst for p in probes_ok if p["kind"] == k]) for k in kinds]
+        lines.append(f"| predictive, margin {m:g} (tau {m * worst:.2f}) | {_rate(lovo)} | " + " | ".join(cells) + " |")
+    lines += ["", "| probe | kind | configuration | predictive ratio (best model) | paper cond. distance / eps | paper uncond. |",
+              "| --- | --- | --- | --- | --- | --- |"]  # fmt: skip
+    for p in r["probes"]:
+        cfg = ", ".join(f"{x:g}" for x in p["configuration"])
+        if "error" in p:
+            lines.append(f"| {p['name']} | {p['kind']} | {cfg} | could not drive: {p['error'][:60]} | | |")
+            continue
+        pc, pu = p.get("paper_conditional"), p.get("paper_unconditional")
+        fmt = lambda x: "-" if x is None else f"{x['statistic']:.4f} / {x['threshold']:.3f} ({x['nearest']})"  # noqa: E731
+        lines.append(f"| {p['name']} | {p['kind']} | {cfg} | {p['predictive']['statistic']:.2f} "
+                     f"({p['predictive']['best_model']}) | {fmt(pc)} | {fmt(pu)} |")  # fmt: skip
+    lines += ["", "Leave-one-vehicle-out (predictive): vehicle, group, ratio, worst of the others:", ""]
+    lines += [f"- {x['vehicle']} g{x['group']}: {x['statistic']:.2f} ({x['best_model']}), worst {x['worst']:.2f}"
+              for x in r["lovo_predictive"]]  # fmt: skip
+    return "\n".join(lines) + "\n"
+
+
+if __name__ == "__main__":
+    main()

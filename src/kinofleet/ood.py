@@ -1,0 +1,250 @@
+"""The out-of-distribution verdict: may the fleet be trusted for a new vehicle? (paper §III-C,
+docs/protocol.md §5; the predictive rule is beyond the paper, docs/decisions.md).
+
+Two rules, each giving a :class:`Verdict` (rule, statistic, threshold, verdict, evidence):
+
+- ``paper`` — the paper's latent test: out of distribution when no training centroid lies within
+  ``eps = mean + 2·std`` of the inter-centroid cosine distances (:mod:`kinofleet.neighbors`).
+  Statistic: the cosine distance to the nearest centroid. On our fleets ``eps`` lands at or above
+  2.0 (the largest cosine distance there is), so it never fires.
+- ``predictive`` (the default) — the fleet's own kinodynamics models (the knowledge base's one
+  model per vehicle) predict the new vehicle's few trajectories. For each fleet model ``i``,
+  ``r_i = L_i(new) / L_i(own)``: its rollout MSE (16 steps, the fleet's metric scales, without
+  ``dz``) on the new trajectories over the same on held-out trajectories of its own vehicle.
+  Statistic: ``r = min_i r_i`` — how much worse than at home the best-fitting fleet model does.
+  Threshold: calibrated on the training fleet by leave-one-vehicle-out — each training vehicle
+  ``j`` in turn plays the new vehicle (groups of :data:`GROUP` of its held-out trajectories,
+  scored by the other vehicles' models only), and ``tau = MARGIN · max_j r_j``: a new vehicle is
+  out of distribution when the fleet explains it clearly worse than it explains the least typical
+  of its own members.
+
+The calibration needs the fleet dataset once; it is cached beside the knowledge base
+(``KB_DIR/ood.json``, with the fleet fingerprint, written atomically).
+
+    >>> v = predictive_verdict(kb, lambda extended: new.first_transitions("new2", 3, extended))  # doctest: +SKIP
+    >>> v.out_of_distribution, v.statistic, v.threshold                                          # doctest: +SKIP
+"""
+
+from __future__ import annotations
+
+import contextlib
+import json
+from collections.abc import Callable, Sequence
+from dataclasses import asdict, dataclass
+from pathlib import Path
+
+import numpy as np
+
+from kinofleet.checkpoints import atomic_write_json
+from kinofleet.dataset import FleetDataset
+from kinofleet.dynamics import load_model
+from kinofleet.errors import KinofleetError
+from kinofleet.neighbors import NeighborResult
+from kinofleet.scoring import evaluate_model
+from kinofleet.transitions import Transitions
+
+RULES: tuple[str, ...] = ("predictive", "paper")
+DEFAULT_RULE = "predictive"
+MARGIN = 1.5  # tau = MARGIN x the worst leave-one-vehicle-out ratio (docs/decisions.md: measured)
+GROUP = 3  # trajectories per leave-one-out group: the few trajectories `adapt` uses by default
+MAX_GROUPS = 3  # groups per training vehicle (its first held-out trajectories)
+OWN_TRAJECTORIES = 9  # held-out trajectories of its own vehicle that give a model's home loss
+HORIZON, STRIDE = 16, 2
+CALIBRATION_FILE = "ood.json"
+CALIBRATION_FORMAT = "kinofleet-ood-calibration"
+CALIBRATION_VERSION = 1
+
+
+class OutOfDistributionError(KinofleetError):
+    """The new vehicle is out of distribution and ``force`` was not given (CLI exit code 2)."""
+
+
+@dataclass(frozen=True)
+class Verdict:
+    """One rule's verdict on one new vehicle, with its evidence (``neighbors --json``, model configs)."""
+
+    rule: str
+    statistic: float
+    threshold: float
+    out_of_distribution: bool
+    evidence: dict
+
+    def to_json(self) -> dict:
+        return asdict(self)
+
+    def describe(self) -> str:
+        """One line naming the evidence (the refusal message of ``adapt``)."""
+        e = self.evidence
+        if self.rule == "paper":
+            return (
+                f"paper rule: nearest training centroid {e['nearest']} at cosine distance {self.statistic:.4f}, "
+                f"threshold eps = {self.threshold:.4f}"
+            )
+        return (
+            f"predictive rule: the best-fitting fleet model ({e['best_model']}'s) predicts the "
+            f"{e['trajectories']} new trajectories {self.statistic:.2f}x worse than its own vehicle's held-out "
+            f"ones (rollout MSE {e['new_loss']:.4f} vs {e['own_loss']:.4f}); threshold {self.threshold:.2f}x "
+            f"({MARGIN:g} x the fleet's worst leave-one-vehicle-out ratio, {e['calibration_worst']:.2f}x, "
+            f"{e['calibration_worst_vehicle']})"
+        )
+
+
+def paper_verdict(result: NeighborResult) -> Verdict:
+    """The paper's rule from an identification (no centroid within ``eps``)."""
+    nearest = min(result.distances, key=result.distances.get)
+    return Verdict(
+        "paper", float(result.distances[nearest]), float(result.threshold), bool(result.out_of_distribution),
+        {"nearest": nearest, "mode": result.mode, "pca_dim": result.pca_dim},
+    )  # fmt: skip
+
+
+def rollout_loss(model, trajectories: Sequence[Transitions], scales: np.ndarray) -> float:
+    """The predictive rule's loss: 16-step rollout MSE without ``dz`` (flat-ground noise) on ``trajectories``."""
+    return evaluate_model(model, trajectories, scales, horizon=HORIZON, stride=STRIDE).rollout_mse_5d
+
+
+@dataclass(frozen=True)
+class Calibration:
+    """Leave-one-vehicle-out calibration of the predictive rule on a knowledge base's fleet."""
+
+    vehicles: list[str]
+    own_loss: dict[str, float]  # each fleet model on held-out trajectories of its own vehicle
+    lovo_ratio: dict[str, float]  # r_j: vehicle j as the new one, the others' models, worst group
+    lovo_best_model: dict[str, str]  # which other model fitted j best (in its worst group)
+    margin: float
+    group: int
+    fingerprint: str | None
+
+    @property
+    def worst_vehicle(self) -> str:
+        return max(self.lovo_ratio, key=self.lovo_ratio.get)
+
+    @property
+    def worst(self) -> float:
+        return self.lovo_ratio[self.worst_vehicle]
+
+    @property
+    def threshold(self) -> float:
+        return self.margin * self.worst
+
+    def to_json(self) -> dict:
+        return {"format": CALIBRATION_FORMAT, "format_version": CALIBRATION_VERSION, **asdict(self),
+                "worst": self.worst, "threshold": self.threshold}  # fmt: skip
+
+
+def _fleet_models(kb) -> dict[str, object]:
+    missing = [n for n in kb.fleet_vehicles if not (kb.model_dir(n) / "config.json").is_file()]
+    if missing:
+        raise KinofleetError(
+            f"{kb.model_dir(missing[0])}: missing; the predictive out-of-distribution rule needs the knowledge base's "
+            "kinodynamics models (rebuild it with build-kb, or use --ood-rule paper)"
+        )
+    return {n: load_model(kb.model_dir(n)) for n in kb.fleet_vehicles}
+
+
+def held_out(meta: dict, where: Path) -> list[int]:
+    """A fleet model's held-out trajectory indices (from its training record)."""
+    try:
+        idx = [int(i) for i in meta["data"]["val_trajectories"]]
+    except (KeyError, TypeError, ValueError):
+        raise KinofleetError(
+            f"{where / 'config.json'}: field 'data.val_trajectories' must list trajectory indices"
+        ) from None
+    if not idx:
+        raise KinofleetError(f"{where / 'config.json'}: field 'data.val_trajectories' is empty")
+    return idx
+
+
+def calibrate(kb, *, margin: float = MARGIN, group: int = GROUP, exclude: Sequence[str] = ()) -> Calibration:
+    """Leave-one-vehicle-out calibration (module docstring) over the fleet minus ``exclude``."""
+    fleet = FleetDataset.open(kb.fleet_path)
+    scales = kb.metric_scales
+    loaded = {n: mv for n, mv in _fleet_models(kb).items() if n not in exclude}
+    if len(loaded) < 2:
+        raise KinofleetError(f"{kb.root}: the predictive rule's calibration needs at least two fleet models")
+    extended = {n: m.config.extended for n, (m, _) in loaded.items()}
+    val = {n: held_out(meta, kb.model_dir(n)) for n, (_, meta) in loaded.items()}
+    trajs = {
+        (n, e): fleet.transitions(n, val[n][:OWN_TRAJECTORIES], extended=e)
+        for n in loaded
+        for e in {*extended.values()}
+    }
+    own = {n: rollout_loss(m, trajs[(n, extended[n])], scales) for n, (m, _) in loaded.items()}
+    ratio, best = {}, {}
+    for j in loaded:
+        n_groups = max(1, min(MAX_GROUPS, len(val[j]) // group))
+        worst_r, worst_i = -1.0, ""
+        for g in range(n_groups):
+            r = {
+                i: rollout_loss(m, trajs[(j, extended[i])][g * group : (g + 1) * group], scales) / own[i]
+                for i, (m, _) in loaded.items()
+                if i != j
+            }
+            i_best = min(r, key=r.get)
+            if r[i_best] > worst_r:
+                worst_r, worst_i = r[i_best], i_best
+        ratio[j], best[j] = float(worst_r), worst_i
+    return Calibration(list(loaded), own, ratio, best, margin, group, kb.manifest.get("fingerprint"))
+
+
+def calibration(kb) -> Calibration:
+    """The knowledge base's calibration: ``KB_DIR/ood.json`` when it matches the fleet, else computed and cached."""
+    path = Path(kb.root) / CALIBRATION_FILE
+    if path.is_file():
+        try:
+            d = json.loads(path.read_text())
+            if d.get("format") == CALIBRATION_FORMAT and d.get("format_version") == CALIBRATION_VERSION and \
+                    d.get("fingerprint") == kb.manifest.get("fingerprint") and d.get("margin") == MARGIN:  # fmt: skip
+                fields = ("vehicles", "own_loss", "lovo_ratio", "lovo_best_model", "margin", "group", "fingerprint")
+                return Calibration(**{k: d[k] for k in fields})
+        except (OSError, json.JSONDecodeError, KeyError, TypeError):
+            pass  # stale or broken: recompute below (the cache is derived data)
+    cal = calibrate(kb)
+    with contextlib.suppress(OSError):  # a read-only knowledge base: use it uncached
+        atomic_write_json(path, cal.to_json())
+    return cal
+
+
+def predictive_verdict(
+    kb, new_trajectories: Callable[[bool], Sequence[Transitions]], *, cal: Calibration | None = None
+) -> Verdict:
+    """The predictive rule on the new vehicle; ``new_trajectories(extended)`` gives its few trajectories."""
+    cal = cal or calibration(kb)
+    scales = kb.metric_scales
+    models = {n: mv for n, mv in _fleet_models(kb).items() if n in cal.own_loss}
+    by_kind: dict[bool, list[Transitions]] = {}
+    losses, ratios = {}, {}
+    for n, (m, _) in models.items():
+        e = m.config.extended
+        if e not in by_kind:
+            by_kind[e] = list(new_trajectories(e))
+        losses[n] = rollout_loss(m, by_kind[e], scales)
+        ratios[n] = losses[n] / cal.own_loss[n]
+    best = min(ratios, key=ratios.get)
+    stat = float(ratios[best])
+    evidence = {
+        "best_model": best,
+        "new_loss": float(losses[best]),
+        "own_loss": float(cal.own_loss[best]),
+        "trajectories": len(next(iter(by_kind.values()))),
+        "ratios": {n: float(r) for n, r in ratios.items()},
+        "calibration_worst": cal.worst,
+        "calibration_worst_vehicle": cal.worst_vehicle,
+        "calibration_ratios": cal.lovo_ratio,
+        "margin": cal.margin,
+        "loss": f"{HORIZON}-step rollout MSE without dz, stride {STRIDE}",
+    }
+    return Verdict("predictive", stat, float(cal.threshold), stat > cal.threshold, evidence)
+
+
+def judge(
+    kb, result: NeighborResult | None, rule: str, new_trajectories: Callable[[bool], Sequence[Transitions]]
+) -> Verdict:
+    """The verdict of ``rule`` (one of :data:`RULES`); ``result`` is the latent identification (paper rule)."""
+    if rule not in RULES:
+        raise KinofleetError(f"--ood-rule {rule!r}: expected one of {', '.join(RULES)}")
+    if rule == "paper":
+        if result is None:
+            raise KinofleetError("--ood-rule paper needs the mobility-neighbour identification (drop --no-mn)")
+        return paper_verdict(result)
+    return predictive_verdict(kb, new_trajectories)
