@@ -155,8 +155,29 @@ def held_out(meta: dict, where: Path) -> list[int]:
     return idx
 
 
-def calibrate(kb, *, margin: float = MARGIN, group: int = GROUP, exclude: Sequence[str] = ()) -> Calibration:
-    """Leave-one-vehicle-out calibration (module docstring) over the fleet minus ``exclude``."""
+def best_ratio(losses: dict[str, float], own: dict[str, float]) -> tuple[str, float]:
+    """``(i, r_i)`` minimising ``r_i = losses[i] / own[i]`` (first in order among equals): the best-fitting model."""
+    ratios = {i: losses[i] / own[i] for i in losses}
+    best = min(ratios, key=ratios.get)
+    return best, float(ratios[best])
+
+
+def leave_one_out(groups: dict[str, list[dict[str, float]]], own: dict[str, float]) -> dict[str, tuple[str, float]]:
+    """``{j: (i, r_j)}``: vehicle ``j`` as the new one, its worst group's best ratio over the *other* models.
+
+    ``groups[j][g][i]`` is model ``i``'s loss on group ``g`` of ``j``'s held-out trajectories; ``j``'s own
+    model is never used for ``j``.
+    """
+    out = {}
+    for j, gs in groups.items():
+        scored = [best_ratio({i: x for i, x in g.items() if i != j}, own) for g in gs]
+        out[j] = max(scored, key=lambda t: t[1])
+    return out
+
+
+def calibrate(kb, *, margin: float | None = None, group: int = GROUP, exclude: Sequence[str] = ()) -> Calibration:
+    """Leave-one-vehicle-out calibration (module docstring) over the fleet minus ``exclude`` (margin: :data:`MARGIN`)."""
+    margin = MARGIN if margin is None else margin
     fleet = FleetDataset.open(kb.fleet_path)
     scales = kb.metric_scales
     loaded = {n: mv for n, mv in _fleet_models(kb).items() if n not in exclude}
@@ -164,27 +185,23 @@ def calibrate(kb, *, margin: float = MARGIN, group: int = GROUP, exclude: Sequen
         raise KinofleetError(f"{kb.root}: the predictive rule's calibration needs at least two fleet models")
     extended = {n: m.config.extended for n, (m, _) in loaded.items()}
     val = {n: held_out(meta, kb.model_dir(n)) for n, (_, meta) in loaded.items()}
-    trajs = {
-        (n, e): fleet.transitions(n, val[n][:OWN_TRAJECTORIES], extended=e)
-        for n in loaded
-        for e in {*extended.values()}
-    }
+    kinds = set(extended.values())
+    trajs = {(n, e): fleet.transitions(n, val[n][:OWN_TRAJECTORIES], extended=e) for n in loaded for e in kinds}
     own = {n: rollout_loss(m, trajs[(n, extended[n])], scales) for n, (m, _) in loaded.items()}
-    ratio, best = {}, {}
-    for j in loaded:
-        n_groups = max(1, min(MAX_GROUPS, len(val[j]) // group))
-        worst_r, worst_i = -1.0, ""
-        for g in range(n_groups):
-            r = {
-                i: rollout_loss(m, trajs[(j, extended[i])][g * group : (g + 1) * group], scales) / own[i]
+    groups = {
+        j: [
+            {
+                i: rollout_loss(m, trajs[(j, extended[i])][g * group : (g + 1) * group], scales)
                 for i, (m, _) in loaded.items()
                 if i != j
-            }
-            i_best = min(r, key=r.get)
-            if r[i_best] > worst_r:
-                worst_r, worst_i = r[i_best], i_best
-        ratio[j], best[j] = float(worst_r), worst_i
-    return Calibration(list(loaded), own, ratio, best, margin, group, kb.manifest.get("fingerprint"))
+            }  # fmt: skip
+            for g in range(max(1, min(MAX_GROUPS, len(val[j]) // group)))
+        ]
+        for j in loaded
+    }
+    lovo = leave_one_out(groups, own)
+    return Calibration(list(loaded), own, {j: r for j, (_, r) in lovo.items()}, {j: i for j, (i, _) in lovo.items()},
+                       margin, group, kb.manifest.get("fingerprint"))  # fmt: skip
 
 
 def calibration(kb) -> Calibration:
@@ -213,15 +230,14 @@ def predictive_verdict(
     scales = kb.metric_scales
     models = {n: mv for n, mv in _fleet_models(kb).items() if n in cal.own_loss}
     by_kind: dict[bool, list[Transitions]] = {}
-    losses, ratios = {}, {}
+    losses = {}
     for n, (m, _) in models.items():
         e = m.config.extended
         if e not in by_kind:
             by_kind[e] = list(new_trajectories(e))
         losses[n] = rollout_loss(m, by_kind[e], scales)
-        ratios[n] = losses[n] / cal.own_loss[n]
-    best = min(ratios, key=ratios.get)
-    stat = float(ratios[best])
+    best, stat = best_ratio(losses, cal.own_loss)
+    ratios = {n: losses[n] / cal.own_loss[n] for n in losses}
     evidence = {
         "best_model": best,
         "new_loss": float(losses[best]),

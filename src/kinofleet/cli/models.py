@@ -174,6 +174,8 @@ def adapt(
     with user_errors():
         if method not in ("kinofleet", "paper"):
             raise KinofleetError(f"--method {method!r}: expected kinofleet or paper")
+        if ood_rule not in ood.RULES:
+            raise KinofleetError(f"--ood-rule {ood_rule!r}: expected one of {', '.join(ood.RULES)}")
         if method == "kinofleet":
             _adapt_kinofleet(kb_dir, new_dir, out, vehicle=vehicle, trajectories=trajectories, steps=steps,
                              batch=batch, force=force, ood_rule=ood_rule, pretrained=pretrained, seed=seed,

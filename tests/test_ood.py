@@ -1,0 +1,153 @@
+"""The out-of-distribution verdict (kinofleet.ood): the maths against hand-built tables, the
+calibration cache, and the verdict through `neighbors --json` and `adapt` (exit 2 unless --force)."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import pytest
+from typer.testing import CliRunner
+
+from conftest import assert_user_error, write_synthetic_fleet
+from kinofleet import knowledge_base as kbm
+from kinofleet import ood
+from kinofleet.cli import app
+from kinofleet.dataset import FleetDataset
+from kinofleet.errors import KinofleetError
+from kinofleet.neighbors import NeighborResult
+from kinofleet.vehicle import VehicleSpec
+
+runner = CliRunner()
+
+
+def _run(*args):
+    return runner.invoke(app, [str(a) for a in args])
+
+
+# --- the maths ---------------------------------------------------------------------------------
+def test_best_ratio_is_the_smallest_loss_relative_to_home():
+    own = {"a": 0.1, "b": 1.0, "c": 0.5}
+    # raw losses favour a (0.3), but relative to home b does best: 1.2 / 1.0 < 0.3 / 0.1
+    assert ood.best_ratio({"a": 0.3, "b": 1.2, "c": 1.5}, own) == ("b", pytest.approx(1.2))
+    assert ood.best_ratio({"a": 0.2, "b": 2.0}, own) == ("a", pytest.approx(2.0))  # ties: first in order
+
+
+def test_leave_one_out_never_scores_a_vehicle_with_its_own_model_and_takes_the_worst_group():
+    own = {"a": 1.0, "b": 2.0, "c": 4.0}
+    groups = {
+        # a's own model would fit it perfectly (0.0): it must be ignored
+        "a": [{"a": 0.0, "b": 4.0, "c": 4.0}, {"a": 0.0, "b": 6.0, "c": 20.0}],  # groups: min(2, 1) = 1; min(3, 5) = 3
+        "b": [{"a": 1.5, "b": 0.0, "c": 12.0}],  # 1.5
+        "c": [{"a": 9.0, "b": 2.0, "c": 0.0}],  # min(9, 1) = 1
+    }
+    got = ood.leave_one_out(groups, own)
+    assert got == {"a": ("b", pytest.approx(3.0)), "b": ("a", pytest.approx(1.5)), "c": ("b", pytest.approx(1.0))}
+    cal = ood.Calibration(list(own), own, {j: r for j, (_, r) in got.items()}, {j: i for j, (i, _) in got.items()},
+                          margin=1.5, group=3, fingerprint=None)  # fmt: skip
+    assert cal.worst_vehicle == "a" and cal.worst == pytest.approx(3.0) and cal.threshold == pytest.approx(4.5)
+
+
+def test_paper_verdict_reads_the_identification():
+    res = NeighborResult([], 0.3, 3, True, {"t1": 0.9, "t2": 0.4}, mode="conditional")
+    v = ood.paper_verdict(res)
+    assert (v.rule, v.statistic, v.threshold, v.out_of_distribution) == ("paper", 0.4, 0.3, True)
+    assert v.evidence["nearest"] == "t2" and "t2 at cosine distance 0.4000" in v.describe()
+    assert json.loads(json.dumps(v.to_json()))["evidence"]["nearest"] == "t2"
+
+
+def test_judge_names_an_unknown_rule():
+    with pytest.raises(KinofleetError, match="--ood-rule 'latent': expected one of predictive, paper"):
+        ood.judge(None, None, "latent", lambda e: [])
+
+
+# --- on a knowledge base -----------------------------------------------------------------------
+FLEET = (
+    VehicleSpec.create("light", [0.8, 0.85, 1.0]),
+    VehicleSpec.create("mid", [2.0, 0.75, 1.3]),
+    VehicleSpec.create("heavy", [3.5, 0.65, 1.5]),
+)
+
+
+@pytest.fixture(scope="module")
+def kb_dirs(tmp_path_factory) -> dict[str, Path]:
+    """Three synthetic vehicles x 6 trajectories, a barely trained encoder and models; two new vehicles."""
+    from kinofleet.fleet_models import train_fleet_models
+    from kinofleet.supervised import TrainConfig
+
+    root = tmp_path_factory.mktemp("ood")
+    write_synthetic_fleet(root / "fleet", FLEET, 6)
+    write_synthetic_fleet(root / "new", (VehicleSpec.create("newbie", [1.5, 0.8, 1.2]),), 3, seed=1)
+    cfg = TrainConfig(steps=40, batch_size=32, eval_every=20, val_fraction=0.34)
+    kbm.build_knowledge_base(
+        root / "fleet", root / "kb", profile="quick", max_iters=10, seed=0,
+        extra_stage=lambda ds, tmp: train_fleet_models(ds, tmp / "models", seed=0, config=cfg, workers=1),
+    )  # fmt: skip
+    return {"kb": root / "kb", "new": root / "new", "fleet": root / "fleet"}
+
+
+def test_calibration_is_cached_beside_the_kb_and_recomputed_when_stale(kb_dirs, tmp_path):
+    import shutil
+
+    kb_dir = tmp_path / "kb"
+    shutil.copytree(kb_dirs["kb"], kb_dir)
+    kb = kbm.KnowledgeBase.open(kb_dir)
+    cal = ood.calibration(kb)
+    cached = json.loads((kb_dir / ood.CALIBRATION_FILE).read_text())
+    assert cached["threshold"] == pytest.approx(cal.threshold) and cached["fingerprint"] == kb.manifest["fingerprint"]
+    assert set(cal.lovo_ratio) == {"light", "mid", "heavy"} and cal.threshold == pytest.approx(ood.MARGIN * cal.worst)
+    assert all(cal.lovo_best_model[j] != j for j in cal.lovo_ratio)
+    assert ood.calibration(kbm.KnowledgeBase.open(kb_dir)) == cal  # read back, same numbers
+    (kb_dir / ood.CALIBRATION_FILE).write_text(json.dumps({**cached, "fingerprint": "another fleet", "worst": 99}))
+    assert ood.calibration(kbm.KnowledgeBase.open(kb_dir)) == cal  # stale: recomputed, and identical (seeded)
+    kbm.KnowledgeBase.open(kb_dir)  # the cache is not part of the manifest: the KB still opens
+
+
+def test_predictive_verdict_of_a_training_vehicle_uses_every_model(kb_dirs):
+    kb = kbm.KnowledgeBase.open(kb_dirs["kb"])
+    fleet = FleetDataset.open(kb_dirs["fleet"])
+    v = ood.predictive_verdict(kb, lambda e: fleet.transitions("mid", [0, 1, 2], extended=e))
+    assert set(v.evidence["ratios"]) == {"light", "mid", "heavy"}
+    assert v.statistic == pytest.approx(min(v.evidence["ratios"].values()))
+    assert v.evidence["new_loss"] / v.evidence["own_loss"] == pytest.approx(v.statistic)
+    assert v.out_of_distribution == (v.statistic > v.threshold)
+
+
+@pytest.mark.parametrize("rule", ["predictive", "paper"])
+def test_neighbors_json_gives_the_rule_statistic_threshold_and_verdict(kb_dirs, rule):
+    r = _run("neighbors", kb_dirs["kb"], kb_dirs["new"], "--json", "--ood-rule", rule)
+    assert r.exit_code == 0, r.output
+    out = json.loads(r.stdout)
+    v = out["verdict"]
+    assert v["rule"] == rule and out["out_of_distribution"] == v["out_of_distribution"]
+    assert v["out_of_distribution"] == (v["statistic"] > v["threshold"])
+    if rule == "predictive":
+        assert {"best_model", "new_loss", "own_loss", "ratios", "calibration_ratios"} <= set(v["evidence"])
+    else:
+        assert v["threshold"] == out["threshold"] and v["statistic"] == min(out["distances"].values())
+
+
+def test_adapt_refuses_a_flagged_vehicle_in_one_line_and_force_records_the_evidence(kb_dirs, tmp_path, monkeypatch):
+    monkeypatch.setattr(ood, "MARGIN", 1e-9)  # every vehicle is now beyond the threshold
+    for method in ("kinofleet", "paper"):
+        r = _run("adapt", kb_dirs["kb"], kb_dirs["new"], "--out", tmp_path / "m", "--method", method,
+                 "--steps", 3, "--batch", 16, "--pretrained", tmp_path / "never-made")  # fmt: skip
+        assert_user_error(r, "newbie is out of distribution")
+        assert "predictive rule: the best-fitting fleet model" in r.stderr and "--force" in r.stderr
+        assert not (tmp_path / "m").exists() and not (tmp_path / "never-made").exists()
+    r = _run("adapt", kb_dirs["kb"], kb_dirs["new"], "--out", tmp_path / "m", "--method", "paper", "--steps", 3,
+             "--batch", 16, "--force")  # fmt: skip
+    assert r.exit_code == 0, r.output
+    meta = json.loads((tmp_path / "m" / "config.json").read_text())
+    assert meta["out_of_distribution"]["forced"] is True and meta["out_of_distribution"]["rule"] == "predictive"
+    assert meta["adaptation"]["forced_out_of_distribution"] is True
+
+
+def test_adapt_with_the_paper_rule_does_not_need_the_calibration(kb_dirs, tmp_path):
+    r = _run("adapt", kb_dirs["kb"], kb_dirs["new"], "--out", tmp_path / "m", "--method", "paper", "--steps", 3,
+             "--batch", 16, "--ood-rule", "paper")  # fmt: skip
+    assert r.exit_code == 0, r.output
+    v = json.loads((tmp_path / "m" / "config.json").read_text())["out_of_distribution"]
+    assert v["rule"] == "paper" and v["forced"] is False
+    r = _run("adapt", kb_dirs["kb"], kb_dirs["new"], "--out", tmp_path / "m2", "--ood-rule", "latent")
+    assert_user_error(r, "--ood-rule 'latent': expected one of predictive, paper")
