@@ -195,14 +195,14 @@ def test_adapt_refuses_an_out_of_distribution_vehicle_unless_forced(tiny_kb, new
         return nb.NeighborResult([], res.threshold, res.pca_dim, True, far, mode=res.mode, vehicle=res.vehicle)
 
     monkeypatch.setattr(nb, "identify", ood)
-    for method in ("paper", "kinofleet"):  # both methods refuse it in one line
-        r = _run(
-            "adapt", tiny_kb, new_dirs["new"], "--out", tmp_path / "m", "--steps", 5, "--batch", 16, "--method", method
-        )
+    for method in ("paper", "kinofleet"):  # both methods refuse it in one line under the paper's rule
+        r = _run("adapt", tiny_kb, new_dirs["new"], "--out", tmp_path / "m", "--steps", 5, "--batch", 16,
+                 "--method", method, "--ood-rule", "paper")  # fmt: skip
         assert_user_error(r, "is out of distribution")
+        assert "paper rule: nearest training centroid" in r.stderr
     assert "--force" in r.stderr and not (tmp_path / "m").exists()
     r = _run("adapt", tiny_kb, new_dirs["new"], "--out", tmp_path / "m", "--steps", 5, "--batch", 16, "--force",
-             "--method", "paper")  # fmt: skip
+             "--method", "paper", "--ood-rule", "paper")  # fmt: skip
     assert r.exit_code == 0, r.output
     a = json.loads((tmp_path / "m" / "config.json").read_text())["adaptation"]
     assert a["forced_out_of_distribution"] is True and a["neighbors"][0]["name"] == "light"  # the nearer one

@@ -209,7 +209,7 @@ def test_pretrain_and_adapt_new_vehicle_end_to_end(small_fleet_dir, tmp_path):
     new = FleetDataset.open(tmp_path / "new")
     cfg = MethodConfig(steps=3, batch_size=16, condition="auto")
     model, rec = adapt_new_vehicle(KnowledgeBase.open(tmp_path / "kb"), out, new, "newbie", seed=0, config=cfg,
-                                   force=True)  # fmt: skip
+                                   force=True, ood_rule="paper")  # fmt: skip (a KB without vehicle models)
     assert rec["adaptation"]["settings"]["condition"] == "configuration"
     assert rec["vehicle"]["configuration"] == [2.0, 0.75, 1.2] and rec["data"]["trajectories"] == [0, 1, 2]
     assert set(rec["metric_scales"]) == {"dx", "dy", "dz", "roll", "pitch", "dyaw"}
@@ -218,5 +218,5 @@ def test_pretrain_and_adapt_new_vehicle_end_to_end(small_fleet_dir, tmp_path):
     back, meta = load_plain_mlp(tmp_path / "adapted")
     assert torch.equal(back.condition, model.condition) and meta["vehicle"]["name"] == "newbie"
     latent_cfg = MethodConfig(steps=2, batch_size=16, condition="latent")
-    _, rec = adapt_new_vehicle(kb, out, new, "newbie", seed=0, config=latent_cfg, force=True)
+    _, rec = adapt_new_vehicle(kb, out, new, "newbie", seed=0, config=latent_cfg, force=True, ood_rule="paper")
     assert rec["adaptation"]["settings"]["condition"] == "latent" and len(rec["adaptation"]["condition"]) > 3

@@ -98,12 +98,14 @@ def test_out_of_distribution_verdict_end_to_end(corner_fleet, tmp_path):
     emb = [np.tile(5 * basis[i] - 5 * b0, (6, 1)) + rng.normal(0, 0.05, (6, 16)) for i in (1, 2, 3)]
     space = LatentSpace.fit(["light_grippy", "heavy_slippery", "light_slippery"], emb)
     bad = _with_latent(kb, tmp_path / "kb_ood", space)
-    r = runner.invoke(app, ["neighbors", str(bad), str(root / "new"), "--vehicle", "far_heavy", "--json"])
+    r = runner.invoke(
+        app, ["neighbors", str(bad), str(root / "new"), "--vehicle", "far_heavy", "--json", "--ood-rule", "paper"]
+    )
     assert r.exit_code == 0, r.output
     out = json.loads(r.stdout)
     assert out["out_of_distribution"] is True and out["neighbors"] == []
     assert min(out["distances"].values()) > out["threshold"]
-    r = runner.invoke(app, ["neighbors", str(bad), str(root / "new"), "--vehicle", "far_heavy"])
+    r = runner.invoke(app, ["neighbors", str(bad), str(root / "new"), "--vehicle", "far_heavy", "--ood-rule", "paper"])
     assert r.exit_code == 0 and "out of distribution" in r.stdout
 
 
@@ -180,14 +182,41 @@ def test_edited_knowledge_base_files_are_one_line_errors(corner_fleet, tmp_path,
 @pytest.mark.slow
 def test_neighbors_cli_json_and_plot(corner_fleet, tmp_path):
     root, kb = corner_fleet
-    r = runner.invoke(app, ["neighbors", str(kb.root), str(root / "new"), "--vehicle", "near_light_grippy", "--json"])
+    r = runner.invoke(
+        app,
+        [
+            "neighbors",
+            str(kb.root),
+            str(root / "new"),
+            "--vehicle",
+            "near_light_grippy",
+            "--json",
+            "--ood-rule",
+            "paper",
+        ],
+    )
     assert r.exit_code == 0, r.output
     out = json.loads(r.stdout)
     assert set(out) >= {"vehicle", "threshold", "neighbors", "out_of_distribution"}
     assert out["neighbors"][0]["name"] == "light_grippy"
     assert sum(n["weight"] for n in out["neighbors"]) == pytest.approx(1.0)
-    r = runner.invoke(app, ["neighbors", str(kb.root), str(root / "new"), "--vehicle", "far_heavy", "--unconditional"])
+    r = runner.invoke(
+        app,
+        [
+            "neighbors",
+            str(kb.root),
+            str(root / "new"),
+            "--vehicle",
+            "far_heavy",
+            "--unconditional",
+            "--ood-rule",
+            "paper",
+        ],
+    )
     assert r.exit_code == 0 and "unconditional encoder" in r.stdout and "threshold eps" in r.stdout
+    # this knowledge base has no vehicle models: the default (predictive) rule says what it needs, in one line
+    r = runner.invoke(app, ["neighbors", str(kb.root), str(root / "new"), "--vehicle", "far_heavy"])
+    assert_user_error(r, "or use --ood-rule paper")
     png = tmp_path / "latent.png"
     r = runner.invoke(
         app, ["plot-latent", str(kb.root), str(root / "new"), "--vehicle", "near_light_grippy", "--out", str(png)]
