@@ -214,7 +214,7 @@ def test_neighbors_cli_json_and_plot(corner_fleet, tmp_path):
         ],
     )
     assert r.exit_code == 0 and "unconditional encoder" in r.stdout and "threshold eps" in r.stdout
-    # this knowledge base has no vehicle models: the default (predictive) rule says what it needs, in one line
+    # this knowledge base has no vehicle models: the default (calibrated) rule says what it needs, in one line
     r = runner.invoke(app, ["neighbors", str(kb.root), str(root / "new"), "--vehicle", "far_heavy"])
     assert_user_error(r, "or use --ood-rule paper")
     png = tmp_path / "latent.png"

@@ -44,8 +44,12 @@ def test_leave_one_out_never_scores_a_vehicle_with_its_own_model_and_takes_the_w
     got = ood.leave_one_out(groups, own)
     assert got == {"a": ("b", pytest.approx(3.0)), "b": ("a", pytest.approx(1.5)), "c": ("b", pytest.approx(1.0))}
     cal = ood.Calibration(list(own), own, {j: r for j, (_, r) in got.items()}, {j: i for j, (i, _) in got.items()},
-                          margin=1.5, group=3, fingerprint=None)  # fmt: skip
+                          configurations={}, lovo_config_excess={"a": 0.2, "b": 0.0, "c": 0.01}, margin=1.5, group=3,
+                          fingerprint=None)  # fmt: skip
     assert cal.worst_vehicle == "a" and cal.worst == pytest.approx(3.0) and cal.threshold == pytest.approx(4.5)
+    assert cal.config_threshold == pytest.approx(0.3)  # 1.5 x the largest excess
+    small = ood.Calibration([], {}, {}, {}, {}, {"a": 0.01}, 1.5, 3, None)
+    assert small.config_threshold == ood.MIN_CONFIG_EXCESS  # never below the floor
 
 
 def test_paper_verdict_reads_the_identification():
@@ -57,7 +61,7 @@ def test_paper_verdict_reads_the_identification():
 
 
 def test_judge_names_an_unknown_rule():
-    with pytest.raises(KinofleetError, match="--ood-rule 'latent': expected one of predictive, paper"):
+    with pytest.raises(KinofleetError, match="--ood-rule 'latent': expected one of calibrated, paper"):
         ood.judge(None, None, "latent", lambda e: [])
 
 
@@ -103,17 +107,33 @@ def test_calibration_is_cached_beside_the_kb_and_recomputed_when_stale(kb_dirs, 
     kbm.KnowledgeBase.open(kb_dir)  # the cache is not part of the manifest: the KB still opens
 
 
-def test_predictive_verdict_of_a_training_vehicle_uses_every_model(kb_dirs):
+def test_calibrated_verdict_of_a_training_vehicle_uses_every_model_and_its_configuration(kb_dirs):
     kb = kbm.KnowledgeBase.open(kb_dirs["kb"])
     fleet = FleetDataset.open(kb_dirs["fleet"])
-    v = ood.predictive_verdict(kb, lambda e: fleet.transitions("mid", [0, 1, 2], extended=e))
-    assert set(v.evidence["ratios"]) == {"light", "mid", "heavy"}
-    assert v.statistic == pytest.approx(min(v.evidence["ratios"].values()))
-    assert v.evidence["new_loss"] / v.evidence["own_loss"] == pytest.approx(v.statistic)
-    assert v.out_of_distribution == (v.statistic > v.threshold)
+    v = ood.calibrated_verdict(kb, lambda e: fleet.transitions("mid", [0, 1, 2], extended=e), [2.0, 0.75, 1.3])
+    p, c = v.evidence["prediction"], v.evidence["configuration"]
+    assert set(p["ratios"]) == {"light", "mid", "heavy"}
+    assert p["statistic"] == pytest.approx(min(p["ratios"].values()))
+    assert p["new_loss"] / p["own_loss"] == pytest.approx(p["statistic"])
+    assert c["statistic"] == 0.0  # mid's configuration lies inside the fleet's range
+    assert v.statistic == pytest.approx(max(p["statistic"] / p["threshold"], 0.0)) and v.threshold == 1.0
+    assert v.out_of_distribution == (v.statistic > 1.0)
+    # an unknown configuration: only the prediction test
+    v = ood.calibrated_verdict(kb, lambda e: fleet.transitions("mid", [0, 1, 2], extended=e), None)
+    assert v.evidence["configuration"] is None and "configuration unknown: not checked" in v.describe()
 
 
-@pytest.mark.parametrize("rule", ["predictive", "paper"])
+def test_configuration_excess_in_units_of_each_parameters_range():
+    fleet = [[1.0, 0.7, 1.0], [3.0, 0.8, 1.5]]
+    assert ood.configuration_excess([2.0, 0.75, 1.2], fleet) == ("alpha_m", 0.0)  # inside: 0
+    # alpha_m 7 is 4 beyond 3.0 over a range of width 3.5; mu_f 0.6 is 0.1 below 0.7 over 0.3
+    assert ood.configuration_excess([7.0, 0.6, 1.2], fleet) == ("alpha_m", pytest.approx(4 / 3.5))
+    assert ood.configuration_excess([2.0, 0.6, 1.2], fleet) == ("mu_f", pytest.approx(0.1 / 0.3))
+    lovo = ood.configuration_lovo({"a": [1.0, 0.7, 1.0], "b": [3.0, 0.8, 1.5], "c": [2.0, 0.75, 1.2], "d": None})
+    assert lovo == {"a": pytest.approx(1 / 3.5), "b": pytest.approx(1 / 3.5), "c": 0.0}
+
+
+@pytest.mark.parametrize("rule", ["calibrated", "paper"])
 def test_neighbors_json_gives_the_rule_statistic_threshold_and_verdict(kb_dirs, rule):
     r = _run("neighbors", kb_dirs["kb"], kb_dirs["new"], "--json", "--ood-rule", rule)
     assert r.exit_code == 0, r.output
@@ -121,8 +141,11 @@ def test_neighbors_json_gives_the_rule_statistic_threshold_and_verdict(kb_dirs, 
     v = out["verdict"]
     assert v["rule"] == rule and out["out_of_distribution"] == v["out_of_distribution"]
     assert v["out_of_distribution"] == (v["statistic"] > v["threshold"])
-    if rule == "predictive":
-        assert {"best_model", "new_loss", "own_loss", "ratios", "calibration_ratios"} <= set(v["evidence"])
+    if rule == "calibrated":
+        assert {"best_model", "new_loss", "own_loss", "ratios", "calibration_ratios"} <= set(
+            v["evidence"]["prediction"]
+        )
+        assert v["evidence"]["configuration"]["parameter"] in ("alpha_m", "mu_f", "alpha_s")
     else:
         assert v["threshold"] == out["threshold"] and v["statistic"] == min(out["distances"].values())
 
@@ -133,13 +156,14 @@ def test_adapt_refuses_a_flagged_vehicle_in_one_line_and_force_records_the_evide
         r = _run("adapt", kb_dirs["kb"], kb_dirs["new"], "--out", tmp_path / "m", "--method", method,
                  "--steps", 3, "--batch", 16, "--pretrained", tmp_path / "never-made")  # fmt: skip
         assert_user_error(r, "newbie is out of distribution")
-        assert "predictive rule: the best-fitting fleet model" in r.stderr and "--force" in r.stderr
+        assert "calibrated rule: prediction over threshold: the best-fitting fleet model" in r.stderr
+        assert "--force" in r.stderr
         assert not (tmp_path / "m").exists() and not (tmp_path / "never-made").exists()
     r = _run("adapt", kb_dirs["kb"], kb_dirs["new"], "--out", tmp_path / "m", "--method", "paper", "--steps", 3,
              "--batch", 16, "--force")  # fmt: skip
     assert r.exit_code == 0, r.output
     meta = json.loads((tmp_path / "m" / "config.json").read_text())
-    assert meta["out_of_distribution"]["forced"] is True and meta["out_of_distribution"]["rule"] == "predictive"
+    assert meta["out_of_distribution"]["forced"] is True and meta["out_of_distribution"]["rule"] == "calibrated"
     assert meta["adaptation"]["forced_out_of_distribution"] is True
 
 
@@ -150,4 +174,4 @@ def test_adapt_with_the_paper_rule_does_not_need_the_calibration(kb_dirs, tmp_pa
     v = json.loads((tmp_path / "m" / "config.json").read_text())["out_of_distribution"]
     assert v["rule"] == "paper" and v["forced"] is False
     r = _run("adapt", kb_dirs["kb"], kb_dirs["new"], "--out", tmp_path / "m2", "--ood-rule", "latent")
-    assert_user_error(r, "--ood-rule 'latent': expected one of predictive, paper")
+    assert_user_error(r, "--ood-rule 'latent': expected one of calibrated, paper")

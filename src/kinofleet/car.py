@@ -6,7 +6,7 @@ training vehicle; the new vehicle supplies a few trajectories (and its configura
 
 1. mobility neighbours from the encoder (docs/protocol.md §5) — or, for the w/o-MN ablation, every fleet
    vehicle with uniform weights; a vehicle the out-of-distribution rule (:mod:`kinofleet.ood`:
-   the calibrated ``predictive`` rule by default, the paper's latent test with ``ood_rule="paper"``)
+   the ``calibrated`` rule by default, the paper's latent test with ``ood_rule="paper"``)
    flags is refused unless ``force``; where no centroid lies within the paper's ``eps``, every
    training vehicle is weighted ``1/d^2`` and the top ones kept up to cumulative 0.9;
 2. the warm start from the highest-weight neighbour's model (docs/protocol.md §7), whose state kind the
@@ -107,7 +107,7 @@ def choose_neighbors(
                 )
             return new_trajectories
 
-    verdict = ood.judge(kb, result, ood_rule, new_trajectories_of)
+    verdict = ood.judge(kb, result, ood_rule, new_trajectories_of, None if unconditional else configuration)
     if verdict.out_of_distribution and not force:
         raise ood.OutOfDistributionError(
             f"{vehicle or 'the new vehicle'} is out of distribution for the fleet of {kb.root} ({verdict.describe()}); "

@@ -1,5 +1,5 @@
 """The out-of-distribution verdict: may the fleet be trusted for a new vehicle? (paper §III-C,
-docs/protocol.md §5; the predictive rule is beyond the paper, docs/decisions.md).
+docs/protocol.md §5; the calibrated rule is beyond the paper, docs/decisions.md).
 
 Two rules, each giving a :class:`Verdict` (rule, statistic, threshold, verdict, evidence):
 
@@ -7,21 +7,25 @@ Two rules, each giving a :class:`Verdict` (rule, statistic, threshold, verdict, 
   ``eps = mean + 2·std`` of the inter-centroid cosine distances (:mod:`kinofleet.neighbors`).
   Statistic: the cosine distance to the nearest centroid. On our fleets ``eps`` lands at or above
   2.0 (the largest cosine distance there is), so it never fires.
-- ``predictive`` (the default) — the fleet's own kinodynamics models (the knowledge base's one
-  model per vehicle) predict the new vehicle's few trajectories. For each fleet model ``i``,
-  ``r_i = L_i(new) / L_i(own)``: its rollout MSE (16 steps, the fleet's metric scales, without
-  ``dz``) on the new trajectories over the same on held-out trajectories of its own vehicle.
-  Statistic: ``r = min_i r_i`` — how much worse than at home the best-fitting fleet model does.
-  Threshold: calibrated on the training fleet by leave-one-vehicle-out — each training vehicle
-  ``j`` in turn plays the new vehicle (groups of :data:`GROUP` of its held-out trajectories,
-  scored by the other vehicles' models only), and ``tau = MARGIN · max_j r_j``: a new vehicle is
-  out of distribution when the fleet explains it clearly worse than it explains the least typical
-  of its own members.
+- ``calibrated`` (the default) — two tests, each calibrated on the training fleet by
+  leave-one-vehicle-out (each training vehicle ``j`` in turn plays the new vehicle against the
+  rest) with the threshold ``MARGIN ×`` the largest value any training vehicle reaches; the
+  vehicle is out of distribution when either test exceeds its threshold:
+
+  1. *prediction* — the fleet's own kinodynamics models (the knowledge base's one model per
+     vehicle) predict the new vehicle's few trajectories. For each fleet model ``i``,
+     ``r_i = L_i(new) / L_i(own)``: its rollout MSE (16 steps, the fleet's metric scales, without
+     ``dz``) on the new trajectories over the same on held-out trajectories of its own vehicle.
+     Statistic: ``r = min_i r_i``, how much worse than at home the best-fitting fleet model does
+     (for ``j``: groups of :data:`GROUP` of its held-out trajectories, the other models only);
+  2. *configuration* (only when the new vehicle's configuration is known) — how far it lies
+     beyond the range of the training vehicles' configurations, per parameter in units of the
+     encoder's range for it (``CONFIG_RANGES``), the largest over parameters (0 inside the range).
 
 The calibration needs the fleet dataset once; it is cached beside the knowledge base
 (``KB_DIR/ood.json``, with the fleet fingerprint, written atomically).
 
-    >>> v = predictive_verdict(kb, lambda extended: new.first_transitions("new2", 3, extended))  # doctest: +SKIP
+    >>> v = calibrated_verdict(kb, lambda extended: new.first_transitions("new2", 3, extended))  # doctest: +SKIP
     >>> v.out_of_distribution, v.statistic, v.threshold                                          # doctest: +SKIP
 """
 
@@ -42,17 +46,19 @@ from kinofleet.errors import KinofleetError
 from kinofleet.neighbors import NeighborResult
 from kinofleet.scoring import evaluate_model
 from kinofleet.transitions import Transitions
+from kinofleet.vehicle import CONFIG_FIELDS, CONFIG_RANGES
 
-RULES: tuple[str, ...] = ("predictive", "paper")
-DEFAULT_RULE = "predictive"
-MARGIN = 1.5  # tau = MARGIN x the worst leave-one-vehicle-out ratio (docs/decisions.md: measured)
+RULES: tuple[str, ...] = ("calibrated", "paper")
+DEFAULT_RULE = "calibrated"
+MARGIN = 1.5  # threshold = MARGIN x the worst leave-one-vehicle-out value (docs/decisions.md: measured)
+MIN_CONFIG_EXCESS = 0.05  # floor of the configuration threshold (5 % of a parameter's range)
 GROUP = 3  # trajectories per leave-one-out group: the few trajectories `adapt` uses by default
 MAX_GROUPS = 3  # groups per training vehicle (its first held-out trajectories)
 OWN_TRAJECTORIES = 9  # held-out trajectories of its own vehicle that give a model's home loss
 HORIZON, STRIDE = 16, 2
 CALIBRATION_FILE = "ood.json"
 CALIBRATION_FORMAT = "kinofleet-ood-calibration"
-CALIBRATION_VERSION = 1
+CALIBRATION_VERSION = 2
 
 
 class OutOfDistributionError(KinofleetError):
@@ -80,13 +86,24 @@ class Verdict:
                 f"paper rule: nearest training centroid {e['nearest']} at cosine distance {self.statistic:.4f}, "
                 f"threshold eps = {self.threshold:.4f}"
             )
-        return (
-            f"predictive rule: the best-fitting fleet model ({e['best_model']}'s) predicts the "
-            f"{e['trajectories']} new trajectories {self.statistic:.2f}x worse than its own vehicle's held-out "
-            f"ones (rollout MSE {e['new_loss']:.4f} vs {e['own_loss']:.4f}); threshold {self.threshold:.2f}x "
-            f"({MARGIN:g} x the fleet's worst leave-one-vehicle-out ratio, {e['calibration_worst']:.2f}x, "
-            f"{e['calibration_worst_vehicle']})"
-        )
+        parts = []
+        for name, c in (("prediction", e["prediction"]), ("configuration", e.get("configuration"))):
+            if c is None:
+                parts.append("configuration unknown: not checked")
+                continue
+            flag = "over" if c["statistic"] > c["threshold"] else "within"
+            if name == "prediction":
+                parts.append(
+                    f"prediction {flag} threshold: the best-fitting fleet model ({c['best_model']}'s) predicts the "
+                    f"{c['trajectories']} new trajectories {c['statistic']:.2f}x worse than its own vehicle's held-out "
+                    f"ones (rollout MSE {c['new_loss']:.4f} vs {c['own_loss']:.4f}; threshold {c['threshold']:.2f}x)"
+                )
+            else:
+                parts.append(
+                    f"configuration {flag} threshold: {c['parameter']} = {c['value']:g} lies {100 * c['statistic']:.0f} % "
+                    f"of its range beyond the fleet's (threshold {100 * c['threshold']:.0f} %)"
+                )
+        return "calibrated rule: " + "; ".join(parts)
 
 
 def paper_verdict(result: NeighborResult) -> Verdict:
@@ -99,18 +116,20 @@ def paper_verdict(result: NeighborResult) -> Verdict:
 
 
 def rollout_loss(model, trajectories: Sequence[Transitions], scales: np.ndarray) -> float:
-    """The predictive rule's loss: 16-step rollout MSE without ``dz`` (flat-ground noise) on ``trajectories``."""
+    """The prediction test's loss: 16-step rollout MSE without ``dz`` (flat-ground noise) on ``trajectories``."""
     return evaluate_model(model, trajectories, scales, horizon=HORIZON, stride=STRIDE).rollout_mse_5d
 
 
 @dataclass(frozen=True)
 class Calibration:
-    """Leave-one-vehicle-out calibration of the predictive rule on a knowledge base's fleet."""
+    """Leave-one-vehicle-out calibration of the calibrated rule on a knowledge base's fleet."""
 
     vehicles: list[str]
     own_loss: dict[str, float]  # each fleet model on held-out trajectories of its own vehicle
     lovo_ratio: dict[str, float]  # r_j: vehicle j as the new one, the others' models, worst group
     lovo_best_model: dict[str, str]  # which other model fitted j best (in its worst group)
+    configurations: dict[str, list[float] | None]  # the training vehicles' (None: unknown)
+    lovo_config_excess: dict[str, float]  # j's configuration beyond the others' range (configured vehicles)
     margin: float
     group: int
     fingerprint: str | None
@@ -127,16 +146,23 @@ class Calibration:
     def threshold(self) -> float:
         return self.margin * self.worst
 
+    @property
+    def config_threshold(self) -> float | None:
+        """Threshold of the configuration test (None: fewer than two configured training vehicles)."""
+        if not self.lovo_config_excess:
+            return None
+        return max(MIN_CONFIG_EXCESS, self.margin * max(self.lovo_config_excess.values()))
+
     def to_json(self) -> dict:
         return {"format": CALIBRATION_FORMAT, "format_version": CALIBRATION_VERSION, **asdict(self),
-                "worst": self.worst, "threshold": self.threshold}  # fmt: skip
+                "worst": self.worst, "threshold": self.threshold, "config_threshold": self.config_threshold}  # fmt: skip
 
 
 def _fleet_models(kb) -> dict[str, object]:
     missing = [n for n in kb.fleet_vehicles if not (kb.model_dir(n) / "config.json").is_file()]
     if missing:
         raise KinofleetError(
-            f"{kb.model_dir(missing[0])}: missing; the predictive out-of-distribution rule needs the knowledge base's "
+            f"{kb.model_dir(missing[0])}: missing; the calibrated out-of-distribution rule needs the knowledge base's "
             "kinodynamics models (rebuild it with build-kb, or use --ood-rule paper)"
         )
     return {n: load_model(kb.model_dir(n)) for n in kb.fleet_vehicles}
@@ -175,6 +201,25 @@ def leave_one_out(groups: dict[str, list[dict[str, float]]], own: dict[str, floa
     return out
 
 
+def configuration_excess(config: Sequence[float], others: Sequence[Sequence[float]]) -> tuple[str, float]:
+    """``(parameter, amount)``: how far ``config`` lies beyond the range of ``others`` (each parameter
+    in units of its ``CONFIG_RANGES`` width; 0 inside), the largest over parameters."""
+    lo, hi = np.min(np.asarray(others, float), axis=0), np.max(np.asarray(others, float), axis=0)
+    width = np.array([b - a for a, b in CONFIG_RANGES.values()])
+    c = np.asarray(config, float)
+    excess = np.maximum(0.0, np.maximum(lo - c, c - hi)) / width  # (3,)
+    k = int(np.argmax(excess))
+    return CONFIG_FIELDS[k], float(excess[k])
+
+
+def configuration_lovo(configs: dict[str, Sequence[float] | None]) -> dict[str, float]:
+    """Each configured training vehicle's :func:`configuration_excess` against the other configured ones."""
+    known = {n: c for n, c in configs.items() if c is not None}
+    if len(known) < 2:
+        return {}
+    return {j: configuration_excess(c, [o for i, o in known.items() if i != j])[1] for j, c in known.items()}
+
+
 def calibrate(kb, *, margin: float | None = None, group: int = GROUP, exclude: Sequence[str] = ()) -> Calibration:
     """Leave-one-vehicle-out calibration (module docstring) over the fleet minus ``exclude`` (margin: :data:`MARGIN`)."""
     margin = MARGIN if margin is None else margin
@@ -182,7 +227,7 @@ def calibrate(kb, *, margin: float | None = None, group: int = GROUP, exclude: S
     scales = kb.metric_scales
     loaded = {n: mv for n, mv in _fleet_models(kb).items() if n not in exclude}
     if len(loaded) < 2:
-        raise KinofleetError(f"{kb.root}: the predictive rule's calibration needs at least two fleet models")
+        raise KinofleetError(f"{kb.root}: the calibrated rule's calibration needs at least two fleet models")
     extended = {n: m.config.extended for n, (m, _) in loaded.items()}
     val = {n: held_out(meta, kb.model_dir(n)) for n, (_, meta) in loaded.items()}
     kinds = set(extended.values())
@@ -200,8 +245,9 @@ def calibrate(kb, *, margin: float | None = None, group: int = GROUP, exclude: S
         for j in loaded
     }
     lovo = leave_one_out(groups, own)
+    configs = {n: (None if (c := kb.vehicle_configuration(n)) is None else list(c)) for n in loaded}
     return Calibration(list(loaded), own, {j: r for j, (_, r) in lovo.items()}, {j: i for j, (i, _) in lovo.items()},
-                       margin, group, kb.manifest.get("fingerprint"))  # fmt: skip
+                       configs, configuration_lovo(configs), margin, group, kb.manifest.get("fingerprint"))  # fmt: skip
 
 
 def calibration(kb) -> Calibration:
@@ -212,7 +258,8 @@ def calibration(kb) -> Calibration:
             d = json.loads(path.read_text())
             if d.get("format") == CALIBRATION_FORMAT and d.get("format_version") == CALIBRATION_VERSION and \
                     d.get("fingerprint") == kb.manifest.get("fingerprint") and d.get("margin") == MARGIN:  # fmt: skip
-                fields = ("vehicles", "own_loss", "lovo_ratio", "lovo_best_model", "margin", "group", "fingerprint")
+                fields = ("vehicles", "own_loss", "lovo_ratio", "lovo_best_model", "configurations",
+                          "lovo_config_excess", "margin", "group", "fingerprint")  # fmt: skip
                 return Calibration(**{k: d[k] for k in fields})
         except (OSError, json.JSONDecodeError, KeyError, TypeError):
             pass  # stale or broken: recompute below (the cache is derived data)
@@ -222,10 +269,16 @@ def calibration(kb) -> Calibration:
     return cal
 
 
-def predictive_verdict(
-    kb, new_trajectories: Callable[[bool], Sequence[Transitions]], *, cal: Calibration | None = None
+def calibrated_verdict(
+    kb,
+    new_trajectories: Callable[[bool], Sequence[Transitions]],
+    configuration: Sequence[float] | None = None,
+    *,
+    cal: Calibration | None = None,
 ) -> Verdict:
-    """The predictive rule on the new vehicle; ``new_trajectories(extended)`` gives its few trajectories."""
+    """The calibrated rule on the new vehicle: ``new_trajectories(extended)`` gives its few trajectories,
+    ``configuration`` its configuration when known. ``statistic`` is the larger of the two tests'
+    statistic/threshold ratios (threshold 1)."""
     cal = cal or calibration(kb)
     scales = kb.metric_scales
     models = {n: mv for n, mv in _fleet_models(kb).items() if n in cal.own_loss}
@@ -237,24 +290,42 @@ def predictive_verdict(
             by_kind[e] = list(new_trajectories(e))
         losses[n] = rollout_loss(m, by_kind[e], scales)
     best, stat = best_ratio(losses, cal.own_loss)
-    ratios = {n: losses[n] / cal.own_loss[n] for n in losses}
-    evidence = {
+    prediction = {
+        "statistic": stat,
+        "threshold": float(cal.threshold),
         "best_model": best,
         "new_loss": float(losses[best]),
         "own_loss": float(cal.own_loss[best]),
         "trajectories": len(next(iter(by_kind.values()))),
-        "ratios": {n: float(r) for n, r in ratios.items()},
+        "ratios": {n: float(losses[n] / cal.own_loss[n]) for n in losses},
         "calibration_worst": cal.worst,
         "calibration_worst_vehicle": cal.worst_vehicle,
         "calibration_ratios": cal.lovo_ratio,
-        "margin": cal.margin,
         "loss": f"{HORIZON}-step rollout MSE without dz, stride {STRIDE}",
     }
-    return Verdict("predictive", stat, float(cal.threshold), stat > cal.threshold, evidence)
+    configuration_test = None
+    known = [c for c in cal.configurations.values() if c is not None]
+    if configuration is not None and cal.config_threshold is not None:
+        param, excess = configuration_excess(configuration, known)
+        configuration_test = {
+            "statistic": excess,
+            "threshold": cal.config_threshold,
+            "parameter": param,
+            "value": float(configuration[CONFIG_FIELDS.index(param)]),
+            "calibration_excess": cal.lovo_config_excess,
+        }
+    tests = [t for t in (prediction, configuration_test) if t is not None]
+    score = max(t["statistic"] / t["threshold"] for t in tests)
+    evidence = {"prediction": prediction, "configuration": configuration_test, "margin": cal.margin}
+    return Verdict("calibrated", float(score), 1.0, score > 1.0, evidence)
 
 
 def judge(
-    kb, result: NeighborResult | None, rule: str, new_trajectories: Callable[[bool], Sequence[Transitions]]
+    kb,
+    result: NeighborResult | None,
+    rule: str,
+    new_trajectories: Callable[[bool], Sequence[Transitions]],
+    configuration: Sequence[float] | None = None,
 ) -> Verdict:
     """The verdict of ``rule`` (one of :data:`RULES`); ``result`` is the latent identification (paper rule)."""
     if rule not in RULES:
@@ -263,4 +334,4 @@ def judge(
         if result is None:
             raise KinofleetError("--ood-rule paper needs the mobility-neighbour identification (drop --no-mn)")
         return paper_verdict(result)
-    return predictive_verdict(kb, new_trajectories)
+    return calibrated_verdict(kb, new_trajectories, configuration)

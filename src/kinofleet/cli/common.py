@@ -90,8 +90,9 @@ def fmt_config(c) -> str:
 
 
 OOD_RULE_HELP = (
-    "Out-of-distribution rule: predictive (default; the fleet's models must predict the new trajectories about "
-    "as well as their own vehicles', calibrated leave-one-vehicle-out) or paper (the paper's latent-distance test)."
+    "Out-of-distribution rule: calibrated (default; the fleet's models must predict the new trajectories, and a "
+    "known configuration must lie near the fleet's, each calibrated leave-one-vehicle-out) or paper (the paper's "
+    "latent-distance test)."
 )
 STATE_HELP = "State kind: paper (roll, pitch, yaw rate, v) or extended (adds lateral velocity, docs/protocol.md §3)."
 

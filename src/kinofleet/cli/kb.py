@@ -131,7 +131,8 @@ def neighbors(
         entry = ds.resolve_vehicle(vehicle)
         trans = ds.first_transitions(entry.name, trajectories)
         res = identify(kb, trans, entry.spec.configuration, unconditional, vehicle=entry.name)
-        verdict = ood.judge(kb, res, ood_rule, lambda e: ds.first_transitions(entry.name, trajectories, e))
+        config = None if unconditional else entry.spec.configuration
+        verdict = ood.judge(kb, res, ood_rule, lambda e: ds.first_transitions(entry.name, trajectories, e), config)
         for w in res.warnings:
             err_console.print(f"[yellow]warning:[/] {w}", highlight=False)
         if as_json:
