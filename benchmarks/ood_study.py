@@ -2,11 +2,12 @@
 
 Given a knowledge base (with its fleet models), the harness measures both rules of
 :mod:`kinofleet.ood` — the paper's latent rule (conditional and unconditional encoder) and the
-predictive rule — on:
+calibrated rule (its prediction test at several margins, its configuration test, and the two
+together, with the configuration known or unknown) — on:
 
 - **in distribution**: leave-one-vehicle-out on the training fleet (each training vehicle in turn
   plays the new vehicle with groups of 3 of its held-out trajectories; the paper rule refits the
-  latent space without it, the predictive rule recalibrates without it and uses only the other
+  latent space without it, the calibrated rule recalibrates without it and uses only the other
   vehicles' models — the encoder itself is not retrained), and ``--in-box`` vehicles drawn
   uniformly inside the configuration box;
 - **out of distribution**: ``--far`` vehicles with every parameter far outside the box
@@ -14,7 +15,7 @@ predictive rule — on:
   parameter far out, the others nominal), and vehicles of another geometry (wheelbase, wheel
   radius, track changed through the MJCF builder's geometry; nominal configuration).
 
-Each probe vehicle drives ``--trajectories`` fresh trajectories (seeded). The predictive
+Each probe vehicle drives ``--trajectories`` fresh trajectories (seeded). The prediction
 statistic is reported with the threshold at several margins, so the margin is chosen by the
 measured rates. Writes ``OUT/results.json`` and ``OUT/results.md``.
 
@@ -82,19 +83,28 @@ def drive(p: dict, n: int, seed: int, duration: float) -> list[np.ndarray] | str
         return str(e)
 
 
-def predictive_lovo(kb, fleet: FleetDataset, group: int) -> list[dict]:
-    """Per training vehicle j and group: the statistic over the others' models, and the threshold without j."""
+def calibrated_lovo(kb, fleet: FleetDataset, group: int) -> list[dict]:
+    """Per training vehicle j and group: both tests' statistics with the calibration made without j."""
     rows = []
     for j in kb.fleet_vehicles:
         cal = ood.calibrate(kb, exclude=[j])
         _, meta = load_model(kb.model_dir(j))
         val = ood.held_out(meta, kb.model_dir(j))
+        config = kb.vehicle_configuration(j)
         for g in range(max(1, min(ood.MAX_GROUPS, len(val) // group))):
             idx = val[g * group : (g + 1) * group]
-            v = ood.predictive_verdict(kb, lambda e, idx=idx, j=j: fleet.transitions(j, idx, extended=e), cal=cal)
-            rows.append({"vehicle": j, "group": g, "statistic": v.statistic, "worst": cal.worst,
-                         "best_model": v.evidence["best_model"]})  # fmt: skip
+            v = ood.calibrated_verdict(kb, lambda e, idx=idx, j=j: fleet.transitions(j, idx, extended=e), config,
+                                       cal=cal)  # fmt: skip
+            rows.append(_tests(v) | {"vehicle": j, "group": g})
     return rows
+
+
+def _tests(v) -> dict:
+    """The statistics of a calibrated verdict, flattened for the report."""
+    p, c = v.evidence["prediction"], v.evidence["configuration"]
+    return {"statistic": p["statistic"], "worst": p["calibration_worst"], "best_model": p["best_model"],
+            "config_excess": None if c is None else c["statistic"], "config_threshold": None if c is None else c["threshold"],
+            "config_parameter": None if c is None else c["parameter"]}  # fmt: skip
 
 
 def paper_lovo(kb, group: int) -> list[dict]:
@@ -126,22 +136,31 @@ def main() -> None:
     ap.add_argument("--far", type=int, default=6)
     ap.add_argument("--trajectories", type=int, default=ood.GROUP)
     ap.add_argument("--duration", type=float, default=20.0)
+    ap.add_argument(
+        "--new", help="a dataset of further in-box vehicles (e.g. the paper's new ones): first trajectories"
+    )
     a = ap.parse_args()
     kb = KnowledgeBase.open(a.kb)
     fleet = FleetDataset.open(kb.fleet_path)
     cal = ood.calibrate(kb)
     results = {"kb": str(Path(a.kb).resolve()), "seed": a.seed, "margins": MARGINS,
-               "calibration": cal.to_json(), "lovo_predictive": predictive_lovo(kb, fleet, a.trajectories),
+               "calibration": cal.to_json(), "lovo_calibrated": calibrated_lovo(kb, fleet, a.trajectories),
                "lovo_paper": paper_lovo(kb, a.trajectories), "probes": []}  # fmt: skip
-    for p in probes(a.seed, a.in_box, a.far):
-        rows = drive(p, a.trajectories, a.seed, a.duration)
+    extra = {}
+    if a.new:
+        new = FleetDataset.open(a.new)
+        for v in new.names:
+            extra[v] = {e: new.first_transitions(v, a.trajectories, e) for e in (False, True)}
+    for p in [{"kind": "paper-new", "name": v, "configuration": new.vehicle(v).spec.configuration, "geometry": {}}
+              for v in extra] + probes(a.seed, a.in_box, a.far):  # fmt: skip
+        rows = [] if p["name"] in extra else drive(p, a.trajectories, a.seed, a.duration)
         rec = {**p, "configuration": list(p["configuration"])}
         if isinstance(rows, str):
             results["probes"].append({**rec, "error": rows})
             continue
-        trans = {e: [trajectory_transitions(r, e) for r in rows] for e in (False, True)}
-        v = ood.predictive_verdict(kb, lambda e, trans=trans: trans[e], cal=cal)
-        rec["predictive"] = {"statistic": v.statistic, "best_model": v.evidence["best_model"]}
+        trans = extra.get(p["name"]) or {e: [trajectory_transitions(r, e) for r in rows] for e in (False, True)}
+        v = ood.calibrated_verdict(kb, lambda e, trans=trans: trans[e], p["configuration"], cal=cal)
+        rec["calibrated"] = _tests(v)
         for uncond in (False, True):
             res = identify(kb, trans[False], p["configuration"], unconditional=uncond)
             pv = ood.paper_verdict(res)
@@ -163,13 +182,17 @@ def _rate(flags: list[bool]) -> str:
 def report(r: dict) -> str:
     """Markdown: flagged counts per rule and probe kind, then every probe's statistics."""
     probes_ok = [p for p in r["probes"] if "error" not in p]
-    kinds = ["in-box", "far", "one-out", "geometry"]
+    kinds = [
+        k for k in ("paper-new", "in-box", "far", "one-out", "geometry") if any(p["kind"] == k for p in r["probes"])
+    ]
     lines = [
         f"# Out-of-distribution rules: flagged / trials (knowledge base {r['kb']}, seed {r['seed']})",
         "",
         "In distribution, a flag is a false alarm; out of distribution, a missing flag is a miss.",
         "",
-        "| rule | LOVO (in) | " + " | ".join(f"{k} ({'in' if k == 'in-box' else 'out'})" for k in kinds) + " |",
+        "| rule | LOVO (in) | "
+        + " | ".join(f"{k} ({'in' if k in ('in-box', 'paper-new') else 'out'})" for k in kinds)
+        + " |",
         "| --- | --- | " + " | ".join("---" for _ in kinds) + " |",
     ]
     for mode in ("conditional", "unconditional", "simple"):
@@ -180,24 +203,45 @@ def report(r: dict) -> str:
                  for k in kinds]  # fmt: skip
         lines.append(f"| paper ({mode}) | {_rate(lovo)} | " + " | ".join(cells) + " |")
     worst = r["calibration"]["worst"]
+    lovo = r["lovo_calibrated"]
     for m in r["margins"]:
-        lovo = [x["statistic"] > m * x["worst"] for x in r["lovo_predictive"]]
-        cells = [_rate([p["predictive"]["statistic"] > m * worst for p in probes_ok if p["kind"] == k]) for k in kinds]
-        lines.append(f"| predictive, margin {m:g} (tau {m * worst:.2f}) | {_rate(lovo)} | " + " | ".join(cells) + " |")
-    lines += ["", "| probe | kind | configuration | predictive ratio (best model) | paper cond. distance / eps | paper uncond. |",
-              "| --- | --- | --- | --- | --- | --- |"]  # fmt: skip
+        cells = [_rate([p["calibrated"]["statistic"] > m * worst for p in probes_ok if p["kind"] == k]) for k in kinds]
+        flags = [x["statistic"] > m * x["worst"] for x in lovo]
+        lines.append(
+            f"| prediction test, margin {m:g} (threshold {m * worst:.2f}x) | {_rate(flags)} | "
+            + " | ".join(cells)
+            + " |"
+        )
+    cfg = lambda x: x["config_excess"] is not None and x["config_excess"] > x["config_threshold"]  # noqa: E731
+    cells = [_rate([cfg(p["calibrated"]) for p in probes_ok if p["kind"] == k]) for k in kinds]
+    lines.append(
+        f"| configuration test, margin {ood.MARGIN:g} | {_rate([cfg(x) for x in lovo])} | " + " | ".join(cells) + " |"
+    )
+    both = lambda x, w: x["statistic"] > ood.MARGIN * w or cfg(x)  # noqa: E731
+    cells = [_rate([both(p["calibrated"], worst) for p in probes_ok if p["kind"] == k]) for k in kinds]
+    lines.append(f"| **calibrated** (both tests, configuration known) | {_rate([both(x, x['worst']) for x in lovo])} | "
+                 + " | ".join(cells) + " |")  # fmt: skip
+    cells = [
+        _rate([p["calibrated"]["statistic"] > ood.MARGIN * worst for p in probes_ok if p["kind"] == k]) for k in kinds
+    ]
+    lines.append(f"| **calibrated**, configuration unknown (prediction test only) | "
+                 f"{_rate([x['statistic'] > ood.MARGIN * x['worst'] for x in lovo])} | " + " | ".join(cells) + " |")  # fmt: skip
+    lines += ["", "| probe | kind | configuration | prediction ratio (best model) | configuration excess | paper cond. distance / eps | paper uncond. |",
+              "| --- | --- | --- | --- | --- | --- | --- |"]  # fmt: skip
     for p in r["probes"]:
-        cfg = ", ".join(f"{x:g}" for x in p["configuration"])
+        config = ", ".join(f"{x:g}" for x in p["configuration"])
         if "error" in p:
-            lines.append(f"| {p['name']} | {p['kind']} | {cfg} | could not drive: {p['error'][:60]} | | |")
+            lines.append(f"| {p['name']} | {p['kind']} | {config} | could not drive: {p['error'][:60]} | | | |")
             continue
         pc, pu = p.get("paper_conditional"), p.get("paper_unconditional")
         fmt = lambda x: "-" if x is None else f"{x['statistic']:.4f} / {x['threshold']:.3f} ({x['nearest']})"  # noqa: E731
-        lines.append(f"| {p['name']} | {p['kind']} | {cfg} | {p['predictive']['statistic']:.2f} "
-                     f"({p['predictive']['best_model']}) | {fmt(pc)} | {fmt(pu)} |")  # fmt: skip
-    lines += ["", "Leave-one-vehicle-out (predictive): vehicle, group, ratio, worst of the others:", ""]
-    lines += [f"- {x['vehicle']} g{x['group']}: {x['statistic']:.2f} ({x['best_model']}), worst {x['worst']:.2f}"
-              for x in r["lovo_predictive"]]  # fmt: skip
+        c = p["calibrated"]
+        lines.append(f"| {p['name']} | {p['kind']} | {config} | {c['statistic']:.2f} ({c['best_model']}) | "
+                     f"{100 * c['config_excess']:.0f} % ({c['config_parameter']}) | {fmt(pc)} | {fmt(pu)} |")  # fmt: skip
+    lines += ["", "Leave-one-vehicle-out (calibrated, made without the vehicle): prediction ratio (best model), "
+              "worst of the others; configuration excess / threshold:", ""]  # fmt: skip
+    lines += [f"- {x['vehicle']} g{x['group']}: {x['statistic']:.2f} ({x['best_model']}), worst {x['worst']:.2f}; "
+              f"{100 * x['config_excess']:.0f} % / {100 * x['config_threshold']:.0f} %" for x in lovo]  # fmt: skip
     return "\n".join(lines) + "\n"
 
 

@@ -175,3 +175,29 @@ def test_adapt_with_the_paper_rule_does_not_need_the_calibration(kb_dirs, tmp_pa
     assert v["rule"] == "paper" and v["forced"] is False
     r = _run("adapt", kb_dirs["kb"], kb_dirs["new"], "--out", tmp_path / "m2", "--ood-rule", "latent")
     assert_user_error(r, "--ood-rule 'latent': expected one of calibrated, paper")
+
+
+def test_rollout_loss_is_the_fraction_of_variance_unexplained_without_dz():
+    import numpy as np
+    import torch
+
+    from kinofleet.transitions import Transitions, make_windows
+
+    rng = np.random.default_rng(0)
+    trajs = [Transitions(rng.normal(size=(60, 4)), rng.normal(size=(60, 2)), rng.normal(2.0, 3.0, size=(60, 6)))
+             for _ in range(2)]  # fmt: skip
+    true = make_windows(trajs, ood.HORIZON, ood.STRIDE).targets  # (W, H, 6)
+    mean, std = true.mean(axis=(0, 1)), true.std(axis=(0, 1))
+
+    class Constant(torch.nn.Module):  # predicts the same targets for every window and step
+        def __init__(self, value):
+            super().__init__()
+            self.value = torch.as_tensor(value, dtype=torch.float32)
+
+        def rollout(self, s0, actions):  # (B, S), (B, H, A) -> (B, H, 6)
+            return self.value.expand(len(s0), actions.shape[1], 6)
+
+    assert ood.rollout_loss(Constant(mean), trajs) == pytest.approx(1.0, rel=1e-5)  # the mean explains nothing
+    off = mean + std
+    off[2] += 1e3  # dz is left out: any error there does not count
+    assert ood.rollout_loss(Constant(off), trajs) == pytest.approx(2.0, rel=1e-5)  # one std off: 1 + 1

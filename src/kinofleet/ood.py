@@ -14,8 +14,9 @@ Two rules, each giving a :class:`Verdict` (rule, statistic, threshold, verdict, 
 
   1. *prediction* — the fleet's own kinodynamics models (the knowledge base's one model per
      vehicle) predict the new vehicle's few trajectories. For each fleet model ``i``,
-     ``r_i = L_i(new) / L_i(own)``: its rollout MSE (16 steps, the fleet's metric scales, without
-     ``dz``) on the new trajectories over the same on held-out trajectories of its own vehicle.
+     ``r_i = L_i(new) / L_i(own)``: its 16-step rollouts' fraction of variance unexplained (per
+     target dimension, ``dz`` left out, :func:`rollout_loss`) on the new trajectories over the
+     same on held-out trajectories of its own vehicle.
      Statistic: ``r = min_i r_i``, how much worse than at home the best-fitting fleet model does
      (for ``j``: groups of :data:`GROUP` of its held-out trajectories, the other models only);
   2. *configuration* (only when the new vehicle's configuration is known) — how far it lies
@@ -44,8 +45,8 @@ from kinofleet.dataset import FleetDataset
 from kinofleet.dynamics import load_model
 from kinofleet.errors import KinofleetError
 from kinofleet.neighbors import NeighborResult
-from kinofleet.scoring import evaluate_model
-from kinofleet.transitions import Transitions
+from kinofleet.scoring import FIVE_DIMS, rollout_predictions
+from kinofleet.transitions import Transitions, make_windows
 from kinofleet.vehicle import CONFIG_FIELDS, CONFIG_RANGES
 
 RULES: tuple[str, ...] = ("calibrated", "paper")
@@ -96,7 +97,7 @@ class Verdict:
                 parts.append(
                     f"prediction {flag} threshold: the best-fitting fleet model ({c['best_model']}'s) predicts the "
                     f"{c['trajectories']} new trajectories {c['statistic']:.2f}x worse than its own vehicle's held-out "
-                    f"ones (rollout MSE {c['new_loss']:.4f} vs {c['own_loss']:.4f}; threshold {c['threshold']:.2f}x)"
+                    f"ones (unexplained variance {c['new_loss']:.4f} vs {c['own_loss']:.4f}; threshold {c['threshold']:.2f}x)"
                 )
             else:
                 parts.append(
@@ -115,9 +116,21 @@ def paper_verdict(result: NeighborResult) -> Verdict:
     )  # fmt: skip
 
 
-def rollout_loss(model, trajectories: Sequence[Transitions], scales: np.ndarray) -> float:
-    """The prediction test's loss: 16-step rollout MSE without ``dz`` (flat-ground noise) on ``trajectories``."""
-    return evaluate_model(model, trajectories, scales, horizon=HORIZON, stride=STRIDE).rollout_mse_5d
+def rollout_loss(model, trajectories: Sequence[Transitions]) -> float:
+    """The prediction test's loss: the fraction of variance unexplained by ``model``'s 16-step rollouts
+    on ``trajectories`` — per target dimension (``dz``, flat-ground noise, left out) the MSE over
+    the variance of the true targets of the same windows, averaged over the five dimensions.
+
+    Scale-free, so a sluggish vehicle (small motions, small absolute errors) is judged as strictly as
+    an agile one (docs/decisions.md).
+    """
+    windows = make_windows(list(trajectories), HORIZON, STRIDE)
+    pred = rollout_predictions(model, windows.state0, windows.actions)  # (W, H, 6)
+    true = windows.targets  # (W, H, 6)
+    dims = list(FIVE_DIMS)
+    mse = ((pred - true) ** 2).mean(axis=(0, 1))[dims]  # (5,)
+    var = np.maximum(true.var(axis=(0, 1))[dims], 1e-12)  # (5,)
+    return float((mse / var).mean())
 
 
 @dataclass(frozen=True)
@@ -224,7 +237,6 @@ def calibrate(kb, *, margin: float | None = None, group: int = GROUP, exclude: S
     """Leave-one-vehicle-out calibration (module docstring) over the fleet minus ``exclude`` (margin: :data:`MARGIN`)."""
     margin = MARGIN if margin is None else margin
     fleet = FleetDataset.open(kb.fleet_path)
-    scales = kb.metric_scales
     loaded = {n: mv for n, mv in _fleet_models(kb).items() if n not in exclude}
     if len(loaded) < 2:
         raise KinofleetError(f"{kb.root}: the calibrated rule's calibration needs at least two fleet models")
@@ -232,11 +244,11 @@ def calibrate(kb, *, margin: float | None = None, group: int = GROUP, exclude: S
     val = {n: held_out(meta, kb.model_dir(n)) for n, (_, meta) in loaded.items()}
     kinds = set(extended.values())
     trajs = {(n, e): fleet.transitions(n, val[n][:OWN_TRAJECTORIES], extended=e) for n in loaded for e in kinds}
-    own = {n: rollout_loss(m, trajs[(n, extended[n])], scales) for n, (m, _) in loaded.items()}
+    own = {n: rollout_loss(m, trajs[(n, extended[n])]) for n, (m, _) in loaded.items()}
     groups = {
         j: [
             {
-                i: rollout_loss(m, trajs[(j, extended[i])][g * group : (g + 1) * group], scales)
+                i: rollout_loss(m, trajs[(j, extended[i])][g * group : (g + 1) * group])
                 for i, (m, _) in loaded.items()
                 if i != j
             }  # fmt: skip
@@ -280,7 +292,6 @@ def calibrated_verdict(
     ``configuration`` its configuration when known. ``statistic`` is the larger of the two tests'
     statistic/threshold ratios (threshold 1)."""
     cal = cal or calibration(kb)
-    scales = kb.metric_scales
     models = {n: mv for n, mv in _fleet_models(kb).items() if n in cal.own_loss}
     by_kind: dict[bool, list[Transitions]] = {}
     losses = {}
@@ -288,7 +299,7 @@ def calibrated_verdict(
         e = m.config.extended
         if e not in by_kind:
             by_kind[e] = list(new_trajectories(e))
-        losses[n] = rollout_loss(m, by_kind[e], scales)
+        losses[n] = rollout_loss(m, by_kind[e])
     best, stat = best_ratio(losses, cal.own_loss)
     prediction = {
         "statistic": stat,
@@ -301,7 +312,7 @@ def calibrated_verdict(
         "calibration_worst": cal.worst,
         "calibration_worst_vehicle": cal.worst_vehicle,
         "calibration_ratios": cal.lovo_ratio,
-        "loss": f"{HORIZON}-step rollout MSE without dz, stride {STRIDE}",
+        "loss": f"{HORIZON}-step rollout fraction of variance unexplained, 5 dimensions (no dz), stride {STRIDE}",
     }
     configuration_test = None
     known = [c for c in cal.configurations.values() if c is not None]
