@@ -1,0 +1,330 @@
+"""Kill anywhere (issue 14): SIGKILL of a writing command leaves its data as before or as after, never half.
+
+Each test runs a real ``kinofleet`` command (a subprocess in its own session, :mod:`procs`) once to
+completion on tiny inputs, recording its wall time T and what it wrote. Then it runs the command
+again and SIGKILLs its process group at 0.4 T, at 0.8 T and at the first write it makes (a new
+entry in its output folders), one after the other on what the previous kill left, and checks after
+each kill: the read-only inputs are byte-identical, every folder the command writes is exactly as
+before the command or exactly as after the uninterrupted run (hidden temporary ``.NAME.*.tmp``
+leftovers aside: they are listed, and the next run must work with them present), and no process
+of the killed run survives. A kill that came too late (the run had finished) leaves the "after"
+state; the inputs are then restored before the next run. Finally the command is run to
+completion on what the last kill left, and its output must equal the uninterrupted run's.
+``reproduce`` resumes instead: after each kill its folder holds only complete files of the
+uninterrupted run, and the resumed run's numbers (``results.json``) equal the uninterrupted ones.
+
+Outputs are compared byte for byte, except JSON documents, which are compared number by number
+with :func:`benchmarks.compare_results.compare` (skipping wall times and timestamps) at zero
+tolerance. Each kill prints one ``kill-anywhere:`` line (``pytest -s`` shows them).
+"""
+
+from __future__ import annotations
+
+import json
+import shutil
+import subprocess
+import time
+from collections.abc import Callable
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from benchmarks.compare_results import compare
+from conftest import ADAPT_NEIGHBOURS, ADAPT_NEW, snapshot, write_synthetic_fleet
+from kinofleet.dataset import FleetDataset
+from kinofleet.exporters import export_vehicle_bag
+from kinofleet.fleet_models import train_fleet_models
+from kinofleet.kinofleet_method import PretrainConfig, pretrain
+from kinofleet.knowledge_base import KnowledgeBase, build_knowledge_base
+from kinofleet.schema import COL
+from procs import HAS_PROC, cli, cli_env, run_until
+
+pytestmark = [pytest.mark.slow, pytest.mark.skipif(not HAS_PROC, reason="needs Linux /proc")]
+
+KILL_FRACTIONS = (0.4, 0.8)  # of the uninterrupted run's wall time; then one kill at the first write
+RUN_TIMEOUT_S = 300.0
+
+
+# --- folder states ---------------------------------------------------------------------------------
+def _hidden_temp(rel: Path) -> bool:
+    """A temporary file or folder of an atomic write (``.NAME.XXXX.tmp``), or inside one."""
+    return any(p.startswith(".") and p.endswith(".tmp") for p in rel.parts)
+
+
+def visible(root: Path) -> dict[str, bytes]:
+    """The files under ``root`` a user sees (temporaries of atomic writes left out); {} when absent."""
+    if not root.exists():
+        return {}
+    return {
+        str(p.relative_to(root)): p.read_bytes()
+        for p in sorted(root.rglob("*"))
+        if p.is_file() and not _hidden_temp(p.relative_to(root))
+    }
+
+
+def leftovers(root: Path) -> list[str]:
+    """The temporaries of atomic writes under ``root`` (top-most ones only)."""
+    found = [p for p in root.rglob("*") if p.name.startswith(".") and p.name.endswith(".tmp")]
+    return sorted(str(p.relative_to(root)) for p in found if not _hidden_temp(p.parent.relative_to(root)))
+
+
+def _steady(doc):
+    """A JSON document without what differs between identical runs beyond compare()'s skips: a
+    knowledge-base manifest's sha256 of its JSON files (which hold wall times)."""
+    if isinstance(doc, dict) and isinstance(doc.get("files"), dict):
+        doc = {**doc, "files": {k: (None if k.endswith(".json") else v) for k, v in doc["files"].items()}}
+    return doc
+
+
+def differences(a: dict[str, bytes], b: dict[str, bytes]) -> list[str]:
+    """What differs between two folder states: files, bytes, or JSON numbers (times skipped)."""
+    out = [f"{k}: only in the first" for k in sorted(a.keys() - b.keys())]
+    out += [f"{k}: only in the second" for k in sorted(b.keys() - a.keys())]
+    for k in sorted(a.keys() & b.keys()):
+        if a[k] == b[k]:
+            continue
+        if not k.endswith(".json"):
+            out.append(f"{k}: bytes differ")
+            continue
+        try:
+            docs = [_steady(json.loads(x)) for x in (a[k], b[k])]
+        except ValueError:
+            out.append(f"{k}: not complete JSON")
+            continue
+        out += compare(*docs, 0.0, k)[1]
+    return out
+
+
+def which(state: dict[str, bytes], before: dict[str, bytes], after: dict[str, bytes]) -> str | None:
+    if not differences(state, before):
+        return "before"
+    if not differences(state, after):
+        return "after"
+    return None
+
+
+# --- one command, killed anywhere ------------------------------------------------------------------
+@dataclass
+class Case:
+    """A writing command and its folders under ``work``."""
+
+    name: str
+    args: list
+    work: Path
+    copies: dict[str, Path]  # folder under work -> the pristine source it is copied from (fresh inputs)
+    written: list[str]  # folders under work the command writes (appended to, or created)
+    read_only: list[str]  # folders and files under work it must leave byte-identical
+
+    def reset(self) -> None:
+        """Fresh inputs, no outputs (what the command starts from)."""
+        for rel in self.written:
+            shutil.rmtree(self.work / rel, ignore_errors=True)
+        for rel, src in self.copies.items():
+            shutil.rmtree(self.work / rel, ignore_errors=True)
+            shutil.copytree(src, self.work / rel) if src.is_dir() else shutil.copy2(src, self.work / rel)
+
+    def states(self) -> dict[str, dict[str, bytes]]:
+        return {rel: visible(self.work / rel) for rel in self.written}
+
+    def inputs(self) -> dict[str, dict[str, bytes]]:
+        return {rel: snapshot(self.work / rel) if (self.work / rel).is_dir() else {rel: (self.work / rel).read_bytes()}
+                for rel in self.read_only}  # fmt: skip
+
+    def run(self) -> subprocess.CompletedProcess:
+        r = subprocess.run(cli(*self.args), env=cli_env(), capture_output=True, text=True, timeout=RUN_TIMEOUT_S)
+        assert r.returncode == 0, f"{self.name}: exit {r.returncode}\n{r.stderr[-3000:]}"
+        return r
+
+    def first_write(self) -> Callable[[float], bool]:
+        """A trigger that fires once a new entry shows in a written folder (or next to it)."""
+
+        def entries() -> set[str]:
+            names = {str(p) for p in self.work.iterdir()}
+            for rel in self.written:
+                if (self.work / rel).is_dir():
+                    names |= {str(p) for p in (self.work / rel).rglob("*")}
+            return names
+
+        start = entries()
+        return lambda _t: entries() != start
+
+
+def kill_anywhere(case: Case) -> None:
+    case.reset()
+    before, inputs = case.states(), case.inputs()
+    t_start = time.monotonic()
+    case.run()
+    wall = time.monotonic() - t_start
+    after = case.states()
+    assert after != before, f"{case.name}: the uninterrupted run wrote nothing"
+    assert case.inputs() == inputs, f"{case.name}: the uninterrupted run changed its inputs"
+
+    case.reset()
+    points = [(f"{f:g}T", lambda t, f=f: t >= f * wall) for f in KILL_FRACTIONS]
+    points.append(("first write", None))
+    for label, trigger in points:
+        trigger = trigger or case.first_write()
+        out = run_until(case.args, trigger, timeout_s=RUN_TIMEOUT_S)
+        assert not out.survivors, f"{case.name}: alive after SIGKILL of the process group: {out.survivors}"
+        if not out.killed:
+            assert out.returncode == 0, f"{case.name} re-run after a kill failed: {out.stderr[-3000:]}"
+        assert case.inputs() == inputs, f"{case.name} killed at {label}: its read-only inputs changed"
+        state = case.states()
+        verdicts = {rel: which(state[rel], before[rel], after[rel]) for rel in case.written}
+        for rel, v in verdicts.items():
+            assert v is not None, (
+                f"{case.name} killed at {label} ({out.elapsed_s:.2f} s): {rel} is neither as before nor as after: "
+                f"{differences(state[rel], after[rel])[:6]}"
+            )
+        assert len(set(verdicts.values())) == 1, f"{case.name} killed at {label}: {verdicts} (half done)"
+        left = leftovers(case.work)
+        print(
+            f"kill-anywhere: {case.name}: {'killed' if out.killed else 'finished before the kill'} at {label} "
+            f"({out.elapsed_s:.2f} s of T = {wall:.2f} s): {next(iter(verdicts.values()))}; "
+            f"temporaries left: {left or 'none'}"
+        )
+        if "after" in verdicts.values():
+            case.reset()  # done already: a re-run would be refused (the name or the folder is taken)
+    case.run()  # on what the last kill left (its temporaries included)
+    final = case.states()
+    for rel in case.written:
+        diffs = differences(final[rel], after[rel])
+        assert not diffs, f"{case.name}: the re-run after the kills differs from the uninterrupted run: {diffs[:6]}"
+    assert case.inputs() == inputs
+
+
+# --- inputs --------------------------------------------------------------------------------------
+@pytest.fixture(scope="module")
+def pristine(tmp_path_factory) -> dict[str, Path]:
+    """Read-only sources of the tests' inputs: a synthetic two-vehicle fleet (4 x 10 s each), a new
+    vehicle (3 x 10 s), a knowledge base of the fleet with its vehicle models, small pretrained
+    fleet models of kinofleet's method, and one fleet vehicle as a ROS 1 bag and as CSV logs."""
+    root = tmp_path_factory.mktemp("pristine")
+    fleet = root / "fleet"
+    write_synthetic_fleet(fleet, ADAPT_NEIGHBOURS, 4, duration=10.0)
+    write_synthetic_fleet(root / "new", (ADAPT_NEW,), 3, seed=1, duration=10.0)
+    build_knowledge_base(
+        fleet, root / "kb", profile="quick", seed=0, max_iters=10,
+        extra_stage=lambda ds, tmp: train_fleet_models(ds, tmp / "models", seed=0, steps=20, workers=1),
+    )  # fmt: skip
+    ds = FleetDataset.open(fleet)
+    pretrain(ds, KnowledgeBase.open(root / "kb"), root / "pretrained", seed=0, config=PretrainConfig(steps=30))
+    logs = root / "logs"
+    logs.mkdir()
+    export_vehicle_bag(fleet, "nb_heavy", logs / "heavy.bag")
+    cols = ["t", "x", "y", "z", "roll", "pitch", "yaw", "steer_cmd", "speed_cmd"]
+    for i, rows in enumerate(ds.trajectories("nb_heavy")):
+        np.savetxt(logs / f"heavy{i}.csv", rows[:, [COL[c] for c in cols]], delimiter=",", header=",".join(cols),
+                   comments="")  # fmt: skip
+    return {"fleet": fleet, "new": root / "new", "kb": root / "kb", "pretrained": root / "pretrained", "logs": logs}
+
+
+# --- the commands --------------------------------------------------------------------------------
+def test_simulate_append(pristine, tmp_path):
+    args = ["simulate", tmp_path / "fleet", "--vehicle", "extra=1.5,0.7,1.2", "--trajectories", "2",
+            "--duration", "5", "--workers", "1"]  # fmt: skip
+    kill_anywhere(Case("simulate (append)", args, tmp_path, {"fleet": pristine["fleet"]}, ["fleet"], []))
+
+
+@pytest.mark.parametrize("kind", ["bag", "csv"])
+def test_import_append(pristine, tmp_path, kind):
+    logs = tmp_path / "logs"
+    if kind == "bag":
+        src = [logs / "heavy.bag", "--pose-topic", "/odom", "--cmd-topic", "/ackermann_cmd"]
+    else:
+        src = sorted(logs / p.name for p in pristine["logs"].glob("*.csv"))
+    args = ["import", kind, *src, "--out", tmp_path / "fleet", "--vehicle", "imported"]
+    copies = {"fleet": pristine["fleet"], "logs": pristine["logs"]}
+    kill_anywhere(Case(f"import {kind}", args, tmp_path, copies, ["fleet"], ["logs"]))
+
+
+def test_build_kb(pristine, tmp_path):
+    args = ["build-kb", tmp_path / "fleet", "--out", tmp_path / "kb", "--max-iters", "10", "--model-steps", "20",
+            "--workers", "1"]  # fmt: skip
+    kill_anywhere(Case("build-kb", args, tmp_path, {"fleet": pristine["fleet"]}, ["kb"], ["fleet"]))
+
+
+def test_train(pristine, tmp_path):
+    args = ["train", tmp_path / "fleet", "--vehicle", "nb_light", "--out", tmp_path / "model", "--steps", "30",
+            "--batch", "32"]  # fmt: skip
+    kill_anywhere(Case("train", args, tmp_path, {"fleet": pristine["fleet"]}, ["model"], ["fleet"]))
+
+
+@pytest.mark.parametrize("method", ["kinofleet", "paper"])
+def test_adapt(pristine, tmp_path, method):
+    extra = ["--method", "paper"] if method == "paper" else ["--pretrained", tmp_path / "pretrained"]
+    args = ["adapt", tmp_path / "kb", tmp_path / "new", "--out", tmp_path / "model", "--steps", "10", "--batch",
+            "32", "--force", *extra]  # fmt: skip
+    copies = {k: pristine[k] for k in ("kb", "new", "pretrained")}
+    kill_anywhere(Case(f"adapt --method {method}", args, tmp_path, copies, ["model"], list(copies)))
+
+
+# --- reproduce: resumed after each kill ------------------------------------------------------------
+TINY = """
+name: tiny
+description: kill-anywhere test profile
+seeds: 1
+fleet: {{vehicles: {fleet}, trajectories: 3, duration_s: 6.0, seed: 0}}
+new: {{vehicles: {new}, adapt_trajectories: 2, scratch_trajectories: 2, test_trajectories: 2, duration_s: 6.0, seed: 1}}
+knowledge_base: {{encoder: quick, encoder_max_iters: 10, model_steps: 20, seed: 0}}
+scratch: {{steps: 20}}
+adaptation: {{steps: 10, batch: 32}}
+baselines: {{maml: quick, anycar: quick}}
+evaluation: {{horizon: 16, stride: 8, min_start: 40}}
+tables: {{I: [newa]}}
+"""
+BINARY = (".parquet", ".safetensors", ".png")  # files a complete run writes the same bytes of
+
+
+def test_reproduce_resumes_to_the_same_numbers(tmp_path):
+    prof = tmp_path / "profile"
+    prof.mkdir()
+    (prof / "fleet.yaml").write_text(
+        "vehicles:\n  - {name: light, configuration: [0.6, 0.7, 0.8]}\n"
+        "  - {name: heavy, configuration: [3.0, 0.8, 1.6]}\n"
+    )
+    (prof / "new.yaml").write_text("vehicles:\n  - {name: newa, configuration: [2.8, 0.78, 1.5]}\n")
+    (prof / "tiny.yaml").write_text(TINY.format(fleet=prof / "fleet.yaml", new=prof / "new.yaml"))
+    out = tmp_path / "run"
+    case = Case("reproduce", ["reproduce", "--profile", prof / "tiny.yaml", "--out", out, "--workers", "1"],
+                tmp_path, {}, ["run"], ["profile"])  # fmt: skip
+    inputs = case.inputs()
+    t_start = time.monotonic()
+    case.run()
+    wall = time.monotonic() - t_start
+    whole = visible(out)
+    numbers = json.loads(whole["results.json"])
+    shutil.rmtree(out)
+
+    for f in (0.3, 0.6, 0.9):  # each run resumes what the previous kill left
+        o = run_until(case.args, lambda t, f=f: t >= f * wall, timeout_s=RUN_TIMEOUT_S)
+        assert not o.survivors, f"reproduce: alive after SIGKILL of the process group: {o.survivors}"
+        if not o.killed:
+            assert o.returncode == 0, f"reproduce resumed after a kill failed: {o.stderr[-3000:]}"
+        assert case.inputs() == inputs
+        state = visible(out)
+        assert not state.keys() - whole.keys(), (
+            f"killed at {f}T: files a complete run lacks: {state.keys() - whole.keys()}"
+        )
+        for k, v in state.items():
+            if k.endswith(".json"):
+                json.loads(v)  # complete
+            elif k.endswith(BINARY):
+                assert v == whole[k], f"reproduce killed at {f}T: {k} differs from the uninterrupted run's"
+        if "results.json" in state:
+            assert not compare(json.loads(state["results.json"]), numbers, 0.0)[1]
+        stages = [ln.split()[1].rstrip(":") for ln in (out / "stages.log").read_text().splitlines()] if (
+            out / "stages.log").exists() else []  # fmt: skip
+        print(
+            f"kill-anywhere: reproduce: {'killed' if o.killed else 'finished before the kill'} at {f:g}T "
+            f"({o.elapsed_s:.2f} s of T = {wall:.2f} s): stages recorded {stages or 'none'}; "
+            f"temporaries left: {leftovers(out) if out.exists() else 'none'}"
+        )
+    case.run()  # resume into the same folder
+    final = visible(out)
+    n, diffs, _ = compare(json.loads(final["results.json"]), numbers, 0.0)
+    assert n > 0 and not diffs, f"reproduce: the resumed run's numbers differ: {diffs[:6]}"
+    assert [k for k in whole if k.endswith(BINARY) and final.get(k) != whole[k]] == []
+    assert case.inputs() == inputs
