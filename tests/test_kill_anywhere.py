@@ -114,7 +114,7 @@ class Case:
     args: list
     work: Path
     copies: dict[str, Path]  # folder under work -> the pristine source it is copied from (fresh inputs)
-    written: list[str]  # folders under work the command writes (appended to, or created)
+    written: list[str]  # folders under work it writes: its output (appended to, or created), then caches
     read_only: list[str]  # folders and files under work it must leave byte-identical
 
     def reset(self) -> None:
@@ -178,14 +178,13 @@ def kill_anywhere(case: Case) -> None:
                 f"{case.name} killed at {label} ({out.elapsed_s:.2f} s): {rel} is neither as before nor as after: "
                 f"{differences(state[rel], after[rel])[:6]}"
             )
-        assert len(set(verdicts.values())) == 1, f"{case.name} killed at {label}: {verdicts} (half done)"
         left = leftovers(case.work)
         print(
             f"kill-anywhere: {case.name}: {'killed' if out.killed else 'finished before the kill'} at {label} "
-            f"({out.elapsed_s:.2f} s of T = {wall:.2f} s): {next(iter(verdicts.values()))}; "
+            f"({out.elapsed_s:.2f} s of T = {wall:.2f} s): {', '.join(f'{k} {v}' for k, v in verdicts.items())}; "
             f"temporaries left: {left or 'none'}"
         )
-        if "after" in verdicts.values():
+        if verdicts[case.written[0]] == "after":
             case.reset()  # done already: a re-run would be refused (the name or the folder is taken)
     case.run()  # on what the last kill left (its temporaries included)
     final = case.states()
@@ -258,7 +257,8 @@ def test_adapt(pristine, tmp_path, method):
     args = ["adapt", tmp_path / "kb", tmp_path / "new", "--out", tmp_path / "model", "--steps", "10", "--batch",
             "32", "--force", *extra]  # fmt: skip
     copies = {k: pristine[k] for k in ("kb", "new", "pretrained")}
-    kill_anywhere(Case(f"adapt --method {method}", args, tmp_path, copies, ["model"], list(copies)))
+    # the knowledge base gains its out-of-distribution calibration cache (ood.json) on first use
+    kill_anywhere(Case(f"adapt --method {method}", args, tmp_path, copies, ["model", "kb"], ["new", "pretrained"]))
 
 
 # --- reproduce: resumed after each kill ------------------------------------------------------------

@@ -18,6 +18,7 @@ from __future__ import annotations
 import hashlib
 import json
 import os
+import shutil
 import tempfile
 from collections.abc import Sequence
 from pathlib import Path
@@ -111,7 +112,8 @@ def read_model_config(
 
 
 def save_model_folder(model: nn.Module, model_dir: str | Path, fmt: str, version: int, fields: dict) -> Path:
-    """Write ``model``'s weights (safetensors) then ``config.json`` (format, versions, ``fields``), atomically.
+    """Write ``model``'s weights (safetensors) and ``config.json`` (format, versions, ``fields``) as one
+    folder, atomically.
 
     Every model folder kinofleet writes goes through here; :func:`load_weights` reads the weights back.
     """
@@ -119,8 +121,9 @@ def save_model_folder(model: nn.Module, model_dir: str | Path, fmt: str, version
 
     model_dir = Path(model_dir)
     tensors = {k: v.detach().contiguous().clone() for k, v in model.state_dict().items()}
-    blob = st_save(tensors, metadata={"format": fmt, "format_version": str(version)})
-    atomic_write_bytes(model_dir / WEIGHTS_FILE, blob)
+    # one metadata entry: safetensors writes its entries in hash order, which changes from process to
+    # process, so two entries made the files (and sha256) of identical models differ between runs
+    blob = st_save(tensors, metadata={"format": f"{fmt} {version}"})
     meta = {
         "format": fmt,
         "format_version": version,
@@ -128,7 +131,24 @@ def save_model_folder(model: nn.Module, model_dir: str | Path, fmt: str, version
         **fields,
         "weights": {"file": WEIGHTS_FILE, "sha256": hashlib.sha256(blob).hexdigest(), "tensors": len(tensors)},
     }
-    atomic_write_json(model_dir / CONFIG_FILE, meta)
+    # Both files go into a temporary sibling folder renamed into place, so that a kill between the
+    # two writes leaves no folder of weights without config.json (a re-run would refuse it as not
+    # empty); an existing model folder is replaced file by file, weights first.
+    model_dir.parent.mkdir(parents=True, exist_ok=True)
+    tmp = Path(tempfile.mkdtemp(prefix=f".{model_dir.name}.", suffix=".tmp", dir=model_dir.parent))
+    try:
+        atomic_write_bytes(tmp / WEIGHTS_FILE, blob)
+        atomic_write_json(tmp / CONFIG_FILE, meta)
+        if model_dir.is_dir() and any(model_dir.iterdir()):
+            for name in (WEIGHTS_FILE, CONFIG_FILE):
+                os.replace(tmp / name, model_dir / name)
+        else:
+            umask = os.umask(0)
+            os.umask(umask)
+            os.chmod(tmp, 0o777 & ~umask)  # mkdtemp creates 0700; give the folder normal permissions
+            os.replace(tmp, model_dir)  # onto an absent or empty folder: it appears complete, or not at all
+    finally:
+        shutil.rmtree(tmp, ignore_errors=True)
     return model_dir
 
 

@@ -77,13 +77,16 @@ class StageLog:
         rec = self.data.get(name)
         return bool(rec and rec.get("key") == key and (output is None or output.exists()))
 
+    def save(self) -> None:
+        atomic_write_json(
+            self.path, {"format": "kinofleet-stages", "format_version": 1, "profile": self.profile, "stages": self.data}
+        )
+
     def record(self, name: str, key: str, wall: float, ran: bool, detail: str = "") -> None:
 
         if ran:
             self.data[name] = {"key": key, "wall_s": wall, "finished": now(), "detail": detail}
-        atomic_write_json(
-            self.path, {"format": "kinofleet-stages", "format_version": 1, "profile": self.profile, "stages": self.data}
-        )
+        self.save()
         prev = self.data.get(name, {})
         if not ran and prev.get("detail"):
             detail = f"{detail}; {prev['detail']}" if detail else prev["detail"]
@@ -173,6 +176,7 @@ def reproduce(
     if fresh and root.exists():
         shutil.rmtree(root)
     root.mkdir(parents=True, exist_ok=True)
+    log.save()  # first: a run killed in its first stage leaves a folder that resumes, not a foreign one
     (root / "stages").mkdir(exist_ok=True)
     emit = on_event or (lambda kind, data: None)
     keys: dict[str, str] = {}
