@@ -98,11 +98,46 @@ def differences(a: dict[str, bytes], b: dict[str, bytes]) -> list[str]:
 
 
 def which(state: dict[str, bytes], before: dict[str, bytes], after: dict[str, bytes]) -> str | None:
+    """``before``, ``after``, or None (half written). A fleet dataset has one more state: killed
+    between the rename of a new vehicle's Parquet file and that of ``fleet.json``, it reads as
+    before and holds the complete new file, unlisted (a re-run replaces it)."""
     if not differences(state, before):
         return "before"
     if not differences(state, after):
         return "after"
+    new = {k: v for k, v in state.items() if k not in before}
+    if (
+        "fleet.json" in before
+        and all(k.endswith(".parquet") and k in after for k in new)
+        and not differences({k: v for k, v in state.items() if k in before}, before)
+        and not differences(new, {k: after[k] for k in new})
+    ):
+        return f"before (+ complete unlisted {', '.join(sorted(new))})"
     return None
+
+
+def assert_readable(root: Path) -> None:
+    """A fleet dataset under ``root`` opens and every vehicle's Parquet file matches fleet.json."""
+    if (root / "fleet.json").exists():
+        ds = FleetDataset.open(root)
+        for name in ds.names:
+            ds.table(name)
+
+
+def test_the_state_check_tells_half_written_data():
+    """The checker itself: before, after, the unlisted-Parquet state of a dataset, and half states."""
+    before = {"fleet.json": b'{"v": 1}', "vehicles/a.parquet": b"A"}
+    after = {"fleet.json": b'{"v": 2}', "vehicles/a.parquet": b"A", "vehicles/b.parquet": b"B"}
+    assert which(dict(before), before, after) == "before" and which(dict(after), before, after) == "after"
+    assert which({**before, "vehicles/b.parquet": b"B"}, before, after).startswith("before (+ complete unlisted")
+    assert which({**before, "vehicles/b.parquet": b"B-half"}, before, after) is None  # a partial new file
+    assert which({"fleet.json": b'{"v": 2}', "vehicles/a.parquet": b"A"}, before, after) is None  # listed, missing
+    assert which({"model.safetensors": b"W"}, {}, {"model.safetensors": b"W", "config.json": b"{}"}) is None
+    # JSON documents compare by their numbers, wall times and timestamps aside
+    a, b = b'{"loss": 0.5, "wall_s": 1.0, "created": "x"}', b'{"loss": 0.5, "wall_s": 2.0, "created": "y"}'
+    assert differences({"c.json": a}, {"c.json": b}) == []
+    assert differences({"c.json": a}, {"c.json": b'{"loss": 0.6, "wall_s": 1.0, "created": "x"}'}) != []
+    assert differences({"c.json": b'{"loss": 0.'}, {"c.json": a}) == ["c.json: not complete JSON"]
 
 
 # --- one command, killed anywhere ------------------------------------------------------------------
@@ -173,6 +208,8 @@ def kill_anywhere(case: Case) -> None:
         assert case.inputs() == inputs, f"{case.name} killed at {label}: its read-only inputs changed"
         state = case.states()
         verdicts = {rel: which(state[rel], before[rel], after[rel]) for rel in case.written}
+        for rel in case.written:
+            assert_readable(case.work / rel)
         for rel, v in verdicts.items():
             assert v is not None, (
                 f"{case.name} killed at {label} ({out.elapsed_s:.2f} s): {rel} is neither as before nor as after: "
@@ -315,11 +352,11 @@ def test_reproduce_resumes_to_the_same_numbers(tmp_path):
                 assert v == whole[k], f"reproduce killed at {f}T: {k} differs from the uninterrupted run's"
         if "results.json" in state:
             assert not compare(json.loads(state["results.json"]), numbers, 0.0)[1]
-        stages = [ln.split()[1].rstrip(":") for ln in (out / "stages.log").read_text().splitlines()] if (
-            out / "stages.log").exists() else []  # fmt: skip
+        log = (out / "stages.log").read_text().splitlines() if (out / "stages.log").exists() else []
+        stages = [" ".join(ln.split()[1:3]) for ln in log]  # "fleet: ran", "new: cached", ...
         print(
             f"kill-anywhere: reproduce: {'killed' if o.killed else 'finished before the kill'} at {f:g}T "
-            f"({o.elapsed_s:.2f} s of T = {wall:.2f} s): stages recorded {stages or 'none'}; "
+            f"({o.elapsed_s:.2f} s of T = {wall:.2f} s): stages.log {stages or 'absent'}; "
             f"temporaries left: {leftovers(out) if out.exists() else 'none'}"
         )
     case.run()  # resume into the same folder
