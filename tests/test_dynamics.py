@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import os
 
 import numpy as np
 import pytest
@@ -161,6 +162,29 @@ def test_save_load_round_trip(small_fleet, tmp_path):
 def _saved(small_fleet, tmp_path):
     model = _model(small_fleet.transitions("light"))
     return model.save(tmp_path / "m")
+
+
+def test_a_model_folder_appears_complete_and_identical_models_have_identical_files(small_fleet, tmp_path):
+    """save_model_folder writes both files in a temporary sibling folder renamed into place (a kill
+    leaves no weights without config.json); the same model saved twice gives the same bytes."""
+    model = _model(small_fleet.transitions("light"))
+    (tmp_path / "empty").mkdir()
+    for name in ("a", "empty"):
+        d = model.save(tmp_path / name)
+        assert sorted(p.name for p in d.iterdir()) == [CONFIG_FILE, WEIGHTS_FILE]
+        assert d.stat().st_mode & 0o777 == 0o777 & ~_umask()
+    model.save(tmp_path / "a")  # over an existing model folder: replaced in place
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["a", "empty"]  # no temporary left behind
+    # safetensors orders metadata entries by a per-map random hash: 8 saves would show two orders
+    blobs = {model.save(tmp_path / f"s{i}").joinpath(WEIGHTS_FILE).read_bytes() for i in range(8)}
+    assert len(blobs | {(tmp_path / "a" / WEIGHTS_FILE).read_bytes()}) == 1
+    KinodynamicsModel.load(tmp_path / "a")
+
+
+def _umask() -> int:
+    mask = os.umask(0)
+    os.umask(mask)
+    return mask
 
 
 def test_model_of_another_format_version_is_refused(small_fleet, tmp_path):
