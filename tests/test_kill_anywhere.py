@@ -172,10 +172,12 @@ class Case:
         assert r.returncode == 0, f"{self.name}: exit {r.returncode}\n{r.stderr[-3000:]}"
         return r
 
-    def first_write(self) -> Callable[[float], bool]:
-        """A trigger that fires once a new entry shows in a written folder (or next to it)."""
+    def first_write(self, under: Path | None = None) -> Callable[[float], bool]:
+        """A trigger that fires once a new entry shows in a written folder or next to it (or under ``under``)."""
 
         def entries() -> set[str]:
+            if under is not None:
+                return {str(p) for p in under.rglob("*")} if under.is_dir() else set()
             names = {str(p) for p in self.work.iterdir()}
             for rel in self.written:
                 if (self.work / rel).is_dir():
@@ -335,27 +337,31 @@ def test_reproduce_resumes_to_the_same_numbers(tmp_path):
     numbers = json.loads(whole["results.json"])
     shutil.rmtree(out)
 
-    for f in (0.3, 0.6, 0.9):  # each run resumes what the previous kill left
-        o = run_until(case.args, lambda t, f=f: t >= f * wall, timeout_s=RUN_TIMEOUT_S)
+    # the first write under stages/ is the fleet stage's (its temporary folder): a kill in the first
+    # stage; then kills spread over T. Each run resumes what the previous kill left.
+    points = [("first stage write", case.first_write(under=out / "stages"))]
+    points += [(f"{f:g}T", lambda t, f=f: t >= f * wall) for f in (0.3, 0.6, 0.9)]
+    for label, trigger in points:
+        o = run_until(case.args, trigger, timeout_s=RUN_TIMEOUT_S)
         assert not o.survivors, f"reproduce: alive after SIGKILL of the process group: {o.survivors}"
         if not o.killed:
             assert o.returncode == 0, f"reproduce resumed after a kill failed: {o.stderr[-3000:]}"
         assert case.inputs() == inputs
         state = visible(out)
         assert not state.keys() - whole.keys(), (
-            f"killed at {f}T: files a complete run lacks: {state.keys() - whole.keys()}"
+            f"killed at {label}: files a complete run lacks: {state.keys() - whole.keys()}"
         )
         for k, v in state.items():
             if k.endswith(".json"):
                 json.loads(v)  # complete
             elif k.endswith(BINARY):
-                assert v == whole[k], f"reproduce killed at {f}T: {k} differs from the uninterrupted run's"
+                assert v == whole[k], f"reproduce killed at {label}: {k} differs from the uninterrupted run's"
         if "results.json" in state:
             assert not compare(json.loads(state["results.json"]), numbers, 0.0)[1]
         log = (out / "stages.log").read_text().splitlines() if (out / "stages.log").exists() else []
         stages = [" ".join(ln.split()[1:3]) for ln in log]  # "fleet: ran", "new: cached", ...
         print(
-            f"kill-anywhere: reproduce: {'killed' if o.killed else 'finished before the kill'} at {f:g}T "
+            f"kill-anywhere: reproduce: {'killed' if o.killed else 'finished before the kill'} at {label} "
             f"({o.elapsed_s:.2f} s of T = {wall:.2f} s): stages.log {stages or 'absent'}; "
             f"temporaries left: {leftovers(out) if out.exists() else 'none'}"
         )
