@@ -10,8 +10,10 @@ leftovers aside: they are listed, and the next run must work with them present),
 of the killed run survives. A kill that came too late (the run had finished) leaves the "after"
 state; the inputs are then restored before the next run. Finally the command is run to
 completion on what the last kill left, and its output must equal the uninterrupted run's.
-``reproduce`` resumes instead: after each kill its folder holds only complete files of the
-uninterrupted run, and the resumed run's numbers (``results.json``) equal the uninterrupted ones.
+``reproduce`` resumes instead: killed at the first write of its first stage, then at 0.3, 0.6 and
+0.9 T, each run resuming the previous one's folder, which after each kill holds only complete files
+of the uninterrupted run; the last resumed run's numbers (``results.json``) equal the
+uninterrupted ones. ``adapt`` also writes its knowledge base's calibration cache (``ood.json``).
 
 Outputs are compared byte for byte, except JSON documents, which are compared number by number
 with :func:`benchmarks.compare_results.compare` (skipping wall times and timestamps) at zero
@@ -39,7 +41,8 @@ from kinofleet.fleet_models import train_fleet_models
 from kinofleet.kinofleet_method import PretrainConfig, pretrain
 from kinofleet.knowledge_base import KnowledgeBase, build_knowledge_base
 from kinofleet.schema import COL
-from procs import HAS_PROC, cli, cli_env, run_until
+from procs import HAS_PROC, Outcome, cli, cli_env, run_until
+from test_reproduce import _tiny_profile
 
 pytestmark = [pytest.mark.slow, pytest.mark.skipif(not HAS_PROC, reason="needs Linux /proc")]
 
@@ -55,13 +58,7 @@ def _hidden_temp(rel: Path) -> bool:
 
 def visible(root: Path) -> dict[str, bytes]:
     """The files under ``root`` a user sees (temporaries of atomic writes left out); {} when absent."""
-    if not root.exists():
-        return {}
-    return {
-        str(p.relative_to(root)): p.read_bytes()
-        for p in sorted(root.rglob("*"))
-        if p.is_file() and not _hidden_temp(p.relative_to(root))
-    }
+    return {k: v for k, v in snapshot(root).items() if not _hidden_temp(Path(k))}
 
 
 def leftovers(root: Path) -> list[str]:
@@ -167,10 +164,30 @@ class Case:
         return {rel: snapshot(self.work / rel) if (self.work / rel).is_dir() else {rel: (self.work / rel).read_bytes()}
                 for rel in self.read_only}  # fmt: skip
 
-    def run(self) -> subprocess.CompletedProcess:
+    def run(self) -> float:
+        """Run the command to completion; its wall time."""
+        t0 = time.monotonic()
         r = subprocess.run(cli(*self.args), env=cli_env(), capture_output=True, text=True, timeout=RUN_TIMEOUT_S)
         assert r.returncode == 0, f"{self.name}: exit {r.returncode}\n{r.stderr[-3000:]}"
-        return r
+        return time.monotonic() - t0
+
+    def killed_run(self, label: str, trigger: Callable[[float], bool], inputs: dict) -> Outcome:
+        """A run SIGKILLed by ``trigger``: no process of it survives, it succeeded if it ended first, and
+        its read-only inputs are unchanged."""
+        out = run_until(self.args, trigger, timeout_s=RUN_TIMEOUT_S)
+        assert not out.survivors, f"{self.name}: alive after SIGKILL of the process group: {out.survivors}"
+        if not out.killed:
+            assert out.returncode == 0, f"{self.name} re-run after a kill failed: {out.stderr[-3000:]}"
+        assert self.inputs() == inputs, f"{self.name} killed at {label}: its read-only inputs changed"
+        return out
+
+    def report(self, label: str, out: Outcome, wall: float, found: str, root: Path) -> None:
+        when = "killed" if out.killed else "finished before the kill"
+        left = leftovers(root) if root.exists() else []
+        print(
+            f"kill-anywhere: {self.name}: {when} at {label} ({out.elapsed_s:.2f} s of T = {wall:.2f} s): {found}; "
+            f"temporaries left: {left or 'none'}"
+        )
 
     def first_write(self, under: Path | None = None) -> Callable[[float], bool]:
         """A trigger that fires once a new entry shows in a written folder or next to it (or under ``under``)."""
@@ -191,9 +208,7 @@ class Case:
 def kill_anywhere(case: Case) -> None:
     case.reset()
     before, inputs = case.states(), case.inputs()
-    t_start = time.monotonic()
-    case.run()
-    wall = time.monotonic() - t_start
+    wall = case.run()
     after = case.states()
     assert after != before, f"{case.name}: the uninterrupted run wrote nothing"
     assert case.inputs() == inputs, f"{case.name}: the uninterrupted run changed its inputs"
@@ -202,12 +217,7 @@ def kill_anywhere(case: Case) -> None:
     points = [(f"{f:g}T", lambda t, f=f: t >= f * wall) for f in KILL_FRACTIONS]
     points.append(("first write", None))
     for label, trigger in points:
-        trigger = trigger or case.first_write()
-        out = run_until(case.args, trigger, timeout_s=RUN_TIMEOUT_S)
-        assert not out.survivors, f"{case.name}: alive after SIGKILL of the process group: {out.survivors}"
-        if not out.killed:
-            assert out.returncode == 0, f"{case.name} re-run after a kill failed: {out.stderr[-3000:]}"
-        assert case.inputs() == inputs, f"{case.name} killed at {label}: its read-only inputs changed"
+        out = case.killed_run(label, trigger or case.first_write(), inputs)
         state = case.states()
         verdicts = {rel: which(state[rel], before[rel], after[rel]) for rel in case.written}
         for rel in case.written:
@@ -217,12 +227,7 @@ def kill_anywhere(case: Case) -> None:
                 f"{case.name} killed at {label} ({out.elapsed_s:.2f} s): {rel} is neither as before nor as after: "
                 f"{differences(state[rel], after[rel])[:6]}"
             )
-        left = leftovers(case.work)
-        print(
-            f"kill-anywhere: {case.name}: {'killed' if out.killed else 'finished before the kill'} at {label} "
-            f"({out.elapsed_s:.2f} s of T = {wall:.2f} s): {', '.join(f'{k} {v}' for k, v in verdicts.items())}; "
-            f"temporaries left: {left or 'none'}"
-        )
+        case.report(label, out, wall, ", ".join(f"{k} {v}" for k, v in verdicts.items()), case.work)
         if verdicts[case.written[0]] == "after":
             case.reset()  # done already: a re-run would be refused (the name or the folder is taken)
     case.run()  # on what the last kill left (its temporaries included)
@@ -301,38 +306,18 @@ def test_adapt(pristine, tmp_path, method):
 
 
 # --- reproduce: resumed after each kill ------------------------------------------------------------
-TINY = """
-name: tiny
-description: kill-anywhere test profile
-seeds: 1
-fleet: {{vehicles: {fleet}, trajectories: 3, duration_s: 6.0, seed: 0}}
-new: {{vehicles: {new}, adapt_trajectories: 2, scratch_trajectories: 2, test_trajectories: 2, duration_s: 6.0, seed: 1}}
-knowledge_base: {{encoder: quick, encoder_max_iters: 10, model_steps: 20, seed: 0}}
-scratch: {{steps: 20}}
-adaptation: {{steps: 10, batch: 32}}
-baselines: {{maml: quick, anycar: quick}}
-evaluation: {{horizon: 16, stride: 8, min_start: 40}}
-tables: {{I: [newa]}}
-"""
 BINARY = (".parquet", ".safetensors", ".png")  # files a complete run writes the same bytes of
 
 
 def test_reproduce_resumes_to_the_same_numbers(tmp_path):
     prof = tmp_path / "profile"
     prof.mkdir()
-    (prof / "fleet.yaml").write_text(
-        "vehicles:\n  - {name: light, configuration: [0.6, 0.7, 0.8]}\n"
-        "  - {name: heavy, configuration: [3.0, 0.8, 1.6]}\n"
-    )
-    (prof / "new.yaml").write_text("vehicles:\n  - {name: newa, configuration: [2.8, 0.78, 1.5]}\n")
-    (prof / "tiny.yaml").write_text(TINY.format(fleet=prof / "fleet.yaml", new=prof / "new.yaml"))
+    profile = _tiny_profile(prof)  # test_reproduce's tiny profile, restricted to Table I below
     out = tmp_path / "run"
-    case = Case("reproduce", ["reproduce", "--profile", prof / "tiny.yaml", "--out", out, "--workers", "1"],
+    case = Case("reproduce", ["reproduce", "--profile", profile, "--out", out, "--tables", "I", "--workers", "1"],
                 tmp_path, {}, ["run"], ["profile"])  # fmt: skip
     inputs = case.inputs()
-    t_start = time.monotonic()
-    case.run()
-    wall = time.monotonic() - t_start
+    wall = case.run()
     whole = visible(out)
     numbers = json.loads(whole["results.json"])
     shutil.rmtree(out)
@@ -342,15 +327,10 @@ def test_reproduce_resumes_to_the_same_numbers(tmp_path):
     points = [("first stage write", case.first_write(under=out / "stages"))]
     points += [(f"{f:g}T", lambda t, f=f: t >= f * wall) for f in (0.3, 0.6, 0.9)]
     for label, trigger in points:
-        o = run_until(case.args, trigger, timeout_s=RUN_TIMEOUT_S)
-        assert not o.survivors, f"reproduce: alive after SIGKILL of the process group: {o.survivors}"
-        if not o.killed:
-            assert o.returncode == 0, f"reproduce resumed after a kill failed: {o.stderr[-3000:]}"
-        assert case.inputs() == inputs
+        o = case.killed_run(label, trigger, inputs)
         state = visible(out)
-        assert not state.keys() - whole.keys(), (
-            f"killed at {label}: files a complete run lacks: {state.keys() - whole.keys()}"
-        )
+        extra = state.keys() - whole.keys()
+        assert not extra, f"reproduce killed at {label}: files a complete run lacks: {extra}"
         for k, v in state.items():
             if k.endswith(".json"):
                 json.loads(v)  # complete
@@ -360,11 +340,7 @@ def test_reproduce_resumes_to_the_same_numbers(tmp_path):
             assert not compare(json.loads(state["results.json"]), numbers, 0.0)[1]
         log = (out / "stages.log").read_text().splitlines() if (out / "stages.log").exists() else []
         stages = [" ".join(ln.split()[1:3]) for ln in log]  # "fleet: ran", "new: cached", ...
-        print(
-            f"kill-anywhere: reproduce: {'killed' if o.killed else 'finished before the kill'} at {label} "
-            f"({o.elapsed_s:.2f} s of T = {wall:.2f} s): stages.log {stages or 'absent'}; "
-            f"temporaries left: {leftovers(out) if out.exists() else 'none'}"
-        )
+        case.report(label, o, wall, f"stages.log {stages or 'absent'}", out)
     case.run()  # resume into the same folder
     final = visible(out)
     n, diffs, _ = compare(json.loads(final["results.json"]), numbers, 0.0)
