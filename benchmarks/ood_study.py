@@ -136,8 +136,9 @@ def main() -> None:
     ap.add_argument("--far", type=int, default=6)
     ap.add_argument("--trajectories", type=int, default=ood.GROUP)
     ap.add_argument("--duration", type=float, default=20.0)
+    ap.add_argument("--new", help="a dataset of further in-box vehicles (e.g. the paper's new ones)")
     ap.add_argument(
-        "--new", help="a dataset of further in-box vehicles (e.g. the paper's new ones): first trajectories"
+        "--new-groups", type=int, default=10, help="trials per --new vehicle: its first groups of trajectories"
     )
     a = ap.parse_args()
     kb = KnowledgeBase.open(a.kb)
@@ -149,16 +150,23 @@ def main() -> None:
     extra = {}
     if a.new:
         new = FleetDataset.open(a.new)
+        n = a.trajectories
         for v in new.names:
-            extra[v] = {e: new.first_transitions(v, a.trajectories, e) for e in (False, True)}
-    for p in [{"kind": "paper-new", "name": v, "configuration": new.vehicle(v).spec.configuration, "geometry": {}}
-              for v in extra] + probes(a.seed, a.in_box, a.far):  # fmt: skip
+            for g in range(min(a.new_groups, new.vehicle(v).trajectories // n)):
+                idx = list(range(g * n, (g + 1) * n))
+                extra[f"{v}#g{g}"] = (new.vehicle(v).spec.configuration,
+                                      {e: new.transitions(v, idx, extended=e) for e in (False, True)})  # fmt: skip
+    paper_new = [{"kind": "paper-new", "name": k, "configuration": c, "geometry": {}} for k, (c, _) in extra.items()]
+    for p in paper_new + probes(a.seed, a.in_box, a.far):
         rows = [] if p["name"] in extra else drive(p, a.trajectories, a.seed, a.duration)
         rec = {**p, "configuration": list(p["configuration"])}
         if isinstance(rows, str):
             results["probes"].append({**rec, "error": rows})
             continue
-        trans = extra.get(p["name"]) or {e: [trajectory_transitions(r, e) for r in rows] for e in (False, True)}
+        if p["name"] in extra:
+            trans = extra[p["name"]][1]
+        else:
+            trans = {e: [trajectory_transitions(r, e) for r in rows] for e in (False, True)}
         v = ood.calibrated_verdict(kb, lambda e, trans=trans: trans[e], p["configuration"], cal=cal)
         rec["calibrated"] = _tests(v)
         for uncond in (False, True):
