@@ -75,6 +75,7 @@ def _refused_in_the_fast_tier(real):
 def pytest_configure(config):
     mujoco.MjModel.from_xml_string = _refused_in_the_fast_tier(mujoco.MjModel.from_xml_string)
     mujoco.MjModel.from_xml_path = _refused_in_the_fast_tier(mujoco.MjModel.from_xml_path)
+    mujoco.MjSpec.compile = _refused_in_the_fast_tier(mujoco.MjSpec.compile)  # kinofleet.embodiments
     simulator.map_on = _refused_in_the_fast_tier(simulator.map_on)  # simulate_fleet's dispatch
 
 

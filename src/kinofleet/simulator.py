@@ -29,17 +29,10 @@ import numpy as np
 
 from kinofleet.backends import Backend, default_workers, map_on
 from kinofleet.driver import ExplorationDriver, SpeedController
+from kinofleet.embodiments import build_model, initial_suspension, skid_mix
 from kinofleet.errors import KinofleetError
 from kinofleet.frames import quat_to_rpy
-from kinofleet.mjcf import (
-    CORNERS,
-    DEFAULT_GEOMETRY,
-    STEERED,
-    VehicleGeometry,
-    build_model,
-    initial_suspension,
-    yaw_quaternion,
-)
+from kinofleet.mjcf import DEFAULT_GEOMETRY, VehicleGeometry, yaw_quaternion
 from kinofleet.schema import DT, FLOAT_COLUMNS, RATE_HZ
 from kinofleet.vehicle import VehicleSpec
 
@@ -86,15 +79,20 @@ class VehicleSimulator:
         m = self.model
         name2id = mujoco.mj_name2id
         obj = mujoco.mjtObj
-        self._steer_act = np.array([name2id(m, obj.mjOBJ_ACTUATOR, f"steer_{c}") for c in STEERED])
-        drive = [name2id(m, obj.mjOBJ_ACTUATOR, f"drive_{c}") for c in CORNERS]
-        if drive != list(range(drive[0], drive[0] + len(drive))):
-            raise RuntimeError("drive actuators must be contiguous")
+        # every embodiment (kinofleet.embodiments): steer_* servos (none when skid-steered), drive_* motors
+        actuators = [mujoco.mj_id2name(m, obj.mjOBJ_ACTUATOR, i) for i in range(m.nu)]
+        steer_act = [i for i, n in enumerate(actuators) if n.startswith("steer_")]
+        drive = [i for i, n in enumerate(actuators) if n.startswith("drive_")]
+        for ids in (steer_act, drive):
+            if ids and ids != list(range(ids[0], ids[0] + len(ids))):
+                raise RuntimeError("steering and drive actuators must each be contiguous")
         self._drive = slice(drive[0], drive[-1] + 1)
-        self._steer_slice = slice(int(self._steer_act.min()), int(self._steer_act.max()) + 1)
+        self._steer_slice = slice(steer_act[0], steer_act[-1] + 1) if steer_act else None
+        self._skid = skid_mix(m, spec)  # (n_drive,) throttle per unit steering, or None
         sensor = name2id(m, obj.mjOBJ_SENSOR, "imu_velocimeter")
         self._v_adr = int(m.sensor_adr[sensor])  # forward speed = velocimeter x in the chassis frame
-        self._susp_qpos = [int(m.jnt_qposadr[name2id(m, obj.mjOBJ_JOINT, f"susp_{c}")]) for c in CORNERS]
+        joints = [mujoco.mj_id2name(m, obj.mjOBJ_JOINT, j) for j in range(m.njnt)]
+        self._susp_qpos = [int(m.jnt_qposadr[j]) for j, n in enumerate(joints) if n.startswith("susp_")]
         self._q_susp0 = initial_suspension(spec, geometry)
         dt = m.opt.timestep
         self.log_period = round(DT / dt)
@@ -143,18 +141,20 @@ class VehicleSimulator:
         buf = np.empty((n_total, 14))  # qpos[0:7] (pos, quat), qvel[0:6] (world lin, body ang), throttle
         qpos, qvel, ctrl, sensordata = d.qpos, d.qvel, d.ctrl, d.sensordata
         steer_slice, drive, v_adr, controller = self._steer_slice, self._drive, self._v_adr, self.controller
+        skid = self._skid
         schedule, n_sched = self._schedule, len(self._schedule)
         step = mj.mj_step
         throttle = 0.0
         for k in range(n_total):
             buf[k, :7] = qpos[:7]
             buf[k, 7:13] = qvel[:6]
-            ctrl[steer_slice] = lock * steer[k]
+            if steer_slice is not None:
+                ctrl[steer_slice] = lock * steer[k]
             target = speed[k]
             for update, n in schedule[k % n_sched]:
                 if update:
                     throttle = controller(target, sensordata[v_adr])
-                    ctrl[drive] = throttle
+                    ctrl[drive] = throttle if skid is None else np.clip(throttle + skid * steer[k], -1.0, 1.0)
                 step(m, d, n)
             buf[k, 13] = throttle
         reason = self._failure(buf)

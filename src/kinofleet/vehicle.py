@@ -32,7 +32,8 @@ CONFIG_RANGES: dict[str, tuple[float, float]] = {
 
 NOMINAL_CONFIGURATION: tuple[float, float, float] = (1.0, 0.75, 1.0)
 
-EMBODIMENTS: tuple[str, ...] = ("four_wheel",)
+# Simulated embodiments (docs/protocol.md §11; kinofleet.embodiments builds them, docs/simulator.md).
+EMBODIMENTS: tuple[str, ...] = ("four_wheel", "rear_right_wheel_removed", "tracked", "heavy_payload")
 
 _NAME_RE = re.compile(r"^[A-Za-z0-9][A-Za-z0-9_.-]{0,63}$")
 
@@ -106,17 +107,45 @@ class VehicleSpec:
         }
 
 
+def _is_number(text: str) -> bool:
+    try:
+        float(text)
+    except ValueError:
+        return False
+    return True
+
+
 def parse_vehicle_arg(text: str) -> VehicleSpec:
-    """Parse the CLI form ``NAME=ALPHA_M,MU_F,ALPHA_S``."""
+    """Parse the CLI forms ``NAME=ALPHA_M,MU_F,ALPHA_S`` (a four-wheel vehicle) and
+    ``NAME=EMBODIMENT[:ALPHA_M,MU_F,ALPHA_S]`` (no configuration: unknown, ``None``).
+
+    >>> parse_vehicle_arg("hauler=heavy_payload").configuration is None
+    True
+    >>> parse_vehicle_arg("limp=rear_right_wheel_removed:1,0.8,1").embodiment
+    'rear_right_wheel_removed'
+    """
+    forms = "NAME=ALPHA_M,MU_F,ALPHA_S or NAME=EMBODIMENT[:ALPHA_M,MU_F,ALPHA_S]"
     name, sep, rest = text.partition("=")
     if not sep:
-        raise KinofleetError(f"--vehicle {text!r}: expected NAME=ALPHA_M,MU_F,ALPHA_S (e.g. heavy=3.0,0.75,1.6)")
+        raise KinofleetError(f"--vehicle {text!r}: expected {forms} (e.g. heavy=3.0,0.75,1.6 or hauler=heavy_payload)")
+    rest = rest.strip()
+    embodiment = "four_wheel"
+    head = rest.partition(":")[0].strip()
+    if "," not in head and not _is_number(head):
+        embodiment, colon, rest = rest.partition(":")
+        embodiment = embodiment.strip()
+        if embodiment not in EMBODIMENTS:
+            raise KinofleetError(
+                f"--vehicle {text!r}: unknown embodiment {embodiment!r}; expected one of {', '.join(EMBODIMENTS)}"
+            )
+        if not colon or not rest.strip():
+            return VehicleSpec.create(name.strip(), None, embodiment)
     parts = [p.strip() for p in rest.split(",")]
     try:
         values = [float(p) for p in parts]
     except ValueError:
-        raise KinofleetError(f"--vehicle {text!r}: expected NAME=ALPHA_M,MU_F,ALPHA_S with three numbers") from None
-    return VehicleSpec.create(name.strip(), values)
+        raise KinofleetError(f"--vehicle {text!r}: expected {forms} with three numbers") from None
+    return VehicleSpec.create(name.strip(), values, embodiment)
 
 
 # --- The paper's fleets, as data --------------------------------------------------------------
@@ -172,7 +201,11 @@ def read_yaml(path: str | Path, what: str = "file"):
 
 
 def load_fleet_file(path: str | Path) -> list[VehicleSpec]:
-    """Read a fleet YAML file: a list (or ``vehicles:`` list) of {name, configuration, embodiment}."""
+    """Read a fleet YAML file: a list (or ``vehicles:`` list) of {name, configuration, embodiment}.
+
+    ``embodiment`` defaults to ``four_wheel``; ``configuration`` may be null (unknown), and may be
+    left out when an embodiment is given.
+    """
     path = Path(path)
     doc = read_yaml(path, "fleet file")
     items = doc.get("vehicles") if isinstance(doc, dict) else doc
@@ -180,12 +213,14 @@ def load_fleet_file(path: str | Path) -> list[VehicleSpec]:
         raise KinofleetError(f"{path}: expected a non-empty list 'vehicles' of {{name, configuration}} entries")
     specs = []
     for i, item in enumerate(items):
-        if not isinstance(item, dict) or "name" not in item or "configuration" not in item:
-            raise KinofleetError(f"{path}: vehicles[{i}] must have 'name' and 'configuration' [alpha_m, mu_f, alpha_s]")
-        try:
-            specs.append(
-                VehicleSpec.create(str(item["name"]), item["configuration"], item.get("embodiment", "four_wheel"))
+        if not isinstance(item, dict) or "name" not in item or ("configuration" not in item and "embodiment" not in item):
+            raise KinofleetError(
+                f"{path}: vehicles[{i}] must have 'name' and 'configuration' [alpha_m, mu_f, alpha_s] "
+                "(or null, with an 'embodiment')"
             )
+        try:
+            embodiment = str(item.get("embodiment", "four_wheel"))
+            specs.append(VehicleSpec.create(str(item["name"]), item.get("configuration"), embodiment))
         except KinofleetError as e:
             raise KinofleetError(f"{path}: vehicles[{i}]: {e}") from None
     return specs

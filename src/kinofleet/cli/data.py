@@ -30,14 +30,21 @@ def _resolve_fleet(vehicles: list[str], fleets: list[str]):
     for f in fleets:
         specs += fleet_specs(f, option="--fleet")
     if not specs:
-        raise KinofleetError("no vehicles: give --vehicle NAME=ALPHA_M,MU_F,ALPHA_S or --fleet")
+        raise KinofleetError("no vehicles: give --vehicle NAME=ALPHA_M,MU_F,ALPHA_S (or NAME=EMBODIMENT) or --fleet")
     return specs
 
 
 @app.command()
 def simulate(
     out_dir: Annotated[Path, typer.Argument(help="Fleet dataset folder to create or append to.")],
-    vehicle: Annotated[list[str], typer.Option("--vehicle", help="NAME=ALPHA_M,MU_F,ALPHA_S (repeatable).")] = [],  # noqa: B006
+    vehicle: Annotated[
+        list[str],
+        typer.Option(
+            "--vehicle",
+            help="NAME=ALPHA_M,MU_F,ALPHA_S, or NAME=EMBODIMENT[:ALPHA_M,MU_F,ALPHA_S] (four_wheel, "
+            "rear_right_wheel_removed, tracked, heavy_payload; no configuration = unknown); repeatable.",
+        ),
+    ] = [],  # noqa: B006
     fleet: Annotated[list[str], typer.Option("--fleet", help="paper-train, paper-new or a fleet YAML file.")] = [],  # noqa: B006
     trajectories: Annotated[int, typer.Option(help="Trajectories per vehicle.")] = 10,
     duration: Annotated[float, typer.Option(help="Logged seconds per trajectory.")] = 20.0,
@@ -70,13 +77,13 @@ def simulate(
         wall = time.perf_counter() - t0
         ds = add_vehicles(out_dir, simulated_vehicles(results, seed=seed, duration=duration))
         table = Table(title=f"{out_dir}: {len(results)} vehicle(s) added in {wall:.1f} s")
-        for col in ("vehicle", "configuration", "trajectories", "discarded", "speed m/s", "|yaw rate| max"):
+        for col in ("vehicle", "embodiment", "configuration", "trajectories", "discarded", "speed m/s", "|yaw rate| max"):
             table.add_column(col)
         for r in results:
             s = ds.summary(r.spec.name)
             yr = s["yaw_rate_rps"]
             table.add_row(
-                r.spec.name, fmt_config(r.spec.configuration), str(r.n_trajectories),
+                r.spec.name, r.spec.embodiment, fmt_config(r.spec.configuration), str(r.n_trajectories),
                 str(r.discarded_total), fmt_range(s["speed_mps"]), f"{max(abs(yr[0]), abs(yr[1])):.2f} rad/s",
             )  # fmt: skip
         sim_s = sum(r.n_trajectories for r in results) * duration
