@@ -11,7 +11,7 @@ the same configuration parameters) and edits its spec:
 - ``tracked``: the four corners and the steering are replaced by ``track_wheels`` small sprung,
   driven wheels per side whose spins are tied together by joint equalities (a belt); the vehicle
   turns by skid steering, the steering command becoming a left/right throttle differential
-  (:func:`skid_mix`);
+  (:class:`SkidMixer`);
 - ``heavy_payload``: a ``payload`` box of ``payload_mass`` behind the rear axle, on top of the
   chassis (added mass, inertia, a higher and rearward centre of mass).
 
@@ -49,7 +49,8 @@ class EmbodimentGeometry:
     track_wheel_radius: float = 0.04  # m
     track_wheel_half_width: float = 0.03  # m
     track_length: float = 0.27  # m, first to last wheel centre of a side
-    skid_gain: float = 0.8  # throttle differential per unit of steering command (tracked)
+    skid_speed: float = 1.5  # m/s, right minus left track speed at full steering (tracked)
+    skid_kp: float = 3.0  # throttle per m/s of track-speed-difference error (tracked)
     payload_mass: float = 1.5  # kg, not scaled by alpha_m
     payload_half_size: tuple[float, float, float] = (0.05, 0.07, 0.05)  # m
     payload_behind_axle: float = 0.05  # m, payload centre behind the rear axle
@@ -90,16 +91,48 @@ def initial_suspension(
     return min(-g.travel + load / (g.spring * alpha_s), 0.9 * g.travel)
 
 
-def skid_mix(model: mujoco.MjModel, spec: VehicleSpec, emb: EmbodimentGeometry = DEFAULT_EMBODIMENT):
-    """Per drive actuator, the throttle added per unit of steering command; ``None`` if it steers.
+@dataclass(frozen=True)
+class SkidMixer:
+    """The tracked vehicle's steering: the command sets a left/right track-speed difference.
 
-    Tracked: positive steering (a left turn) speeds the right side up and slows the left down,
-    ``u = clip(throttle ± skid_gain · steer, -1, 1)``.
+    ``steer`` in [-1, 1] asks for ``steer · diff_speed`` m/s more track speed on the right than on
+    the left (positive: a left turn); a P controller on the measured difference (the first wheel of
+    each side; the belt ties the others to it) adds ``±du / 2`` to the forward throttle:
+    ``du = Δv* / v_free + kp · (Δv* − Δv)``, each side clipped to [-1, 1].
     """
+
+    sides: np.ndarray  # (n_drive,) +1 for a right-side drive, -1 for a left-side one
+    left_dof: int  # qvel address of the left belt's first wheel
+    right_dof: int
+    radius: float  # m, wheel radius
+    free_speed: float  # m/s, ground speed of zero motor torque
+    diff_speed: float  # m/s, right minus left track speed at full steering
+    kp: float  # throttle per m/s of track-speed-difference error
+
+    def __call__(self, throttle: float, steer: float, qvel: np.ndarray) -> np.ndarray:
+        target = steer * self.diff_speed
+        measured = (qvel[self.right_dof] - qvel[self.left_dof]) * self.radius
+        du = target / self.free_speed + self.kp * (target - measured)
+        return np.clip(throttle + 0.5 * du * self.sides, -1.0, 1.0)
+
+
+def skid_mixer(
+    model: mujoco.MjModel, spec: VehicleSpec, geometry: VehicleGeometry = DEFAULT_GEOMETRY,
+    emb: EmbodimentGeometry = DEFAULT_EMBODIMENT,
+) -> SkidMixer | None:  # fmt: skip
+    """The :class:`SkidMixer` of a tracked vehicle's ``model``; ``None`` for a steered embodiment."""
     if spec.embodiment != "tracked":
         return None
-    names = [mujoco.mj_id2name(model, mujoco.mjtObj.mjOBJ_ACTUATOR, i) for i in range(model.nu)]
-    return np.array([emb.skid_gain * (1.0 if n[6] == "r" else -1.0) for n in names if n.startswith("drive_")])
+    obj = mujoco.mjtObj
+    names = [mujoco.mj_id2name(model, obj.mjOBJ_ACTUATOR, i) for i in range(model.nu)]
+    sides = np.array([1.0 if n == f"drive_r{n[7:]}" else -1.0 for n in names if n.startswith("drive_")])
+
+    def dof(side: str) -> int:
+        return int(model.jnt_dofadr[mujoco.mj_name2id(model, obj.mjOBJ_JOINT, f"spin_{side}0")])
+
+    return SkidMixer(
+        sides, dof("l"), dof("r"), emb.track_wheel_radius, geometry.motor_free_speed, emb.skid_speed, emb.skid_kp
+    )
 
 
 # --- the edits ---------------------------------------------------------------------------------

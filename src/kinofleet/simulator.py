@@ -29,7 +29,7 @@ import numpy as np
 
 from kinofleet.backends import Backend, default_workers, map_on
 from kinofleet.driver import ExplorationDriver, SpeedController
-from kinofleet.embodiments import build_model, initial_suspension, skid_mix
+from kinofleet.embodiments import build_model, initial_suspension, skid_mixer
 from kinofleet.errors import KinofleetError
 from kinofleet.frames import quat_to_rpy
 from kinofleet.mjcf import DEFAULT_GEOMETRY, VehicleGeometry, yaw_quaternion
@@ -88,7 +88,7 @@ class VehicleSimulator:
                 raise RuntimeError("steering and drive actuators must each be contiguous")
         self._drive = slice(drive[0], drive[-1] + 1)
         self._steer_slice = slice(steer_act[0], steer_act[-1] + 1) if steer_act else None
-        self._skid = skid_mix(m, spec)  # (n_drive,) throttle per unit steering, or None
+        self._skid = skid_mixer(m, spec, geometry)  # tracked: steering -> left/right throttle; else None
         sensor = name2id(m, obj.mjOBJ_SENSOR, "imu_velocimeter")
         self._v_adr = int(m.sensor_adr[sensor])  # forward speed = velocimeter x in the chassis frame
         joints = [mujoco.mj_id2name(m, obj.mjOBJ_JOINT, j) for j in range(m.njnt)]
@@ -154,7 +154,7 @@ class VehicleSimulator:
             for update, n in schedule[k % n_sched]:
                 if update:
                     throttle = controller(target, sensordata[v_adr])
-                    ctrl[drive] = throttle if skid is None else np.clip(throttle + skid * steer[k], -1.0, 1.0)
+                    ctrl[drive] = throttle if skid is None else skid(throttle, steer[k], qvel)
                 step(m, d, n)
             buf[k, 13] = throttle
         reason = self._failure(buf)

@@ -213,7 +213,11 @@ def load_fleet_file(path: str | Path) -> list[VehicleSpec]:
         raise KinofleetError(f"{path}: expected a non-empty list 'vehicles' of {{name, configuration}} entries")
     specs = []
     for i, item in enumerate(items):
-        if not isinstance(item, dict) or "name" not in item or ("configuration" not in item and "embodiment" not in item):
+        if (
+            not isinstance(item, dict)
+            or "name" not in item
+            or ("configuration" not in item and "embodiment" not in item)
+        ):
             raise KinofleetError(
                 f"{path}: vehicles[{i}] must have 'name' and 'configuration' [alpha_m, mu_f, alpha_s] "
                 "(or null, with an 'embodiment')"

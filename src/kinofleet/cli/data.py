@@ -77,7 +77,8 @@ def simulate(
         wall = time.perf_counter() - t0
         ds = add_vehicles(out_dir, simulated_vehicles(results, seed=seed, duration=duration))
         table = Table(title=f"{out_dir}: {len(results)} vehicle(s) added in {wall:.1f} s")
-        for col in ("vehicle", "embodiment", "configuration", "trajectories", "discarded", "speed m/s", "|yaw rate| max"):
+        cols = ("vehicle", "embodiment", "configuration", "trajectories", "discarded", "speed m/s", "|yaw rate| max")
+        for col in cols:
             table.add_column(col)
         for r in results:
             s = ds.summary(r.spec.name)

@@ -1,0 +1,282 @@
+"""Embodiments (docs/protocol.md §11, docs/simulator.md "Embodiments"): models, driving, what differs."""
+
+import itertools
+import json
+import math
+
+import mujoco
+import numpy as np
+import pytest
+import yaml
+from typer.testing import CliRunner
+
+from conftest import assert_user_error
+from kinofleet.cli import app
+from kinofleet.dataset import FleetDataset
+from kinofleet.driver import ExplorationDriver
+from kinofleet.embodiments import DEFAULT_EMBODIMENT, build_model, initial_suspension
+from kinofleet.errors import KinofleetError
+from kinofleet.schema import COL, DT
+from kinofleet.simulator import VehicleSimulator, trajectory_rng
+from kinofleet.vehicle import (
+    CONFIG_RANGES,
+    EMBODIMENTS,
+    NOMINAL_CONFIGURATION,
+    VehicleSpec,
+    load_fleet_file,
+    parse_vehicle_arg,
+)
+
+runner = CliRunner()
+BOX = list(itertools.product(*CONFIG_RANGES.values())) + [NOMINAL_CONFIGURATION]
+NEW = ("rear_right_wheel_removed", "tracked", "heavy_payload")
+
+
+def _drive(embodiment, steer, speed, seconds, config=NOMINAL_CONFIGURATION):
+    """Constant commands from rest (after settling), every step logged: (simulator, rows)."""
+    sim = VehicleSimulator(VehicleSpec.create("v", config, embodiment))
+    n = round(seconds / DT)
+    out = sim.run(np.full(n, float(steer)), np.full(n, float(speed)), 0)
+    assert out.rows is not None, out.reason
+    return sim, out.rows
+
+
+# --- the command line and the fleet file (no MuJoCo) ---------------------------------------------
+def test_vehicle_arg_forms():
+    assert parse_vehicle_arg("a=1,0.75,1") == VehicleSpec("a", (1.0, 0.75, 1.0), "four_wheel")
+    assert parse_vehicle_arg("b=tracked") == VehicleSpec("b", None, "tracked")
+    assert parse_vehicle_arg("c=heavy_payload:2,0.8,1.2") == VehicleSpec("c", (2.0, 0.8, 1.2), "heavy_payload")
+    assert parse_vehicle_arg("d=four_wheel:") == VehicleSpec("d", None, "four_wheel")
+    for text, fragment in [
+        ("e=hovercraft", "unknown embodiment 'hovercraft'"),
+        ("e=tracked:1,2", "three numbers"),
+        ("e=tracked:1,x,2", "three numbers"),
+        ("e=nan,0.7,1", "alpha_m must be a finite positive number"),
+    ]:
+        with pytest.raises(KinofleetError, match=fragment):
+            parse_vehicle_arg(text)
+
+
+def test_fleet_file_embodiment_and_unknown_configuration(tmp_path):
+    path = tmp_path / "fleet.yaml"
+    vehicles = [
+        {"name": "a", "embodiment": "tracked"},
+        {"name": "b", "embodiment": "heavy_payload", "configuration": None},
+        {"name": "c", "configuration": [1, 0.75, 1]},
+    ]
+    path.write_text(yaml.safe_dump({"vehicles": vehicles}))
+    assert load_fleet_file(path) == [
+        VehicleSpec("a", None, "tracked"),
+        VehicleSpec("b", None, "heavy_payload"),
+        VehicleSpec("c", (1.0, 0.75, 1.0), "four_wheel"),
+    ]
+    path.write_text(yaml.safe_dump({"vehicles": [{"name": "a"}]}))
+    with pytest.raises(KinofleetError, match=r"vehicles\[0\] must have 'name' and 'configuration'"):
+        load_fleet_file(path)
+    path.write_text(yaml.safe_dump({"vehicles": [{"name": "a", "embodiment": "boat"}]}))
+    with pytest.raises(KinofleetError, match="unknown embodiment 'boat'"):
+        load_fleet_file(path)
+
+
+def test_simulate_rejects_an_unknown_embodiment_in_one_line(tmp_path):
+    r = runner.invoke(app, ["simulate", str(tmp_path / "f"), "--vehicle", "a=boat"])
+    assert_user_error(r, "unknown embodiment 'boat'")
+    assert not (tmp_path / "f").exists()
+
+
+# --- the models ---------------------------------------------------------------------------------
+@pytest.mark.slow
+def test_every_embodiment_keeps_the_names_the_simulator_reads():
+    base = build_model(VehicleSpec.create("v", NOMINAL_CONFIGURATION))
+    for e in EMBODIMENTS:
+        m = build_model(VehicleSpec.create("v", NOMINAL_CONFIGURATION, e))
+        assert mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_BODY, "chassis") == 1
+        assert mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_SITE, "imu") >= 0
+        for s in ("imu_velocimeter", "imu_gyro", "imu_accel"):
+            assert mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_SENSOR, s) >= 0
+        acts = [mujoco.mj_id2name(m, mujoco.mjtObj.mjOBJ_ACTUATOR, i) for i in range(m.nu)]
+        bodies = {mujoco.mj_id2name(m, mujoco.mjtObj.mjOBJ_BODY, i) for i in range(m.nbody)}
+        if e == "rear_right_wheel_removed":
+            assert acts == ["steer_fl", "steer_fr", "drive_fl", "drive_fr", "drive_rl"]
+            assert not {"corner_rr", "wheel_rr"} & bodies and "susp_rr" not in _joint_names(m)
+            skid = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_GEOM, "skid_rr")
+            assert m.geom_bodyid[skid] == 1 and m.geom_friction[skid, 0] == DEFAULT_EMBODIMENT.skid_friction
+        elif e == "tracked":
+            n = DEFAULT_EMBODIMENT.track_wheels
+            assert acts == [f"drive_{s}{i}" for s in "lr" for i in range(n)]  # no steering servo
+            assert m.neq == 2 * (n - 1)  # the belts
+        else:
+            assert acts == ["steer_fl", "steer_fr", "drive_fl", "drive_fr", "drive_rl", "drive_rr"]
+    payload = build_model(VehicleSpec.create("v", NOMINAL_CONFIGURATION, "heavy_payload"))
+    extra = mujoco.mj_getTotalmass(payload) - mujoco.mj_getTotalmass(base)
+    assert extra == pytest.approx(DEFAULT_EMBODIMENT.payload_mass)
+    # the centre of mass moves back and up
+    com = [_com(m) for m in (base, payload)]
+    assert com[1][0] < com[0][0] - 0.02 and com[1][2] > com[0][2]
+
+
+def _joint_names(m):
+    return {mujoco.mj_id2name(m, mujoco.mjtObj.mjOBJ_JOINT, j) for j in range(m.njnt)}
+
+
+def _com(m):
+    d = mujoco.MjData(m)
+    mujoco.mj_forward(m, d)
+    return d.subtree_com[1] - d.xpos[1]
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("embodiment", NEW)
+def test_configuration_enters_every_embodiment(embodiment):
+    def model(c):
+        return build_model(VehicleSpec.create("v", c, embodiment))
+
+    base, heavy, slippery, stiff = model((1, 0.75, 1)), model((2, 0.75, 1)), model((1, 0.6, 1)), model((1, 0.75, 1.5))
+    assert heavy.body_mass[1] == pytest.approx(2 * base.body_mass[1])  # the chassis, not the payload
+    tires = [i for i in range(base.ngeom) if mujoco.mj_id2name(base, mujoco.mjtObj.mjOBJ_GEOM, i).startswith("tire_")]
+    assert tires and all(slippery.geom_friction[i, 0] == pytest.approx(0.6) for i in tires)
+    susp = [i for i in range(base.njnt) if mujoco.mj_id2name(base, mujoco.mjtObj.mjOBJ_JOINT, i).startswith("susp_")]
+    assert susp and np.allclose(stiff.jnt_stiffness[susp], 1.5 * base.jnt_stiffness[susp])
+    # tracked: 2n springs of 4/(2n) the stiffness carry the chassis at the nominal static compression
+    corners = 3 if embodiment == "rear_right_wheel_removed" else 4
+    assert base.jnt_stiffness[susp].sum() == pytest.approx(corners * 900.0)
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("embodiment", NEW)
+@pytest.mark.parametrize("config", BOX, ids=str)
+def test_every_embodiment_drives_20s_cleanly_across_the_box(embodiment, config):
+    sim = VehicleSimulator(VehicleSpec.create("v", config, embodiment))
+    driver = ExplorationDriver.sample(trajectory_rng(0, "corner", 0, 0))
+    n_runup, n = 40, 400
+    steer, speed = driver.commands((np.arange(n_runup + n) - n_runup) * DT)
+    out = sim.run(steer, speed, n_runup)
+    assert out.rows is not None, out.reason
+    assert all(w.number == 0 for w in sim.data.warning)
+    assert np.isfinite(out.rows).all()
+    assert np.abs(out.rows[:, COL["roll"]]).max() < math.radians(30)
+    assert np.abs(out.rows[:, COL["pitch"]]).max() < math.radians(30)
+    z = out.rows[:, COL["z"]]
+    assert z.min() > 0.03 and z.max() < 0.2
+
+
+# --- what each embodiment changes ---------------------------------------------------------------
+@pytest.mark.slow
+@pytest.mark.parametrize("config", [NOMINAL_CONFIGURATION, (0.5, 0.6, 0.6), (4.0, 0.9, 1.8)], ids=str)
+def test_wheel_removed_yaws_toward_the_missing_corner(config):
+    """Straight ahead at 5 m/s: the four-wheel car keeps its heading, the wheel-removed one turns
+    right (negative yaw, toward the rear-right corner that drags and has no drive)."""
+    heading = {}
+    for e in ("four_wheel", "rear_right_wheel_removed"):
+        _, rows = _drive(e, 0.0, 5.0, 4.0, config)
+        heading[e] = np.unwrap(rows[:, COL["yaw"]])[-1] - rows[0, COL["yaw"]]
+    assert abs(heading["four_wheel"]) < 1e-6
+    assert heading["rear_right_wheel_removed"] < -0.03
+
+
+def _wheel_lateral_slip(sim, steps: int = 100) -> tuple[np.ndarray, set[str]]:
+    """|velocity along the axle| (m/s) of every tire–ground contact point over ``steps`` more physics
+    steps (commands held), and the tires that touched."""
+    m, d = sim.model, sim.data
+    vel = np.zeros(6)
+    slip, touched = [], set()
+    for _ in range(steps):
+        mujoco.mj_step(m, d)
+        for c in d.contact[: d.ncon]:
+            g = c.geom1 if m.geom_bodyid[c.geom1] > 0 else c.geom2
+            name = mujoco.mj_id2name(m, mujoco.mjtObj.mjOBJ_GEOM, g)
+            if not name.startswith("tire_"):
+                continue
+            b = m.geom_bodyid[g]
+            mujoco.mj_objectVelocity(m, d, mujoco.mjtObj.mjOBJ_XBODY, b, vel, 0)  # (angular, linear), world axes
+            v = vel[3:] + np.cross(vel[:3], c.pos - d.xpos[b])
+            slip.append(abs(v @ d.xmat[b].reshape(3, 3)[:, 1]))
+            touched.add(name)
+    return np.array(slip), touched
+
+
+@pytest.mark.slow
+def test_tracked_turns_by_skidding():
+    """Full left at 2 m/s, both turning at over 1.5 rad/s: the steered car's tires roll about where
+    they point (some slip along the axle); the tracked vehicle's wheels, which cannot point into the
+    turn, slide sideways several times faster."""
+    car, rows_car = _drive("four_wheel", 1.0, 2.0, 4.0)
+    tracked, rows_tracked = _drive("tracked", 1.0, 2.0, 4.0)
+    for rows in (rows_car, rows_tracked):
+        assert rows[-20:, COL["wz"]].mean() > 1.5
+    (slip_car, _), (slip_tracked, touched) = _wheel_lateral_slip(car), _wheel_lateral_slip(tracked)
+    assert len(touched) == 2 * DEFAULT_EMBODIMENT.track_wheels
+    assert slip_tracked.mean() > 0.1 and slip_tracked.mean() > 3 * slip_car.mean()
+    # straight ahead, nobody slides
+    tracked, _ = _drive("tracked", 0.0, 2.0, 2.0)
+    assert _wheel_lateral_slip(tracked)[0].max() < 1e-3
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("config", [NOMINAL_CONFIGURATION, (0.5, 0.6, 0.6)], ids=str)
+def test_heavy_payload_accelerates_slower_and_pitches_more_at_launch(config):
+    """A 6 m/s step from rest, straight: speed after 1 s, and the largest pitch change in that second."""
+    speed, pitch = {}, {}
+    for e in ("four_wheel", "heavy_payload"):
+        _, rows = _drive(e, 0.0, 6.0, 1.5, config)
+        yaw = rows[:, COL["yaw"]]
+        v = rows[:, COL["vx"]] * np.cos(yaw) + rows[:, COL["vy"]] * np.sin(yaw)
+        speed[e] = v[20]
+        pitch[e] = np.abs(rows[:20, COL["pitch"]] - rows[0, COL["pitch"]]).max()
+    assert speed["heavy_payload"] < 0.85 * speed["four_wheel"]
+    assert pitch["heavy_payload"] > 1.1 * pitch["four_wheel"]
+
+
+@pytest.mark.slow
+def test_payload_starts_at_its_static_compression():
+    spec = VehicleSpec.create("v", NOMINAL_CONFIGURATION, "heavy_payload")
+    nominal = initial_suspension(VehicleSpec.create("v", NOMINAL_CONFIGURATION))
+    assert initial_suspension(spec) == pytest.approx(nominal + DEFAULT_EMBODIMENT.payload_mass * 9.81 / 4 / 900.0)
+
+
+# --- simulate -> fleet.json -> knowledge base -> neighbours and adaptation, configuration unknown ----
+@pytest.mark.slow
+def test_unknown_configuration_embodiments_end_to_end(tmp_path):
+    fleet, new, kb = tmp_path / "fleet", tmp_path / "new", tmp_path / "kb"
+    common = ["--trajectories", "3", "--duration", "4", "--workers", "1"]
+    vehicles = ["fw=four_wheel", "rr=rear_right_wheel_removed", "tr=tracked:1,0.75,1"]
+    r = runner.invoke(app, ["simulate", str(fleet), *sum((["--vehicle", v] for v in vehicles), []), *common])
+    assert r.exit_code == 0, r.output
+    r = runner.invoke(app, ["simulate", str(new), "--vehicle", "hp=heavy_payload", *common])
+    assert r.exit_code == 0, r.output
+    meta = json.loads((fleet / "fleet.json").read_text())
+    assert [(v["name"], v["embodiment"], v["configuration"]) for v in meta["vehicles"]] == [
+        ("fw", "four_wheel", None),
+        ("rr", "rear_right_wheel_removed", None),
+        ("tr", "tracked", [1.0, 0.75, 1.0]),
+    ]
+    ds = FleetDataset.open(new)
+    assert ds.vehicle("hp").spec == VehicleSpec("hp", None, "heavy_payload")
+    r = runner.invoke(
+        app, ["build-kb", str(fleet), "--out", str(kb), "--max-iters", "4", "--model-steps", "3", "--workers", "1"]
+    )
+    assert r.exit_code == 0, r.output
+    r = runner.invoke(app, ["neighbors", str(kb), str(new), "--vehicle", "hp", "--json"])
+    assert r.exit_code == 0, r.output
+    assert json.loads(r.stdout)["mode"] == "unconditional"
+    out = tmp_path / "car"
+    r = runner.invoke(app, ["adapt", str(kb), str(new), "--out", str(out), "--steps", "5", "--batch", "16", "--force",
+                            "--method", "paper"])  # fmt: skip
+    assert r.exit_code == 0, r.output
+    cfg = json.loads((out / "config.json").read_text())
+    assert cfg["identification"]["mode"] == "unconditional" and cfg["vehicle"]["embodiment"] == "heavy_payload"
+
+
+@pytest.mark.slow
+def test_four_wheel_through_mjspec_is_the_xml_model():
+    """The nominal vehicle compiled through ``MjSpec`` drives exactly as the MJCF string compiled directly."""
+    from kinofleet.mjcf import build_model as build_from_xml
+
+    spec = VehicleSpec.create("v", (4.0, 0.6, 0.6))
+    driver = ExplorationDriver.sample(trajectory_rng(0, "v", 0, 0))
+    steer, speed = driver.commands(np.arange(140) * DT)
+    sim = VehicleSimulator(spec)
+    rows = sim.run(steer, speed, 40).rows
+    sim.model = build_from_xml(spec)
+    sim.data = mujoco.MjData(sim.model)
+    assert np.array_equal(sim.run(steer, speed, 40).rows, rows)
