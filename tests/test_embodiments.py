@@ -10,12 +10,14 @@ import pytest
 import yaml
 from typer.testing import CliRunner
 
+from benchmarks.embodiment_response import drive, heading_change, launch, wheel_lateral_slip
 from conftest import assert_user_error
 from kinofleet.cli import app
 from kinofleet.dataset import FleetDataset
 from kinofleet.driver import ExplorationDriver
 from kinofleet.embodiments import DEFAULT_EMBODIMENT, build_model, initial_suspension
 from kinofleet.errors import KinofleetError
+from kinofleet.mjcf import build_model as build_from_xml
 from kinofleet.schema import COL, DT
 from kinofleet.simulator import VehicleSimulator, trajectory_rng
 from kinofleet.vehicle import (
@@ -30,15 +32,6 @@ from kinofleet.vehicle import (
 runner = CliRunner()
 BOX = list(itertools.product(*CONFIG_RANGES.values())) + [NOMINAL_CONFIGURATION]
 NEW = ("rear_right_wheel_removed", "tracked", "heavy_payload")
-
-
-def _drive(embodiment, steer, speed, seconds, config=NOMINAL_CONFIGURATION):
-    """Constant commands from rest (after settling), every step logged: (simulator, rows)."""
-    sim = VehicleSimulator(VehicleSpec.create("v", config, embodiment))
-    n = round(seconds / DT)
-    out = sim.run(np.full(n, float(steer)), np.full(n, float(speed)), 0)
-    assert out.rows is not None, out.reason
-    return sim, out.rows
 
 
 # --- the command line and the fleet file (no MuJoCo) ---------------------------------------------
@@ -166,33 +159,9 @@ def test_every_embodiment_drives_20s_cleanly_across_the_box(embodiment, config):
 def test_wheel_removed_yaws_toward_the_missing_corner(config):
     """Straight ahead at 5 m/s: the four-wheel car keeps its heading, the wheel-removed one turns
     right (negative yaw, toward the rear-right corner that drags and has no drive)."""
-    heading = {}
-    for e in ("four_wheel", "rear_right_wheel_removed"):
-        _, rows = _drive(e, 0.0, 5.0, 4.0, config)
-        heading[e] = np.unwrap(rows[:, COL["yaw"]])[-1] - rows[0, COL["yaw"]]
+    heading = {e: heading_change(e, config) for e in ("four_wheel", "rear_right_wheel_removed")}
     assert abs(heading["four_wheel"]) < 1e-6
     assert heading["rear_right_wheel_removed"] < -0.03
-
-
-def _wheel_lateral_slip(sim, steps: int = 100) -> tuple[np.ndarray, set[str]]:
-    """|velocity along the axle| (m/s) of every tire–ground contact point over ``steps`` more physics
-    steps (commands held), and the tires that touched."""
-    m, d = sim.model, sim.data
-    vel = np.zeros(6)
-    slip, touched = [], set()
-    for _ in range(steps):
-        mujoco.mj_step(m, d)
-        for c in d.contact[: d.ncon]:
-            g = c.geom1 if m.geom_bodyid[c.geom1] > 0 else c.geom2
-            name = mujoco.mj_id2name(m, mujoco.mjtObj.mjOBJ_GEOM, g)
-            if not name.startswith("tire_"):
-                continue
-            b = m.geom_bodyid[g]
-            mujoco.mj_objectVelocity(m, d, mujoco.mjtObj.mjOBJ_XBODY, b, vel, 0)  # (angular, linear), world axes
-            v = vel[3:] + np.cross(vel[:3], c.pos - d.xpos[b])
-            slip.append(abs(v @ d.xmat[b].reshape(3, 3)[:, 1]))
-            touched.add(name)
-    return np.array(slip), touched
 
 
 @pytest.mark.slow
@@ -200,31 +169,25 @@ def test_tracked_turns_by_skidding():
     """Full left at 2 m/s, both turning at over 1.5 rad/s: the steered car's tires roll about where
     they point (some slip along the axle); the tracked vehicle's wheels, which cannot point into the
     turn, slide sideways several times faster."""
-    car, rows_car = _drive("four_wheel", 1.0, 2.0, 4.0)
-    tracked, rows_tracked = _drive("tracked", 1.0, 2.0, 4.0)
+    car, rows_car = drive("four_wheel", 1.0, 2.0, 4.0)
+    tracked, rows_tracked = drive("tracked", 1.0, 2.0, 4.0)
     for rows in (rows_car, rows_tracked):
         assert rows[-20:, COL["wz"]].mean() > 1.5
-    (slip_car, _), (slip_tracked, touched) = _wheel_lateral_slip(car), _wheel_lateral_slip(tracked)
+    (slip_car, _), (slip_tracked, touched) = wheel_lateral_slip(car), wheel_lateral_slip(tracked)
     assert len(touched) == 2 * DEFAULT_EMBODIMENT.track_wheels
     assert slip_tracked.mean() > 0.1 and slip_tracked.mean() > 3 * slip_car.mean()
     # straight ahead, nobody slides
-    tracked, _ = _drive("tracked", 0.0, 2.0, 2.0)
-    assert _wheel_lateral_slip(tracked)[0].max() < 1e-3
+    tracked, _ = drive("tracked", 0.0, 2.0, 2.0)
+    assert wheel_lateral_slip(tracked)[0].max() < 1e-3
 
 
 @pytest.mark.slow
 @pytest.mark.parametrize("config", [NOMINAL_CONFIGURATION, (0.5, 0.6, 0.6)], ids=str)
 def test_heavy_payload_accelerates_slower_and_pitches_more_at_launch(config):
     """A 6 m/s step from rest, straight: speed after 1 s, and the largest pitch change in that second."""
-    speed, pitch = {}, {}
-    for e in ("four_wheel", "heavy_payload"):
-        _, rows = _drive(e, 0.0, 6.0, 1.5, config)
-        yaw = rows[:, COL["yaw"]]
-        v = rows[:, COL["vx"]] * np.cos(yaw) + rows[:, COL["vy"]] * np.sin(yaw)
-        speed[e] = v[20]
-        pitch[e] = np.abs(rows[:20, COL["pitch"]] - rows[0, COL["pitch"]]).max()
-    assert speed["heavy_payload"] < 0.85 * speed["four_wheel"]
-    assert pitch["heavy_payload"] > 1.1 * pitch["four_wheel"]
+    (speed_car, pitch_car), (speed, pitch) = launch("four_wheel", config), launch("heavy_payload", config)
+    assert speed < 0.85 * speed_car
+    assert pitch > 1.1 * pitch_car
 
 
 @pytest.mark.slow
@@ -270,8 +233,6 @@ def test_unknown_configuration_embodiments_end_to_end(tmp_path):
 @pytest.mark.slow
 def test_four_wheel_through_mjspec_is_the_xml_model():
     """The nominal vehicle compiled through ``MjSpec`` drives exactly as the MJCF string compiled directly."""
-    from kinofleet.mjcf import build_model as build_from_xml
-
     spec = VehicleSpec.create("v", (4.0, 0.6, 0.6))
     driver = ExplorationDriver.sample(trajectory_rng(0, "v", 0, 0))
     steer, speed = driver.commands(np.arange(140) * DT)
