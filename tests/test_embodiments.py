@@ -3,6 +3,7 @@
 import itertools
 import json
 import math
+from dataclasses import replace
 
 import mujoco
 import numpy as np
@@ -17,7 +18,10 @@ from kinofleet.dataset import FleetDataset
 from kinofleet.driver import ExplorationDriver
 from kinofleet.embodiments import DEFAULT_EMBODIMENT, build_model, initial_suspension
 from kinofleet.errors import KinofleetError
+from kinofleet.experiments import load_profile
 from kinofleet.mjcf import build_model as build_from_xml
+from kinofleet.report import validate_results
+from kinofleet.reproduce import reproduce
 from kinofleet.schema import COL, DT
 from kinofleet.simulator import VehicleSimulator, trajectory_rng
 from kinofleet.vehicle import (
@@ -25,6 +29,7 @@ from kinofleet.vehicle import (
     EMBODIMENTS,
     NOMINAL_CONFIGURATION,
     VehicleSpec,
+    fleet_specs,
     load_fleet_file,
     parse_vehicle_arg,
 )
@@ -241,3 +246,43 @@ def test_four_wheel_through_mjspec_is_the_xml_model():
     sim.model = build_from_xml(spec)
     sim.data = mujoco.MjData(sim.model)
     assert np.array_equal(sim.run(steer, speed, 40).rows, rows)
+
+
+# --- the physical profile (Table V), reduced ----------------------------------------------------
+def test_physical_profile_is_the_protocols():
+    p = load_profile("physical")
+    assert p.tables == {"V": ("heavy-payload",)}
+    assert p.fleet.trajectories * p.fleet.duration_s == 750.0  # per training embodiment
+    assert p.new.adapt_trajectories * p.new.duration_s == 45.0
+    assert p.new.scratch_trajectories * p.new.duration_s == 750.0  # From Scratch, as in the paper
+    assert [(s.embodiment, s.configuration) for s in fleet_specs(p.fleet.vehicles)] == [
+        ("four_wheel", None),
+        ("rear_right_wheel_removed", None),
+        ("tracked", None),
+    ]
+    assert [(s.embodiment, s.configuration) for s in fleet_specs(p.new.vehicles)] == [("heavy_payload", None)]
+
+
+@pytest.mark.slow
+def test_physical_profile_end_to_end_reduced(tmp_path):
+    p = load_profile("physical")
+    small = replace(
+        p,
+        fleet=replace(p.fleet, trajectories=3, duration_s=8.0),
+        new=replace(p.new, adapt_trajectories=2, scratch_trajectories=3, test_trajectories=2, duration_s=8.0),
+        encoder_max_iters=10, model_steps=20, scratch_steps=20, adaptation_steps=10, adaptation_batch=32,
+        stride=8, min_start=40,
+    )  # fmt: skip
+    run = reproduce(small, tmp_path / "run", workers=1)
+    res = run.results
+    assert validate_results(res) == []
+    assert res["identification"]["heavy-payload"]["conditional"]["mode"] == "unconditional"
+    methods = [r["method"] for r in res["tables"]["V"]]
+    neighbours = [m for m in methods if m.startswith("neighbor-")]
+    assert methods == ["kinofleet-3", "car", *neighbours, "scratch"] and neighbours
+    assert {m.removeprefix("neighbor-") for m in neighbours} <= {"four-wheeled", "wheel-removed", "tracked"}
+    assert all(r["paper_mse"] is not None for r in res["tables"]["V"] if r["method"] in ("car", "scratch"))
+    claims = [c["claim"] for c in res["claims"] if c["table"] == "V"]
+    assert "the mobility neighbours of heavy-payload are four-wheeled and wheel-removed" in claims
+    assert (tmp_path / "run" / "figures" / "latent-heavy-payload.png").stat().st_size > 10_000
+    assert "Table V" in run.results_md.read_text()

@@ -98,7 +98,7 @@ def test_bad_profiles_name_the_file_and_field(tmp_path, edit, fragment):
 
 def test_unknown_profile_is_a_one_line_error(tmp_path):
     r = _run("reproduce", "--profile", "huge", "--out", tmp_path / "r")
-    assert r.exit_code == 2 and "expected quick or paper or a profile YAML file" in r.output
+    assert r.exit_code == 2 and "expected quick or paper or physical or a profile YAML file" in r.output
     r = _run("reproduce", "--profile", tmp_path / "nope.yaml", "--out", tmp_path / "r")
     assert r.exit_code == 2 and f"--profile {tmp_path / 'nope.yaml'}: no such file" in r.output
     assert not (tmp_path / "r").exists()

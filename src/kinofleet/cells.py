@@ -173,13 +173,14 @@ def plan_cells(profile: Profile, seeds: Sequence[int], identification: dict, key
     tables = profile.tables
     pre = {}
     beyond = tables.get("beyond", ())  # beyond the paper: every few-shot method on each vehicle
+    physical = tables.get("V", ())  # the physical experiment: CAR, its neighbours, From Scratch, kinofleet
     if "II" in tables or beyond:
         for method, prof in (("anycar", profile.anycar), ("maml", profile.maml)):
             c = Cell(f"{method}-pretrain", f"{method}-pretrain", None, profile.kb_seed,
                      {"profile": prof, "upstream": {"fleet": keys["fleet"]}})  # fmt: skip
             train[c.id] = c
             pre[method] = c.key
-    if beyond:  # kinofleet's fleet models, from the knowledge base (its fleet and embeddings)
+    if beyond or physical:  # kinofleet's fleet models, from the knowledge base (its fleet and embeddings)
         c = Cell("kinofleet-pretrain", "kinofleet-pretrain", None, profile.kb_seed,
                  {"profile": profile.name if profile.name in ("quick", "paper") else "paper",
                   "upstream": {"kb": keys["kb"]}})  # fmt: skip
@@ -210,6 +211,11 @@ def plan_cells(profile: Profile, seeds: Sequence[int], identification: dict, key
             add(adapt, Cell(f"bicycle-3@{v}#s{s}", "bicycle", v, s, {**common, "trajectories": n3}))
             params = {**common, "trajectories": n3, "pretrain": pre["kinofleet"]}
             add(adapt, Cell(f"kinofleet-3@{v}#s{s}", "kinofleet", v, s, params))
+        for v in physical:
+            add(train, Cell(f"scratch@{v}#s{s}", "scratch", v, s, {**common, "steps": profile.scratch_steps}))
+            add(adapt, Cell(f"car@{v}#s{s}", "car", v, s, {**common, **car}))
+            params = {**common, "trajectories": profile.new.adapt_trajectories, "pretrain": pre["kinofleet"]}
+            add(adapt, Cell(f"kinofleet-3@{v}#s{s}", "kinofleet", v, s, params))
         for v in tables.get("III", ()):
             add(adapt, Cell(f"car@{v}#s{s}", "car", v, s, {**common, **car}))
             for w in ABLATIONS:
@@ -224,7 +230,7 @@ def plan_cells(profile: Profile, seeds: Sequence[int], identification: dict, key
                 "upstream": {**common["upstream"], "kb-simple": keys["kb-simple"]},
             }
             add(adapt, Cell(f"car-simple@{v}#s{s}", "car", v, s, simple))
-    for v in dict.fromkeys((*tables.get("I", ()), *beyond)):  # neighbour models: deterministic, no seed
+    for v in dict.fromkeys((*tables.get("I", ()), *beyond, *physical)):  # neighbour models: deterministic, no seed
         for n in identification[v]["conditional"]["neighbors"]:
             add(adapt, Cell(f"neighbor-{n['name']}@{v}", "neighbor", v, 0, {**common, "neighbor": n["name"]}))
     return list(train.values()), list(adapt.values())

@@ -1,4 +1,4 @@
-"""The reproduce report: Tables I-IV beside the paper's, the claims' verdicts, ``results.json`` and figures.
+"""The reproduce report: Tables I-V beside the paper's, the claims' verdicts, ``results.json`` and figures.
 
 Each table row aggregates one method on one new vehicle over the seeds: the rollout MSE (docs/protocol.md §8,
 6 dimensions) as the mean over seeds of the window mean, ± the window standard deviation (the
@@ -73,23 +73,26 @@ def build_tables(profile: Profile, cells: dict, identification: dict) -> dict[st
     paper = paper_results()
     n_many = profile.new.scratch_trajectories
     tables: dict[str, list[dict]] = {}
-    if "I" in profile.tables:
+    for t in ("I", "V"):  # V, the physical experiment, has Table I's rows, with kinofleet's first
         rows = []
-        for v in profile.tables["I"]:
-            pv = paper["I"].get(v, {})
-            rows.append(_row("I", v, "car", "CAR (proposed)", _group(cells, "car", v), pv.get("car")))
+        for v in profile.tables.get(t, ()):
+            pv = paper.get(t, {}).get(v, {})
+            if t == "V" and (recs := _group(cells, "kinofleet-3", v)):
+                rows.append(
+                    _row(t, v, "kinofleet-3", f"kinofleet ({profile.new.adapt_trajectories} traj.)", recs, None)
+                )
+            rows.append(_row(t, v, "car", "CAR (proposed)", _group(cells, "car", v), pv.get("car")))
             pnb = pv.get("neighbors", [])
             for k, n in enumerate(identification[v]["conditional"]["neighbors"]):
                 p = pnb[k][1:] if k < len(pnb) else None
                 label = f"Neighbour {k + 1} ({n['name']})"
                 recs = _group(cells, f"neighbor-{n['name']}", v)
-                rows.append(_row("I", v, f"neighbor-{n['name']}", label, recs, p, distance=n["distance"]))
+                rows.append(_row(t, v, f"neighbor-{n['name']}", label, recs, p, distance=n["distance"]))
             rows.append(
-                _row(
-                    "I", v, "scratch", f"From Scratch ({n_many} traj.)", _group(cells, "scratch", v), pv.get("scratch")
-                )
+                _row(t, v, "scratch", f"From Scratch ({n_many} traj.)", _group(cells, "scratch", v), pv.get("scratch"))
             )
-        tables["I"] = rows
+        if t in profile.tables:
+            tables[t] = rows
     if "II" in profile.tables:
         rows = []
         p2 = paper["II"]
@@ -249,20 +252,26 @@ def build_claims(tables: dict[str, list[dict]], cells: dict | None = None) -> li
             neighbors[cid.split("#")[0]] = sorted(n["name"] for n in c["info"].get("neighbors", []))
     claims = []
     by = lambda t, v: {r["method"]: r for r in tables.get(t, []) if r["vehicle"] == v}  # noqa: E731
-    for v in dict.fromkeys(r["vehicle"] for r in tables.get("I", [])):
-        rows = by("I", v)
+    for t, v in [(tb, v) for tb in ("I", "V") for v in dict.fromkeys(r["vehicle"] for r in tables.get(tb, []))]:
+        rows = by(t, v)
         nbrs = [r for m, r in rows.items() if m.startswith("neighbor-")]
         if nbrs:
             best = min(nbrs, key=lambda r: r["mse"])
-            claims.append(_claim("I", v, f"CAR beats its best mobility neighbour on {v}", rows["car"], best))
-        claims.append(
-            _claim("I", v, f"From Scratch (many trajectories) beats CAR on {v}", rows["scratch"], rows["car"])
-        )
+            claims.append(_claim(t, v, f"CAR beats its best mobility neighbour on {v}", rows["car"], best))
+        claims.append(_claim(t, v, f"From Scratch (many trajectories) beats CAR on {v}", rows["scratch"], rows["car"]))
+        if t == "V" and (names := paper_results()["V"].get(v, {}).get("neighbor_names")):
+            ours = sorted(r["method"].removeprefix("neighbor-") for r in nbrs)
+            same = ours == sorted(names)
+            claims.append({
+                "table": t, "vehicle": v, "claim": f"the mobility neighbours of {v} are {' and '.join(names)}",
+                "ours_relative": None, "paper_relative": None, "reproduced": same, "within_seed_spread": False,
+                "verdict": f"{'reproduced' if same else 'not reproduced'}: ours {', '.join(ours) or 'none'}",
+            })  # fmt: skip
         if len(nbrs) >= 2:
             ordered = sorted(nbrs, key=lambda r: r["distance"])
             mono = all(a["mse"] <= b["mse"] for a, b in zip(ordered, ordered[1:]))
             claims.append({
-                "table": "I", "vehicle": v, "claim": f"neighbour error grows with latent distance on {v}",
+                "table": t, "vehicle": v, "claim": f"neighbour error grows with latent distance on {v}",
                 "ours_relative": None, "paper_relative": None, "reproduced": mono, "within_seed_spread": False,
                 "verdict": ("reproduced" if mono else "not reproduced") + ": ours "
                 + ", ".join(f"{r['label']} d={r['distance']:.3f} MSE {r['mse']:.3f}" for r in ordered),
@@ -320,6 +329,7 @@ TITLES = {
     "II": "Table II — few-shot generalisation against MAML and AnyCar",
     "III": "Table III — ablation of the adaptation mechanism",
     "IV": "Table IV — ablation of the encoder",
+    "V": "Table V — the physical experiment in simulation: embodiments, configuration unknown (docs/protocol.md §11)",
     "beyond": "Beyond the paper: few-shot accuracy (every method from the same few trajectories)",
 }
 

@@ -150,7 +150,9 @@ def reproduce(
     if tables is not None:
         bad = [t for t in tables if t not in TABLES]
         if bad:
-            raise KinofleetError(f"--tables {','.join(tables)}: unknown table {bad[0]!r}; expected some of I,II,III,IV")
+            raise KinofleetError(
+                f"--tables {','.join(tables)}: unknown table {bad[0]!r}; expected some of {','.join(TABLES)}"
+            )
         profile = profile.restricted({t: profile.tables[t] for t in TABLES if t in tables and t in profile.tables})
         if not profile.tables:
             raise KinofleetError(f"--tables {','.join(tables)}: the profile covers none of them")

@@ -184,7 +184,21 @@ def draw_paper_train(seed: int = PAPER_TRAIN_SEED, n: int = 8) -> list[tuple[flo
     return out
 
 
-NAMED_FLEETS: dict[str, tuple[VehicleSpec, ...]] = {"paper-train": PAPER_TRAIN, "paper-new": PAPER_NEW}
+# The paper's physical fleet (§VI-D) in simulation (docs/protocol.md §11): embodiments at the
+# nominal configuration, recorded as unknown.
+PHYSICAL_TRAIN: tuple[VehicleSpec, ...] = (
+    VehicleSpec("four-wheeled", None, "four_wheel"),
+    VehicleSpec("wheel-removed", None, "rear_right_wheel_removed"),
+    VehicleSpec("tracked", None, "tracked"),
+)
+PHYSICAL_NEW: tuple[VehicleSpec, ...] = (VehicleSpec("heavy-payload", None, "heavy_payload"),)
+
+NAMED_FLEETS: dict[str, tuple[VehicleSpec, ...]] = {
+    "paper-train": PAPER_TRAIN,
+    "paper-new": PAPER_NEW,
+    "physical-train": PHYSICAL_TRAIN,
+    "physical-new": PHYSICAL_NEW,
+}
 
 
 def read_yaml(path: str | Path, what: str = "file"):

@@ -55,9 +55,9 @@ def _timing_table(run) -> Table:
 @app.command()
 def reproduce(
     out: Annotated[Path, typer.Option("--out", help="Results folder (created, or resumed if it holds a run).")],
-    profile: Annotated[str, typer.Option(help="quick, paper, or a profile YAML file.")] = "quick",
+    profile: Annotated[str, typer.Option(help="quick, paper, physical, or a profile YAML file.")] = "quick",
     seeds: Annotated[int | None, typer.Option(help="Seeds per cell (default: the profile's).")] = None,
-    tables: Annotated[str | None, typer.Option(help="Comma-separated subset of I,II,III,IV,beyond.")] = None,
+    tables: Annotated[str | None, typer.Option(help="Comma-separated subset of I,II,III,IV,V,beyond.")] = None,
     workers: Annotated[int | None, typer.Option(help="Worker processes (default: all cores).")] = None,
     backend: Annotated[str, typer.Option(help="local (process pool) or ray.")] = "local",
     address: Annotated[str | None, typer.Option(help="Ray cluster address (with --backend ray).")] = None,

@@ -1,4 +1,4 @@
-"""Experiment profiles of ``kinofleet reproduce`` as data (docs/protocol.md §10): ``quick.yaml`` and ``paper.yaml``.
+"""Experiment profiles of ``kinofleet reproduce`` as data (docs/protocol.md §10, §11): ``quick.yaml``, ``paper.yaml``, ``physical.yaml``.
 
 A profile fixes everything a reproduce run depends on besides the seeds: the fleets, the budgets
 of the encoder, the neighbour models, From Scratch, CAR and the baselines, the evaluation windows
@@ -23,8 +23,9 @@ from kinofleet.errors import KinofleetError
 from kinofleet.vehicle import read_yaml
 
 HERE = Path(__file__).parent
-PROFILE_NAMES = ("quick", "paper")
-TABLES = ("I", "II", "III", "IV", "beyond")  # beyond: the few-shot comparison beyond the paper
+PROFILE_NAMES = ("quick", "paper", "physical")
+# beyond: the few-shot comparison beyond the paper; V: the physical experiment (docs/protocol.md §11)
+TABLES = ("I", "II", "III", "IV", "V", "beyond")
 
 
 @dataclass(frozen=True)
@@ -204,5 +205,5 @@ def load_profile(name_or_path: str | Path) -> Profile:
 
 
 def paper_results() -> dict:
-    """The paper's Tables I-IV (``paper-results.yaml``)."""
+    """The paper's Tables I-V (``paper-results.yaml``)."""
     return _read_yaml(HERE / "paper-results.yaml")

@@ -1,5 +1,5 @@
 # The paper's reported numbers (rollout MSE, mean ± std), for comparison beside ours. From
-# ../shared/paper/car-paper.tex, Tables I-IV. Tables II-IV are on the second new vehicle
+# ../shared/paper/car-paper.tex, Tables I-V. Tables II-IV are on the second new vehicle
 # [0.6, 0.7, 0.8] (their CAR row is Table I's 0.734).
 I:
   new1: {car: [0.632, 0.825], neighbors: [[0.0114, 1.261, 1.117]], scratch: [0.173, 0.251]}
@@ -24,3 +24,9 @@ IV:
   conditional: [0.734, 0.730]
   unconditional: [1.043, 1.242]
   simple: [1.797, 4.033]
+V:  # the physical experiment (heavy-payload vehicle); the paper names its neighbours only in the latent figure
+  heavy-payload:
+    car: [0.144, 0.186]
+    neighbors: [[null, 0.151, 0.184], [null, 0.247, 0.188]]
+    scratch: [0.111, 0.195]
+    neighbor_names: [four-wheeled, wheel-removed]  # the paper's: Four-Wheeled and Rear-Right-Wheel-Removed
