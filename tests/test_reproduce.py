@@ -68,7 +68,7 @@ def test_builtin_profiles_load_and_cover_every_table():
             "field 'fleet.trajectories' must be int",
         ),
         (lambda t: t.replace("scratch: {steps: 20}\n", ""), "missing field 'scratch.steps'"),
-        (lambda t: t.replace("III: [newa]", "V: [newa]"), "tables.V: unknown table"),
+        (lambda t: t.replace("III: [newa]", "VI: [newa]"), "tables.VI: unknown table"),
         (lambda t: t.replace("{I: [newa]", "{I: []"), "tables.I must be a non-empty list"),
         # a typo is an error, not a silently ignored setting (or a failure after the fleet stages)
         (
@@ -246,8 +246,8 @@ def test_reproduce_refuses_a_folder_that_is_not_a_run(tmp_path):
     r = _run("reproduce", "--profile", _tiny_profile(tmp_path), "--out", out, "--tables", "I")
     assert r.exit_code == 2 and "is not a reproduce results folder" in r.output
     assert (out / "precious.txt").read_text() == "keep" and len(list(out.iterdir())) == 1
-    r = _run("reproduce", "--profile", _tiny_profile(tmp_path), "--out", tmp_path / "r2", "--tables", "II,V")
-    assert r.exit_code == 2 and "unknown table 'V'" in r.output
+    r = _run("reproduce", "--profile", _tiny_profile(tmp_path), "--out", tmp_path / "r2", "--tables", "II,VI")
+    assert r.exit_code == 2 and "unknown table 'VI'" in r.output
 
 
 def _is_png(path: Path) -> bool:
