@@ -84,7 +84,7 @@ def initial_suspension(
 ) -> float:
     """Static suspension position (m) of every corner at the start (the payload included)."""
     if spec.embodiment != "heavy_payload":
-        return nominal_suspension(spec, geometry)  # tracked: n corners of 4/n the stiffness
+        return nominal_suspension(spec, geometry)  # tracked: 2n corners, each 4/(2n) of the load and stiffness
     alpha_m, _, alpha_s = spec.configuration or NOMINAL_CONFIGURATION
     g = geometry
     load = (g.chassis_mass * alpha_m + emb.payload_mass) * 9.81 / 4.0
@@ -125,7 +125,7 @@ def skid_mixer(
         return None
     obj = mujoco.mjtObj
     names = [mujoco.mj_id2name(model, obj.mjOBJ_ACTUATOR, i) for i in range(model.nu)]
-    sides = np.array([1.0 if n == f"drive_r{n[7:]}" else -1.0 for n in names if n.startswith("drive_")])
+    sides = np.array([1.0 if n.startswith("drive_r") else -1.0 for n in names if n.startswith("drive_")])
 
     def dof(side: str) -> int:
         return int(model.jnt_dofadr[mujoco.mj_name2id(model, obj.mjOBJ_JOINT, f"spin_{side}0")])

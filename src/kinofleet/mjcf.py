@@ -90,9 +90,15 @@ def _v(*xs: float) -> str:
 
 
 def build_mjcf(spec: VehicleSpec, geometry: VehicleGeometry = DEFAULT_GEOMETRY) -> str:
-    """Return the MJCF XML of ``spec`` (a vehicle with an unknown configuration uses nominal)."""
+    """Return the MJCF XML of ``spec`` (a vehicle with an unknown configuration uses nominal).
+
+    Only the nominal ``four_wheel`` body plan; :mod:`kinofleet.embodiments` builds the others as
+    ``MjSpec`` edits of this one.
+    """
     if spec.embodiment != "four_wheel":
-        raise KinofleetError(f"vehicle {spec.name!r}: embodiment {spec.embodiment!r} has no model")
+        raise KinofleetError(
+            f"vehicle {spec.name!r}: embodiment {spec.embodiment!r} is built by kinofleet.embodiments, not as MJCF"
+        )
     g = geometry
     alpha_m, mu_f, alpha_s = spec.configuration or NOMINAL_CONFIGURATION
     mass = g.chassis_mass * alpha_m

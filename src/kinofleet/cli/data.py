@@ -45,7 +45,10 @@ def simulate(
             "rear_right_wheel_removed, tracked, heavy_payload; no configuration = unknown); repeatable.",
         ),
     ] = [],  # noqa: B006
-    fleet: Annotated[list[str], typer.Option("--fleet", help="paper-train, paper-new or a fleet YAML file.")] = [],  # noqa: B006
+    fleet: Annotated[
+        list[str],
+        typer.Option("--fleet", help="paper-train, paper-new, physical-train, physical-new or a fleet YAML file."),
+    ] = [],  # noqa: B006
     trajectories: Annotated[int, typer.Option(help="Trajectories per vehicle.")] = 10,
     duration: Annotated[float, typer.Option(help="Logged seconds per trajectory.")] = 20.0,
     seed: Annotated[int, typer.Option(help="Seed of every random draw.", min=0)] = 0,
