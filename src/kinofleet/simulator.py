@@ -87,7 +87,7 @@ class VehicleSimulator:
             if ids and ids != list(range(ids[0], ids[0] + len(ids))):
                 raise RuntimeError("steering and drive actuators must each be contiguous")
         self._drive = slice(drive[0], drive[-1] + 1)
-        self._steer_slice = slice(steer_act[0], steer_act[-1] + 1) if steer_act else None
+        self._steer_slice = slice(steer_act[0], steer_act[-1] + 1) if steer_act else slice(0, 0)  # empty: no-op
         self._skid = skid_mixer(m, spec, geometry)  # tracked: steering -> left/right throttle; else None
         sensor = name2id(m, obj.mjOBJ_SENSOR, "imu_velocimeter")
         self._v_adr = int(m.sensor_adr[sensor])  # forward speed = velocimeter x in the chassis frame
@@ -148,8 +148,7 @@ class VehicleSimulator:
         for k in range(n_total):
             buf[k, :7] = qpos[:7]
             buf[k, 7:13] = qvel[:6]
-            if steer_slice is not None:
-                ctrl[steer_slice] = lock * steer[k]
+            ctrl[steer_slice] = lock * steer[k]
             target = speed[k]
             for update, n in schedule[k % n_sched]:
                 if update:
