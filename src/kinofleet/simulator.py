@@ -170,6 +170,32 @@ class VehicleSimulator:
         rows[:, 14] = speed[n_runup:]
         return RunOutcome(rows, throttle=buf[:, 13].copy())
 
+    # --- closed loop (kinofleet.closed_loop): one log step at a time, the commands chosen as it goes ---
+    def start(self, yaw0: float = 0.0) -> np.ndarray:
+        """Reset and settle as :meth:`run` does; returns the pose (6,) ``x, y, z, roll, pitch, yaw``."""
+        self.reset(yaw0)
+        self._mj.mj_step(self.model, self.data, self.settle_steps)
+        self._k, self._throttle = 0, 0.0
+        return self.pose()
+
+    def step(self, steer: float, speed: float) -> np.ndarray:
+        """Hold ``steer`` (normalised) and ``speed`` (m/s) for one log step exactly as :meth:`run`
+        does (after :meth:`start`); returns the pose (6,) after it."""
+        d = self.data
+        d.ctrl[self._steer_slice] = self.geometry.steer_lock * steer
+        for update, n in self._schedule[self._k % len(self._schedule)]:
+            if update:
+                self._throttle = self.controller(speed, d.sensordata[self._v_adr])
+                d.ctrl[self._drive] = self._throttle
+            self._mj.mj_step(self.model, d, n)
+        self._k += 1
+        return self.pose()
+
+    def pose(self) -> np.ndarray:
+        """The chassis pose now (6,): position and roll, pitch, yaw (docs/protocol.md §3 convention)."""
+        q = self.data.qpos
+        return np.concatenate([q[0:3], quat_to_rpy(q[3:7])])
+
     def _failure(self, buf: np.ndarray) -> str:
         d = self.data
         warnings = [w.number for w in d.warning]

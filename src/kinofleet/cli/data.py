@@ -121,7 +121,7 @@ def inspect(
 import_app = typer.Typer(
     help="Import real vehicle logs (ROS 1/ROS 2 bags, CSV) into a fleet dataset.", no_args_is_help=True
 )
-export_app = typer.Typer(help="Export a fleet dataset's vehicle as a ROS bag.", no_args_is_help=True)
+export_app = typer.Typer(help="Export a vehicle's data as a ROS bag, or a model as ONNX.", no_args_is_help=True)
 app.add_typer(import_app, name="import")
 app.add_typer(export_app, name="export")
 

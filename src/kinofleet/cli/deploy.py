@@ -1,0 +1,89 @@
+"""``kinofleet export onnx`` and ``kinofleet drive``: a model out to a robot, and driven in closed loop."""
+
+from __future__ import annotations
+
+import time
+from pathlib import Path
+from typing import Annotated
+
+import typer
+from rich.table import Table
+
+from kinofleet.cli.common import app, console, step_progress, user_errors
+from kinofleet.cli.data import export_app
+from kinofleet.closed_loop import DriveConfig, drive, write_drive
+from kinofleet.control import MPPIConfig
+from kinofleet.errors import KinofleetError
+from kinofleet.evaluate import load_scorable
+from kinofleet.export_onnx import OnnxPredictor, export_onnx
+from kinofleet.paths import PATHS, make_path
+from kinofleet.predictors import model_rate_hz, predictor_for
+from kinofleet.vehicle import parse_vehicle_arg
+
+
+@export_app.command("onnx")
+def export_onnx_cmd(
+    model_dir: Annotated[Path, typer.Argument(help="Model folder of any method (kinofleet train, adapt, baseline, ...).")],
+    out: Annotated[Path, typer.Option("--out", help="FILE.onnx to write; the sidecar FILE.json is written beside it.")],
+    seed: Annotated[int, typer.Option(help="Seed of the random check batch.", min=0)] = 0,
+) -> None:
+    """Export a model as a single-file ONNX graph (normalisation folded in) and a JSON sidecar; checks
+    onnxruntime against PyTorch (within 1e-5) before writing (docs/deployment.md)."""
+    with user_errors():
+        t0 = time.perf_counter()
+        sc = export_onnx(model_dir, out, seed=seed)
+        table = Table(title=f"{out}: {sc.source['model_class']} exported in {time.perf_counter() - t0:.1f} s")
+        for col in ("input", "shape", "features"):
+            table.add_column(col)
+        for spec in (*sc.inputs, sc.output):
+            table.add_row(spec.name, "×".join(str(d) for d in spec.shape), ", ".join(spec.features))
+        console.print(table)
+        console.print(
+            f"kind {sc.kind}, state {sc.state_kind}, history {sc.history}, {sc.rate_hz:g} Hz; "
+            f"onnxruntime vs PyTorch max |error| {sc.check['max_abs_error']:.2g} on {sc.check['batch']} random inputs; "
+            f"sidecar {out.with_suffix('.json')}"
+        )
+
+
+@app.command("drive")
+def drive_cmd(
+    model: Annotated[Path, typer.Argument(help="Model folder of any method, or an exported FILE.onnx.")],
+    vehicle: Annotated[str, typer.Option("--vehicle", help="NAME=ALPHA_M,MU_F,ALPHA_S of the simulated vehicle.")],
+    path: Annotated[str, typer.Option("--path", help=f"Reference path: {', '.join(PATHS)}.")] = "figure8",
+    speed: Annotated[float, typer.Option(help="Reference speed, m/s.")] = 5.0,
+    size: Annotated[float, typer.Option(help="Path scale, m (circle radius of figure8 and oval).")] = 6.0,
+    samples: Annotated[int, typer.Option(help="MPPI samples per step.")] = 1024,
+    horizon: Annotated[int, typer.Option(help="MPPI horizon, steps.")] = 16,
+    seed: Annotated[int, typer.Option(help="Seed of the controller's sampling.", min=0)] = 0,
+    out: Annotated[Path | None, typer.Option("--out", help="Folder for tracking.csv, summary.json, path.png.")] = None,
+) -> None:
+    """Drive a simulated vehicle along a path in closed loop with MPPI over the model (docs/deployment.md)."""
+    with user_errors():
+        spec = parse_vehicle_arg(vehicle)
+        ref = make_path(path, size=size)
+        if model.suffix == ".onnx":
+            pred = OnnxPredictor.open(model)
+            rate, source = pred.sidecar.rate_hz, pred.sidecar.source
+        else:
+            m, meta, history = load_scorable(model)
+            pred = predictor_for(m, history, meta)
+            rate, source = model_rate_hz(meta, str(model / "config.json")), {"model_dir": str(model.resolve())}
+        if out is not None and out.exists() and not out.is_dir():
+            raise KinofleetError(f"--out {out}: is a file; give a folder")
+        config = DriveConfig(speed=speed, mppi=MPPIConfig(samples=samples, horizon=horizon, seed=seed))
+        with step_progress(f"driving {spec.name} on {path}", None) as on_steps:
+            result = drive(pred, spec, ref, config, dt=1.0 / rate, progress=on_steps)
+        s = result.summary
+        table = Table(title=f"{spec.name} on {path} at {speed:g} m/s with MPPI over {model}")
+        for col in ("mean |cross-track|", "RMS", "max", "lap time", "failure", "mean speed", "control step"):
+            table.add_column(col)
+        table.add_row(
+            f"{s['mean_abs_cross_track_m']:.3f} m", f"{s['rms_cross_track_m']:.3f} m", f"{s['max_abs_cross_track_m']:.3f} m",
+            "-" if s["lap_time_s"] is None else f"{s['lap_time_s']:.2f} s", s["failure"] or "none",
+            f"{s['mean_speed_mps']:.2f} m/s", f"{s['mean_control_ms']:.1f} ms",
+        )  # fmt: skip
+        console.print(table)
+        if out is not None:
+            extra = {"model": source, "vehicle": spec.to_json(), "title": spec.name}
+            files = write_drive(result, out, extra)
+            console.print(f"wrote {', '.join(str(f) for f in files.values())}")

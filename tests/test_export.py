@@ -1,0 +1,175 @@
+"""ONNX export (kinofleet.export_onnx) and the predictors behind it: onnxruntime equals PyTorch
+within 1e-5 for every model class kinofleet trains, the sidecar round-trips, bad cases fail in one line."""
+
+from __future__ import annotations
+
+import json
+import sys
+
+import numpy as np
+import pytest
+import torch
+from typer.testing import CliRunner
+
+from kinofleet.baselines.anycar_model import AnyCarConfig, AnyCarModel
+from kinofleet.baselines.bicycle import NOMINAL, PARAM_NAMES, BicycleModel
+from kinofleet.cli import app
+from kinofleet.dynamics import KinodynamicsConfig, KinodynamicsModel
+from kinofleet.errors import KinofleetError
+from kinofleet.evaluate import load_scorable
+from kinofleet.export_onnx import (
+    TOLERANCE,
+    OnnxPredictor,
+    Sidecar,
+    export_onnx,
+    read_sidecar,
+    sidecar_path,
+)
+from kinofleet.history_mlp import HistoryMLP, HistoryMLPConfig
+from kinofleet.method_model import PlainMLP, PlainMLPConfig
+from kinofleet.predictors import History, lift_to_world, predictor_for, shift_history
+from kinofleet.transitions import Normalization, next_state
+
+runner = CliRunner()
+
+
+def _norm(s: int, seed: int = 0) -> Normalization:
+    rng = np.random.default_rng(seed)
+    return Normalization(*(rng.uniform(0.2, 1.5, k) * (1 if i % 2 else rng.choice([-1, 1], k)) + (i % 2) * 0.1
+                           for i, k in enumerate((s, s, 2, 2, 6, 6))))  # fmt: skip
+
+
+def _models():
+    """One small untrained model of each class kinofleet trains (the MAML folder is a kinodynamics one)."""
+    torch.manual_seed(0)
+    plain = PlainMLP(PlainMLPConfig(cond_dim=3, width=24), _norm(5))
+    plain.set_condition([0.3, -1.0, 2.0])
+    return {
+        "kinodynamics-paper": (KinodynamicsModel(KinodynamicsConfig(), _norm(4)), {}),
+        "maml-extended": (KinodynamicsModel(KinodynamicsConfig(state_dim=5), _norm(5)), {"method": "maml"}),
+        "plain-mlp": (plain, {"method": "kinofleet"}),
+        "history-mlp-k0": (HistoryMLP(HistoryMLPConfig(state_dim=4, hidden=(16, 16)), _norm(4)), {}),
+        "history-mlp-k3": (
+            HistoryMLP(HistoryMLPConfig(state_dim=5, hidden=(16, 16), history=3, condition_dim=2), _norm(5),
+                       (np.zeros(2), np.ones(2)), np.array([1.0, -0.5])),
+            {},
+        ),  # fmt: skip
+        "anycar": (AnyCarModel(AnyCarConfig(history=6, horizon=8, width=16, heads=2, mlp=32), _norm(4)), {}),
+    }
+
+
+MODELS = list(_models())
+
+
+@pytest.fixture(scope="module")
+def exported(tmp_path_factory):
+    """Every model saved and exported once: name -> (model folder, onnx path, sidecar)."""
+    root = tmp_path_factory.mktemp("onnx")
+    out = {}
+    for name, (model, record) in _models().items():
+        model.save(root / name, record=record)
+        out[name] = (root / name, root / f"{name}.onnx", export_onnx(root / name, root / f"{name}.onnx"))
+    return out
+
+
+def _random_history(k: int, s: int, batch: int, gen: torch.Generator) -> History | None:
+    if k == 0:
+        return None
+    return History(torch.randn(batch, k, s, generator=gen), torch.randn(batch, k, 2, generator=gen),
+                   0.1 * torch.randn(batch, k, 6, generator=gen))  # fmt: skip
+
+
+@pytest.mark.parametrize("name", MODELS)
+def test_onnxruntime_equals_pytorch_on_random_batches(exported, name):
+    model_dir, onnx_path, sidecar = exported[name]
+    assert sidecar.check["max_abs_error"] <= TOLERANCE
+    model, meta, k = load_scorable(model_dir)
+    torch_pred, ort_pred = predictor_for(model, k, meta), OnnxPredictor.open(onnx_path)
+    assert (ort_pred.kind, ort_pred.history, ort_pred.extended) == (torch_pred.kind, k, torch_pred.extended)
+    gen = torch.Generator().manual_seed(7)
+    for batch, steps in ((1, 1), (64, 1), (37, 5)):
+        s0 = torch.randn(batch, torch_pred.state_dim, generator=gen) * 2
+        acts = torch.randn(batch, steps, 2, generator=gen) * 2
+        hist = _random_history(k, torch_pred.state_dim, batch, gen)
+        ref, got = torch_pred.rollout(s0, acts, hist), ort_pred.rollout(s0, acts, hist)
+        assert got.shape == ref.shape == (batch, steps, 6)
+        # one step within 1e-5; a rollout of an untrained model grows (to ~100 here), so relative to its size
+        assert float(((got - ref).abs() / ref.abs().clamp(min=1.0)).max()) <= 1e-5
+
+
+def test_sidecar_round_trips_and_describes_the_graph(exported):
+    _, onnx_path, sidecar = exported["history-mlp-k3"]
+    on_disk = json.loads(sidecar_path(onnx_path).read_text())
+    assert read_sidecar(onnx_path) == sidecar == Sidecar.from_json(sidecar.to_json())
+    assert on_disk == json.loads(json.dumps(sidecar.to_json()))
+    assert [i["name"] for i in on_disk["inputs"]] == ["state", "action", "history_states", "history_actions"]
+    assert on_disk["inputs"][2]["shape"] == ["batch", 3, 5]
+    assert on_disk["state_names"] == ["roll", "pitch", "yaw_rate", "v", "v_lat"] and on_disk["history"] == 3
+    assert on_disk["rate_hz"] == 20.0 and on_disk["source"]["model_class"] == "HistoryMLP"
+    # the recorded next-state map is next_state's
+    y = np.random.default_rng(0).normal(size=(4, 6))
+    w, b = np.array(on_disk["next_state"]["weight"]), np.array(on_disk["next_state"]["bias"])
+    np.testing.assert_allclose(y @ w + b, next_state(y, extended=True), atol=1e-12)
+    anycar = exported["anycar"][2]
+    assert anycar.kind == "window" and anycar.max_steps == 8
+    assert [i.name for i in anycar.inputs] == ["history_states", "history_actions", "history_targets", "actions"]
+
+
+def test_read_sidecar_rejects_malformed(tmp_path, exported):
+    _, onnx_path, _ = exported["plain-mlp"]
+    bad = json.loads(sidecar_path(onnx_path).read_text())
+    bad["state_names"] = ["v"]
+    (tmp_path / "m.json").write_text(json.dumps(bad))
+    with pytest.raises(KinofleetError, match="state_names"):
+        read_sidecar(tmp_path / "m.onnx")
+    del bad["kind"]
+    (tmp_path / "m.json").write_text(json.dumps(bad))
+    with pytest.raises(KinofleetError, match="malformed sidecar"):
+        read_sidecar(tmp_path / "m.json")
+    with pytest.raises(KinofleetError, match="missing"):
+        read_sidecar(tmp_path / "none.onnx")
+
+
+def test_bicycle_is_refused_with_the_reason(tmp_path):
+    BicycleModel(dict(zip(PARAM_NAMES, NOMINAL))).save(tmp_path / "bike")
+    with pytest.raises(KinofleetError, match="not a torch module.*analytic"):
+        export_onnx(tmp_path / "bike", tmp_path / "bike.onnx")
+    assert not list(tmp_path.glob("bike.*"))
+
+
+def test_check_failure_writes_nothing(tmp_path, monkeypatch):
+    KinodynamicsModel(KinodynamicsConfig(), _norm(4)).save(tmp_path / "m")
+    monkeypatch.setattr("kinofleet.export_onnx.TOLERANCE", -1.0)  # no graph can pass
+    with pytest.raises(KinofleetError, match="onnxruntime differs from PyTorch.*nothing written"):
+        export_onnx(tmp_path / "m", tmp_path / "m.onnx")
+    assert not list(tmp_path.glob("m.*")) and not list(tmp_path.glob(".m.*"))
+
+
+def test_missing_onnx_says_how_to_install(tmp_path, monkeypatch):
+    KinodynamicsModel(KinodynamicsConfig(), _norm(4)).save(tmp_path / "m")
+    monkeypatch.setitem(sys.modules, "onnxruntime", None)  # import fails as if not installed
+    with pytest.raises(KinofleetError, match=r"pip install 'kinofleet\[export\]'"):
+        export_onnx(tmp_path / "m", tmp_path / "m.onnx")
+
+
+def test_cli_export_onnx(tmp_path):
+    KinodynamicsModel(KinodynamicsConfig(), _norm(4)).save(tmp_path / "m")
+    res = runner.invoke(app, ["export", "onnx", str(tmp_path / "m"), "--out", str(tmp_path / "m.onnx")])
+    assert res.exit_code == 0, res.output
+    assert (tmp_path / "m.onnx").is_file() and read_sidecar(tmp_path / "m.json").kind == "step"
+    assert "max |error|" in res.output
+    res = runner.invoke(app, ["export", "onnx", str(tmp_path / "m"), "--out", str(tmp_path / "m.txt")])
+    assert res.exit_code == 2 and "FILE.onnx" in res.output
+
+
+def test_shift_history_and_lift_to_world_by_hand():
+    h = History(torch.arange(6.0).reshape(1, 3, 2), torch.zeros(1, 3, 1), torch.zeros(1, 3, 1))
+    h2 = shift_history(h, torch.tensor([[9.0, 9.0]]), torch.ones(1, 1), torch.ones(1, 1))
+    assert h2.states.tolist() == [[[2.0, 3.0], [4.0, 5.0], [9.0, 9.0]]] and h2.actions[0, -1, 0] == 1
+    # two steps: 1 m forward then turn 90°, then 1 m forward (in the turned frame) -> (1, 1), yaw π/2
+    y = torch.zeros(1, 2, 6)
+    y[0, 0, 0], y[0, 0, 5], y[0, 1, 0] = 1.0, np.pi / 2, 1.0
+    poses = lift_to_world(y, torch.tensor([0.0, 0.0, 0.0]))
+    np.testing.assert_allclose(poses[0].numpy(), [[1, 0, np.pi / 2], [1, 1, np.pi / 2]], atol=1e-6)
+    # from a start heading of π: the first step goes along -x
+    np.testing.assert_allclose(lift_to_world(y[:, :1], torch.tensor([2.0, 0.0, np.pi]))[0, 0, :2], [1.0, 0.0], atol=1e-6)
