@@ -52,6 +52,7 @@ class DriveConfig:
     speed: float = 5.0  # m/s
     course_half_width: float = 2.0  # m: farther from the path is "left the course"
     time_factor: float = 2.5  # the drive stops after time_factor × (path length / speed) + run-up
+    max_time_s: float | None = None  # or after this many seconds, if sooner
     mppi: MPPIConfig = field(default_factory=MPPIConfig)
 
     def __post_init__(self) -> None:
@@ -62,7 +63,7 @@ class DriveConfig:
 
     def to_json(self) -> dict:
         return {"speed": self.speed, "course_half_width": self.course_half_width, "time_factor": self.time_factor,
-                "mppi": self.mppi.to_json()}  # fmt: skip
+                "max_time_s": self.max_time_s, "mppi": self.mppi.to_json()}  # fmt: skip
 
 
 @dataclass(frozen=True)
@@ -106,6 +107,8 @@ def drive(
     k_hist, extended = predictor.history, predictor.extended
     runup = k_hist + 1
     max_steps = runup + int(math.ceil(config.time_factor * path.length / config.speed / dt))
+    if config.max_time_s is not None:
+        max_steps = min(max_steps, int(round(config.max_time_s / dt)))
     poses = [sim.start(0.0)]
     actions: list[np.ndarray] = []
     rows, failure, lap_time = [], None, None

@@ -129,14 +129,17 @@ class MPPIController:
         self._last_steer = 0.0
         gen = torch.Generator().manual_seed(c.seed)
         self._rng_state = gen.get_state()
-        nominal = torch.tensor([0.0, float(speed)])
+        # MPPI's actions are offsets from [0, speed]: its noise cost λ uᵀΣ⁻¹ε pulls actions towards
+        # zero, which must mean "straight at the reference speed", not "stop"
+        self.offset = torch.tensor([0.0, float(speed)])
         with torch.random.fork_rng(devices=[]):
             self.mppi = MPPI(
                 self._hold, self._no_running_cost, 3,
                 torch.diag(torch.tensor([c.noise_steer**2, c.noise_speed**2])),
                 num_samples=c.samples, horizon=c.horizon, lambda_=c.lambda_,
-                u_min=torch.tensor([-c.steer_limit, c.speed_min]), u_max=torch.tensor([c.steer_limit, c.speed_max]),
-                u_init=nominal, U_init=nominal.repeat(c.horizon, 1), terminal_state_cost=self._sequence_cost,
+                u_min=torch.tensor([-c.steer_limit, c.speed_min]) - self.offset,
+                u_max=torch.tensor([c.steer_limit, c.speed_max]) - self.offset,
+                u_init=torch.zeros(2), U_init=torch.zeros(c.horizon, 2), terminal_state_cost=self._sequence_cost,
             )  # fmt: skip
 
     # pytorch_mppi's per-step hooks: the pose is held, the sequence is scored as a whole
@@ -151,14 +154,14 @@ class MPPIController:
     def _sequence_cost(self, states: Tensor, actions: Tensor) -> Tensor:
         """MPPI's terminal cost: ``actions`` (1, N, T, A) are the sampled sequences -> (N,) tracking costs."""
         pose, state, history = self._context
-        acts = actions[0]  # (N, T, A)
+        acts = actions[0] + self.offset  # (N, T, A): the commands
         targets = self.predictor.rollout(state.expand(len(acts), -1), acts, history)  # (N, T, 6)
         poses = lift_to_world(targets, pose)  # (N, T, 3)
         return self.cost(poses, targets, acts, self.progress, self.window, self._last_steer)
 
     def predict(self, pose, state, history: History | None = None, actions: Tensor | None = None) -> Tensor:
         """World poses (T, 3) the model predicts for ``actions`` (T, A) (default: the nominal sequence)."""
-        acts = (self.mppi.U if actions is None else torch.as_tensor(actions, dtype=torch.float32))[None]
+        acts = (self.mppi.U + self.offset if actions is None else torch.as_tensor(actions, dtype=torch.float32))[None]
         s = torch.as_tensor(np.asarray(state), dtype=torch.float32)[None]
         return lift_to_world(self.predictor.rollout(s, acts, history), torch.as_tensor(np.asarray(pose)).float())[0]
 
@@ -185,6 +188,6 @@ class MPPIController:
             u = self.mppi.command(pose_t)
             self._rng_state = torch.get_rng_state()
         self._context = None
-        u = u.detach().double().numpy().copy()
+        u = (u + self.offset).detach().double().numpy().copy()
         self._last_steer = float(u[0])
         return u

@@ -59,9 +59,10 @@ class ReferencePath:
     def locate(self, xy: Tensor, start: int, count: int) -> tuple[Tensor, Tensor, Tensor]:
         """Nearest of ``count`` points from ``start`` to each position ``xy`` (..., 2):
         ``(index (...,) into the path, cross-track error (...,) m, left positive, path heading (...,))``."""
-        idx = torch.as_tensor(self.window(start, count))
-        pts = torch.as_tensor(self.points[idx], dtype=xy.dtype)  # (W, 2)
-        head = torch.as_tensor(self.headings[idx], dtype=xy.dtype)  # (W,)
+        win = self.window(start, count)
+        idx = torch.as_tensor(win)
+        pts = torch.as_tensor(self.points[win], dtype=xy.dtype)  # (W, 2)
+        head = torch.as_tensor(self.headings[win], dtype=xy.dtype)  # (W,)
         d = xy[..., None, :] - pts  # (..., W, 2)
         nearest = (d * d).sum(-1).argmin(-1)  # (...,)
         off = torch.gather(d, -2, nearest[..., None, None].expand(*nearest.shape, 1, 2))[..., 0, :]  # (..., 2)

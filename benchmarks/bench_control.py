@@ -1,0 +1,116 @@
+"""Controller speed (issue 16): one MPPI step of 1024 samples × 16 steps on one core, PyTorch and onnxruntime.
+
+Prints, from one run, for the paper's kinodynamics model (CAR, From Scratch, MAML) and kinofleet's
+plain MLP (width 128, extended state):
+- the wall and this thread's CPU time of one :meth:`kinofleet.control.MPPIController.command`
+  (sampling, the model's rollout of every sample, the lift to world poses, the tracking cost,
+  the weighting), with the model in PyTorch and exported to ONNX run by onnxruntime (one thread);
+- each as a ratio to the 20 ms budget of a 50 Hz controller, and to a baseline measured in the
+  same run: the bare PyTorch rollout of the same batch (what the model alone costs).
+
+The models are untrained (their cost does not depend on the weights); the path is the oval and
+the vehicle sits on it at the reference speed. One torch thread, one onnxruntime thread.
+
+Usage: ``python benchmarks/bench_control.py [--samples 1024] [--horizon 16] [--repeats 30] [--quick]``
+(``--samples 16 --horizon 4 --repeats 2`` checks that it runs).
+"""
+
+from __future__ import annotations
+
+import argparse
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from kinofleet.control import MPPIConfig, MPPIController
+from kinofleet.dynamics import KinodynamicsConfig, KinodynamicsModel
+from kinofleet.evaluate import load_scorable
+from kinofleet.export_onnx import OnnxPredictor, export_onnx
+from kinofleet.method_model import PlainMLP, PlainMLPConfig
+from kinofleet.paths import make_path
+from kinofleet.predictors import predictor_for
+from kinofleet.transitions import Normalization
+
+BUDGET_MS = 20.0  # 50 Hz
+
+
+def _norm(s: int) -> Normalization:
+    """A normalisation of the data's scale (speeds ~5 m/s, 50 ms steps)."""
+    sm, ss = np.array([0.0, 0.0, 0.0, 5.0, 0.0][:s]), np.array([0.02, 0.02, 1.0, 2.0, 0.3][:s])
+    return Normalization(sm, ss, np.array([0.0, 5.0]), np.array([0.5, 2.0]),
+                         np.array([0.25, 0.0, 0.0, 0.0, 0.0, 0.0]), np.array([0.1, 0.02, 0.002, 0.02, 0.02, 0.05]))  # fmt: skip
+
+
+def _timed(fn, repeats: int) -> tuple[float, float]:
+    """(wall median, thread CPU median) in ms of ``fn()`` over ``repeats`` calls after two warm-ups."""
+    fn(), fn()
+    wall, cpu = [], []
+    for _ in range(repeats):
+        t0, c0 = time.perf_counter(), time.thread_time()
+        fn()
+        wall.append(time.perf_counter() - t0)
+        cpu.append(time.thread_time() - c0)
+    return float(np.median(wall) * 1e3), float(np.median(cpu) * 1e3)
+
+
+def run(quick: bool = False, samples: int = 1024, horizon: int = 16, repeats: int | None = None) -> dict:
+    """The named figures of this benchmark (see ``benchmarks/__main__.py`` for the format)."""
+    repeats = repeats or (10 if quick else 30)
+    torch.set_num_threads(1)
+    torch.manual_seed(0)
+    models = {
+        "paper": KinodynamicsModel(KinodynamicsConfig(), _norm(4)),
+        "plain_mlp": PlainMLP(PlainMLPConfig(), _norm(5)),
+    }
+    path = make_path("oval")
+    out = {}
+    with tempfile.TemporaryDirectory() as tmp:
+        for name, model in models.items():
+            model.save(Path(tmp) / name)
+            export_onnx(Path(tmp) / name, Path(tmp) / f"{name}.onnx")
+            m, meta, k = load_scorable(Path(tmp) / name)
+            preds = {"torch": predictor_for(m, k, meta), "onnx": OnnxPredictor.open(Path(tmp) / f"{name}.onnx")}
+            s = preds["torch"].state_dim
+            state = np.zeros(s)
+            state[3] = 5.0
+            s0 = torch.tensor(state, dtype=torch.float32).expand(samples, -1)
+            acts = torch.zeros(samples, horizon, 2)
+            acts[..., 1] = 5.0
+            bare_wall, bare_cpu = _timed(lambda p=preds["torch"]: p.rollout(s0, acts), repeats)
+            out[f"rollout_{name}_torch_ms"] = {
+                "value": bare_cpu, "unit": "ms", "target": None,
+                "note": f"baseline: the bare PyTorch rollout of {samples}×{horizon} (thread CPU; wall {bare_wall:.2f})",
+            }  # fmt: skip
+            for backend, pred in preds.items():
+                ctrl = MPPIController(pred, path, MPPIConfig(samples=samples, horizon=horizon), speed=5.0)
+                wall, cpu = _timed(lambda c=ctrl: c.command([0.0, 0.0, 0.0], state), repeats)
+                out[f"mppi_{name}_{backend}_ms"] = {
+                    "value": cpu, "unit": "ms", "target": f"< {BUDGET_MS:g}",
+                    "note": f"one MPPI step, {samples}×{horizon}, thread CPU median (wall {wall:.2f}); "
+                    f"{cpu / BUDGET_MS:.2f}× the {BUDGET_MS:g} ms budget, {cpu / bare_cpu:.2f}× the bare rollout",
+                }  # fmt: skip
+                out[f"mppi_{name}_{backend}_over_rollout"] = {
+                    "value": cpu / bare_cpu, "unit": "×", "target": None,
+                    "note": "MPPI step over the bare PyTorch rollout of the same batch, same run",
+                }  # fmt: skip
+    return out
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--samples", type=int, default=1024)
+    ap.add_argument("--horizon", type=int, default=16)
+    ap.add_argument("--repeats", type=int, default=None, help="timed steps per case (default 30, quick 10)")
+    ap.add_argument("--quick", action="store_true")
+    args = ap.parse_args()
+    print(f"torch {torch.__version__}")
+    for name, f in run(args.quick, args.samples, args.horizon, args.repeats).items():
+        target = f" (target {f['target']})" if f["target"] else ""
+        print(f"{name:34s} {f['value']:8.2f} {f['unit']}{target}  {f['note']}")
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,225 @@
+"""MPPI path tracking (kinofleet.control), reference paths (kinofleet.paths) and the closed loop
+(kinofleet.closed_loop): an analytic kinematic car tracks a line and a circle; on the simulator a
+well-matched model tracks a path and another vehicle's model does measurably worse (slow)."""
+
+from __future__ import annotations
+
+import json
+import math
+
+import numpy as np
+import pytest
+import torch
+from typer.testing import CliRunner
+
+from kinofleet.baselines.anycar_model import AnyCarConfig, AnyCarModel
+from kinofleet.closed_loop import DriveConfig, drive, observe, write_drive
+from kinofleet.cli import app
+from kinofleet.control import MPPIConfig, MPPIController, TrackingCost
+from kinofleet.errors import KinofleetError
+from kinofleet.export_onnx import OnnxPredictor, export_onnx
+from kinofleet.history_mlp import HistoryMLP, HistoryMLPConfig
+from kinofleet.paths import make_path, polyline
+from kinofleet.predictors import History, PlainPredictor, predictor_for
+from kinofleet.schema import DT
+from kinofleet.simulator import VehicleSimulator
+from kinofleet.transitions import Normalization, next_state, trajectory_transitions
+from kinofleet.vehicle import VehicleSpec
+
+runner = CliRunner()
+
+# Tracking bounds of the analytic tests (measured 0.04-0.05 m mean, 0.12-0.13 m max with the defaults
+# and 256 samples): the mean |cross-track| after the first 2 s, and the largest.
+LINE_MEAN_M, CIRCLE_MEAN_M, MAX_M = 0.10, 0.10, 0.30
+
+
+class KinematicCar:
+    """An analytic kinematic car as a kinodynamics model (state [roll, pitch, yaw_rate, v]): first-order
+    speed response (tau), yaw rate ``v tan(lock · steer) / L``, pose change along the mean heading."""
+
+    def __init__(self, wheelbase: float = 0.34, lock: float = 0.45, tau: float = 0.3) -> None:
+        self.wheelbase, self.lock, self.tau = wheelbase, lock, tau
+
+    def __call__(self, s: torch.Tensor, u: torch.Tensor) -> torch.Tensor:
+        v = s[:, 3] + (u[:, 1] - s[:, 3]) * (1 - math.exp(-DT / self.tau))
+        dyaw = v * torch.tan(self.lock * u[:, 0]) / self.wheelbase * DT
+        z = torch.zeros_like(v)
+        return torch.stack([v * DT * torch.cos(dyaw / 2), v * DT * torch.sin(dyaw / 2), z, z, z, dyaw], dim=1)
+
+
+def _track(path, pose, steps: int, samples: int = 256, seed: int = 0):
+    """Close the loop on the kinematic car itself; |cross-track| per step and the commands."""
+    car = KinematicCar()
+    ctrl = MPPIController(PlainPredictor(car, extended=False), path, MPPIConfig(samples=samples, seed=seed), speed=5.0)
+    state, pose = torch.tensor([0.0, 0.0, 0.0, 5.0]), np.asarray(pose, dtype=np.float64)
+    errs, cmds = [], []
+    for _ in range(steps):
+        u = ctrl.command(pose, state.numpy())
+        y = car(state[None], torch.tensor(u, dtype=torch.float32)[None])[0].double().numpy()
+        c, s = math.cos(pose[2]), math.sin(pose[2])
+        pose = pose + np.array([c * y[0] - s * y[1], s * y[0] + c * y[1], y[5]])
+        state = next_state(torch.tensor(y, dtype=torch.float32))
+        _, e, _ = path.locate(torch.tensor(pose[:2]), ctrl.progress - 4, 40)
+        errs.append(abs(float(e)))
+        cmds.append(u)
+    return np.array(errs), np.array(cmds)
+
+
+def test_mppi_tracks_a_straight_line_from_an_offset():
+    line = polyline("line", np.stack([np.linspace(0, 80, 801), np.zeros(801)], 1), False, 0.25)
+    errs, cmds = _track(line, [0.0, 0.5, 0.0], 200)
+    assert errs[:5].mean() > 0.4  # it starts off the line
+    assert errs[40:].mean() < LINE_MEAN_M and errs[40:].max() < MAX_M
+    assert abs(cmds[40:, 1].mean() - 5.0) < 1.0  # and keeps near the reference speed
+
+
+def test_mppi_tracks_a_circle():
+    r = 6.0
+    t = np.linspace(0, 2 * np.pi, 2001)
+    circle = polyline("circle", np.stack([r * np.sin(t), r - r * np.cos(t)], 1), True, 0.25)
+    errs, cmds = _track(circle, [0.0, 0.0, 0.0], int(circle.length / 5.0 / DT))
+    assert errs[40:].mean() < CIRCLE_MEAN_M and errs.max() < MAX_M
+    # steady left turn: the mean command is the kinematic steer for radius r
+    steer_ss = math.atan(0.34 / r) / 0.45
+    assert abs(np.median(cmds[40:, 0]) - steer_ss) < 0.05
+
+
+def test_controller_is_seeded_and_leaves_the_global_rng_alone():
+    path = make_path("oval")
+    torch.manual_seed(123)
+    before = torch.get_rng_state()
+    a = _track(path, [0.0, 0.0, 0.0], 5, samples=64, seed=3)[1]
+    assert torch.equal(torch.get_rng_state(), before)
+    b = _track(path, [0.0, 0.0, 0.0], 5, samples=64, seed=3)[1]
+    c = _track(path, [0.0, 0.0, 0.0], 5, samples=64, seed=4)[1]
+    assert np.array_equal(a, b) and not np.array_equal(a, c)
+
+
+def test_tracking_cost_by_hand():
+    line = polyline("line", np.stack([np.linspace(0, 20, 81), np.zeros(81)], 1), False, 0.25)
+    cost = TrackingCost(line, 5.0, w_cross_track=2.0, w_heading=3.0, w_speed=0.5, w_steer_rate=7.0)
+    poses = torch.tensor([[[1.0, 0.0, 0.0], [1.25, 0.0, 0.0]], [[1.0, 0.3, 0.0], [1.25, 0.3, math.pi / 2]]])
+    targets = torch.zeros(2, 2, 6)
+    targets[..., 0] = 5.0 * DT  # exactly the reference speed
+    actions = torch.zeros(2, 2, 2)
+    actions[1, 1, 0] = 0.5
+    c = cost(poses, targets, actions, 0, 80, 0.0)
+    assert float(c[0]) == pytest.approx(0.0, abs=1e-9)
+    assert float(c[1]) == pytest.approx(2 * 2 * 0.09 + 3 * 1.0 + 7 * 0.25, rel=1e-5)
+
+
+def test_paths_start_at_the_origin_along_x_with_the_right_lengths():
+    r = 6.0
+    for name, length in (("figure8", 4 * math.pi * r), ("oval", 4 * r + 2 * math.pi * r)):
+        p = make_path(name, size=r)
+        assert p.closed and p.length == pytest.approx(length, rel=2e-3)
+        assert np.allclose(p.points[0], 0) and abs(p.headings[0]) < 0.05
+    s = make_path("slalom", size=r)
+    assert not s.closed and s.points[-1, 0] == pytest.approx(10 * r, abs=0.3) and abs(s.points[:, 1]).max() <= r / 2
+    idx, cross, _ = make_path("oval").locate(torch.tensor([[3.0, 0.5], [3.0, -0.2]]), 0, 40)
+    assert idx.tolist() == [12, 12] and cross.tolist() == pytest.approx([0.5, -0.2])  # left positive
+    with pytest.raises(KinofleetError, match="--path"):
+        make_path("spiral")
+
+
+def test_observe_gives_the_states_and_history_the_data_defines():
+    rng = np.random.default_rng(0)
+    rows = np.zeros((12, 15))
+    rows[:, 1] = np.cumsum(rng.uniform(0.2, 0.3, 12))  # x
+    rows[:, 2] = np.cumsum(rng.uniform(-0.05, 0.05, 12))  # y
+    rows[:, 4:7] = rng.normal(scale=0.1, size=(12, 3))  # roll, pitch, yaw
+    rows[:, 13:15] = rng.normal(size=(12, 2))
+    poses, actions = rows[:, 1:7], rows[:, 13:15]
+    tr = trajectory_transitions(rows, extended=True)  # states s_1..s_10, actions u_1..u_10, targets y_1..y_10
+    t, k = 10, 3  # now: pose 10, actions 0..9 given
+    state, hist = observe(poses[: t + 1], actions[:t], k, extended=True)
+    np.testing.assert_allclose(state, tr.states[t - 1])  # s_t
+    np.testing.assert_allclose(hist.states[0].numpy(), tr.states[t - 1 - k : t - 1], atol=1e-6)
+    np.testing.assert_allclose(hist.actions[0].numpy(), tr.actions[t - 1 - k : t - 1], atol=1e-6)
+    np.testing.assert_allclose(hist.targets[0].numpy(), tr.targets[t - 1 - k : t - 1], atol=1e-6)
+    assert observe(poses[: t + 1], actions[:t], 0, extended=False)[1] is None
+
+
+def test_history_models_get_their_history_and_bounds_are_checked():
+    norm = Normalization(np.zeros(4), np.ones(4), np.zeros(2), np.ones(2), np.zeros(6), np.ones(6))
+    torch.manual_seed(0)
+    pred = predictor_for(AnyCarModel(AnyCarConfig(history=4, horizon=8, width=16, heads=2, mlp=32), norm), 4)
+    path = make_path("oval")
+    with pytest.raises(KinofleetError, match="at most 8 steps"):
+        MPPIController(pred, path, MPPIConfig(samples=16, horizon=16), speed=5.0)
+    ctrl = MPPIController(pred, path, MPPIConfig(samples=16, horizon=8), speed=5.0)
+    with pytest.raises(KinofleetError, match="last 4 transitions"):
+        ctrl.command([0, 0, 0], [0, 0, 0, 5.0], None)
+    hist = History(torch.zeros(1, 4, 4), torch.zeros(1, 4, 2), torch.zeros(1, 4, 6))
+    u = ctrl.command([0, 0, 0], [0, 0, 0, 5.0], hist)
+    assert u.shape == (2,) and -1 <= u[0] <= 1 and 0 <= u[1] <= 12
+    with pytest.raises(KinofleetError, match="--speed"):
+        MPPIController(pred, path, MPPIConfig(horizon=8), speed=40.0)
+
+
+# --- closed loop on the MuJoCo simulator (slow) ----------------------------------------------------
+@pytest.mark.slow
+def test_simulator_step_reproduces_run():
+    sim = VehicleSimulator(VehicleSpec.create("v", [1.0, 0.75, 1.0]))
+    steer, speed = np.sin(np.arange(30) * 0.2), np.full(30, 5.0)
+    rows = sim.run(steer, speed, n_runup=0).rows
+    poses = [sim.start()] + [sim.step(a, b) for a, b in zip(steer[:-1], speed[:-1])]
+    np.testing.assert_allclose(np.array(poses), rows[:, 1:7], atol=1e-9)
+
+
+@pytest.mark.slow
+def test_history_models_and_onnx_drive_in_closed_loop(tmp_path):
+    """Untrained history models get their history in the loop (run-up K + 1 steps), and an exported
+    graph drives as its PyTorch model does."""
+    norm = Normalization(np.array([0, 0, 0, 5.0, 0]), np.ones(5), np.array([0, 5.0]), np.ones(2),
+                         np.array([0.25, 0, 0, 0, 0, 0]), np.full(6, 0.1))  # fmt: skip
+    torch.manual_seed(0)
+    spec = VehicleSpec.create("v", [1.0, 0.75, 1.0])
+    cfg = DriveConfig(speed=4.0, max_time_s=1.5, mppi=MPPIConfig(samples=32, horizon=8))
+    hist = HistoryMLP(HistoryMLPConfig(state_dim=5, hidden=(16, 16), history=3), norm)
+    anycar = AnyCarModel(AnyCarConfig(history=5, horizon=8, width=16, heads=2, mlp=32), norm.__class__(
+        norm.state_mean[:4], norm.state_std[:4], norm.action_mean, norm.action_std, norm.target_mean, norm.target_std))
+    for model in (hist, anycar):
+        res = drive(predictor_for(model, model.history), spec, make_path("oval"), cfg)
+        assert res.summary["runup_steps"] == model.history + 1
+        assert res.summary["steps"] > model.history + 1 and np.isfinite(res.log).all()
+    hist.save(tmp_path / "m")
+    export_onnx(tmp_path / "m", tmp_path / "m.onnx")
+    a = drive(predictor_for(hist, 3), spec, make_path("oval"), cfg)
+    b = drive(OnnxPredictor.open(tmp_path / "m.onnx"), spec, make_path("oval"), cfg)
+    assert len(a.log) == len(b.log)
+    np.testing.assert_allclose(a.column("x"), b.column("x"), atol=1e-3)
+    files = write_drive(b, tmp_path / "drive", {"title": "v"})
+    assert json.loads(files["summary"].read_text())["runup_steps"] == 4
+    assert files["tracking"].read_text().splitlines()[0].startswith("t,x,y,yaw")
+
+
+# The closed-loop test's setting (docs/deployment.md): the heavy vehicle on the slalom at 6 m/s, MPPI
+# 512 samples. Measured (seed 0): 0.121 m mean |cross-track| with its own model, 0.181 m with the light
+# vehicle's (controller seeds 1, 2: 0.123 / 0.151 and 0.121 / 0.195).
+MATCHED_MEAN_M = 0.20  # the stated tracking error of a well-matched model
+WORSE_FACTOR = 1.15  # the mismatched model's mean |cross-track| is at least this much larger
+
+
+@pytest.mark.slow
+def test_closed_loop_matched_model_tracks_and_mismatched_does_worse(tmp_path):
+    """A model trained on ample data of a vehicle (20 trajectories of 20 s) tracks a path on it within
+    MATCHED_MEAN_M; the same controller with another vehicle's model (mass ×4.4 lighter, more grip)
+    does measurably worse. About 4 minutes on one loaded core (most of it training the two models)."""
+    fleet = tmp_path / "fleet"
+    res = runner.invoke(app, ["simulate", str(fleet), "--vehicle", "light=0.8,0.85,1.0", "--vehicle",
+                              "heavy=3.5,0.65,1.5", "--trajectories", "20", "--duration", "20", "--workers", "1"])  # fmt: skip
+    assert res.exit_code == 0, res.output
+    summaries = {}
+    for name in ("heavy", "light"):
+        res = runner.invoke(app, ["train", str(fleet), "--vehicle", name, "--out", str(tmp_path / name), "--steps", "2000"])
+        assert res.exit_code == 0, res.output
+        out = tmp_path / f"drive-{name}"
+        res = runner.invoke(app, ["drive", str(tmp_path / name), "--vehicle", "heavy=3.5,0.65,1.5", "--path", "slalom",
+                                  "--speed", "6", "--size", "6", "--samples", "512", "--out", str(out)])  # fmt: skip
+        assert res.exit_code == 0, res.output
+        summaries[name] = json.loads((out / "summary.json").read_text())
+    matched, mismatched = summaries["heavy"], summaries["light"]
+    assert matched["completed"] and matched["failure"] is None
+    assert matched["mean_abs_cross_track_m"] < MATCHED_MEAN_M
+    assert mismatched["mean_abs_cross_track_m"] > WORSE_FACTOR * matched["mean_abs_cross_track_m"]
