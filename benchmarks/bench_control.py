@@ -79,14 +79,14 @@ def run(quick: bool = False, samples: int = 1024, horizon: int = 16, repeats: in
             s0 = torch.tensor(state, dtype=torch.float32).expand(samples, -1)
             acts = torch.zeros(samples, horizon, 2)
             acts[..., 1] = 5.0
-            bare_wall, bare_cpu = _timed(lambda p=preds["torch"]: p.rollout(s0, acts), repeats)
+            bare_wall, bare_cpu = _timed(lambda p=preds["torch"], s0=s0, a=acts: p.rollout(s0, a), repeats)
             out[f"rollout_{name}_torch_ms"] = {
                 "value": bare_cpu, "unit": "ms", "target": None,
                 "note": f"baseline: the bare PyTorch rollout of {samples}×{horizon} (thread CPU; wall {bare_wall:.2f})",
             }  # fmt: skip
             for backend, pred in preds.items():
                 ctrl = MPPIController(pred, path, MPPIConfig(samples=samples, horizon=horizon), speed=5.0)
-                wall, cpu = _timed(lambda c=ctrl: c.command([0.0, 0.0, 0.0], state), repeats)
+                wall, cpu = _timed(lambda c=ctrl, x=state: c.command([0.0, 0.0, 0.0], x), repeats)
                 out[f"mppi_{name}_{backend}_ms"] = {
                     "value": cpu, "unit": "ms", "target": f"< {BUDGET_MS:g}",
                     "note": f"one MPPI step, {samples}×{horizon}, thread CPU median (wall {wall:.2f}); "

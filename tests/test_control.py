@@ -13,8 +13,8 @@ import torch
 from typer.testing import CliRunner
 
 from kinofleet.baselines.anycar_model import AnyCarConfig, AnyCarModel
-from kinofleet.closed_loop import DriveConfig, drive, observe, write_drive
 from kinofleet.cli import app
+from kinofleet.closed_loop import DriveConfig, drive, observe, write_drive
 from kinofleet.control import MPPIConfig, MPPIController, TrackingCost
 from kinofleet.errors import KinofleetError
 from kinofleet.export_onnx import OnnxPredictor, export_onnx
@@ -28,9 +28,10 @@ from kinofleet.vehicle import VehicleSpec
 
 runner = CliRunner()
 
-# Tracking bounds of the analytic tests (measured 0.04-0.05 m mean, 0.12-0.13 m max with the defaults
-# and 256 samples): the mean |cross-track| after the first 2 s, and the largest.
-LINE_MEAN_M, CIRCLE_MEAN_M, MAX_M = 0.10, 0.10, 0.30
+# Tracking bounds of the analytic tests: the mean |cross-track| after the first 2 s, and the largest
+# (measured with _track, the defaults and 256 samples: line 0.020 m mean / 0.064 m max from a 0.5 m
+# offset, circle of radius 6 m at 5 m/s 0.028 m / 0.082 m).
+LINE_MEAN_M, CIRCLE_MEAN_M, MAX_M = 0.05, 0.06, 0.20
 
 
 class KinematicCar:
@@ -177,8 +178,9 @@ def test_history_models_and_onnx_drive_in_closed_loop(tmp_path):
     spec = VehicleSpec.create("v", [1.0, 0.75, 1.0])
     cfg = DriveConfig(speed=4.0, max_time_s=1.5, mppi=MPPIConfig(samples=32, horizon=8))
     hist = HistoryMLP(HistoryMLPConfig(state_dim=5, hidden=(16, 16), history=3), norm)
-    anycar = AnyCarModel(AnyCarConfig(history=5, horizon=8, width=16, heads=2, mlp=32), norm.__class__(
-        norm.state_mean[:4], norm.state_std[:4], norm.action_mean, norm.action_std, norm.target_mean, norm.target_std))
+    paper = Normalization(norm.state_mean[:4], norm.state_std[:4], *(norm.action_mean, norm.action_std),
+                          *(norm.target_mean, norm.target_std))  # fmt: skip
+    anycar = AnyCarModel(AnyCarConfig(history=5, horizon=8, width=16, heads=2, mlp=32), paper)
     for model in (hist, anycar):
         res = drive(predictor_for(model, model.history), spec, make_path("oval"), cfg)
         assert res.summary["runup_steps"] == model.history + 1
@@ -212,7 +214,9 @@ def test_closed_loop_matched_model_tracks_and_mismatched_does_worse(tmp_path):
     assert res.exit_code == 0, res.output
     summaries = {}
     for name in ("heavy", "light"):
-        res = runner.invoke(app, ["train", str(fleet), "--vehicle", name, "--out", str(tmp_path / name), "--steps", "2000"])
+        res = runner.invoke(
+            app, ["train", str(fleet), "--vehicle", name, "--out", str(tmp_path / name), "--steps", "2000"]
+        )
         assert res.exit_code == 0, res.output
         out = tmp_path / f"drive-{name}"
         res = runner.invoke(app, ["drive", str(tmp_path / name), "--vehicle", "heavy=3.5,0.65,1.5", "--path", "slalom",

@@ -50,8 +50,12 @@ def _models():
         "plain-mlp": (plain, {"method": "kinofleet"}),
         "history-mlp-k0": (HistoryMLP(HistoryMLPConfig(state_dim=4, hidden=(16, 16)), _norm(4)), {}),
         "history-mlp-k3": (
-            HistoryMLP(HistoryMLPConfig(state_dim=5, hidden=(16, 16), history=3, condition_dim=2), _norm(5),
-                       (np.zeros(2), np.ones(2)), np.array([1.0, -0.5])),
+            HistoryMLP(
+                HistoryMLPConfig(state_dim=5, hidden=(16, 16), history=3, condition_dim=2),
+                _norm(5),
+                (np.zeros(2), np.ones(2)),
+                np.array([1.0, -0.5]),
+            ),
             {},
         ),  # fmt: skip
         "anycar": (AnyCarModel(AnyCarConfig(history=6, horizon=8, width=16, heads=2, mlp=32), _norm(4)), {}),
@@ -172,4 +176,6 @@ def test_shift_history_and_lift_to_world_by_hand():
     poses = lift_to_world(y, torch.tensor([0.0, 0.0, 0.0]))
     np.testing.assert_allclose(poses[0].numpy(), [[1, 0, np.pi / 2], [1, 1, np.pi / 2]], atol=1e-6)
     # from a start heading of π: the first step goes along -x
-    np.testing.assert_allclose(lift_to_world(y[:, :1], torch.tensor([2.0, 0.0, np.pi]))[0, 0, :2], [1.0, 0.0], atol=1e-6)
+    np.testing.assert_allclose(
+        lift_to_world(y[:, :1], torch.tensor([2.0, 0.0, np.pi]))[0, 0, :2], [1.0, 0.0], atol=1e-6
+    )

@@ -101,7 +101,9 @@ def drive(
 ) -> DriveResult:
     """Drive ``spec`` in the MuJoCo simulator along ``path`` with MPPI over ``predictor`` (see the module docstring)."""
     if abs(dt - DT) > 1e-12:
-        raise KinofleetError(f"the model steps at {1 / dt:g} Hz; the simulator logs (and is commanded) at {1 / DT:g} Hz")
+        raise KinofleetError(
+            f"the model steps at {1 / dt:g} Hz; the simulator logs (and is commanded) at {1 / DT:g} Hz"
+        )
     ctrl = MPPIController(predictor, path, config.mppi, speed=config.speed, dt=dt)
     sim = VehicleSimulator(spec)
     k_hist, extended = predictor.history, predictor.extended

@@ -67,7 +67,9 @@ class MPPIConfig:
             if not (isinstance(v, int | float) and math.isfinite(v) and v > 0):
                 raise KinofleetError(f"MPPI {name} must be a positive number, got {v!r}")
         if not 0 <= self.speed_min < self.speed_max:
-            raise KinofleetError(f"MPPI speed bounds must satisfy 0 <= min < max, got {self.speed_min}, {self.speed_max}")
+            raise KinofleetError(
+                f"MPPI speed bounds must satisfy 0 <= min < max, got {self.speed_min}, {self.speed_max}"
+            )
 
     def to_json(self) -> dict:
         return asdict(self)
@@ -90,7 +92,9 @@ class TrackingCost:
     w_steer_rate: float
     dt: float = DT
 
-    def __call__(self, poses: Tensor, targets: Tensor, actions: Tensor, start: int, count: int, steer0: float) -> Tensor:
+    def __call__(
+        self, poses: Tensor, targets: Tensor, actions: Tensor, start: int, count: int, steer0: float
+    ) -> Tensor:
         """(N, T, 3) world poses, (N, T, 6) targets, (N, T, A) actions -> (N,) costs; path points ``start`` .. +count."""
         _, cross, heading = self.path.locate(poses[..., :2], start, count)  # (N, T)
         heading_err = 1.0 - torch.cos(poses[..., 2] - heading)

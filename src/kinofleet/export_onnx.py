@@ -326,4 +326,3 @@ class OnnxPredictor(Predictor):
             self._run, state0, actions, history, fields=self.history_fields, extended=self.extended,
             dt=1.0 / self.sidecar.rate_hz,
         )  # fmt: skip
-

@@ -23,7 +23,9 @@ from kinofleet.vehicle import parse_vehicle_arg
 
 @export_app.command("onnx")
 def export_onnx_cmd(
-    model_dir: Annotated[Path, typer.Argument(help="Model folder of any method (kinofleet train, adapt, baseline, ...).")],
+    model_dir: Annotated[
+        Path, typer.Argument(help="Model folder of any method (kinofleet train, adapt, baseline, ...).")
+    ],
     out: Annotated[Path, typer.Option("--out", help="FILE.onnx to write; the sidecar FILE.json is written beside it.")],
     seed: Annotated[int, typer.Option(help="Seed of the random check batch.", min=0)] = 0,
 ) -> None:
