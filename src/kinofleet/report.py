@@ -28,6 +28,7 @@ import torch
 
 from kinofleet import __version__
 from kinofleet.checkpoints import atomic_write_bytes, atomic_write_json
+from kinofleet.closed_loop_eval import render_closed_loop, write_closed_loop_figures
 from kinofleet.experiments import HERE, Profile, paper_results
 from kinofleet.figures import write_figures
 
@@ -368,6 +369,8 @@ def render_markdown(results: dict) -> str:
             lines.append("")
     n_ok, n_test = count_reproduced(results["claims"])
     lines += [f"**{n_ok} of {n_test} testable claims reproduced on our simulator.**", ""]
+    if results.get("closed_loop"):
+        lines += render_closed_loop(results["closed_loop"])
     lines += [
         "## Where the time went",
         "",
@@ -436,11 +439,17 @@ def _non_finite(x, where: str):
             yield from _non_finite(v, f"{where}[{i}]")
 
 
-def write_report(root: Path, profile: Profile, seeds, cells: dict, identification: dict, timing, stages) -> dict:
-    """Write ``results.json``, ``results.md`` and ``figures/`` into ``root``; returns the results."""
+def write_report(
+    root: Path, profile: Profile, seeds, cells: dict, identification: dict, timing, stages, *,
+    closed_loop: dict | None = None,
+) -> dict:  # fmt: skip
+    """Write ``results.json``, ``results.md`` and ``figures/`` into ``root``; returns the results
+    (``closed_loop``: the closed-loop stage's document, when the run has one)."""
 
     tables = build_tables(profile, cells, identification)
     figures = write_figures(root, profile, cells, identification, tables)
+    if closed_loop is not None:
+        figures += write_closed_loop_figures(root, closed_loop)
     results = {
         "format": RESULTS_FORMAT,
         "format_version": RESULTS_FORMAT_VERSION,
@@ -455,6 +464,7 @@ def write_report(root: Path, profile: Profile, seeds, cells: dict, identificatio
         "stages": stages,
         "cells": cells,
         "figures": [str(Path(f).relative_to(root)) for f in figures],
+        **({"closed_loop": closed_loop} if closed_loop is not None else {}),
     }
     errors = validate_results(results)
     if errors:  # a bug, not a user error: never write a results.json that does not validate

@@ -13,6 +13,8 @@ from everything it depends on (its settings and the keys of the stages before it
                From Scratch models (one per new vehicle and seed)
 ``adapt``      cells that adapt or only score: CAR, its ablations and encoder variants,
                neighbour models, MAML and AnyCar fine-tuning on 3 and on many trajectories
+``closed-loop`` the new vehicles' models driving paths with MPPI (only when the profile has a
+               ``closed_loop`` section; :mod:`kinofleet.closed_loop_eval`)
 ``report``     ``results.md``, ``results.json`` and ``figures/`` (always re-rendered: cheap)
 =============  ==========================================================================
 
@@ -42,6 +44,8 @@ from pathlib import Path
 from kinofleet.backends import check_backend, open_backend
 from kinofleet.cells import cell_done, cell_seconds, fresh_dir, key_of, now, plan_cells, replace_dir, run_cell
 from kinofleet.checkpoints import atomic_write_json, read_json_or_empty
+from kinofleet.closed_loop_eval import RESULTS_FILE as CLOSED_LOOP_FILE
+from kinofleet.closed_loop_eval import run_closed_loop
 from kinofleet.dataset import FleetDataset, add_vehicles, simulated_vehicles
 from kinofleet.errors import KinofleetError
 from kinofleet.experiments import TABLES, Profile
@@ -52,7 +56,7 @@ from kinofleet.report import write_report
 from kinofleet.simulator import simulate_fleet
 from kinofleet.vehicle import fleet_specs
 
-STAGES = ("fleet", "new", "kb", "kb-simple", "identify", "train", "adapt", "report")
+STAGES = ("fleet", "new", "kb", "kb-simple", "identify", "train", "adapt", "closed-loop", "report")
 
 
 # --- stages -------------------------------------------------------------------------------------
@@ -298,13 +302,27 @@ def reproduce(
             if r := stopped(name):
                 return r
 
+    cells = {c.id: json.loads((root / "cells" / f"{c.folder}.json").read_text()) for c in train_cells + adapt_cells}
+    closed_loop = None
+    if profile.closed_loop is not None:
+        cl_inputs = {"train": keys["train"], "adapt": keys["adapt"], "settings": profile.to_json()["closed_loop"]}
+
+        def drive_all() -> str:
+            doc = run_closed_loop(profile.closed_loop, root, cells)
+            return f"{len(doc['rows'])} drives"
+
+        stage("closed-loop", cl_inputs, st / CLOSED_LOOP_FILE, drive_all)
+        closed_loop = json.loads((st / CLOSED_LOOP_FILE).read_text())
+        if r := stopped("closed-loop"):
+            return r
+
     emit("stage-start", {"stage": "report"})
     t0 = time.perf_counter()
-    cells = {c.id: json.loads((root / "cells" / f"{c.folder}.json").read_text()) for c in train_cells + adapt_cells}
     total_ran = sum(t["ran_wall_s"] for t in log.timing)
     log.timing.append({"stage": "total", "status": "", "wall_s": time.perf_counter() - t_run, "detail": "this run",
                        "ran_wall_s": total_ran, "ran_at": ""})  # fmt: skip
-    results = write_report(root, profile, seed_list, cells, identification, log.timing, log.data)
+    results = write_report(root, profile, seed_list, cells, identification, log.timing, log.data,
+                           closed_loop=closed_loop)  # fmt: skip
     log.timing.pop()
     log.record("report", key_of(sorted(cells)), time.perf_counter() - t0, ran=True)
     emit("stage-done", {"stage": "report", "status": "ran"})

@@ -20,6 +20,7 @@ from kinofleet.baselines.anycar import PROFILES as anycar_profiles
 from kinofleet.baselines.maml import PROFILES as maml_profiles
 from kinofleet.encoder_training import PROFILES as encoder_profiles
 from kinofleet.errors import KinofleetError
+from kinofleet.paths import PATHS
 from kinofleet.vehicle import read_yaml
 
 HERE = Path(__file__).parent
@@ -46,6 +47,20 @@ class NewSettings:
 
 
 @dataclass(frozen=True)
+class ClosedLoopSettings:
+    """The closed-loop section (docs/deployment.md): which new vehicles' models drive which paths, how."""
+
+    vehicles: tuple[str, ...]  # new vehicles whose models drive (each must be in some table)
+    paths: tuple[str, ...]  # of kinofleet.paths.PATHS
+    speed: float  # m/s, reference speed
+    size: float  # m, path scale
+    samples: int  # MPPI samples per step
+    horizon: int  # MPPI horizon, steps
+    seed: int  # controller seed
+    max_time_s: float | None = None  # cap on each drive (small test profiles)
+
+
+@dataclass(frozen=True)
 class Profile:
     """One reproduce configuration (see the YAML files for each field's meaning)."""
 
@@ -67,15 +82,26 @@ class Profile:
     stride: int
     min_start: int  # windows need this many transitions before them (AnyCar's history)
     tables: dict[str, tuple[str, ...]]  # table -> new vehicles it covers
+    closed_loop: ClosedLoopSettings | None = None  # the closed-loop section, if the profile has one
 
     def to_json(self) -> dict:
         d = asdict(self)
         d["tables"] = {k: list(v) for k, v in self.tables.items()}
+        if self.closed_loop is None:
+            del d["closed_loop"]
+        else:
+            d["closed_loop"] = {**d["closed_loop"], "vehicles": list(self.closed_loop.vehicles),
+                                "paths": list(self.closed_loop.paths)}  # fmt: skip
         return d
 
     def restricted(self, tables: dict[str, tuple[str, ...]], seeds: int | None = None) -> Profile:
-        """The same profile covering only ``tables`` (e.g. the demo's Table I for one vehicle)."""
-        return replace(self, tables=dict(tables), seeds=self.seeds if seeds is None else seeds)
+        """The same profile covering only ``tables`` (e.g. the demo's Table I for one vehicle); the
+        closed-loop section keeps the vehicles those tables still cover (none: no section)."""
+        cl = self.closed_loop
+        if cl is not None:
+            kept = tuple(v for v in cl.vehicles if any(v in vs for vs in tables.values()))
+            cl = replace(cl, vehicles=kept) if kept else None
+        return replace(self, tables=dict(tables), seeds=self.seeds if seeds is None else seeds, closed_loop=cl)
 
     @property
     def new_vehicles(self) -> tuple[str, ...]:
@@ -103,6 +129,7 @@ FIELDS: dict[str, tuple[str, ...] | None] = {
     "knowledge_base": ("encoder", "encoder_max_iters", "model_steps", "seed"),
     "scratch": ("steps",), "adaptation": ("steps", "batch"), "baselines": ("maml", "anycar"),
     "evaluation": ("horizon", "stride", "min_start"),
+    "closed_loop": ("vehicles", "paths", "speed", "size", "samples", "horizon", "seed", "max_time_s"),
 }  # fmt: skip
 
 
@@ -172,6 +199,26 @@ def load_profile(name_or_path: str | Path) -> Profile:
     )  # fmt: skip
     if new.adapt_trajectories > new.scratch_trajectories:
         raise KinofleetError(f"{path}: new.adapt_trajectories must not exceed new.scratch_trajectories")
+    closed_loop = None
+    if "closed_loop" in d:
+        cl = d["closed_loop"]
+        lists = {}
+        for key, allowed in (("vehicles", None), ("paths", PATHS)):
+            vs = cl.get(key) if isinstance(cl, dict) else None
+            if not isinstance(vs, list) or not vs or not all(isinstance(v, str) for v in vs):
+                raise KinofleetError(f"{path}: closed_loop.{key} must be a non-empty list of names")
+            if allowed is not None and (bad := [v for v in vs if v not in allowed]):
+                raise KinofleetError(f"{path}: closed_loop.paths: {bad[0]!r} is not one of {', '.join(allowed)}")
+            lists[key] = tuple(vs)
+        covered = {v for vs in tables.values() for v in vs}
+        if bad := [v for v in lists["vehicles"] if v not in covered]:
+            raise KinofleetError(f"{path}: closed_loop.vehicles: {bad[0]!r} is in no table; its models are not made")
+        closed_loop = ClosedLoopSettings(
+            vehicles=lists["vehicles"], paths=lists["paths"], speed=get("closed_loop", "speed", float, minimum=0.1),
+            size=get("closed_loop", "size", float, minimum=1.0), samples=get("closed_loop", "samples", int, minimum=1),
+            horizon=get("closed_loop", "horizon", int, minimum=1), seed=get("closed_loop", "seed", int, minimum=0),
+            max_time_s=get("closed_loop", "max_time_s", float, minimum=0.1) if "max_time_s" in cl else None,
+        )  # fmt: skip
     return Profile(
         name=get("name", None, str),
         description=str(d.get("description", "")),
@@ -200,6 +247,7 @@ def load_profile(name_or_path: str | Path) -> Profile:
         stride=get("evaluation", "stride", int, minimum=1),
         min_start=get("evaluation", "min_start", int, minimum=0),
         tables=tables,
+        closed_loop=closed_loop,
     )
 
 
