@@ -14,7 +14,7 @@ from typer.testing import CliRunner
 
 from kinofleet.baselines.anycar_model import AnyCarConfig, AnyCarModel
 from kinofleet.cli import app
-from kinofleet.closed_loop import DriveConfig, drive, observe, write_drive
+from kinofleet.closed_loop import DriveConfig, drive, observe, pure_pursuit, write_drive
 from kinofleet.control import MPPIConfig, MPPIController, TrackingCost
 from kinofleet.errors import KinofleetError
 from kinofleet.export_onnx import OnnxPredictor, export_onnx
@@ -139,6 +139,17 @@ def test_observe_gives_the_states_and_history_the_data_defines():
     np.testing.assert_allclose(hist.actions[0].numpy(), tr.actions[t - 1 - k : t - 1], atol=1e-6)
     np.testing.assert_allclose(hist.targets[0].numpy(), tr.targets[t - 1 - k : t - 1], atol=1e-6)
     assert observe(poses[: t + 1], actions[:t], 0, extended=False)[1] is None
+
+
+def test_pure_pursuit_of_the_run_up_by_hand():
+    line = polyline("line", np.stack([np.linspace(0, 20, 81), np.zeros(81)], 1), False, 0.25)
+    assert pure_pursuit(np.array([0.0, 0.0, 0, 0, 0, 0.0]), line, 0) == pytest.approx(0.0, abs=1e-12)
+    # 0.5 m left of the line, heading along it: the target 2 m ahead is at bearing -atan(0.5/2)
+    alpha, d = -math.atan2(0.5, 2.0), math.hypot(0.5, 2.0)
+    expected = math.atan(2 * 0.34 * math.sin(alpha) / d) / 0.45
+    assert pure_pursuit(np.array([0.0, 0.5, 0, 0, 0, 0.0]), line, 0) == pytest.approx(expected)
+    # heading across the line (+y): the target is 90° to the right
+    assert pure_pursuit(np.array([0.0, 0.0, 0, 0, 0, math.pi / 2]), line, 0) == pytest.approx(math.atan(-0.34) / 0.45)
 
 
 def test_history_models_get_their_history_and_bounds_are_checked():

@@ -6,8 +6,9 @@ model's own rate, one command per step, held as the exploration driver's are —
 sees what the data defines (docs/protocol.md §3): the world pose, the state from the last two
 poses and, for a history-conditioned model, the last K transitions ``(s_j, u_j, y_j)``. Until
 that history exists (K + 1 steps; 1 step for any model, which needs two poses for a state) the
-vehicle is driven straight at the reference speed (the run-up), and those steps are left out of
-the tracking metrics.
+vehicle follows the path with a model-free pure-pursuit steering law on the chassis' geometry at
+the reference speed (the run-up, :func:`pure_pursuit`: the same for every model), and those steps
+are left out of the tracking metrics.
 
 Metrics (:class:`DriveResult`): per step the signed cross-track error to the nearest path point
 ahead and the heading and speed errors; the mean and RMS of |cross-track| and the lap time
@@ -34,6 +35,7 @@ from kinofleet.checkpoints import atomic_write_bytes, atomic_write_json
 from kinofleet.control import MPPIConfig, MPPIController
 from kinofleet.errors import KinofleetError
 from kinofleet.frames import wrap_angle
+from kinofleet.mjcf import DEFAULT_GEOMETRY
 from kinofleet.paths import ReferencePath
 from kinofleet.predictors import History, Predictor
 from kinofleet.schema import DT
@@ -90,6 +92,18 @@ def observe(poses: np.ndarray, actions: np.ndarray, k: int, *, extended: bool, d
     return s[-1], History(f32(s[:-1]), f32(actions[-k:]), f32(y[1:]))
 
 
+def pure_pursuit(pose: np.ndarray, path: ReferencePath, progress: int, lookahead: float = 2.0) -> float:
+    """Steering command (normalised) of pure pursuit towards the path point ``lookahead`` m ahead of
+    point ``progress``: ``δ = atan(2 L sin α / d)``, α the bearing of that point from the heading,
+    d its distance, L and the lock the simulated chassis' (kinofleet.mjcf)."""
+    tx, ty = path.points[int(path.window(progress + int(round(lookahead / path.spacing)), 1)[0])]
+    dx, dy = tx - pose[0], ty - pose[1]
+    alpha = float(wrap_angle(math.atan2(dy, dx) - pose[5]))
+    d = max(math.hypot(dx, dy), 1e-3)
+    delta = math.atan(2.0 * DEFAULT_GEOMETRY.wheelbase * math.sin(alpha) / d)
+    return float(np.clip(delta / DEFAULT_GEOMETRY.steer_lock, -1.0, 1.0))
+
+
 def drive(
     predictor: Predictor,
     spec: VehicleSpec,
@@ -121,7 +135,8 @@ def drive(
         running_up = step < runup
         t0 = time.perf_counter()
         if running_up:
-            u = np.array([0.0, config.speed])
+            ctrl.update_progress(pose[:2])
+            u = np.array([pure_pursuit(pose, path, ctrl.progress), config.speed])
         else:
             state, history = observe(np.asarray(poses), np.asarray(actions), k_hist, extended=extended, dt=dt)
             u = ctrl.command(pose[[0, 1, 5]], state, history)

@@ -39,3 +39,11 @@ tables:                        # new vehicles of each table (paper: Table I all 
   III: [new2]
   IV: [new2]
   beyond: [new1, new2, new3]   # beyond the paper: kinofleet, CAR, AnyCar, MAML, bicycle (3 traj.), best neighbour, From Scratch
+closed_loop:                   # the new vehicles' models driving with MPPI (docs/deployment.md); seed 0 of each cell
+  vehicles: [new2]
+  paths: [figure8]             # of figure8, oval, slalom
+  speed: 5.0                   # m/s
+  size: 6.0                    # m, circle radius of figure8 and oval
+  samples: 256                 # MPPI samples per step (paper profile: 1024)
+  horizon: 16                  # MPPI horizon, steps
+  seed: 0                      # controller seed
