@@ -208,16 +208,16 @@ def test_history_models_and_onnx_drive_in_closed_loop(tmp_path):
 
 
 # The closed-loop test's setting (docs/deployment.md): the heavy vehicle on the slalom at 6 m/s, MPPI
-# 512 samples. Measured (seed 0): 0.121 m mean |cross-track| with its own model, 0.181 m with the light
-# vehicle's (controller seeds 1, 2: 0.123 / 0.151 and 0.121 / 0.195).
-MATCHED_MEAN_M = 0.20  # the stated tracking error of a well-matched model
-WORSE_FACTOR = 1.15  # the mismatched model's mean |cross-track| is at least this much larger
+# 512 samples. Measured (seed 0): 0.111 m mean |cross-track| with its own model, 0.168 m with the light
+# vehicle's (controller seeds 1, 2: 0.116 / 0.193 and 0.117 / 0.184).
+MATCHED_MEAN_M = 0.15  # the stated tracking error of a well-matched model
+WORSE_FACTOR = 1.3  # the mismatched model's mean |cross-track| is at least this much larger
 
 
 @pytest.mark.slow
 def test_closed_loop_matched_model_tracks_and_mismatched_does_worse(tmp_path):
     """A model trained on ample data of a vehicle (20 trajectories of 20 s) tracks a path on it within
-    MATCHED_MEAN_M; the same controller with another vehicle's model (mass ×4.4 lighter, more grip)
+    MATCHED_MEAN_M; the same controller with another vehicle's model (4.4 times lighter, more grip)
     does measurably worse. About 4 minutes on one loaded core (most of it training the two models)."""
     fleet = tmp_path / "fleet"
     res = runner.invoke(app, ["simulate", str(fleet), "--vehicle", "light=0.8,0.85,1.0", "--vehicle",
