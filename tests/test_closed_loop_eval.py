@@ -48,7 +48,9 @@ def test_profile_reads_the_closed_loop_section(tmp_path):
     assert p.to_json()["closed_loop"]["paths"] == ["oval", "slalom"]
     assert p.restricted({"I": ("newa",)}).closed_loop == cl
     assert p.restricted({"I": ("other",)}).closed_loop is None  # its vehicle is no longer covered
-    assert "closed_loop" not in load_profile("quick").to_json()  # profiles without it are unchanged
+    without = TINY[: TINY.index("closed_loop:")]
+    assert "closed_loop" not in load_profile(_profile(tmp_path, without)).to_json()  # profiles without it: unchanged
+    assert load_profile("quick").closed_loop.vehicles == ("new2",) and len(load_profile("paper").closed_loop.paths) == 3
 
 
 @pytest.mark.parametrize(

@@ -169,6 +169,23 @@ def test_history_models_get_their_history_and_bounds_are_checked():
         MPPIController(pred, path, MPPIConfig(horizon=8), speed=40.0)
 
 
+def test_drive_cli_rejects_bad_input_in_one_line(tmp_path):
+    from kinofleet.dynamics import KinodynamicsConfig, KinodynamicsModel
+
+    norm = Normalization(np.zeros(4), np.ones(4), np.zeros(2), np.ones(2), np.zeros(6), np.ones(6))
+    KinodynamicsModel(KinodynamicsConfig(), norm).save(tmp_path / "m")
+    for args, fragment in (
+        (["--vehicle", "v"], "expected NAME=ALPHA_M,MU_F,ALPHA_S"),
+        (["--vehicle", "v=1,0.75,1", "--path", "spiral"], "--path 'spiral': expected one of figure8, oval, slalom"),
+        (["--vehicle", "v=1,0.75,1", "--speed", "40"], "--speed 40"),
+        (["--vehicle", "v=1,0.75,1", "--samples", "0"], "MPPI samples must be a positive integer"),
+    ):
+        res = runner.invoke(app, ["drive", str(tmp_path / "m"), *args])
+        assert res.exit_code == 2 and fragment in res.output, res.output
+    res = runner.invoke(app, ["drive", str(tmp_path / "none"), "--vehicle", "v=1,0.75,1"])
+    assert res.exit_code == 2 and "none" in res.output
+
+
 # --- closed loop on the MuJoCo simulator (slow) ----------------------------------------------------
 @pytest.mark.slow
 def test_simulator_step_reproduces_run():

@@ -174,11 +174,12 @@ def drive(
 
 
 def _summary(log: np.ndarray, path: ReferencePath, config: DriveConfig, failure, lap_time, runup: int) -> dict:
+    """The drive's metrics over the steps after the run-up (None where the drive ended before any)."""
     tracked = log[log[:, LOG_COLUMNS.index("runup")] == 0]
-    ct = np.abs(tracked[:, LOG_COLUMNS.index("cross_track")]) if len(tracked) else np.array([np.nan])
-    he = np.abs(tracked[:, LOG_COLUMNS.index("heading_error")]) if len(tracked) else np.array([np.nan])
-    sp = tracked[:, LOG_COLUMNS.index("speed")] if len(tracked) else np.array([np.nan])
-    ms = tracked[:, LOG_COLUMNS.index("control_ms")] if len(tracked) else np.array([np.nan])
+
+    def stat(column: str, fn) -> float | None:
+        return float(fn(tracked[:, LOG_COLUMNS.index(column)])) if len(tracked) else None
+
     return {
         "path": path.name,
         "path_length_m": path.length,
@@ -187,13 +188,13 @@ def _summary(log: np.ndarray, path: ReferencePath, config: DriveConfig, failure,
         "failure": failure if failure is not None else (None if lap_time is not None else "timeout"),
         "steps": int(len(log)),
         "runup_steps": int(runup),
-        "mean_abs_cross_track_m": float(ct.mean()),
-        "rms_cross_track_m": float(np.sqrt((ct**2).mean())),
-        "max_abs_cross_track_m": float(ct.max()),
-        "mean_abs_heading_error_rad": float(he.mean()),
-        "mean_speed_mps": float(sp.mean()),
+        "mean_abs_cross_track_m": stat("cross_track", lambda x: np.abs(x).mean()),
+        "rms_cross_track_m": stat("cross_track", lambda x: np.sqrt((x**2).mean())),
+        "max_abs_cross_track_m": stat("cross_track", lambda x: np.abs(x).max()),
+        "mean_abs_heading_error_rad": stat("heading_error", lambda x: np.abs(x).mean()),
+        "mean_speed_mps": stat("speed", np.mean),
         "progress_m": float(log[-1, LOG_COLUMNS.index("progress_m")]) if len(log) else 0.0,
-        "mean_control_ms": float(ms.mean()),
+        "mean_control_ms": stat("control_ms", np.mean),
         "config": config.to_json(),
     }
 
@@ -234,8 +235,9 @@ def plot_drive(result: DriveResult, title: str = "") -> bytes:
     ax2.set_ylabel("cross-track error (m)")
     s = result.summary
     lap = "no lap" if s["lap_time_s"] is None else f"lap {s['lap_time_s']:.2f} s"
-    fig.suptitle(f"{title} {s['path']}: mean |e| {s['mean_abs_cross_track_m']:.3f} m, {lap}"
-                 + (f", {s['failure']}" if s["failure"] else ""), fontsize=10)  # fmt: skip
+    err = "-" if s["mean_abs_cross_track_m"] is None else f"{s['mean_abs_cross_track_m']:.3f} m"
+    fig.suptitle(f"{title} {s['path']}: mean |e| {err}, {lap}" + (f", {s['failure']}" if s["failure"] else ""),
+                 fontsize=10)  # fmt: skip
     fig.tight_layout()
     buf = io.BytesIO()
     fig.savefig(buf, format="png", dpi=110)

@@ -47,7 +47,8 @@ def closed_loop_models(cells: dict, vehicle: str) -> list[tuple[str, str, Path]]
             nbrs = [(cid, c) for cid, c in cells.items() if cid.startswith("neighbor-") and cid.endswith(f"@{vehicle}")]
             if nbrs:
                 cid, c = min(nbrs, key=lambda x: x[1]["score"]["rollout_mse"])
-                out.append((cid.split("@")[0], f"{label} ({cid.split('@')[0].removeprefix('neighbor-')})", Path(c["model"])))
+                method = cid.split("@")[0]
+                out.append((method, f"{label} ({method.removeprefix('neighbor-')})", Path(c["model"])))
             continue
         c = cells.get(f"{prefix}@{vehicle}#s0")
         if c is not None and c.get("model"):
@@ -86,7 +87,7 @@ def run_closed_loop(
                     "log": str(log_file.relative_to(root)),
                 })  # fmt: skip
                 if progress is not None:
-                    progress(f"{v} {label} {path_name}: {s['mean_abs_cross_track_m']:.3f} m")
+                    progress(f"{v} {label} {path_name}")
     doc = {"settings": {**settings.__dict__, "vehicles": list(settings.vehicles), "paths": list(settings.paths)},
            "controller": config.to_json(), "rows": rows}  # fmt: skip
     atomic_write_json(st / RESULTS_FILE, doc)
@@ -118,8 +119,9 @@ def write_closed_loop_figures(root: Path, doc: dict) -> list[Path]:
             ax.plot(*np.vstack([ref, ref[:1]]).T if name != "slalom" else ref.T, "k--", lw=1, label="reference")
             for i, r in enumerate(x for x in rows if x["path"] == name):
                 log = _read_log(root / r["log"])
+                err = "-" if r["mean_abs_cross_track_m"] is None else f"{r['mean_abs_cross_track_m']:.3f} m"
                 ax.plot(log[:, LOG_COLUMNS.index("x")], log[:, LOG_COLUMNS.index("y")], f"C{i}", lw=1.2,
-                        label=f"{r['label']}: {r['mean_abs_cross_track_m']:.3f} m")  # fmt: skip
+                        label=f"{r['label']}: {err}")  # fmt: skip
             ax.set_aspect("equal")
             ax.set_title(f"{v}, {name} at {settings['speed']:g} m/s", fontsize=9)
             ax.legend(fontsize=6, loc="best")
@@ -145,8 +147,8 @@ def render_closed_loop(doc: dict) -> list[str]:
         "| vehicle | model | path | mean \\|cross-track\\| (m) | max (m) | lap time (s) | failure |",
         "|---|---|---|---|---|---|---|",
     ]
+    f = lambda v, d: "–" if v is None else f"{v:.{d}f}"  # noqa: E731
     for r in doc["rows"]:
-        lap = "–" if r["lap_time_s"] is None else f"{r['lap_time_s']:.2f}"
-        lines.append(f"| {r['vehicle']} | {r['label']} | {r['path']} | {r['mean_abs_cross_track_m']:.3f} | "
-                     f"{r['max_abs_cross_track_m']:.3f} | {lap} | {r['failure'] or 'none'} |")  # fmt: skip
+        lines.append(f"| {r['vehicle']} | {r['label']} | {r['path']} | {f(r['mean_abs_cross_track_m'], 3)} | "
+                     f"{f(r['max_abs_cross_track_m'], 3)} | {f(r['lap_time_s'], 2)} | {r['failure'] or 'none'} |")  # fmt: skip
     return [*lines, ""]

@@ -79,10 +79,11 @@ def drive_cmd(
         table = Table(title=f"{spec.name} on {path} at {speed:g} m/s with MPPI over {model}")
         for col in ("mean |cross-track|", "RMS", "max", "lap time", "failure", "mean speed", "control step"):
             table.add_column(col)
+        f = lambda v, unit, d=3: "-" if v is None else f"{v:.{d}f} {unit}"  # noqa: E731
         table.add_row(
-            f"{s['mean_abs_cross_track_m']:.3f} m", f"{s['rms_cross_track_m']:.3f} m", f"{s['max_abs_cross_track_m']:.3f} m",
-            "-" if s["lap_time_s"] is None else f"{s['lap_time_s']:.2f} s", s["failure"] or "none",
-            f"{s['mean_speed_mps']:.2f} m/s", f"{s['mean_control_ms']:.1f} ms",
+            f(s["mean_abs_cross_track_m"], "m"), f(s["rms_cross_track_m"], "m"), f(s["max_abs_cross_track_m"], "m"),
+            f(s["lap_time_s"], "s", 2), s["failure"] or "none", f(s["mean_speed_mps"], "m/s", 2),
+            f(s["mean_control_ms"], "ms", 1),
         )  # fmt: skip
         console.print(table)
         if out is not None:
