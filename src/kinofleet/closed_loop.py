@@ -14,7 +14,8 @@ Metrics (:class:`DriveResult`): per step the signed cross-track error to the nea
 ahead and the heading and speed errors; the mean and RMS of |cross-track| and the lap time
 (start to a full lap of a closed path, or to the end of an open one). The drive ends at a lap,
 at a failure — *left the course* (|cross-track| beyond ``course_half_width``), *rollover* (tilt
-beyond 60°, the simulator's criterion) or *unstable* (non-finite pose) — or at the time limit.
+beyond 60°, the simulator's criterion) or *unstable* (non-finite pose, or the chassis launched
+above 0.5 m) — or at the time limit.
 
     >>> result = drive(predictor, spec, make_path("oval"), DriveConfig(speed=5.0))  # doctest: +SKIP
     >>> result.summary["mean_abs_cross_track_m"], result.summary["lap_time_s"]    # doctest: +SKIP
@@ -39,7 +40,7 @@ from kinofleet.mjcf import DEFAULT_GEOMETRY
 from kinofleet.paths import ReferencePath
 from kinofleet.predictors import History, Predictor
 from kinofleet.schema import DT
-from kinofleet.simulator import MAX_TILT_COS, VehicleSimulator
+from kinofleet.simulator import MAX_HEIGHT, MAX_TILT_COS, VehicleSimulator
 from kinofleet.transitions import next_state, trajectory_targets
 from kinofleet.vehicle import VehicleSpec
 
@@ -163,7 +164,7 @@ def drive(
         poses.append(new)
         if progress is not None:
             progress(1)
-        if not np.isfinite(new).all():
+        if not np.isfinite(new).all() or new[2] > MAX_HEIGHT:  # non-finite, or launched: the simulator's criteria
             failure = "unstable"
             break
         if math.cos(new[3]) * math.cos(new[4]) < MAX_TILT_COS:
