@@ -1,6 +1,6 @@
 # kinofleet: `make demo` runs the main job on a built-in default, `make test` runs the tests.
 # Both create (or reuse) .venv and install what they need: torch==2.13.0 first so pip takes the
-# CPU wheel, then the project with its dev and ray extras (ray: the Ray backend and its tests).
+# CPU wheel, then the project with its dev, ray and export extras (the Ray backend, ONNX export: their tests).
 PYTHON ?= python3
 VENV ?= .venv
 PY := $(VENV)/bin/python
@@ -12,7 +12,7 @@ $(STAMP): pyproject.toml
 	test -x $(PY) || $(PYTHON) -m venv $(VENV)
 	$(PY) -m pip install --quiet --upgrade pip
 	$(PY) -m pip install --quiet torch==2.13.0
-	$(PY) -m pip install --quiet -e '.[dev,ray]'
+	$(PY) -m pip install --quiet -e '.[dev,ray,export]'
 	touch $(STAMP)
 
 install: $(STAMP)
