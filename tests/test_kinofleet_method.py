@@ -209,7 +209,7 @@ def test_pretrain_and_adapt_new_vehicle_end_to_end(small_fleet_dir, tmp_path):
     new = FleetDataset.open(tmp_path / "new")
     cfg = MethodConfig(steps=3, batch_size=16, condition="auto")
     model, rec = adapt_new_vehicle(KnowledgeBase.open(tmp_path / "kb"), out, new, "newbie", seed=0, config=cfg,
-                                   force=True, ood_rule="paper")  # fmt: skip (a KB without vehicle models)
+                                   force=True, ood_rule="paper")  # fmt: skip
     assert rec["adaptation"]["settings"]["condition"] == "configuration"
     assert rec["vehicle"]["configuration"] == [2.0, 0.75, 1.2] and rec["data"]["trajectories"] == [0, 1, 2]
     assert set(rec["metric_scales"]) == {"dx", "dy", "dz", "roll", "pitch", "dyaw"}
