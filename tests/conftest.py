@@ -233,3 +233,23 @@ def assert_user_error(result, fragment: str) -> None:
     lines = [ln for ln in err.splitlines() if ln.strip()]
     assert len(lines) == 1 and lines[0].startswith("error:"), err
     assert fragment in err, err
+
+
+def drive_exploration_cleanly(sim) -> np.ndarray:
+    """Drive ``sim`` (a VehicleSimulator) through 20 s of seeded exploration and assert what every
+    vehicle must show: no MuJoCo warning, no NaN, no rollover (roll and pitch under 30°), on its
+    wheels and never launched (0.03 m < z < 0.2 m). Returns the logged rows (T, 15)."""
+    from kinofleet.simulator import trajectory_rng
+
+    driver = ExplorationDriver.sample(trajectory_rng(0, "corner", 0, 0))
+    n_runup, n = 40, 400
+    steer, speed = driver.commands((np.arange(n_runup + n) - n_runup) * DT)
+    out = sim.run(steer, speed, n_runup)
+    assert out.rows is not None, out.reason
+    assert all(w.number == 0 for w in sim.data.warning)
+    assert np.isfinite(out.rows).all()
+    assert np.abs(out.rows[:, COL["roll"]]).max() < np.radians(30)
+    assert np.abs(out.rows[:, COL["pitch"]]).max() < np.radians(30)
+    z = out.rows[:, COL["z"]]
+    assert z.min() > 0.03 and z.max() < 0.2
+    return out.rows

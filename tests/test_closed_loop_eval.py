@@ -12,22 +12,18 @@ from kinofleet.closed_loop_eval import closed_loop_models, render_closed_loop
 from kinofleet.errors import KinofleetError
 from kinofleet.experiments import load_profile
 from kinofleet.report import validate_results
+from test_reproduce import TINY as REPRODUCE_TINY
 
-TINY = """
-name: tiny
-description: test profile
-seeds: 1
-fleet: {{vehicles: {fleet}, trajectories: 4, duration_s: 8.0, seed: 0}}
-new: {{vehicles: {new}, adapt_trajectories: 2, scratch_trajectories: 4, test_trajectories: 2, duration_s: 8.0, seed: 1}}
-knowledge_base: {{encoder: quick, encoder_max_iters: 10, model_steps: 20, seed: 0}}
-scratch: {{steps: 20}}
-adaptation: {{steps: 10, batch: 32}}
-baselines: {{maml: quick, anycar: quick}}
-evaluation: {{horizon: 16, stride: 8, min_start: 40}}
-tables: {{I: [newa]}}
-closed_loop: {{vehicles: [newa], paths: [oval, slalom], speed: 4.0, size: 6.0, samples: 32, horizon: 8, seed: 0,
+# the reproduce tests' tiny profile, one table, plus a closed-loop section (docs/reproduce.md)
+TINY = (
+    REPRODUCE_TINY.replace("seeds: {seeds}", "seeds: 1").replace(
+        "tables: {{I: [newa], III: [newa]}}", "tables: {{I: [newa]}}"
+    )
+    + """closed_loop: {{vehicles: [newa], paths: [oval, slalom], speed: 4.0, size: 6.0, samples: 32, horizon: 8, seed: 0,
               max_time_s: 2.0}}
 """
+)
+assert "tables: {{I: [newa]}}" in TINY
 
 
 def _profile(tmp_path: Path, text: str = TINY) -> Path:

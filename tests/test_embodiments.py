@@ -2,7 +2,6 @@
 
 import itertools
 import json
-import math
 from dataclasses import replace
 
 import mujoco
@@ -12,7 +11,7 @@ import yaml
 from typer.testing import CliRunner
 
 from benchmarks.embodiment_response import drive, heading_change, launch, wheel_lateral_slip
-from conftest import assert_user_error
+from conftest import assert_user_error, drive_exploration_cleanly
 from kinofleet.cli import app
 from kinofleet.dataset import FleetDataset
 from kinofleet.driver import ExplorationDriver
@@ -144,18 +143,7 @@ def test_configuration_enters_every_embodiment(embodiment):
 @pytest.mark.parametrize("embodiment", NEW)
 @pytest.mark.parametrize("config", BOX, ids=str)
 def test_every_embodiment_drives_20s_cleanly_across_the_box(embodiment, config):
-    sim = VehicleSimulator(VehicleSpec.create("v", config, embodiment))
-    driver = ExplorationDriver.sample(trajectory_rng(0, "corner", 0, 0))
-    n_runup, n = 40, 400
-    steer, speed = driver.commands((np.arange(n_runup + n) - n_runup) * DT)
-    out = sim.run(steer, speed, n_runup)
-    assert out.rows is not None, out.reason
-    assert all(w.number == 0 for w in sim.data.warning)
-    assert np.isfinite(out.rows).all()
-    assert np.abs(out.rows[:, COL["roll"]]).max() < math.radians(30)
-    assert np.abs(out.rows[:, COL["pitch"]]).max() < math.radians(30)
-    z = out.rows[:, COL["z"]]
-    assert z.min() > 0.03 and z.max() < 0.2
+    drive_exploration_cleanly(VehicleSimulator(VehicleSpec.create("v", config, embodiment)))
 
 
 # --- what each embodiment changes ---------------------------------------------------------------

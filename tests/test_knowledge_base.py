@@ -179,40 +179,20 @@ def test_edited_knowledge_base_files_are_one_line_errors(corner_fleet, tmp_path,
     assert_user_error(r, fragment)
 
 
+def _neighbors(*args):
+    return runner.invoke(app, ["neighbors", *map(str, args)])
+
+
 @pytest.mark.slow
 def test_neighbors_cli_json_and_plot(corner_fleet, tmp_path):
     root, kb = corner_fleet
-    r = runner.invoke(
-        app,
-        [
-            "neighbors",
-            str(kb.root),
-            str(root / "new"),
-            "--vehicle",
-            "near_light_grippy",
-            "--json",
-            "--ood-rule",
-            "paper",
-        ],
-    )
+    r = _neighbors(kb.root, root / "new", "--vehicle", "near_light_grippy", "--json", "--ood-rule", "paper")
     assert r.exit_code == 0, r.output
     out = json.loads(r.stdout)
     assert set(out) >= {"vehicle", "threshold", "neighbors", "out_of_distribution"}
     assert out["neighbors"][0]["name"] == "light_grippy"
     assert sum(n["weight"] for n in out["neighbors"]) == pytest.approx(1.0)
-    r = runner.invoke(
-        app,
-        [
-            "neighbors",
-            str(kb.root),
-            str(root / "new"),
-            "--vehicle",
-            "far_heavy",
-            "--unconditional",
-            "--ood-rule",
-            "paper",
-        ],
-    )
+    r = _neighbors(kb.root, root / "new", "--vehicle", "far_heavy", "--unconditional", "--ood-rule", "paper")
     assert r.exit_code == 0 and "unconditional encoder" in r.stdout and "threshold eps" in r.stdout
     # this knowledge base has no vehicle models: the default (calibrated) rule says what it needs, in one line
     r = runner.invoke(app, ["neighbors", str(kb.root), str(root / "new"), "--vehicle", "far_heavy"])

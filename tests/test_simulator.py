@@ -6,6 +6,7 @@ import mujoco
 import numpy as np
 import pytest
 
+from conftest import drive_exploration_cleanly
 from kinofleet.driver import ExplorationDriver, SpeedController
 from kinofleet.mjcf import CORNERS, STEERED, build_mjcf, build_model
 from kinofleet.schema import COL, DT
@@ -52,20 +53,8 @@ def test_configuration_enters_the_model():
 @pytest.mark.parametrize("config", BOX_CORNERS + [NOMINAL_CONFIGURATION], ids=str)
 def test_every_corner_drives_20s_cleanly(config):
     """Loads, steps and drives 20 s of exploration with no warning, no NaN and no rollover."""
-    sim = VehicleSimulator(_spec(config))
-    rng = trajectory_rng(0, "corner", 0, 0)
-    driver = ExplorationDriver.sample(rng)
-    n_runup, n = 40, 400
-    steer, speed = driver.commands((np.arange(n_runup + n) - n_runup) * DT)
-    out = sim.run(steer, speed, n_runup)
-    assert out.rows is not None, out.reason
-    assert all(w.number == 0 for w in sim.data.warning)
-    assert np.isfinite(out.rows).all()
-    assert np.abs(out.rows[:, COL["roll"]]).max() < np.radians(30)
-    assert np.abs(out.rows[:, COL["pitch"]]).max() < np.radians(30)
-    z = out.rows[:, COL["z"]]
-    assert z.min() > 0.03 and z.max() < 0.2  # on its wheels, never launched
-    assert np.allclose(np.diff(out.rows[:, 0]), DT)
+    rows = drive_exploration_cleanly(VehicleSimulator(_spec(config)))
+    assert np.allclose(np.diff(rows[:, 0]), DT)
 
 
 @pytest.mark.slow
