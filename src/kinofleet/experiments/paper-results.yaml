@@ -1,5 +1,5 @@
 # The paper's reported numbers (rollout MSE, mean ± std), for comparison beside ours. From
-# ../shared/paper/car-paper.tex, Tables I-V. Tables II-IV are on the second new vehicle
+# the CAR paper (its Tables I-V). Tables II-IV are on the second new vehicle
 # [0.6, 0.7, 0.8] (their CAR row is Table I's 0.734).
 I:
   new1: {car: [0.632, 0.825], neighbors: [[0.0114, 1.261, 1.117]], scratch: [0.173, 0.251]}
