@@ -115,7 +115,8 @@ def write_figures(root: Path, profile, cells: dict, identification: dict, tables
             neighbors=[_nb(n) for n in res["neighbors"]], threshold=res["threshold"], pca_dim=res["pca_dim"],
             out_of_distribution=res["out_of_distribution"], distances=res["distances"], mode=res["mode"], vehicle=v,
         )  # fmt: skip
-        out.append(plot_latent(kb, figs / f"latent-{v}.png", new_z=z, result=result, new_name=v))
+        mode = res["mode"] if res["mode"] in ("conditional", "unconditional", "simple") else "conditional"
+        out.append(plot_latent(kb, figs / f"latent-{v}.png", mode=mode, new_z=z, result=result, new_name=v))
     for v in profile.tables.get("I", ()):
         car, scratch = cells.get(f"car@{v}#s0"), cells.get(f"scratch@{v}#s0")
         nbrs = [r for r in tables["I"] if r["vehicle"] == v and r["method"].startswith("neighbor-")]
