@@ -32,6 +32,7 @@ from kinofleet.vehicle import (
     load_fleet_file,
     parse_vehicle_arg,
 )
+from test_import_csv import circle_csv
 
 runner = CliRunner()
 BOX = list(itertools.product(*CONFIG_RANGES.values())) + [NOMINAL_CONFIGURATION]
@@ -221,6 +222,19 @@ def test_unknown_configuration_embodiments_end_to_end(tmp_path):
     assert r.exit_code == 0, r.output
     cfg = json.loads((out / "config.json").read_text())
     assert cfg["identification"]["mode"] == "unconditional" and cfg["vehicle"]["embodiment"] == "heavy_payload"
+    # a real log of a tracked vehicle, configuration unknown: imported with its embodiment, then identified
+    log, _ = circle_csv(tmp_path / "log.csv", duration=25.0)
+    r = runner.invoke(app, ["import", "csv", str(log), "--out", str(tmp_path / "imported"), "--vehicle", "trk",
+                            "--embodiment", "tracked"])  # fmt: skip
+    assert r.exit_code == 0, r.output
+    assert FleetDataset.open(tmp_path / "imported").vehicle("trk").spec == VehicleSpec("trk", None, "tracked")
+    r = runner.invoke(app, ["neighbors", str(kb), str(tmp_path / "imported"), "--trajectories", "1", "--json"])
+    assert r.exit_code == 0, r.output
+    assert json.loads(r.stdout)["mode"] == "unconditional"
+    assert json.loads(r.stdout)["verdict"]["evidence"]["configuration"] is None  # unknown: not checked
+    r = runner.invoke(app, ["import", "csv", str(log), "--out", str(tmp_path / "bad"), "--vehicle", "x",
+                            "--embodiment", "hovercraft"])  # fmt: skip
+    assert_user_error(r, "unknown embodiment 'hovercraft'")
 
 
 @pytest.mark.slow

@@ -21,7 +21,7 @@ from kinofleet.importers.commands import SteerOptions
 from kinofleet.importers.csvlog import CsvImportOptions, import_csv, parse_columns
 from kinofleet.importers.resample import ResampleOptions
 from kinofleet.simulator import check_simulation_args, simulate_fleet
-from kinofleet.vehicle import VehicleSpec, fleet_specs, parse_vehicle_arg, validate_configuration
+from kinofleet.vehicle import EMBODIMENTS, VehicleSpec, fleet_specs, parse_vehicle_arg, validate_configuration
 
 
 def _resolve_fleet(vehicles: list[str], fleets: list[str]):
@@ -137,6 +137,9 @@ app.add_typer(import_app, name="import")
 app.add_typer(export_app, name="export")
 
 
+EMBODIMENT_HELP = "The vehicle's embodiment, recorded in fleet.json: " + ", ".join(EMBODIMENTS) + "."
+
+
 def _parse_config(text: str | None):
     """``--config A,M,S`` -> a validated configuration; absent or ``unknown`` -> None (docs/protocol.md §1)."""
 
@@ -187,6 +190,7 @@ def import_bag_cmd(
     ],
     cmd_topic: Annotated[str, typer.Option(help="AckermannDriveStamped, AckermannDrive, Twist or TwistStamped topic.")],
     config: Annotated[str | None, typer.Option(help="ALPHA_M,MU_F,ALPHA_S if known (default: unknown).")] = None,
+    embodiment: Annotated[str, typer.Option(help=EMBODIMENT_HELP)] = "four_wheel",
     rate: Annotated[float, typer.Option(help=_RATE_HELP)] = 20.0,
     trajectory_length: Annotated[float, typer.Option(help=_LEN_HELP)] = 20.0,
     max_gap: Annotated[float, typer.Option(help=_GAP_HELP)] = 0.2,
@@ -203,7 +207,7 @@ def import_bag_cmd(
 ) -> None:
     """Import a vehicle from ROS 1 / ROS 2 (sqlite3, MCAP) bags into a fleet dataset."""
     with user_errors():
-        spec = VehicleSpec.create(vehicle, _parse_config(config))
+        spec = VehicleSpec.create(vehicle, _parse_config(config), embodiment)
         check_new_names(out, [spec.name])
         options = BagImportOptions(
             pose_topic=pose_topic, cmd_topic=cmd_topic, steer_field=steer_field, speed_field=speed_field,
@@ -222,6 +226,7 @@ def import_csv_cmd(
     out: Annotated[Path, typer.Option("--out", help="Fleet dataset folder to create or append to.")],
     vehicle: Annotated[str, typer.Option("--vehicle", help="Name of the new vehicle.")],
     config: Annotated[str | None, typer.Option(help="ALPHA_M,MU_F,ALPHA_S if known (default: unknown).")] = None,
+    embodiment: Annotated[str, typer.Option(help=EMBODIMENT_HELP)] = "four_wheel",
     columns: Annotated[
         str | None,
         typer.Option(
@@ -240,7 +245,7 @@ def import_csv_cmd(
 ) -> None:
     """Import a vehicle from CSV logs into a fleet dataset."""
     with user_errors():
-        spec = VehicleSpec.create(vehicle, _parse_config(config))
+        spec = VehicleSpec.create(vehicle, _parse_config(config), embodiment)
         check_new_names(out, [spec.name])
         options = CsvImportOptions(
             columns=parse_columns(columns), time_unit=time_unit, angle_unit=angle_unit,
