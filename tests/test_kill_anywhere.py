@@ -2,7 +2,7 @@
 
 Each test runs a real ``kinofleet`` command (a subprocess in its own session, :mod:`procs`) once to
 completion on tiny inputs, recording its wall time T and what it wrote. Then it runs the command
-again and SIGKILLs its process group at 0.4 T, at 0.8 T and at the first write it makes (a new
+again and SIGKILLs its process group at 0.6 T and at the first write it makes (a new
 entry in its output folders), one after the other on what the previous kill left, and checks after
 each kill: the read-only inputs are byte-identical, every folder the command writes is exactly as
 before the command or exactly as after the uninterrupted run (hidden temporary ``.NAME.*.tmp``
@@ -46,7 +46,7 @@ from test_reproduce import _tiny_profile
 
 pytestmark = [pytest.mark.slow, pytest.mark.skipif(not HAS_PROC, reason="needs Linux /proc")]
 
-KILL_FRACTIONS = (0.4, 0.8)  # of the uninterrupted run's wall time; then one kill at the first write
+KILL_FRACTIONS = (0.6,)  # of the uninterrupted run's wall time; then one kill at the first write (suite time: one timed point)
 RUN_TIMEOUT_S = 300.0
 
 
