@@ -63,9 +63,13 @@ class ReferencePath:
         idx = torch.as_tensor(win)
         pts = torch.as_tensor(self.points[win], dtype=xy.dtype)  # (W, 2)
         head = torch.as_tensor(self.headings[win], dtype=xy.dtype)  # (W,)
-        d = xy[..., None, :] - pts  # (..., W, 2)
-        nearest = (d * d).sum(-1).argmin(-1)  # (...,)
-        off = torch.gather(d, -2, nearest[..., None, None].expand(*nearest.shape, 1, 2))[..., 0, :]  # (..., 2)
+        # squared distances as |x - c|² - 2 (x - c)·(p - c) + |p - c|², c the window's first point: one
+        # matmul instead of an (..., W, 2) difference tensor (the controller's hot spot)
+        c = pts[0]
+        x, q = xy - c, pts - c  # (..., 2), (W, 2)
+        d2 = (x * x).sum(-1, keepdim=True) - 2.0 * (x @ q.T) + (q * q).sum(-1)  # (..., W)
+        nearest = d2.argmin(-1)  # (...,)
+        off = xy - pts[nearest]  # (..., 2)
         h = head[nearest]
         cross = -torch.sin(h) * off[..., 0] + torch.cos(h) * off[..., 1]  # along the left normal
         return idx[nearest], cross, h
