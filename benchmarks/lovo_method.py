@@ -150,8 +150,11 @@ def cmd_grid(args, kb, fleet) -> None:
         top = max(chosen, key=lambda c: c[1])[0]
         z_new = kb.embedder.embed(new_paper, unconditional=True)
         neighbours = [Neighbour(n, w, fleet.transitions(n, extended=True), emb[n], d) for n, w, d in chosen]
-        fleet_model, latent = load_pretrained(work / "pretrain" / f"lovo-{held}")
-        vehicle_model, _ = load_plain_mlp(work / "pretrain" / VEHICLE_MODELS / top)
+        fleet_model, latent, vehicle_model = None, None, None  # loaded only if a recipe needs them
+        if (work / "pretrain" / f"lovo-{held}" / fleet_model_folder("latent")).is_dir():
+            fleet_model, latent = load_pretrained(work / "pretrain" / f"lovo-{held}")
+        if (work / "pretrain" / VEHICLE_MODELS / top).is_dir():
+            vehicle_model, _ = load_plain_mlp(work / "pretrain" / VEHICLE_MODELS / top)
         base = {"held_out": held, "seed": args.seed, "neighbours": chosen, "ood": ood}
         # references: the paper-class neighbour model, and CAR (paper recipe, the run's quick settings)
         if (held, "paper-neighbour", args.seed) not in done:
