@@ -181,9 +181,10 @@ def plan_cells(profile: Profile, seeds: Sequence[int], identification: dict, key
             train[c.id] = c
             pre[method] = c.key
     if beyond or physical:  # kinofleet's fleet models, from the knowledge base (its fleet and embeddings)
+        budget = profile.name if profile.name in ("quick", "paper") else "quick"  # other profiles: quick's budget
+        steps = methods.get("kinofleet").pretraining.steps(budget)  # in the key: a changed budget re-runs the cell
         c = Cell("kinofleet-pretrain", "kinofleet-pretrain", None, profile.kb_seed,
-                 {"profile": profile.name if profile.name in ("quick", "paper") else "paper",
-                  "upstream": {"kb": keys["kb"]}})  # fmt: skip
+                 {"profile": budget, "steps": steps, "upstream": {"kb": keys["kb"]}})  # fmt: skip
         train[c.id] = c
         pre["kinofleet"] = c.key
 

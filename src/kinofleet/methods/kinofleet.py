@@ -38,8 +38,10 @@ def _pretrain_kb(kb_dir: Path, out_dir: Path, *, profile: str, seed: int, progre
     return {"training": {"steps_run": PROFILES[profile].steps, "profile": profile, "seed": seed}}
 
 
-# one budget for both profiles: the one leave-one-vehicle-out measured (larger ones were not tried)
-PROFILES = {"quick": PretrainConfig(), "paper": PretrainConfig()}
+# pre-training budgets, chosen by leave-one-vehicle-out on the training fleet (docs/decisions.md): 1,000 steps
+# on the quick profile's fleet (10 trajectories a vehicle); 5,000 on the paper profile's (400 a vehicle:
+# 1,000 steps are a tenth of one pass over its windows) and for `kinofleet adapt`'s first-use pretraining
+PROFILES = {"quick": PretrainConfig(), "paper": PretrainConfig(steps=5000)}
 pretraining = Pretraining(
     label="kinofleet fleet models",
     profiles=PROFILES,
