@@ -46,7 +46,7 @@ from test_reproduce import _tiny_profile
 
 pytestmark = [pytest.mark.slow, pytest.mark.skipif(not HAS_PROC, reason="needs Linux /proc")]
 
-KILL_FRACTIONS = (0.6,)  # of the uninterrupted run's wall time; then one kill at the first write (suite time: one timed point)
+KILL_FRACTIONS = (0.6,)  # of the uninterrupted wall time; then one kill at the first write
 RUN_TIMEOUT_S = 300.0
 
 
