@@ -94,16 +94,19 @@ def read_model_config(
     version: int,
     required: Sequence[str],
     kind: str,
+    weights: bool = True,
 ) -> dict:
     """The validated ``config.json`` of a model folder (format, version and ``required`` fields checked);
-    ``kind`` names the folder in errors (e.g. ``"an AnyCar model"``)."""
+    ``kind`` names the folder in errors (e.g. ``"an AnyCar model"``); ``weights`` False: a folder of
+    ``config.json`` alone (an analytic model)."""
     model_dir = Path(model_dir)
     path = model_dir / CONFIG_FILE
     if not model_dir.is_dir():
         why = "it is a file" if model_dir.exists() else "it does not exist"
         raise KinofleetError(f"{model_dir}: not {kind} folder ({why})")
     if not path.is_file():
-        raise KinofleetError(f"{path}: missing; {kind} folder holds {CONFIG_FILE} and {WEIGHTS_FILE}")
+        holds = f"{CONFIG_FILE} and {WEIGHTS_FILE}" if weights else CONFIG_FILE
+        raise KinofleetError(f"{path}: missing; {kind} folder holds {holds}")
     meta = read_versioned_json(path, fmt, version)
     for key in required:
         if key not in meta:

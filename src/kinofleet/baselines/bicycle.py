@@ -54,7 +54,7 @@ import numpy as np
 import torch
 
 from kinofleet import __version__
-from kinofleet.checkpoints import CONFIG_FILE, atomic_write_json, read_versioned_json
+from kinofleet.checkpoints import CONFIG_FILE, atomic_write_json, read_model_config
 from kinofleet.errors import KinofleetError
 from kinofleet.schema import DT
 from kinofleet.transitions import ACTION_NAMES, TARGET_NAMES, read_metric_scales, state_names
@@ -303,14 +303,8 @@ class BicycleModel:
 
 def load_bicycle(model_dir: str | Path) -> tuple[BicycleModel, dict]:
     """``(model, config.json contents)`` of a saved bicycle model folder; KinofleetError on anything malformed."""
-    model_dir = Path(model_dir)
-    path = model_dir / CONFIG_FILE
-    if not model_dir.is_dir():
-        why = "it is a file" if model_dir.exists() else "it does not exist"
-        raise KinofleetError(f"{model_dir}: not a bicycle model folder ({why})")
-    if not path.is_file():
-        raise KinofleetError(f"{path}: missing; a bicycle model folder holds {CONFIG_FILE}")
-    meta = read_versioned_json(path, FORMAT, FORMAT_VERSION)
+    path = Path(model_dir) / CONFIG_FILE
+    meta = read_model_config(model_dir, FORMAT, FORMAT_VERSION, (), "a bicycle model", weights=False)
     spec = meta.get("model")
     if not isinstance(spec, dict) or not isinstance(spec.get("params"), dict):
         raise KinofleetError(f"{path}: field 'model' must be an object with 'params' and 'substeps'")
