@@ -31,7 +31,7 @@ from torch import Tensor, nn
 
 from kinofleet.checkpoints import CONFIG_FILE, load_weights, read_model_config, save_model_folder
 from kinofleet.errors import KinofleetError
-from kinofleet.transitions import ACTION_NAMES, TARGET_NAMES, Normalization, next_state, state_names
+from kinofleet.transitions import TARGET_NAMES, Normalization, model_io_fields, next_state
 from kinofleet.windows import HORIZON
 
 FORMAT = "kinofleet-plain-mlp-model"
@@ -145,15 +145,7 @@ class PlainMLP(nn.Module):
 
     # -- checkpoints --
     def save(self, model_dir: str | Path, record: dict | None = None) -> Path:
-        fields = {
-            "model": self.config.to_json(),
-            "state_kind": "extended" if self.config.extended else "paper",
-            "state_names": list(state_names(self.config.extended)),
-            "action_names": list(ACTION_NAMES),
-            "target_names": list(TARGET_NAMES),
-            "horizon": HORIZON,
-            "normalization": self.normalization.to_json(),
-        }
+        fields = {"model": self.config.to_json(), **model_io_fields(self.config.extended, self.normalization, HORIZON)}
         return save_model_folder(self, model_dir, FORMAT, FORMAT_VERSION, {**fields, **(record or {})})
 
     @classmethod

@@ -175,6 +175,19 @@ class Normalization:
         return norm
 
 
+def model_io_fields(extended: bool, normalization: Normalization, horizon: int) -> dict:
+    """What a state-based model folder's ``config.json`` records about its inputs and outputs: the state
+    kind and the state, action and target names, the rollout horizon and the normalisation."""
+    return {
+        "state_kind": "extended" if extended else "paper",
+        "state_names": list(state_names(extended)),
+        "action_names": list(ACTION_NAMES),
+        "target_names": list(TARGET_NAMES),
+        "horizon": horizon,
+        "normalization": normalization.to_json(),
+    }
+
+
 def read_metric_scales(recorded, where: str) -> np.ndarray:
     """The six metric scales of a ``{dx: .., dy: .., ..}`` mapping stored in a file (``where`` names
     the file); KinofleetError unless all six are positive finite numbers."""
