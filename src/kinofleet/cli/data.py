@@ -180,6 +180,21 @@ _GAP_HELP = "Split where poses are further apart, or the last command is older, 
 _STEER_UNIT_HELP = "Steering value's unit: angle (rad, / --max-steer), normalized ([-1, 1]) or yaw-rate (rad/s)."
 
 
+def _new_vehicle(out: Path, vehicle: str, config: str | None, embodiment: str) -> VehicleSpec:
+    """The imported vehicle's spec, its name checked to be new in the dataset ``out``."""
+    spec = VehicleSpec.create(vehicle, _parse_config(config), embodiment)
+    check_new_names(out, [spec.name])
+    return spec
+
+
+def _import_into(out: Path, run_import) -> None:
+    """Run an importer, append its vehicle to ``out`` atomically and print the summary."""
+    t0 = time.perf_counter()
+    result = run_import()
+    ds = add_vehicles(out, [result.vehicle])
+    _import_summary(out, ds, result, time.perf_counter() - t0)
+
+
 @import_app.command("bag")
 def import_bag_cmd(
     bags: Annotated[list[Path], typer.Argument(help="ROS 1 .bag files, ROS 2 bag folders or .mcap/.db3 files.")],
@@ -207,17 +222,13 @@ def import_bag_cmd(
 ) -> None:
     """Import a vehicle from ROS 1 / ROS 2 (sqlite3, MCAP) bags into a fleet dataset."""
     with user_errors():
-        spec = VehicleSpec.create(vehicle, _parse_config(config), embodiment)
-        check_new_names(out, [spec.name])
+        spec = _new_vehicle(out, vehicle, config, embodiment)
         options = BagImportOptions(
             pose_topic=pose_topic, cmd_topic=cmd_topic, steer_field=steer_field, speed_field=speed_field,
             steer_unit=steer_unit, max_steer=max_steer, wheelbase=wheelbase, time_source=time_source,
             resample=ResampleOptions(rate_hz=rate, max_gap_s=max_gap, trajectory_length_s=trajectory_length),
         )  # fmt: skip
-        t0 = time.perf_counter()
-        result = import_bag(bags, spec, options)
-        ds = add_vehicles(out, [result.vehicle])
-        _import_summary(out, ds, result, time.perf_counter() - t0)
+        _import_into(out, lambda: import_bag(bags, spec, options))
 
 
 @import_app.command("csv")
@@ -245,17 +256,13 @@ def import_csv_cmd(
 ) -> None:
     """Import a vehicle from CSV logs into a fleet dataset."""
     with user_errors():
-        spec = VehicleSpec.create(vehicle, _parse_config(config), embodiment)
-        check_new_names(out, [spec.name])
+        spec = _new_vehicle(out, vehicle, config, embodiment)
         options = CsvImportOptions(
             columns=parse_columns(columns), time_unit=time_unit, angle_unit=angle_unit,
             steer=SteerOptions(steer_unit, max_steer, wheelbase),
             resample=ResampleOptions(rate_hz=rate, max_gap_s=max_gap, trajectory_length_s=trajectory_length),
         )  # fmt: skip
-        t0 = time.perf_counter()
-        result = import_csv(files, spec, options)
-        ds = add_vehicles(out, [result.vehicle])
-        _import_summary(out, ds, result, time.perf_counter() - t0)
+        _import_into(out, lambda: import_csv(files, spec, options))
 
 
 @export_app.command("bag")
