@@ -27,7 +27,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import os
 import time
 from dataclasses import replace
 from pathlib import Path
@@ -35,6 +34,7 @@ from pathlib import Path
 import numpy as np
 
 from kinofleet.adaptation import AdaptationConfig, NeighborData, adapt
+from kinofleet.checkpoints import atomic_write_json
 from kinofleet.dataset import FleetDataset
 from kinofleet.dynamics import load_model
 from kinofleet.evaluate import evaluate_model
@@ -190,9 +190,7 @@ def main() -> None:
         print(f"[{time.perf_counter() - t0:6.0f} s] {msg}", flush=True)
 
     def save() -> None:
-        tmp = f"{args.out}.tmp{os.getpid()}"
-        Path(tmp).write_text(json.dumps(results, indent=1))
-        os.replace(tmp, args.out)
+        atomic_write_json(Path(args.out), results)
 
     for held_out in args.held_out.split(","):
         results["vehicles"].setdefault(held_out, {})

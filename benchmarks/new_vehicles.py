@@ -26,7 +26,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import os
 import time
 from dataclasses import replace
 from pathlib import Path
@@ -35,6 +34,7 @@ import numpy as np
 
 from kinofleet.adaptation import AdaptationConfig
 from kinofleet.car import adapt_new_vehicle
+from kinofleet.checkpoints import atomic_write_json
 from kinofleet.dataset import FleetDataset
 from kinofleet.evaluate import evaluate_model, load_scorable
 from kinofleet.knowledge_base import KnowledgeBase
@@ -84,9 +84,7 @@ def main() -> None:
         print(f"[{time.perf_counter() - t0:6.0f} s] {msg}", flush=True)
 
     def save() -> None:
-        tmp = f"{args.out}.tmp{os.getpid()}"
-        Path(tmp).write_text(json.dumps(results, indent=1))
-        os.replace(tmp, args.out)
+        atomic_write_json(Path(args.out), results)
 
     for vehicle in args.vehicles.split(","):
         ext: dict[bool, list] = {}
