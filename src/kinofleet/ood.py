@@ -33,6 +33,7 @@ The calibration needs the fleet dataset once; it is cached beside the knowledge 
 from __future__ import annotations
 
 import contextlib
+import dataclasses
 import json
 from collections.abc import Callable, Sequence
 from dataclasses import asdict, dataclass
@@ -233,11 +234,14 @@ def configuration_lovo(configs: dict[str, Sequence[float] | None]) -> dict[str, 
     return {j: configuration_excess(c, [o for i, o in known.items() if i != j])[1] for j, c in known.items()}
 
 
-def calibrate(kb, *, margin: float | None = None, group: int = GROUP, exclude: Sequence[str] = ()) -> Calibration:
-    """Leave-one-vehicle-out calibration (module docstring) over the fleet minus ``exclude`` (margin: :data:`MARGIN`)."""
+def calibrate(
+    kb, *, margin: float | None = None, group: int = GROUP, exclude: Sequence[str] = (), models: dict | None = None
+) -> Calibration:
+    """Leave-one-vehicle-out calibration (module docstring) over the fleet minus ``exclude`` (margin: :data:`MARGIN`;
+    ``models``: the fleet models already loaded, ``{name: (model, meta)}``)."""
     margin = MARGIN if margin is None else margin
     fleet = FleetDataset.open(kb.fleet_path)
-    loaded = {n: mv for n, mv in _fleet_models(kb).items() if n not in exclude}
+    loaded = {n: mv for n, mv in (models or _fleet_models(kb)).items() if n not in exclude}
     if len(loaded) < 2:
         raise KinofleetError(f"{kb.root}: the calibrated rule's calibration needs at least two fleet models")
     extended = {n: m.config.extended for n, (m, _) in loaded.items()}
@@ -262,20 +266,19 @@ def calibrate(kb, *, margin: float | None = None, group: int = GROUP, exclude: S
                        configs, configuration_lovo(configs), margin, group, kb.manifest.get("fingerprint"))  # fmt: skip
 
 
-def calibration(kb) -> Calibration:
-    """The knowledge base's calibration: ``KB_DIR/ood.json`` when it matches the fleet, else computed and cached."""
+def calibration(kb, models: dict | None = None) -> Calibration:
+    """The knowledge base's calibration: ``KB_DIR/ood.json`` when it matches the fleet, else computed (from
+    ``models`` where given) and cached."""
     path = Path(kb.root) / CALIBRATION_FILE
     if path.is_file():
         try:
             d = json.loads(path.read_text())
             if d.get("format") == CALIBRATION_FORMAT and d.get("format_version") == CALIBRATION_VERSION and \
                     d.get("fingerprint") == kb.manifest.get("fingerprint") and d.get("margin") == MARGIN:  # fmt: skip
-                fields = ("vehicles", "own_loss", "lovo_ratio", "lovo_best_model", "configurations",
-                          "lovo_config_excess", "margin", "group", "fingerprint")  # fmt: skip
-                return Calibration(**{k: d[k] for k in fields})
+                return Calibration(**{f.name: d[f.name] for f in dataclasses.fields(Calibration)})
         except (OSError, json.JSONDecodeError, KeyError, TypeError):
             pass  # stale or broken: recompute below (the cache is derived data)
-    cal = calibrate(kb)
+    cal = calibrate(kb, models=models)
     with contextlib.suppress(OSError):  # a read-only knowledge base: use it uncached
         atomic_write_json(path, cal.to_json())
     return cal
@@ -291,8 +294,9 @@ def calibrated_verdict(
     """The calibrated rule on the new vehicle: ``new_trajectories(extended)`` gives its few trajectories,
     ``configuration`` its configuration when known. ``statistic`` is the larger of the two tests'
     statistic/threshold ratios (threshold 1)."""
-    cal = cal or calibration(kb)
-    models = {n: mv for n, mv in _fleet_models(kb).items() if n in cal.own_loss}
+    loaded = _fleet_models(kb)
+    cal = cal or calibration(kb, loaded)
+    models = {n: mv for n, mv in loaded.items() if n in cal.own_loss}
     by_kind: dict[bool, list[Transitions]] = {}
     losses = {}
     for n, (m, _) in models.items():
