@@ -67,6 +67,13 @@ RECIPES: dict[str, dict] = {
     "fleetcfg-l0.5": dict(start="fleet", new_share=0.5, condition="configuration"),
     "fleetcfg-l1.0": dict(start="fleet", new_share=1.0, condition="configuration"),
     "fleetcfg-l0.25": dict(start="fleet", new_share=0.25, condition="configuration"),
+    "fleetcfg-l0.5-ema0.99": dict(start="fleet", new_share=0.5, condition="configuration", average=0.99),
+    "fleetcfg-l0.5-ema0.995": dict(start="fleet", new_share=0.5, condition="configuration", average=0.995),
+    "fleetcfg-l0.5-cos": dict(start="fleet", new_share=0.5, condition="configuration", schedule="cosine"),
+    "fleetcfg-l0.5-cos-ema0.99": dict(
+        start="fleet", new_share=0.5, condition="configuration", schedule="cosine", average=0.99
+    ),
+    "fleetcfg-l0.5-lr3e-4": dict(start="fleet", new_share=0.5, condition="configuration", lr=3e-4),
     "neighbor-l0.5": dict(start="neighbor", new_share=0.5),
     "neighbor-l1.0": dict(start="neighbor", new_share=1.0),
 }

@@ -99,6 +99,10 @@ def test_method_config_is_checked():
         MethodConfig(new_share=0.5, rehearsal=False)
     with pytest.raises(KinofleetError, match="finetune"):
         MethodConfig(finetune="half")
+    with pytest.raises(KinofleetError, match="schedule"):
+        MethodConfig(schedule="step")
+    with pytest.raises(KinofleetError, match="average"):
+        MethodConfig(average=1.0)
 
 
 @pytest.fixture(scope="module")
@@ -159,6 +163,38 @@ def test_same_seed_same_model_other_seed_other_model(fleet_setup):
         assert torch.equal(x, y), k
     assert any(not torch.equal(x, z) for x, z in zip(a.parameters(), c.parameters()))
     assert not any(torch.equal(x, y) for x, y in zip(a.parameters(), fleet_setup["model"].parameters()))
+
+
+def test_weight_average_is_the_exponential_moving_average_of_the_iterates(fleet_setup):
+    """The averaged model after N steps equals the EMA recurrence applied by hand to the plain run's
+    iterates after steps 1..N (same seed, so the same batches), started from the initial weights."""
+    s, d = fleet_setup, 0.7
+    w0 = [p.detach().clone() for p in s["model"].parameters()]
+    iterates = [[p.detach().clone() for p in _adapt(s, steps=n)[0].parameters()] for n in (1, 2, 3)]
+    expected = w0
+    for w in iterates:
+        expected = [d * e + (1 - d) * x for e, x in zip(expected, w)]
+    averaged, rec = _adapt(s, steps=3, average=d)
+    for got, want in zip(averaged.parameters(), expected):
+        torch.testing.assert_close(got.detach(), want, rtol=1e-5, atol=1e-6)
+    assert rec["adaptation"]["settings"]["average"] == d
+    # the checkpoints score the average too: a held-out score at step 3 is that of the returned model
+    scored = []
+    adapt(s["new"], s["neighbours"], s["model"], seed=0, config=MethodConfig(steps=3, batch_size=64, average=d),
+          latent=s["latent"], new_embeddings=s["z_new"], checkpoints=[3],
+          on_checkpoint=lambda step, m: scored.append(evaluate_model(m, s["test"], s["scales"]).rollout_mse))  # fmt: skip
+    assert scored == [pytest.approx(evaluate_model(averaged, s["test"], s["scales"]).rollout_mse)]
+
+
+def test_cosine_schedule_ends_closer_to_the_start_than_a_constant_rate(fleet_setup):
+    s = fleet_setup
+    w0 = torch.cat([p.detach().flatten() for p in s["model"].parameters()])
+    moved = {}
+    for schedule in ("constant", "cosine"):
+        m, rec = _adapt(s, steps=40, schedule=schedule)
+        moved[schedule] = float((torch.cat([p.detach().flatten() for p in m.parameters()]) - w0).norm())
+        assert rec["adaptation"]["settings"]["schedule"] == schedule
+    assert 0 < moved["cosine"] < moved["constant"]
 
 
 def test_new_data_only_and_unconditioned_starts(fleet_setup):

@@ -92,8 +92,10 @@ class MethodConfig:
     start: str = "fleet"  # fleet (fleet-wide model, conditioned) | fleet-null (unconditioned) | neighbor
     new_share: float = 0.5  # share of every batch drawn from the new trajectories
     rehearsal: bool = True  # the rest from the neighbours' data, in proportion to their weights
-    steps: int = 600  # constant learning rate
+    steps: int = 600
     lr: float = 1e-3
+    schedule: str = "constant"  # learning rate: constant | cosine (half cosine to 0 at the last step)
+    average: float = 0.0  # EMA decay of the fine-tuned weights (0: off): the result is the average
     batch_size: int = 128
     finetune: str = "all"  # all parameters | head (output layer only)
     horizon: int = HORIZON
@@ -110,6 +112,10 @@ class MethodConfig:
             raise KinofleetError(f"method new_share must be in (0, 1], got {self.new_share}")
         if self.new_share < 1.0 and not self.rehearsal:
             raise KinofleetError("method new_share below 1 needs rehearsal of the neighbours' data")
+        if self.schedule not in ("constant", "cosine"):
+            raise KinofleetError(f"method schedule {self.schedule!r}: expected constant or cosine")
+        if not 0.0 <= self.average < 1.0:
+            raise KinofleetError(f"method average (an EMA decay) must be in [0, 1), got {self.average}")
         if self.steps < 0 or self.batch_size < 2 or not self.lr > 0:
             raise KinofleetError("method steps must be >= 0, batch_size >= 2 and lr positive")
 
@@ -174,6 +180,7 @@ def train_groups(
     cosine: bool = False,
     null_prob: float = 0.0,
     params: Sequence[torch.nn.Parameter] | None = None,
+    average: float = 0.0,
     checkpoints: Sequence[int] = (),
     on_checkpoint: Callable[[int, PlainMLP], dict | None] | None = None,
 ) -> list[dict]:
@@ -182,8 +189,11 @@ def train_groups(
     Each batch holds ``largest_remainder(batch_size, shares)`` windows of each group, drawn
     uniformly from its windows, each with one of the group's conditioning vectors (or the null
     vector, probability ``null_prob``). Adam on ``params`` (default all), constant or cosine
-    learning rate. ``on_checkpoint(step, model)`` runs at each of ``checkpoints`` (model in eval
-    mode, RNG streams untouched); returns the curve of recorded points. Trains in place.
+    learning rate. ``average`` > 0: an exponential moving average of the weights (decay
+    ``average``, started from the initial weights) is kept after every step; it is what the
+    checkpoints score and what the model holds at the end. ``on_checkpoint(step, model)`` runs at
+    each of ``checkpoints`` (model in eval mode, RNG streams untouched); returns the curve of
+    recorded points. Trains in place.
     """
     norm = model.normalization
     stores = [WindowStore.build(g.trajectories, norm, horizon) for g in groups]
@@ -193,8 +203,12 @@ def train_groups(
     if any(c.shape[1] != c_dim for c in conds):
         raise KinofleetError(f"conditioning vectors must have {c_dim} values, the model's cond_dim")
 
+    ema = WeightAverage(model, average) if average > 0 else None
+
     def build(gen: torch.Generator) -> Task:
         opt = torch.optim.Adam(list(params) if params is not None else model.parameters(), lr=lr)
+        if ema is not None:
+            opt = ema.wrap(opt)
 
         def loss() -> torch.Tensor:
             s0, acts, ys, cs = [], [], [], []
@@ -219,7 +233,10 @@ def train_groups(
             if on_checkpoint is not None:
                 model.eval()
                 with torch.no_grad(), torch.random.fork_rng(devices=[]):
-                    point.update(on_checkpoint(step, model) or {})
+                    if ema is None:
+                        point.update(on_checkpoint(step, model) or {})
+                    else:
+                        point.update(on_checkpoint(step, ema.averaged(model)) or {})
                 model.train()
             return Evaluation(point)
 
@@ -231,8 +248,51 @@ def train_groups(
         threads=None, schedule=cosine_schedule(lr, steps) if cosine else None, eval_steps=frozenset(checkpoints),
     )  # fmt: skip
     curve = fit(build, settings).curve
+    if ema is not None:
+        ema.load_into(model)
     model.eval()
     return curve
+
+
+class WeightAverage:
+    """An exponential moving average of a module's floating-point parameters, updated after every
+    optimizer step: ``avg <- d * avg + (1 - d) * w`` (Polyak averaging; kinofleet's fine-tuning)."""
+
+    def __init__(self, module: torch.nn.Module, decay: float) -> None:
+        self.decay = float(decay)
+        self.params = [p for p in module.parameters()]
+        self.values = [p.detach().clone() for p in self.params]  # the initial weights
+
+    def update(self) -> None:
+        with torch.no_grad():
+            for v, p in zip(self.values, self.params):
+                v.mul_(self.decay).add_(p.detach(), alpha=1.0 - self.decay)
+
+    def wrap(self, optimizer: torch.optim.Optimizer) -> _AveragingOptimizer:
+        return _AveragingOptimizer(optimizer, self)
+
+    def averaged(self, module: PlainMLP) -> PlainMLP:
+        """A copy of ``module`` holding the averaged weights."""
+        out = copy.deepcopy(module)
+        self.load_into(out)
+        return out
+
+    def load_into(self, module: torch.nn.Module) -> None:
+        with torch.no_grad():
+            for v, p in zip(self.values, module.parameters()):
+                p.copy_(v)
+
+
+class _AveragingOptimizer:
+    """``optimizer`` whose every ``step()`` is followed by the average's update (what :func:`fit` drives)."""
+
+    def __init__(self, optimizer: torch.optim.Optimizer, average: WeightAverage) -> None:
+        self.optimizer, self.average = optimizer, average
+        self.param_groups = optimizer.param_groups
+
+    def step(self) -> None:
+        self.optimizer.step()
+        self.average.update()
 
 
 # --- pretraining on the fleet ---------------------------------------------------------------
@@ -370,8 +430,8 @@ def adapt(
         model.set_condition(cond_new[0])
         params = model.head_parameters() if config.finetune == "head" else None
         curve = train_groups(model, groups, steps=config.steps, batch_size=config.batch_size, lr=config.lr,
-                             seed=seed, horizon=config.horizon, params=params, checkpoints=checkpoints,
-                             on_checkpoint=on_checkpoint)  # fmt: skip
+                             seed=seed, horizon=config.horizon, cosine=config.schedule == "cosine", params=params,
+                             average=config.average, checkpoints=checkpoints, on_checkpoint=on_checkpoint)  # fmt: skip
     record = {
         "adaptation": {
             "method": "kinofleet (fleet-wide plain MLP, fine-tuned with rehearsal)",
