@@ -58,6 +58,35 @@ def test_builtin_profiles_load_and_cover_every_table():
     assert (paper.fleet.trajectories, paper.new.scratch_trajectories, paper.adaptation_steps) == (400, 400, 2000)
 
 
+def test_a_changed_kinofleet_recipe_re_runs_only_kinofleets_cells(monkeypatch):
+    """The cache keys hold what a cell's result depends on: kinofleet's adaptation recipe is one of them."""
+    from dataclasses import dataclass, field
+
+    from kinofleet import cells, methods
+    from kinofleet.kinofleet_method import MethodConfig
+
+    profile = load_profile("quick")
+    ident = {v: {"conditional": {"neighbors": [{"name": "train3"}]}} for v in profile.new_vehicles}
+    keys = {k: k for k in ("fleet", "new", "kb", "kb-simple")}
+
+    def plan() -> dict:
+        train, adapt = cells.plan_cells(profile, [0], ident, keys)
+        return {c.id: c.key for c in (*train, *adapt)}
+
+    before = plan()
+    kf = methods.get("kinofleet")
+
+    @dataclass(frozen=True)
+    class Other(kf.Settings):
+        config: MethodConfig = field(default_factory=lambda: MethodConfig(average=0.9))
+
+    monkeypatch.setattr(kf, "Settings", Other)
+    after = plan()
+    changed = {i for i in before if before[i] != after[i]}
+    assert before.keys() == after.keys() and "kinofleet-3@new1#s0" in changed
+    assert all(i.startswith("kinofleet-3@") for i in changed)
+
+
 @pytest.mark.parametrize(
     ("edit", "fragment"),
     [

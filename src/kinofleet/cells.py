@@ -187,6 +187,8 @@ def plan_cells(profile: Profile, seeds: Sequence[int], identification: dict, key
                  {"profile": budget, "steps": steps, "upstream": {"kb": keys["kb"]}})  # fmt: skip
         train[c.id] = c
         pre["kinofleet"] = c.key
+    # kinofleet's adaptation recipe is in its cells' key: a changed default re-runs them
+    recipe = methods.get("kinofleet").Settings().config.to_json()
 
     def add(cells: dict, c: Cell) -> None:
         cells.setdefault(c.id, c)
@@ -210,12 +212,13 @@ def plan_cells(profile: Profile, seeds: Sequence[int], identification: dict, key
                 params = {**common, "trajectories": n3, "pretrain": pre[method]}
                 add(adapt, Cell(f"{method}-3@{v}#s{s}", method, v, s, params))
             add(adapt, Cell(f"bicycle-3@{v}#s{s}", "bicycle", v, s, {**common, "trajectories": n3}))
-            params = {**common, "trajectories": n3, "pretrain": pre["kinofleet"]}
+            params = {**common, "trajectories": n3, "pretrain": pre["kinofleet"], "recipe": recipe}
             add(adapt, Cell(f"kinofleet-3@{v}#s{s}", "kinofleet", v, s, params))
         for v in physical:
             add(train, Cell(f"scratch@{v}#s{s}", "scratch", v, s, {**common, "steps": profile.scratch_steps}))
             add(adapt, Cell(f"car@{v}#s{s}", "car", v, s, {**common, **car}))
-            params = {**common, "trajectories": profile.new.adapt_trajectories, "pretrain": pre["kinofleet"]}
+            params = {**common, "trajectories": profile.new.adapt_trajectories, "pretrain": pre["kinofleet"],
+                      "recipe": recipe}  # fmt: skip
             add(adapt, Cell(f"kinofleet-3@{v}#s{s}", "kinofleet", v, s, params))
         for v in tables.get("III", ()):
             add(adapt, Cell(f"car@{v}#s{s}", "car", v, s, {**common, **car}))
