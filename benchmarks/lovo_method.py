@@ -74,6 +74,10 @@ RECIPES: dict[str, dict] = {
         start="fleet", new_share=0.5, condition="configuration", schedule="cosine", average=0.99
     ),
     "fleetcfg-l0.5-lr3e-4": dict(start="fleet", new_share=0.5, condition="configuration", lr=3e-4),
+    "fleetcfg-l0.5-cos-lr2e-3": dict(
+        start="fleet", new_share=0.5, condition="configuration", schedule="cosine", lr=2e-3
+    ),
+    "fleetcfg-l0.75-cos": dict(start="fleet", new_share=0.75, condition="configuration", schedule="cosine"),
     "neighbor-l0.5": dict(start="neighbor", new_share=0.5),
     "neighbor-l1.0": dict(start="neighbor", new_share=1.0),
 }
