@@ -12,6 +12,8 @@ models, ``stages/new`` and ``cells/``) and ``WORK`` a folder for this benchmark'
   each held-out vehicle (its first 3 trajectories are the new data, the rest are scored), the
   held-out score recorded along the adaptation steps; one JSON line per trial in ``WORK/trials.jsonl``;
 - ``table``: the LOVO tables and the new-vehicle table -> ``--out`` (docs/results/lovo-method/results.md);
+- ``seeds``: every recipe and step count run with several seeds on every held-out vehicle, ranked
+  by rollout MSE with the seed spread -> ``--out`` (docs/results/lovo-method/paper-recipes.md);
 - ``new [--seed S]``: the default method on the run's new vehicles, scored like the run's cells,
   with the run's neighbour / CAR / AnyCar scores beside it -> ``WORK/new.jsonl``.
 
@@ -26,6 +28,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import re
 import time
 from pathlib import Path
 
@@ -312,6 +315,75 @@ def cmd_table(args, kb, fleet) -> None:
     Path(args.out).write_text("\n".join(out) + "\n")
 
 
+SEEDS_HEADER = """# kinofleet's fine-tuning recipe: leave-one-vehicle-out with several seeds
+
+Written by `python -m benchmarks.lovo_method seeds --run RUN --work WORK --out {out}` from the
+trials in `WORK/trials.jsonl` (logs: {logs}). {about}
+
+Each row is a recipe scored at a step count (for a cosine schedule the step count is the
+schedule's length: a separate run per row) on every training vehicle held out in turn: its first 3
+trajectories are the new data, its other trajectories the score; the fleet model is pretrained
+without it and its neighbours are found without it. Scores: 16-step rollouts, windows every 4
+steps from transition 100, the training fleet's metric scales (means of 6-D rollout MSE, of 5-D MSE without
+`dz`, and of the position error). "mean" = mean over held-out
+vehicles of each vehicle's mean over seeds; "seed spread" = mean over vehicles of each vehicle's
+worst seed / best seed (1 = every seed alike). The new vehicles' data are not used.
+"""
+
+
+def cmd_seeds(args, kb, fleet) -> None:
+    """Every recipe and step run with more than one seed on every held-out vehicle: a ranked table."""
+    work = Path(args.work)
+    rows = [json.loads(x) for x in (work / "trials.jsonl").read_text().splitlines()]
+    vehicles = sorted({r["held_out"] for r in rows})
+    pts: dict[tuple[str, int], dict[str, dict[int, dict]]] = {}
+    start: dict[str, float] = {}
+    for r in rows:
+        settings = r.get("settings") or {}
+        for p in r["curve"]:
+            if "mse5" not in p:
+                continue
+            if p["step"] == 0:
+                start[r["held_out"]] = p["mse"]  # the fleet model, not fine-tuned (every recipe starts there)
+                continue
+            if settings.get("schedule") == "cosine" and p["step"] != settings.get("steps"):
+                continue  # mid-schedule: not what a run of that many steps gives
+            recipe = re.sub(r"_c\d+$", "", r["recipe"])  # the grid's --tag of a longer curve
+            pts.setdefault((recipe, p["step"]), {}).setdefault(r["held_out"], {})[r["seed"]] = p
+    table = []
+    for (recipe, step), by_vehicle in pts.items():
+        seeds = {s for v in by_vehicle.values() for s in v}
+        if sorted(by_vehicle) != vehicles or len(seeds) < 2 or recipe == "paper-neighbour":
+            continue
+
+        def m(k, bv=by_vehicle) -> float:
+            return float(np.mean([np.mean([p[k] for p in v.values()]) for v in bv.values()]))
+
+        spread = float(np.mean([max(p["mse"] for p in v.values()) / min(p["mse"] for p in v.values())
+                                for v in by_vehicle.values()]))  # fmt: skip
+        per = [float(np.mean([p["mse"] for p in by_vehicle[u].values()])) for u in vehicles]
+        n = sum(len(v) for v in by_vehicle.values())
+        table.append((m("mse"), recipe, step, n, len(seeds), m("mse5"), m("pos"), spread, per))
+    table.sort()
+    neighbour = {r["held_out"]: r["curve"][0]["mse"] for r in rows if r["recipe"] == "paper-neighbour"}
+    out = [SEEDS_HEADER.format(out=args.out, logs=args.logs or "`WORK/trials.jsonl`", about=args.about), "",
+           "| recipe | steps | trials (seeds) | rollout MSE | 5-D MSE | position error at 16 steps (m) | seed spread |",
+           "| --- | --- | --- | --- | --- | --- | --- |"]  # fmt: skip
+    for mse, recipe, step, n, seeds, mse5, pos, spread, _ in table:
+        out.append(f"| {recipe} | {step} | {n} ({seeds}) | {mse:.4f} | {mse5:.4f} | {pos:.3f} | {spread:.2f} |")
+    out += ["", "Rollout MSE per held-out vehicle (mean over seeds):", "",
+            "| recipe | steps | " + " | ".join(vehicles) + " |", "| --- | --- |" + " --- |" * len(vehicles)]  # fmt: skip
+    if sorted(start) == vehicles:
+        out.append("| fleet model, not fine-tuned | 0 | " + " | ".join(f"{start[v]:.3f}" for v in vehicles) + " |")
+    if neighbour:
+        out.append("| best neighbour's paper model, untouched | – | "
+                   + " | ".join(f"{neighbour[v]:.3f}" if v in neighbour else "–" for v in vehicles) + " |")  # fmt: skip
+    for _mse, recipe, step, _n, _s, _m5, _p, _sp, per in table:
+        out.append(f"| {recipe} | {step} | " + " | ".join(f"{x:.3f}" for x in per) + " |")
+    Path(args.out).parent.mkdir(parents=True, exist_ok=True)
+    Path(args.out).write_text("\n".join(out) + "\n")
+
+
 NEW_ROWS = (
     ("kinofleet", "kinofleet (3 traj.), the chosen defaults"),
     ("best-neighbour-paper (re-scored)", "best neighbour's paper model, untouched"),
@@ -388,7 +460,7 @@ def cmd_new(args, kb, fleet) -> None:
 
 def main() -> None:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    p.add_argument("stage", choices=["pretrain", "grid", "table", "new"])
+    p.add_argument("stage", choices=["pretrain", "grid", "table", "seeds", "new"])
     p.add_argument("--run", required=True, help="a finished kinofleet reproduce folder (quick profile)")
     p.add_argument("--work", required=True)
     p.add_argument("--held-out", nargs="*")
@@ -408,11 +480,14 @@ def main() -> None:
     p.add_argument("--test", type=int, default=8)
     p.add_argument("--config", help="JSON of MethodConfig fields for the new stage (default: the defaults)")
     p.add_argument("--out", default="docs/results/lovo-method/results.md")
+    p.add_argument("--logs", help="seeds: where the trial logs are committed (named in the header)")
+    p.add_argument("--about", default="", help="seeds: a sentence on the run and pretraining (in the header)")
     args = p.parse_args()
     torch.set_num_threads(1)
     kb = KnowledgeBase.open(Path(args.run) / "stages" / "kb")
     fleet = FleetDataset.open(Path(args.run) / "stages" / "fleet")
-    {"pretrain": cmd_pretrain, "grid": cmd_grid, "table": cmd_table, "new": cmd_new}[args.stage](args, kb, fleet)
+    stages = {"pretrain": cmd_pretrain, "grid": cmd_grid, "table": cmd_table, "seeds": cmd_seeds, "new": cmd_new}
+    stages[args.stage](args, kb, fleet)
 
 
 if __name__ == "__main__":
