@@ -60,10 +60,9 @@ def test_builtin_profiles_load_and_cover_every_table():
 
 def test_a_changed_kinofleet_recipe_re_runs_only_kinofleets_cells(monkeypatch):
     """The cache keys hold what a cell's result depends on: kinofleet's adaptation recipe is one of them."""
-    from dataclasses import dataclass, field
-
     from kinofleet import cells, methods
     from kinofleet.kinofleet_method import MethodConfig
+    from kinofleet.methods.base import CellInputs
 
     profile = load_profile("quick")
     ident = {v: {"conditional": {"neighbors": [{"name": "train3"}]}} for v in profile.new_vehicles}
@@ -75,16 +74,16 @@ def test_a_changed_kinofleet_recipe_re_runs_only_kinofleets_cells(monkeypatch):
 
     before = plan()
     kf = methods.get("kinofleet")
-
-    @dataclass(frozen=True)
-    class Other(kf.Settings):
-        config: MethodConfig = field(default_factory=lambda: MethodConfig(average=0.9))
-
-    monkeypatch.setattr(kf, "Settings", Other)
+    assert kf.ADAPTATION["paper"] == MethodConfig()  # the paper size's recipe is `kinofleet adapt`'s default
+    monkeypatch.setitem(kf.ADAPTATION, "quick", MethodConfig(steps=7, average=0.9))
     after = plan()
     changed = {i for i in before if before[i] != after[i]}
     assert before.keys() == after.keys() and "kinofleet-3@new1#s0" in changed
     assert all(i.startswith("kinofleet-3@") for i in changed)
+    # and the cell adapts with the recipe of its key
+    cell = next(c for c in cells.plan_cells(profile, [0], ident, keys)[1] if c.id == "kinofleet-3@new1#s0")
+    _, settings = kf.cell("new1", cell.params, CellInputs(None, None, Path("kb-simple"), Path("models")))
+    assert settings.config == MethodConfig(steps=7, average=0.9) and settings.force
 
 
 @pytest.mark.parametrize(

@@ -180,15 +180,15 @@ def plan_cells(profile: Profile, seeds: Sequence[int], identification: dict, key
                      {"profile": prof, "upstream": {"fleet": keys["fleet"]}})  # fmt: skip
             train[c.id] = c
             pre[method] = c.key
+    budget = profile.name if profile.name in ("quick", "paper") else "quick"  # kinofleet's: other profiles use quick's
     if beyond or physical:  # kinofleet's fleet models, from the knowledge base (its fleet and embeddings)
-        budget = profile.name if profile.name in ("quick", "paper") else "quick"  # other profiles: quick's budget
         steps = methods.get("kinofleet").pretraining.steps(budget)  # in the key: a changed budget re-runs the cell
         c = Cell("kinofleet-pretrain", "kinofleet-pretrain", None, profile.kb_seed,
                  {"profile": budget, "steps": steps, "upstream": {"kb": keys["kb"]}})  # fmt: skip
         train[c.id] = c
         pre["kinofleet"] = c.key
-    # kinofleet's adaptation recipe is in its cells' key: a changed default re-runs them
-    recipe = methods.get("kinofleet").Settings().config.to_json()
+    # kinofleet's adaptation recipe (its profile's) is in its cells' key: a changed recipe re-runs them
+    recipe = methods.get("kinofleet").ADAPTATION[budget].to_json()
 
     def add(cells: dict, c: Cell) -> None:
         cells.setdefault(c.id, c)

@@ -27,6 +27,7 @@ from kinofleet.methods.base import Adapted, CellInputs, Loaded, NewVehicle, Pret
 name = "kinofleet"
 formats = (FORMAT,)
 PRETRAINED = "kinofleet"  # the pretraining folder inside a knowledge base (made on first use)
+QUICK_STEPS = 600  # the quick profile's adaptation steps (its fleet has 10 trajectories a vehicle)
 
 
 def _pretrain_kb(kb_dir: Path, out_dir: Path, *, profile: str, seed: int, progress=None) -> dict:
@@ -42,6 +43,9 @@ def _pretrain_kb(kb_dir: Path, out_dir: Path, *, profile: str, seed: int, progre
 # on the quick profile's fleet (10 trajectories a vehicle); 5,000 on the paper profile's (400 a vehicle:
 # 1,000 steps are a tenth of one pass over its windows) and for `kinofleet adapt`'s first-use pretraining
 PROFILES = {"quick": PretrainConfig(), "paper": PretrainConfig(steps=5000)}
+# adaptation recipes, chosen the same way (docs/decisions.md): `MethodConfig()` is the paper size's and
+# `kinofleet adapt`'s default; a reproduce cell runs its profile's (the recipe is in the cell's key)
+ADAPTATION = {"quick": MethodConfig(steps=QUICK_STEPS), "paper": MethodConfig()}
 pretraining = Pretraining(
     label="kinofleet fleet models",
     profiles=PROFILES,
@@ -111,10 +115,11 @@ def adapt(
 
 
 def cell(vehicle: str, params: Mapping, inputs: CellInputs) -> tuple[NewVehicle, Settings]:
-    """A reproduce ``kinofleet`` cell: ``trajectories`` trajectories, from ``models/kinofleet-pretrain``."""
+    """A reproduce ``kinofleet`` cell: ``trajectories`` trajectories, from ``models/kinofleet-pretrain``,
+    with the ``recipe`` (:class:`MethodConfig` fields) of the cell's profile (:data:`ADAPTATION`)."""
     pretrained = inputs.models_dir / f"{name}-pretrain"
     new = NewVehicle(inputs.new, vehicle, params["trajectories"], kb=inputs.kb, pretrained=pretrained)
-    return new, Settings(force=True)
+    return new, Settings(config=MethodConfig(**params["recipe"]), force=True)
 
 
 def load(model_dir: Path) -> Loaded:
