@@ -170,17 +170,18 @@ def test_weight_average_is_the_exponential_moving_average_of_the_iterates(fleet_
     iterates after steps 1..N (same seed, so the same batches), started from the initial weights."""
     s, d = fleet_setup, 0.7
     w0 = [p.detach().clone() for p in s["model"].parameters()]
-    iterates = [[p.detach().clone() for p in _adapt(s, steps=n)[0].parameters()] for n in (1, 2, 3)]
+    plain = [_adapt(s, steps=n, schedule="constant")[0] for n in (1, 2, 3)]  # a cosine run's rates depend on N
+    iterates = [[p.detach().clone() for p in m.parameters()] for m in plain]
     expected = w0
     for w in iterates:
         expected = [d * e + (1 - d) * x for e, x in zip(expected, w)]
-    averaged, rec = _adapt(s, steps=3, average=d)
+    averaged, rec = _adapt(s, steps=3, average=d, schedule="constant")
     for got, want in zip(averaged.parameters(), expected):
         torch.testing.assert_close(got.detach(), want, rtol=1e-5, atol=1e-6)
     assert rec["adaptation"]["settings"]["average"] == d
     # the checkpoints score the average too: a held-out score at step 3 is that of the returned model
     scored = []
-    adapt(s["new"], s["neighbours"], s["model"], seed=0, config=MethodConfig(steps=3, batch_size=64, average=d),
+    adapt(s["new"], s["neighbours"], s["model"], seed=0, config=MethodConfig(steps=3, batch_size=64, average=d, schedule="constant"),
           latent=s["latent"], new_embeddings=s["z_new"], checkpoints=[3],
           on_checkpoint=lambda step, m: scored.append(evaluate_model(m, s["test"], s["scales"]).rollout_mse))  # fmt: skip
     assert scored == [pytest.approx(evaluate_model(averaged, s["test"], s["scales"]).rollout_mse)]

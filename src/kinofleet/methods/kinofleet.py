@@ -27,7 +27,7 @@ from kinofleet.methods.base import Adapted, CellInputs, Loaded, NewVehicle, Pret
 name = "kinofleet"
 formats = (FORMAT,)
 PRETRAINED = "kinofleet"  # the pretraining folder inside a knowledge base (made on first use)
-QUICK_STEPS = 600  # the quick profile's adaptation steps (its fleet has 10 trajectories a vehicle)
+QUICK_STEPS = 1200  # the quick profile's adaptation steps (its fleet has 10 trajectories a vehicle)
 
 
 def _pretrain_kb(kb_dir: Path, out_dir: Path, *, profile: str, seed: int, progress=None) -> dict:
