@@ -328,6 +328,12 @@ steps from transition 100, the training fleet's metric scales (means of 6-D roll
 `dz`, and of the position error). "mean" = mean over held-out
 vehicles of each vehicle's mean over seeds; "seed spread" = mean over vehicles of each vehicle's
 worst seed / best seed (1 = every seed alike). The new vehicles' data are not used.
+
+Recipes: `fleetcfg` = the fleet model conditioned on the held-out vehicle's configuration;
+`l` = share of every batch from its 3 trajectories (the rest rehearses the neighbours' data by
+their weights); `cos` = the learning rate decays on a half cosine from 1e-3 to 0 over the steps
+(else constant); `emaD` = the result is the exponential moving average of the weights (decay D);
+`lrX` = the (peak) rate X instead of 1e-3.
 """
 
 
@@ -395,9 +401,13 @@ NEW_ROWS = (
 
 
 def _new_section(rows: list[dict]) -> list[str]:
+    latest = rows[-1].get("settings")  # the recipe of the last run (earlier defaults' rows stay in the log)
+    rows = [r for r in rows if r.get("settings") == latest]
     seeds = sorted({r["seed"] for r in rows})
+    steps, schedule = latest.get("steps"), latest.get("schedule", "constant")
     out = ["", "## The new vehicles (quick profile: new1, new2, new3)", "",
-           f"The chosen defaults (`MethodConfig()`) pretrained on the whole training fleet and adapted on each new "
+           f"The chosen recipe ({steps} steps, {schedule} learning rate; every setting in the log's `settings`) "
+           f"pretrained on the whole training fleet and adapted on each new "
            f"vehicle's first 3 trajectories, seeds {seeds}; scored on the profile's 8 test trajectories (the same "
            "windows and scales as the reproduce cells, whose scores are copied; the neighbour model is re-scored "
            "here as a check). Mean ± std over seeds where there are several.", "",
@@ -415,7 +425,7 @@ def _new_section(rows: list[dict]) -> list[str]:
             out.append(f"| {v} | {label} | {len(pts)} | {_fmt([p['mse'] for p in pts])} | "
                        f"{_fmt([p['mse5'] for p in pts])} | {_fmt([p['pos'] for p in pts], 2)} | {pts[0]['windows']} |")  # fmt: skip
     walls = [r["adapt_wall_s"] for r in rows]
-    out += ["", f"Wall time of `adapt_new_vehicle` (identification + 600 steps) on this shared, loaded 2-core "
+    out += ["", f"Wall time of `adapt_new_vehicle` (identification + {steps} steps) on this shared, loaded 2-core "
             f"machine: {min(walls):.0f}–{max(walls):.0f} s per run (not a benchmark: the load varied)."]  # fmt: skip
     return out
 
