@@ -221,9 +221,9 @@ and AnyCar pre-training; its new vehicles, seed 1). Model class: `kinofleet.meth
         --checkpoints 300 450 600 --tag @600 --seed 0
     python -m benchmarks.lovo_method grid --run RUN --work WORK --held-out NAME --recipes fleetcfg-l0.5 \\
         --checkpoints 0 300 600 --tag @600 --seed 1
-    python -m benchmarks.lovo_method grid --run RUN --work WORK --held-out NAME --recipes fleetcfg-l0.5-cos \
+    python -m benchmarks.lovo_method grid --run RUN --work WORK --held-out NAME --recipes fleetcfg-l0.5-cos \\
         --checkpoints 0 N --tag _cN --seed S          # N = 600, 1200; S = 0, 1, 2 (quick-recipes.md)
-    python -m benchmarks.lovo_method new --run RUN --work WORK --anycar --seed S \
+    python -m benchmarks.lovo_method new --run RUN --work WORK --anycar --seed S \\
         --config '{{"steps": 1200}}'                    # S = 0, 1, 2: the quick profile's recipe
 
 **Protocol.** Leave-one-vehicle-out on the training fleet only: each training vehicle in turn is
