@@ -1,7 +1,7 @@
 """Speed of kinofleet's own method (issue 13): one adaptation, and the model's MPPI-sized rollout.
 
 Prints, from one run, each figure beside a baseline measured in the same run on the same data:
-- the wall time of one adaptation with the default recipe (``MethodConfig()``: 600 steps, batch
+- the wall time of one adaptation with the default recipe (``MethodConfig()``: 2400 steps, batch
   128, half new data, half the neighbours' rehearsed) from 3 trajectories of the new vehicle and
   ``--neighbours`` neighbours (target < 60 s on 2 cores), against the paper's CAR adaptation with
   its defaults on the same data (ratio);
