@@ -112,7 +112,7 @@ class VehicleEntry:
 
 @dataclass(frozen=True)
 class NewVehicle:
-    """A vehicle to add to a dataset: its spec, its rows and where they came from."""
+    """A vehicle to add to a dataset: its VehicleSpec, its rows and where they came from."""
 
     spec: VehicleSpec
     rows: np.ndarray  # (sum T_i, 15) FLOAT_COLUMNS

@@ -1,4 +1,4 @@
-"""MJCF builder: a vehicle spec becomes a MuJoCo model (docs/protocol.md §2).
+"""MJCF builder: a VehicleSpec becomes a MuJoCo model (docs/protocol.md §2).
 
 The vehicle is a 1/10-scale four-wheel-drive off-road car in the spirit of the Verti-4-Wheeler:
 a rigid chassis (free joint), four corners each with a sprung vertical slide joint, front

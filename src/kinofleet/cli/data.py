@@ -181,7 +181,7 @@ _STEER_UNIT_HELP = "Steering value's unit: angle (rad, / --max-steer), normalize
 
 
 def _new_vehicle(out: Path, vehicle: str, config: str | None, embodiment: str) -> VehicleSpec:
-    """The imported vehicle's spec, its name checked to be new in the dataset ``out``."""
+    """The imported vehicle's VehicleSpec, its name checked to be new in the dataset ``out``."""
     spec = VehicleSpec.create(vehicle, _parse_config(config), embodiment)
     check_new_names(out, [spec.name])
     return spec
