@@ -56,7 +56,16 @@ from kinofleet.car import choose_neighbors
 from kinofleet.dataset import FleetDataset
 from kinofleet.errors import KinofleetError
 from kinofleet.method_model import PlainMLP, PlainMLPConfig, load_plain_mlp
-from kinofleet.training import Evaluation, FitSettings, Task, cosine_schedule, fit, torch_seed, torch_threads
+from kinofleet.training import (
+    Evaluation,
+    FitSettings,
+    Task,
+    WeightAverage,
+    cosine_schedule,
+    fit,
+    torch_seed,
+    torch_threads,
+)
 from kinofleet.transitions import TARGET_NAMES, Normalization, Transitions
 from kinofleet.windows import HORIZON, WindowStore
 
@@ -257,47 +266,6 @@ def train_groups(
         ema.load_into(model)
     model.eval()
     return curve
-
-
-class WeightAverage:
-    """An exponential moving average of a module's floating-point parameters, updated after every
-    optimizer step: ``avg <- d * avg + (1 - d) * w`` (Polyak averaging; kinofleet's fine-tuning)."""
-
-    def __init__(self, module: torch.nn.Module, decay: float) -> None:
-        self.decay = float(decay)
-        self.params = [p for p in module.parameters()]
-        self.values = [p.detach().clone() for p in self.params]  # the initial weights
-
-    def update(self) -> None:
-        with torch.no_grad():
-            for v, p in zip(self.values, self.params):
-                v.mul_(self.decay).add_(p.detach(), alpha=1.0 - self.decay)
-
-    def wrap(self, optimizer: torch.optim.Optimizer) -> _AveragingOptimizer:
-        return _AveragingOptimizer(optimizer, self)
-
-    def averaged(self, module: PlainMLP) -> PlainMLP:
-        """A copy of ``module`` holding the averaged weights."""
-        out = copy.deepcopy(module)
-        self.load_into(out)
-        return out
-
-    def load_into(self, module: torch.nn.Module) -> None:
-        with torch.no_grad():
-            for v, p in zip(self.values, module.parameters()):
-                p.copy_(v)
-
-
-class _AveragingOptimizer:
-    """``optimizer`` whose every ``step()`` is followed by the average's update (what :func:`fit` drives)."""
-
-    def __init__(self, optimizer: torch.optim.Optimizer, average: WeightAverage) -> None:
-        self.optimizer, self.average = optimizer, average
-        self.param_groups = optimizer.param_groups
-
-    def step(self) -> None:
-        self.optimizer.step()
-        self.average.update()
 
 
 # --- pretraining on the fleet ---------------------------------------------------------------

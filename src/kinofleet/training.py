@@ -12,7 +12,9 @@ pretraining and adaptation) all train through :func:`fit`. It owns what they sha
 - the **learning-rate schedule** (:func:`cosine_schedule`, :func:`warmup_schedule`);
 - **periodic evaluation and early stopping** (:class:`BestWeights`): every ``eval_every`` steps and
   at the last one (and at step 0 with ``evaluate_start``), the best weights kept and restored;
-- the **loss curve** and the **progress** callback.
+- the **loss curve** and the **progress** callback;
+- an optional **average of the weights** (:class:`WeightAverage`, wrapped around a task's
+  optimizer), for a trainer that returns the averaged model instead of the last iterate.
 
 A trainer supplies, through ``build(generator) -> Task`` (called inside the seeded context, so
 what it initialises draws from the forked RNG): the module, its optimizer, one step's loss (or
@@ -27,6 +29,7 @@ its gradient), an evaluation and optionally a gradient transform (CAR's GEM proj
 
 from __future__ import annotations
 
+import copy
 import math
 from collections.abc import Callable, Iterator
 from contextlib import contextmanager
@@ -35,6 +38,7 @@ from dataclasses import dataclass
 import numpy as np
 import torch
 from torch import Tensor, nn
+from torch.optim import Optimizer
 
 
 # --- seeds and threads ------------------------------------------------------------------------
@@ -127,6 +131,48 @@ class BestWeights:
 
 
 # --- learning-rate schedules (step: 1-based index of the step about to be taken) -----------------
+class WeightAverage:
+    """An exponential moving average of a module's parameters, updated after every optimizer step
+    (through :meth:`wrap`): ``avg <- d * avg + (1 - d) * w``, started from the weights at creation
+    (Polyak averaging; kinofleet's fine-tuning, ``MethodConfig.average``)."""
+
+    def __init__(self, module: nn.Module, decay: float) -> None:
+        self.decay = float(decay)
+        self.params = list(module.parameters())
+        self.values = [p.detach().clone() for p in self.params]  # the initial weights
+
+    def update(self) -> None:
+        with torch.no_grad():
+            for v, p in zip(self.values, self.params):
+                v.mul_(self.decay).add_(p.detach(), alpha=1.0 - self.decay)
+
+    def wrap(self, optimizer: Optimizer) -> _AveragingOptimizer:
+        return _AveragingOptimizer(optimizer, self)
+
+    def averaged(self, module: nn.Module) -> nn.Module:
+        """A copy of ``module`` holding the averaged weights."""
+        out = copy.deepcopy(module)
+        self.load_into(out)
+        return out
+
+    def load_into(self, module: nn.Module) -> None:
+        with torch.no_grad():
+            for v, p in zip(self.values, module.parameters()):
+                p.copy_(v)
+
+
+class _AveragingOptimizer:
+    """``optimizer`` whose every ``step()`` is followed by the average's update (what :func:`fit` drives)."""
+
+    def __init__(self, optimizer: Optimizer, average: WeightAverage) -> None:
+        self.optimizer, self.average = optimizer, average
+        self.param_groups = optimizer.param_groups
+
+    def step(self) -> None:
+        self.optimizer.step()
+        self.average.update()
+
+
 def cosine_schedule(lr: float, steps: int) -> Callable[[int], float]:
     """``lr`` at the first step, decaying on a half cosine towards 0 after ``steps`` (CAR's adaptation)."""
     return lambda step: 0.5 * lr * (1.0 + math.cos(math.pi * (step - 1) / steps))
