@@ -37,6 +37,7 @@ import torch
 
 from kinofleet.adaptation import AdaptationConfig, NeighborData
 from kinofleet.adaptation import adapt as car_adapt
+from kinofleet.checkpoints import atomic_write_bytes
 from kinofleet.dataset import FleetDataset
 from kinofleet.dynamics import load_model
 from kinofleet.evaluate import evaluate_model
@@ -314,8 +315,7 @@ def cmd_table(args, kb, fleet) -> None:
     out += ["", "The trial logs behind these tables (one JSON line per pretraining, LOVO trial and new-vehicle run,",
             "with settings, neighbours, curves and wall times) are in `logs/`; `table --work` on a folder holding",
             "them as `trials.jsonl` and `new.jsonl` rewrites this file."]  # fmt: skip
-    Path(args.out).parent.mkdir(parents=True, exist_ok=True)
-    Path(args.out).write_text("\n".join(out) + "\n")
+    atomic_write_bytes(Path(args.out), ("\n".join(out) + "\n").encode())
 
 
 SEEDS_HEADER = """# kinofleet's fine-tuning recipe: leave-one-vehicle-out with several seeds
@@ -389,8 +389,7 @@ def cmd_seeds(args, kb, fleet) -> None:
                    + " | ".join(f"{neighbour[v]:.3f}" if v in neighbour else "–" for v in vehicles) + " |")  # fmt: skip
     for _mse, recipe, step, _n, _s, _m5, _p, _sp, per in table:
         out.append(f"| {recipe} | {step} | " + " | ".join(f"{x:.3f}" for x in per) + " |")
-    Path(args.out).parent.mkdir(parents=True, exist_ok=True)
-    Path(args.out).write_text("\n".join(out) + "\n")
+    atomic_write_bytes(Path(args.out), ("\n".join(out) + "\n").encode())
 
 
 NEW_ROWS = (
