@@ -247,10 +247,8 @@ def train_groups(
             if on_checkpoint is not None:
                 model.eval()
                 with torch.no_grad(), torch.random.fork_rng(devices=[]):
-                    if ema is None:
-                        point.update(on_checkpoint(step, model) or {})
-                    else:
-                        point.update(on_checkpoint(step, ema.averaged(model)) or {})
+                    scored = model if ema is None else ema.averaged(model)  # what the run would return now
+                    point.update(on_checkpoint(step, scored) or {})
                 model.train()
             return Evaluation(point)
 
