@@ -93,7 +93,7 @@ def run_all(names: list[str], quick: bool) -> dict:
     doc["wall_s"] = time.perf_counter() - t_all
     doc["machine"]["load_average_at_end"] = list(os.getloadavg())
     try:
-        from kinofleet import __version__
+        from kinofleet._version import __version__
 
         doc["kinofleet_version"] = __version__
     except ImportError:

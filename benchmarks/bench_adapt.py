@@ -25,12 +25,12 @@ import time
 import numpy as np
 import torch
 
-from kinofleet.adaptation import AdaptationConfig, NeighborData, adapt
-from kinofleet.dynamics import KinodynamicsConfig, KinodynamicsModel
-from kinofleet.gem import GradientProjector
-from kinofleet.simulator import simulate_fleet
-from kinofleet.transitions import Normalization, trajectory_transitions
-from kinofleet.vehicle import PAPER_NEW, PAPER_TRAIN
+from kinofleet.adapt.car_adaptation import AdaptationConfig, NeighborData, adapt
+from kinofleet.adapt.gem import GradientProjector
+from kinofleet.data.transitions import Normalization, trajectory_transitions
+from kinofleet.data.vehicle import PAPER_NEW, PAPER_TRAIN
+from kinofleet.models.kinodynamics import KinodynamicsConfig, KinodynamicsModel
+from kinofleet.sim.simulator import simulate_fleet
 
 
 def simulated_transitions(specs, n_traj: int, seed: int, workers: int) -> dict[str, list]:

@@ -28,10 +28,10 @@ from pathlib import Path
 import torch
 
 from kinofleet.baselines import anycar, maml
-from kinofleet.dataset import FleetDataset, add_vehicles, simulated_vehicles
-from kinofleet.simulator import simulate_fleet
-from kinofleet.supervised import TrainConfig, train_model
-from kinofleet.vehicle import PAPER_NEW, PAPER_TRAIN
+from kinofleet.data.dataset import FleetDataset, add_vehicles, simulated_vehicles
+from kinofleet.data.vehicle import PAPER_NEW, PAPER_TRAIN
+from kinofleet.fleet.vehicle_models import TrainConfig, train_model
+from kinofleet.sim.simulator import simulate_fleet
 
 
 def _fleet(root: Path, specs, n: int, seed: int) -> FleetDataset:

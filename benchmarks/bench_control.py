@@ -2,7 +2,7 @@
 
 Prints, from one run, for the paper's kinodynamics model (CAR, From Scratch, MAML) and kinofleet's
 plain MLP (width 128, extended state):
-- the wall and this thread's CPU time of one :meth:`kinofleet.control.MPPIController.command`
+- the wall and this thread's CPU time of one :meth:`kinofleet.control.mppi.MPPIController.command`
   (sampling, the model's rollout of every sample, the lift to world poses, the tracking cost,
   the weighting), with the model in PyTorch and exported to ONNX run by onnxruntime (one thread);
 - each as a ratio to the 20 ms budget of a 50 Hz controller, and to a baseline measured in the
@@ -25,14 +25,14 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from kinofleet.control import MPPIConfig, MPPIController
-from kinofleet.dynamics import KinodynamicsConfig, KinodynamicsModel
-from kinofleet.evaluate import load_scorable
-from kinofleet.export_onnx import OnnxPredictor, export_onnx
-from kinofleet.method_model import PlainMLP, PlainMLPConfig
-from kinofleet.paths import make_path
-from kinofleet.predictors import predictor_for
-from kinofleet.transitions import Normalization
+from kinofleet.control.mppi import MPPIConfig, MPPIController
+from kinofleet.control.onnx_export import OnnxPredictor, export_onnx
+from kinofleet.control.paths import make_path
+from kinofleet.data.transitions import Normalization
+from kinofleet.models.folders import load_folder
+from kinofleet.models.kinodynamics import KinodynamicsConfig, KinodynamicsModel
+from kinofleet.models.plain_mlp import PlainMLP, PlainMLPConfig
+from kinofleet.models.predictors import predictor_for
 
 BUDGET_MS = 20.0  # 50 Hz
 
@@ -71,7 +71,7 @@ def run(quick: bool = False, samples: int = 1024, horizon: int = 16, repeats: in
         for name, model in models.items():
             model.save(Path(tmp) / name)
             export_onnx(Path(tmp) / name, Path(tmp) / f"{name}.onnx")
-            m, meta, k = load_scorable(Path(tmp) / name)
+            m, meta, k = load_folder(Path(tmp) / name)
             preds = {"torch": predictor_for(m, k, meta), "onnx": OnnxPredictor.open(Path(tmp) / f"{name}.onnx")}
             s = preds["torch"].state_dim
             state = np.zeros(s)

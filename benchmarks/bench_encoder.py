@@ -20,10 +20,10 @@ import time
 import numpy as np
 import torch
 
-from kinofleet.encoder import MobilityEncoder, MobilityEncoderConfig, TransformerBlock
-from kinofleet.encoder_training import PROFILES, TrajectoryEmbedder, _triplet, dual_path_null_mask
-from kinofleet.neighbors import LatentSpace
-from kinofleet.transitions import Transitions
+from kinofleet.data.transitions import Transitions
+from kinofleet.fleet.encoder_training import PROFILES, TrajectoryEmbedder, _triplet, dual_path_null_mask
+from kinofleet.fleet.neighbors import LatentSpace
+from kinofleet.models.encoder import MobilityEncoder, MobilityEncoderConfig, TransformerBlock
 
 
 def _naive_attention(self, h):

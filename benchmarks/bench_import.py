@@ -8,7 +8,7 @@ and then times, on the same file and in the same run:
 - ``raw``: rosbags' message iteration alone (``AnyReader.messages``, bytes only);
 - ``baseline``: iteration plus ``AnyReader.deserialize`` of every message (what a straightforward
   importer costs before it has looked at a single field);
-- ``import``: :func:`kinofleet.importers.bag.import_bag` end to end (hashing the files, reading
+- ``import``: :func:`kinofleet.data.importers.bag.import_bag` end to end (hashing the files, reading
   both topics, checks, resampling, cutting) plus the append to a fresh fleet dataset.
 
 The ratio printed is import messages/s over baseline messages/s (> 1: faster than deserialising).
@@ -28,11 +28,11 @@ from pathlib import Path
 
 import numpy as np
 
-from kinofleet.dataset import add_vehicles
-from kinofleet.exporters import trajectory_streams, write_bag
-from kinofleet.importers.bag import BagImportOptions, import_bag, typestore
-from kinofleet.schema import DT, FLOAT_COLUMNS
-from kinofleet.vehicle import VehicleSpec
+from kinofleet.data.dataset import add_vehicles
+from kinofleet.data.exporters import trajectory_streams, write_bag
+from kinofleet.data.importers.bag import BagImportOptions, import_bag, typestore
+from kinofleet.data.schema import DT, FLOAT_COLUMNS
+from kinofleet.data.vehicle import VehicleSpec
 
 WHEELBASE, MAX_STEER = 0.34, 0.45  # docs/protocol.md §2
 

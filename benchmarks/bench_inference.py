@@ -21,11 +21,11 @@ import time
 import numpy as np
 import torch
 
-from kinofleet.dynamics import KinodynamicsConfig, KinodynamicsModel
-from kinofleet.simulator import simulate_fleet
+from kinofleet.data.transitions import Normalization, make_windows, trajectory_transitions
+from kinofleet.data.vehicle import PAPER_TRAIN
+from kinofleet.models.kinodynamics import KinodynamicsConfig, KinodynamicsModel
+from kinofleet.sim.simulator import simulate_fleet
 from kinofleet.training import torch_threads
-from kinofleet.transitions import Normalization, make_windows, trajectory_transitions
-from kinofleet.vehicle import PAPER_TRAIN
 
 HORIZON = 16  # rollout steps (docs/protocol.md §6)
 TARGET_MS = 20.0  # issue 8: 1024 x 16-step rollout on one core

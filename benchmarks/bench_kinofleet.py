@@ -26,15 +26,15 @@ import time
 import numpy as np
 import torch
 
-from kinofleet.adaptation import AdaptationConfig, NeighborData
-from kinofleet.adaptation import adapt as car_adapt
-from kinofleet.dynamics import KinodynamicsConfig, KinodynamicsModel
-from kinofleet.kinofleet_method import LatentCondition, MethodConfig, Neighbour, PretrainConfig, adapt
-from kinofleet.method_model import PlainMLP, PlainMLPConfig
-from kinofleet.simulator import simulate_fleet
+from kinofleet.adapt.car_adaptation import AdaptationConfig, NeighborData
+from kinofleet.adapt.car_adaptation import adapt as car_adapt
+from kinofleet.adapt.pretrained_mlp import LatentCondition, MethodConfig, Neighbour, PretrainConfig, adapt
+from kinofleet.data.transitions import Normalization, make_windows, trajectory_transitions
+from kinofleet.data.vehicle import PAPER_NEW, PAPER_TRAIN
+from kinofleet.models.kinodynamics import KinodynamicsConfig, KinodynamicsModel
+from kinofleet.models.plain_mlp import PlainMLP, PlainMLPConfig
+from kinofleet.sim.simulator import simulate_fleet
 from kinofleet.training import torch_threads
-from kinofleet.transitions import Normalization, make_windows, trajectory_transitions
-from kinofleet.vehicle import PAPER_NEW, PAPER_TRAIN
 
 HORIZON = 16
 ADAPT_TARGET_S = 60.0

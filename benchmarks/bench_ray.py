@@ -26,8 +26,8 @@ import time
 import numpy as np
 
 from kinofleet.backends import open_backend
-from kinofleet.simulator import simulate_fleet
-from kinofleet.vehicle import PAPER_TRAIN
+from kinofleet.data.vehicle import PAPER_TRAIN
+from kinofleet.sim.simulator import simulate_fleet
 
 WORKERS = 2
 TARGET_RATIO = 1.2

@@ -21,11 +21,11 @@ import time
 import mujoco
 import numpy as np
 
-from kinofleet.driver import ExplorationDriver
-from kinofleet.mjcf import STEERED
-from kinofleet.schema import DT, RATE_HZ
-from kinofleet.simulator import RUNUP_S, SETTLE_S, VehicleSimulator, simulate_fleet, trajectory_rng
-from kinofleet.vehicle import PAPER_TRAIN, VehicleSpec
+from kinofleet.data.schema import DT, RATE_HZ
+from kinofleet.data.vehicle import PAPER_TRAIN, VehicleSpec
+from kinofleet.sim.driver import ExplorationDriver
+from kinofleet.sim.mjcf import STEERED
+from kinofleet.sim.simulator import RUNUP_S, SETTLE_S, VehicleSimulator, simulate_fleet, trajectory_rng
 
 
 def driver_vs_bare(spec: VehicleSpec, n_traj: int, duration: float = 20.0) -> dict:
@@ -80,7 +80,7 @@ def pool_speedup(n_traj: int, duration: float = 20.0, rounds: int = 3) -> dict:
 
     specs = list(PAPER_TRAIN[:2])
     t0 = time.perf_counter()
-    with open_backend("local", workers=2, preload=["kinofleet.simulator"]) as pool:
+    with open_backend("local", workers=2, preload=["kinofleet.sim.simulator"]) as pool:
         simulate_fleet(specs, 1, seed=1, duration=1.0, backend=pool)  # starts both workers
         startup = time.perf_counter() - t0
         walls_1, walls_2 = [], []

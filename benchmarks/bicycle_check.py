@@ -26,12 +26,12 @@ import numpy as np
 import torch
 
 from kinofleet.baselines.bicycle_fit import fit_bicycle
-from kinofleet.dataset import FleetDataset
-from kinofleet.evaluate import evaluate_model
-from kinofleet.experiments import load_profile
-from kinofleet.simulator import TrajectoryChunk, simulate_chunk, simulate_fleet
-from kinofleet.transitions import Transitions, metric_scales, trajectory_transitions
-from kinofleet.vehicle import fleet_specs
+from kinofleet.data.dataset import FleetDataset
+from kinofleet.data.transitions import Transitions, metric_scales, trajectory_transitions
+from kinofleet.data.vehicle import fleet_specs
+from kinofleet.experiments.profiles import load_profile
+from kinofleet.fleet.evaluate import evaluate_model
+from kinofleet.sim.simulator import TrajectoryChunk, simulate_chunk, simulate_fleet
 
 
 class ConstantVelocity:

@@ -10,7 +10,7 @@ the simulator's 0.5 s settling), the same experiments ``tests/test_embodiments.p
   (along the axle) of the tire contact points over the next 0.2 s;
 - tracked only: the yaw rate at 3 m/s against the steering command, nominal and ``alpha_m`` = 4,
   and with the plain throttle differential tried first (``±0.8 · steer`` on each side, no speed
-  feedback: the same :class:`~kinofleet.embodiments.SkidMixer` with ``kp = 0`` and a 25.6 m/s
+  feedback: the same :class:`~kinofleet.sim.embodiments.SkidMixer` with ``kp = 0`` and a 25.6 m/s
   ``diff_speed``), and with other gains of the controller.
 
 Usage: ``python -m benchmarks.embodiment_response`` (prints Markdown tables; a few seconds).
@@ -23,15 +23,15 @@ from dataclasses import replace
 import mujoco
 import numpy as np
 
-from kinofleet.schema import COL, DT
-from kinofleet.simulator import VehicleSimulator
-from kinofleet.vehicle import EMBODIMENTS, NOMINAL_CONFIGURATION, VehicleSpec
+from kinofleet.data.schema import COL, DT
+from kinofleet.data.vehicle import EMBODIMENTS, NOMINAL_CONFIGURATION, VehicleSpec
+from kinofleet.sim.simulator import VehicleSimulator
 
 
 def drive(embodiment: str, steer: float, speed: float, seconds: float, config=NOMINAL_CONFIGURATION, **mixer):
     """Constant commands from rest, every step logged: ``(simulator, rows)`` (rows: (T, 15)).
 
-    ``mixer``: fields of the tracked vehicle's :class:`~kinofleet.embodiments.SkidMixer` to change.
+    ``mixer``: fields of the tracked vehicle's :class:`~kinofleet.sim.embodiments.SkidMixer` to change.
     """
     sim = VehicleSimulator(VehicleSpec.create("v", config, embodiment))
     if mixer:

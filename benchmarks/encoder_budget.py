@@ -16,9 +16,9 @@ import time
 
 import torch
 
-from kinofleet.dataset import FleetDataset
-from kinofleet.encoder_training import EncoderTrainingConfig, VehicleTrajectories, train_encoder
-from kinofleet.knowledge_base import split_trajectories
+from kinofleet.data.dataset import FleetDataset
+from kinofleet.fleet.encoder_training import EncoderTrainingConfig, VehicleTrajectories, train_encoder
+from kinofleet.fleet.knowledge_base import split_trajectories
 
 
 def main() -> None:

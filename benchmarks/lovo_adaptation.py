@@ -33,13 +33,13 @@ from pathlib import Path
 
 import numpy as np
 
-from kinofleet.adaptation import AdaptationConfig, NeighborData, adapt
-from kinofleet.checkpoints import atomic_write_json
-from kinofleet.dataset import FleetDataset
-from kinofleet.dynamics import load_model
-from kinofleet.evaluate import evaluate_model
-from kinofleet.knowledge_base import KnowledgeBase
-from kinofleet.neighbors import LatentSpace, inverse_square_weights, select_cumulative
+from kinofleet.adapt.car_adaptation import AdaptationConfig, NeighborData, adapt
+from kinofleet.data.dataset import FleetDataset
+from kinofleet.data.files import atomic_write_json
+from kinofleet.fleet.evaluate import evaluate_model
+from kinofleet.fleet.knowledge_base import KnowledgeBase
+from kinofleet.fleet.neighbors import LatentSpace, inverse_square_weights, select_cumulative
+from kinofleet.models.kinodynamics import load_model
 
 # name -> (what it changes against the default, AdaptationConfig overrides); "finetune" is special
 VARIANTS = {

@@ -35,13 +35,9 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from kinofleet.adaptation import AdaptationConfig, NeighborData
-from kinofleet.adaptation import adapt as car_adapt
-from kinofleet.checkpoints import atomic_write_bytes
-from kinofleet.dataset import FleetDataset
-from kinofleet.dynamics import load_model
-from kinofleet.evaluate import evaluate_model
-from kinofleet.kinofleet_method import (
+from kinofleet.adapt.car_adaptation import AdaptationConfig, NeighborData
+from kinofleet.adapt.car_adaptation import adapt as car_adapt
+from kinofleet.adapt.pretrained_mlp import (
     VEHICLE_MODELS,
     MethodConfig,
     Neighbour,
@@ -55,9 +51,13 @@ from kinofleet.kinofleet_method import (
     pretrain_fleet_model,
     pretrain_vehicle_model,
 )
-from kinofleet.knowledge_base import KnowledgeBase
-from kinofleet.method_model import load_plain_mlp
-from kinofleet.neighbors import LatentSpace, inverse_square_weights, select_cumulative
+from kinofleet.data.dataset import FleetDataset
+from kinofleet.data.files import atomic_write_bytes
+from kinofleet.fleet.evaluate import evaluate_model
+from kinofleet.fleet.knowledge_base import KnowledgeBase
+from kinofleet.fleet.neighbors import LatentSpace, inverse_square_weights, select_cumulative
+from kinofleet.models.kinodynamics import load_model
+from kinofleet.models.plain_mlp import load_plain_mlp
 
 NEW = 3  # trajectories of the held-out vehicle given as new data
 HORIZON, STRIDE, MIN_START = 16, 4, 100
@@ -212,7 +212,7 @@ HEADER = """# kinofleet's method: leave-one-vehicle-out choice and new-vehicle m
 Written by `python -m benchmarks.lovo_method table --run RUN --work WORK --out {out}` from the
 trials of the commands below (RUN = a finished `kinofleet reproduce --profile quick` folder: its
 training fleet `paper-train`, 10 trajectories per vehicle, seed 0; its knowledge base, paper models
-and AnyCar pre-training; its new vehicles, seed 1). Model class: `kinofleet.method_model.PlainMLP`
+and AnyCar pre-training; its new vehicles, seed 1). Model class: `kinofleet.models.plain_mlp.PlainMLP`
 (two GELU layers of 128, extended state with `v_lat`); pretraining `PretrainConfig()` (seed 0).
 
     python -m benchmarks.lovo_method pretrain --run RUN --work WORK --vehicles --held-out train1 ... train8 --full
@@ -243,7 +243,7 @@ Recipes: start `fleet` (fleet model conditioned on the latent of the 3 trajector
 (conditioned on the configuration), `fleetnull` (the fleet model's null condition), `neighbor`
 (the best neighbour's own plain MLP); `l` = share of every batch from the new trajectories, the
 rest a rehearsal of the neighbours' data in proportion to their weights; `head` = output layer
-only; `car-paper` = the paper's CAR (`kinofleet.adaptation.adapt`, the paper MLP, 300 steps as
+only; `car-paper` = the paper's CAR (`kinofleet.adapt.car_adaptation.adapt`, the paper MLP, 300 steps as
 in the quick profile); `paper-neighbour` = the best neighbour's paper model, untouched.
 """
 

@@ -2,7 +2,7 @@
 
 ``python -m benchmarks.model_study --profile tiny|quick|paper --seeds 0 [1 2] --out DIR``
 
-Every class is scored by :func:`kinofleet.evaluate.evaluate_model` on the same windows (from
+Every class is scored by :func:`kinofleet.fleet.evaluate.evaluate_model` on the same windows (from
 transition ``min_start`` = 100, so history models have their history; stride of the profile), in
 the training fleet's metric scales (docs/protocol.md §8), for:
 
@@ -14,7 +14,7 @@ the training fleet's metric scales (docs/protocol.md §8), for:
   pre-trained without it.
 
 Per-vehicle classes are trained From Scratch on the N trajectories (a seeded 10 % of them, at least
-one, held out for early stopping — the split of ``kinofleet.dynamics.train_vehicle``, the same for
+one, held out for early stopping — the split of ``kinofleet.models.kinodynamics.train_vehicle``, the same for
 every class); fleet-wide classes (conditioned MLP, AnyCar) are pre-trained on the fleet and
 fine-tuned on the same split (with fleet rehearsal); their N = 0 row is the pre-trained model alone.
 The data are simulated into ``DIR/data`` (reused when present), each cell's score is cached in
@@ -36,18 +36,18 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from kinofleet.adapt.history_mlp import MLPTrainConfig, finetune_history_mlp, train_history_mlp
 from kinofleet.baselines import anycar
-from kinofleet.checkpoints import atomic_write_json
-from kinofleet.dataset import FleetDataset, add_vehicles, simulated_vehicles
-from kinofleet.dynamics import KinodynamicsConfig
-from kinofleet.evaluate import evaluate_model
-from kinofleet.fleet_models import vehicle_seed
-from kinofleet.history_mlp import HistoryMLPConfig, load_history_mlp
-from kinofleet.history_mlp_training import MLPTrainConfig, finetune_history_mlp, train_history_mlp
-from kinofleet.simulator import simulate_fleet
-from kinofleet.supervised import TrainConfig, train_model
-from kinofleet.vehicle import CONFIG_RANGES, PAPER_NEW, PAPER_TRAIN, VehicleSpec
-from kinofleet.windows import split_trajectories
+from kinofleet.data.dataset import FleetDataset, add_vehicles, simulated_vehicles
+from kinofleet.data.files import atomic_write_json
+from kinofleet.data.vehicle import CONFIG_RANGES, PAPER_NEW, PAPER_TRAIN, VehicleSpec
+from kinofleet.data.windows import split_trajectories
+from kinofleet.fleet.evaluate import evaluate_model
+from kinofleet.fleet.vehicle_models import TrainConfig, train_model
+from kinofleet.models.history_mlp import HistoryMLPConfig, load_history_mlp
+from kinofleet.models.kinodynamics import KinodynamicsConfig
+from kinofleet.sim.simulator import simulate_fleet
+from kinofleet.training import vehicle_seed
 
 
 # --- model classes ------------------------------------------------------------------------------

@@ -2,7 +2,7 @@
 
 For each new vehicle: its mobility neighbours from its first ``--adapt`` trajectories (the
 knowledge base's encoder, as ``kinofleet adapt``; ``--force`` semantics for an out-of-distribution
-vehicle), every neighbour's model applied directly, CAR (``kinofleet.car.adapt_new_vehicle``, the
+vehicle), every neighbour's model applied directly, CAR (``kinofleet.adapt.car.adapt_new_vehicle``, the
 code ``kinofleet adapt`` runs) for every seed of ``--seeds``, and CAR with ``new_data_weight``
 (``--new-weight``, beyond the paper). ``--score VEHICLE:LABEL:MODEL_DIR`` adds any saved model
 folder scored as it is (a From Scratch model, a MAML meta-initialisation or an AnyCar pre-training
@@ -32,12 +32,13 @@ from pathlib import Path
 
 import numpy as np
 
-from kinofleet.adaptation import AdaptationConfig
-from kinofleet.car import adapt_new_vehicle
-from kinofleet.checkpoints import atomic_write_json
-from kinofleet.dataset import FleetDataset
-from kinofleet.evaluate import evaluate_model, load_scorable
-from kinofleet.knowledge_base import KnowledgeBase
+from kinofleet.adapt.car import adapt_new_vehicle
+from kinofleet.adapt.car_adaptation import AdaptationConfig
+from kinofleet.data.dataset import FleetDataset
+from kinofleet.data.files import atomic_write_json
+from kinofleet.fleet.evaluate import evaluate_model
+from kinofleet.fleet.knowledge_base import KnowledgeBase
+from kinofleet.models.folders import load_folder
 
 FIELDS = ("rollout_mse", "rollout_mse_std", "rollout_mse_5d", "horizon_position_error_m")
 
@@ -118,10 +119,10 @@ def main() -> None:
                 log(f"{vehicle} {key} seed {seed}: {res[key][seed]['rollout_mse']:.3f}")
                 save()
         for n in run.neighbors:
-            model, _, _ = load_scorable(kb.model_dir(n.name))
+            model, _, _ = load_folder(kb.model_dir(n.name))
             res["neighbors"][n.name] = {"distance": n.distance, "weight": n.weight, **score(model, extended_of(model))}
         for label, model_dir in extra.get(vehicle, []):
-            model, _, _ = load_scorable(model_dir)
+            model, _, _ = load_folder(model_dir)
             res["extra"][label] = score(model, extended_of(model))
         save()
     print(table(json.loads(Path(args.out).read_text())))

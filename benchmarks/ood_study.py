@@ -1,7 +1,7 @@
 """False alarms and misses of the out-of-distribution rules (issue: know when not to trust the fleet).
 
 Given a knowledge base (with its fleet models), the harness measures both rules of
-:mod:`kinofleet.ood` — the paper's latent rule (conditional and unconditional encoder) and the
+:mod:`kinofleet.fleet.ood` — the paper's latent rule (conditional and unconditional encoder) and the
 calibrated rule (its prediction test at several margins, its configuration test, and the two
 together, with the configuration known or unknown) — on:
 
@@ -34,15 +34,15 @@ from pathlib import Path
 
 import numpy as np
 
-from kinofleet import ood
-from kinofleet.dataset import FleetDataset
-from kinofleet.dynamics import load_model
-from kinofleet.knowledge_base import KnowledgeBase
-from kinofleet.mjcf import DEFAULT_GEOMETRY
-from kinofleet.neighbors import LatentSpace, identify
-from kinofleet.simulator import SimulationError, VehicleSimulator, simulate_trajectory
-from kinofleet.transitions import trajectory_transitions
-from kinofleet.vehicle import CONFIG_RANGES, NOMINAL_CONFIGURATION, VehicleSpec
+from kinofleet.data.dataset import FleetDataset
+from kinofleet.data.transitions import trajectory_transitions
+from kinofleet.data.vehicle import CONFIG_RANGES, NOMINAL_CONFIGURATION, VehicleSpec
+from kinofleet.fleet import ood
+from kinofleet.fleet.knowledge_base import KnowledgeBase
+from kinofleet.fleet.neighbors import LatentSpace, identify
+from kinofleet.models.kinodynamics import load_model
+from kinofleet.sim.mjcf import DEFAULT_GEOMETRY
+from kinofleet.sim.simulator import SimulationError, VehicleSimulator, simulate_trajectory
 
 MARGINS = (1.0, 1.25, 1.5, 2.0, 3.0)
 FAR = {"alpha_m": (6.0, 8.0), "mu_f": (0.3, 0.45), "alpha_s": (2.5, 3.0)}

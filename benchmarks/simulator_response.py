@@ -15,9 +15,9 @@ from __future__ import annotations
 
 import numpy as np
 
-from kinofleet.schema import DT, FLOAT_COLUMNS
-from kinofleet.simulator import VehicleSimulator
-from kinofleet.vehicle import VehicleSpec
+from kinofleet.data.schema import DT, FLOAT_COLUMNS
+from kinofleet.data.vehicle import VehicleSpec
+from kinofleet.sim.simulator import VehicleSimulator
 
 COL = {c: i for i, c in enumerate(FLOAT_COLUMNS)}
 

@@ -23,12 +23,12 @@ import mujoco
 import numpy as np
 import pytest
 
-from kinofleet import simulator
-from kinofleet.dataset import FleetDataset, NewVehicle, add_vehicles
-from kinofleet.driver import ExplorationDriver
-from kinofleet.schema import COL, DT, FLOAT_COLUMNS, RATE_HZ
-from kinofleet.simulator import RUNUP_S, VehicleResult, simulate_fleet, trajectory_rng
-from kinofleet.vehicle import VehicleSpec
+from kinofleet.data.dataset import FleetDataset, NewVehicle, add_vehicles
+from kinofleet.data.schema import COL, DT, FLOAT_COLUMNS, RATE_HZ
+from kinofleet.data.vehicle import VehicleSpec
+from kinofleet.sim import simulator
+from kinofleet.sim.driver import ExplorationDriver
+from kinofleet.sim.simulator import RUNUP_S, VehicleResult, simulate_fleet, trajectory_rng
 
 SMALL_FLEET = (
     VehicleSpec.create("light", [0.8, 0.85, 1.0]),
@@ -75,7 +75,7 @@ def _refused_in_the_fast_tier(real):
 def pytest_configure(config):
     mujoco.MjModel.from_xml_string = _refused_in_the_fast_tier(mujoco.MjModel.from_xml_string)
     mujoco.MjModel.from_xml_path = _refused_in_the_fast_tier(mujoco.MjModel.from_xml_path)
-    mujoco.MjSpec.compile = _refused_in_the_fast_tier(mujoco.MjSpec.compile)  # kinofleet.embodiments
+    mujoco.MjSpec.compile = _refused_in_the_fast_tier(mujoco.MjSpec.compile)  # kinofleet.sim.embodiments
     simulator.map_on = _refused_in_the_fast_tier(simulator.map_on)  # simulate_fleet's dispatch
 
 
@@ -106,7 +106,7 @@ def sim_fleet(sim_fleet_dir) -> FleetDataset:
 
 
 # --- synthetic fleets (a kinematic car, no MuJoCo) -----------------------------------------------
-WHEELBASE = 0.34  # m, the simulated chassis' (kinofleet.mjcf.VehicleGeometry)
+WHEELBASE = 0.34  # m, the simulated chassis' (kinofleet.sim.mjcf.VehicleGeometry)
 STEER_LOCK = 0.45  # rad at a normalised command of 1
 GRAVITY = 9.81
 SUBSTEPS = 10  # integration steps per logged step
@@ -165,7 +165,7 @@ def kinematic_car_rows(spec: VehicleSpec, traj: int, *, seed: int, duration: flo
 
 
 def synthetic_vehicle(spec: VehicleSpec, n_traj: int, *, seed: int = 0, duration: float = 10.0) -> VehicleResult:
-    """:func:`kinofleet.simulator.simulate_vehicle`'s result, from the kinematic car (no MuJoCo)."""
+    """:func:`kinofleet.sim.simulator.simulate_vehicle`'s result, from the kinematic car (no MuJoCo)."""
     trajs = [kinematic_car_rows(spec, i, seed=seed, duration=duration) for i in range(n_traj)]
     return VehicleResult(spec, np.concatenate(trajs), n_traj, len(trajs[0]))
 
@@ -239,7 +239,7 @@ def drive_exploration_cleanly(sim) -> np.ndarray:
     """Drive ``sim`` (a VehicleSimulator) through 20 s of seeded exploration and assert what every
     vehicle must show: no MuJoCo warning, no NaN, no rollover (roll and pitch under 30°), on its
     wheels and never launched (0.03 m < z < 0.2 m). Returns the logged rows (T, 15)."""
-    from kinofleet.simulator import trajectory_rng
+    from kinofleet.sim.simulator import trajectory_rng
 
     driver = ExplorationDriver.sample(trajectory_rng(0, "corner", 0, 0))
     n_runup, n = 40, 400

@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 import torch
 
-from kinofleet.adaptation import (
+from kinofleet.adapt.car_adaptation import (
     AdaptationConfig,
     NeighborData,
     WeightedBatchSampler,
@@ -20,12 +20,12 @@ from kinofleet.adaptation import (
     uniform_neighbors,
     weighted_loss,
 )
-from kinofleet.dynamics import KinodynamicsConfig, KinodynamicsModel, rollout_sample_losses
+from kinofleet.adapt.gem import FlatAdam, GradientProjector
+from kinofleet.data.transitions import Normalization
+from kinofleet.data.windows import WindowStore
 from kinofleet.errors import KinofleetError
-from kinofleet.gem import FlatAdam, GradientProjector
-from kinofleet.supervised import TrainConfig, train_model
-from kinofleet.transitions import Normalization
-from kinofleet.windows import WindowStore
+from kinofleet.fleet.vehicle_models import TrainConfig, train_model
+from kinofleet.models.kinodynamics import KinodynamicsConfig, KinodynamicsModel, rollout_sample_losses
 
 
 # --- gradient projection ----------------------------------------------------------------------
@@ -260,8 +260,8 @@ def test_bad_adaptation_input_is_a_user_error(small_fleet):
 @pytest.mark.slow
 def test_adapted_model_beats_the_untouched_nearest_neighbour(adapt_dirs):
     """Seeded, bounded: neighbour models of a light and a heavy vehicle, a new vehicle between them."""
-    from kinofleet.dataset import FleetDataset
-    from kinofleet.evaluate import evaluate_model
+    from kinofleet.data.dataset import FleetDataset
+    from kinofleet.fleet.evaluate import evaluate_model
 
     fleet, new, test = (FleetDataset.open(adapt_dirs[k]) for k in ("fleet", "new", "test"))
     scales = fleet.metric_scales

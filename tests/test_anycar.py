@@ -11,13 +11,13 @@ import pytest
 import torch
 
 from kinofleet.baselines.anycar import PROFILES, finetune_dir, finetune_split, pretrain, store_loss
-from kinofleet.baselines.anycar_model import FORMAT, AnyCarConfig, AnyCarModel, HistoryWindowStore, load_anycar
-from kinofleet.checkpoints import CONFIG_FILE, WEIGHTS_FILE
-from kinofleet.dataset import FleetDataset
+from kinofleet.data.dataset import FleetDataset
+from kinofleet.data.files import CONFIG_FILE, WEIGHTS_FILE
+from kinofleet.data.transitions import Normalization, Transitions, make_windows
 from kinofleet.errors import KinofleetError
-from kinofleet.evaluate import evaluate_model, score_predictions
+from kinofleet.fleet.evaluate import evaluate_model, score_predictions
+from kinofleet.models.anycar import FORMAT, AnyCarConfig, AnyCarModel, HistoryWindowStore, load_anycar
 from kinofleet.training import warmup_schedule
-from kinofleet.transitions import Normalization, Transitions, make_windows
 
 TINY = AnyCarConfig(
     history=10, horizon=16, width=16, heads=2, mlp=32, steps=150, batch_size=32, warmup_steps=20, eval_every=50,

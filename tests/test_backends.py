@@ -23,9 +23,9 @@ from kinofleet.backends import (
     map_on,
     open_backend,
 )
+from kinofleet.data.vehicle import VehicleSpec
 from kinofleet.errors import KinofleetError
-from kinofleet.simulator import TrajectoryChunk, simulate_fleet
-from kinofleet.vehicle import VehicleSpec
+from kinofleet.sim.simulator import TrajectoryChunk, simulate_fleet
 
 
 def _cli(args: list[str]):

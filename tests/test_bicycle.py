@@ -9,7 +9,12 @@ import numpy as np
 import pytest
 import torch
 
-from kinofleet.baselines.bicycle import (
+from kinofleet.baselines.bicycle_fit import fit_bicycle, fit_windows, from_unit, to_unit
+from kinofleet.data.dataset import FleetDataset
+from kinofleet.data.transitions import Transitions, Windows
+from kinofleet.errors import KinofleetError
+from kinofleet.fleet.evaluate import evaluate_model, score_predictions
+from kinofleet.models.bicycle import (
     FORMAT,
     NOMINAL,
     PARAM_NAMES,
@@ -17,11 +22,6 @@ from kinofleet.baselines.bicycle import (
     load_bicycle,
     simulate,
 )
-from kinofleet.baselines.bicycle_fit import fit_bicycle, fit_windows, from_unit, to_unit
-from kinofleet.dataset import FleetDataset
-from kinofleet.errors import KinofleetError
-from kinofleet.evaluate import evaluate_model, score_predictions
-from kinofleet.transitions import Transitions, Windows
 
 SCALES = np.array([0.05, 0.035, 0.001, 0.055, 0.016, 0.08])  # of the order of a simulated fleet's
 # A vehicle unlike the nominal start of the fit (every parameter moved).

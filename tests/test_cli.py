@@ -9,7 +9,7 @@ from typer.testing import CliRunner
 
 from conftest import assert_user_error, snapshot
 from kinofleet.cli import app
-from kinofleet.dataset import FleetDataset
+from kinofleet.data.dataset import FleetDataset
 
 runner = CliRunner()
 

@@ -10,9 +10,9 @@ import pytest
 from typer.testing import CliRunner
 
 from conftest import assert_user_error, write_synthetic_fleet
-from kinofleet import knowledge_base as kbm
 from kinofleet.cli import app
-from kinofleet.vehicle import VehicleSpec
+from kinofleet.data.vehicle import VehicleSpec
+from kinofleet.fleet import knowledge_base as kbm
 
 runner = CliRunner()
 TINY_TRAIN = ["--steps", "20", "--batch", "16"]
@@ -42,8 +42,7 @@ def new_dirs(tmp_path_factory) -> dict[str, Path]:
 @pytest.fixture(scope="module")
 def tiny_kb(small_fleet_dir, tmp_path_factory) -> Path:
     """A knowledge base of the two-vehicle fleet: a barely trained encoder and two small models."""
-    from kinofleet.fleet_models import train_fleet_models
-    from kinofleet.supervised import TrainConfig
+    from kinofleet.fleet.vehicle_models import TrainConfig, train_fleet_models
 
     out = tmp_path_factory.mktemp("kb") / "kb"
     cfg = TrainConfig(steps=20, batch_size=16, eval_every=10)
@@ -185,7 +184,7 @@ def test_adapt_end_to_end_records_neighbours_weights_and_trajectories(tiny_kb, n
 
 @pytest.mark.slow
 def test_adapt_refuses_an_out_of_distribution_vehicle_unless_forced(tiny_kb, new_dirs, tmp_path, monkeypatch):
-    import kinofleet.neighbors as nb
+    import kinofleet.fleet.neighbors as nb
 
     real = nb.identify
 
@@ -219,7 +218,7 @@ def test_adapt_needs_the_knowledge_base_models(small_fleet_dir, new_dirs, tmp_pa
 @pytest.mark.slow
 def test_adapt_default_is_kinofleets_method(tiny_kb, new_dirs, tmp_path, monkeypatch):
     """The default `adapt` pretrains the KB's fleet models on first use, adapts them and records the neighbours."""
-    from kinofleet.kinofleet_method import PretrainConfig
+    from kinofleet.adapt.pretrained_mlp import PretrainConfig
     from kinofleet.methods import kinofleet as kinofleet_method
 
     monkeypatch.setitem(kinofleet_method.PROFILES, "paper", PretrainConfig(steps=20, batch_size=16))

@@ -68,17 +68,18 @@ def test_a_history_mlp_folder_is_scored_by_evaluate(small_fleet_dir, tmp_path):
     """The model study's class (format kinofleet-mlp-model) goes through the registry: saved, then scored
     by `evaluate` from its history on, on the extended state."""
     from kinofleet import methods
-    from kinofleet.dataset import FleetDataset
-    from kinofleet.history_mlp import HistoryMLPConfig
-    from kinofleet.history_mlp_training import MLPTrainConfig
+    from kinofleet.adapt.history_mlp import MLPTrainConfig
+    from kinofleet.data.dataset import FleetDataset
     from kinofleet.methods import NewVehicle, mlp
+    from kinofleet.models.folders import load_folder
+    from kinofleet.models.history_mlp import HistoryMLPConfig
 
     settings = mlp.Settings(model=HistoryMLPConfig(state_dim=5, hidden=(16, 16), history=3),
                             config=MLPTrainConfig(steps=10, batch_size=16, eval_every=5))  # fmt: skip
     out = tmp_path / "mlp"
     new = NewVehicle(FleetDataset.open(small_fleet_dir), "light", 3)
     methods.get("mlp").adapt(new, out, seed=0, settings=settings)
-    loaded = methods.load(out)
+    loaded = load_folder(out)
     assert loaded.history == 3 and loaded.meta["method"] == "mlp"
     r = _run("evaluate", out, small_fleet_dir, "--vehicle", "light", "--json")
     assert r.exit_code == 0, r.output

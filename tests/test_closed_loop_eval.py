@@ -1,4 +1,4 @@
-"""The closed-loop section of ``kinofleet reproduce`` (kinofleet.closed_loop_eval): the profile's
+"""The closed-loop section of ``kinofleet reproduce`` (kinofleet.experiments.closed_loop): the profile's
 ``closed_loop`` settings, the models that drive, the results.md section, and a tiny run end to end (slow)."""
 
 from __future__ import annotations
@@ -8,10 +8,10 @@ from pathlib import Path
 
 import pytest
 
-from kinofleet.closed_loop_eval import closed_loop_models, render_closed_loop
 from kinofleet.errors import KinofleetError
-from kinofleet.experiments import load_profile
-from kinofleet.report import validate_results
+from kinofleet.experiments.closed_loop import closed_loop_models, render_closed_loop
+from kinofleet.experiments.profiles import load_profile
+from kinofleet.experiments.report import validate_results
 from test_reproduce import TINY as REPRODUCE_TINY
 
 # the reproduce tests' tiny profile, one table, plus a closed-loop section (docs/reproduce.md)
@@ -87,7 +87,7 @@ def test_the_models_that_drive_and_the_table():
 
 @pytest.mark.slow
 def test_reproduce_runs_the_closed_loop_stage_and_reports_it(tmp_path):
-    from kinofleet.reproduce import reproduce
+    from kinofleet.experiments.reproduce import reproduce
 
     profile = load_profile(_profile(tmp_path))
     run = reproduce(profile, tmp_path / "r", workers=1)

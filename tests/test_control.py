@@ -1,5 +1,5 @@
-"""MPPI path tracking (kinofleet.control), reference paths (kinofleet.paths) and the closed loop
-(kinofleet.closed_loop): an analytic kinematic car tracks a line and a circle; on the simulator a
+"""MPPI path tracking (kinofleet.control.mppi), reference paths (kinofleet.control.paths) and the closed loop
+(kinofleet.control.drive): an analytic kinematic car tracks a line and a circle; on the simulator a
 well-matched model tracks a path and another vehicle's model does measurably worse (slow)."""
 
 from __future__ import annotations
@@ -12,19 +12,19 @@ import pytest
 import torch
 from typer.testing import CliRunner
 
-from kinofleet.baselines.anycar_model import AnyCarConfig, AnyCarModel
 from kinofleet.cli import app
-from kinofleet.closed_loop import DriveConfig, drive, observe, pure_pursuit, write_drive
-from kinofleet.control import MPPIConfig, MPPIController, TrackingCost
+from kinofleet.control.drive import DriveConfig, drive, observe, pure_pursuit, write_drive
+from kinofleet.control.mppi import MPPIConfig, MPPIController, TrackingCost
+from kinofleet.control.onnx_export import OnnxPredictor, export_onnx
+from kinofleet.control.paths import make_path, polyline
+from kinofleet.data.schema import DT
+from kinofleet.data.transitions import Normalization, next_state, trajectory_transitions
+from kinofleet.data.vehicle import VehicleSpec
 from kinofleet.errors import KinofleetError
-from kinofleet.export_onnx import OnnxPredictor, export_onnx
-from kinofleet.history_mlp import HistoryMLP, HistoryMLPConfig
-from kinofleet.paths import make_path, polyline
-from kinofleet.predictors import History, PlainPredictor, predictor_for
-from kinofleet.schema import DT
-from kinofleet.simulator import VehicleSimulator
-from kinofleet.transitions import Normalization, next_state, trajectory_transitions
-from kinofleet.vehicle import VehicleSpec
+from kinofleet.models.anycar import AnyCarConfig, AnyCarModel
+from kinofleet.models.history_mlp import HistoryMLP, HistoryMLPConfig
+from kinofleet.models.predictors import History, PlainPredictor, predictor_for
+from kinofleet.sim.simulator import VehicleSimulator
 
 runner = CliRunner()
 
@@ -170,7 +170,7 @@ def test_history_models_get_their_history_and_bounds_are_checked():
 
 
 def test_drive_cli_rejects_bad_input_in_one_line(tmp_path):
-    from kinofleet.dynamics import KinodynamicsConfig, KinodynamicsModel
+    from kinofleet.models.kinodynamics import KinodynamicsConfig, KinodynamicsModel
 
     norm = Normalization(np.zeros(4), np.ones(4), np.zeros(2), np.ones(2), np.zeros(6), np.ones(6))
     KinodynamicsModel(KinodynamicsConfig(), norm).save(tmp_path / "m")

@@ -9,11 +9,11 @@ import pyarrow.parquet as pq
 import pytest
 
 from conftest import SMALL_FLEET, snapshot, synthetic_vehicle, write_fleet
-from kinofleet.dataset import FORMAT_VERSION, FleetDataset, NewVehicle, add_vehicles
+from kinofleet.data.dataset import FORMAT_VERSION, FleetDataset, NewVehicle, add_vehicles
+from kinofleet.data.schema import COLUMNS, FLOAT_COLUMNS
+from kinofleet.data.transitions import TARGET_NAMES
+from kinofleet.data.vehicle import VehicleSpec
 from kinofleet.errors import KinofleetError
-from kinofleet.schema import COLUMNS, FLOAT_COLUMNS
-from kinofleet.transitions import TARGET_NAMES
-from kinofleet.vehicle import VehicleSpec
 
 
 def test_round_trip_rows_and_metadata(tmp_path):
@@ -150,7 +150,7 @@ def test_velocities_may_be_nan_for_imported_logs(tmp_path):
 
 
 def test_failed_write_leaves_no_trace(tmp_path, monkeypatch):
-    import kinofleet.dataset as dataset
+    import kinofleet.data.dataset as dataset
 
     res = [synthetic_vehicle(s, 1, seed=0, duration=2.0) for s in SMALL_FLEET]
     vehicles = [NewVehicle(r.spec, r.rows, (40,), {"kind": "simulated"}) for r in res]

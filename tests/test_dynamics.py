@@ -9,14 +9,13 @@ import numpy as np
 import pytest
 import torch
 
-from kinofleet.checkpoints import CONFIG_FILE, WEIGHTS_FILE
-from kinofleet.dynamics import KinodynamicsConfig, KinodynamicsModel, load_model, rollout_sample_losses
+from kinofleet.data.files import CONFIG_FILE, WEIGHTS_FILE
+from kinofleet.data.transitions import Normalization, make_windows, next_state
+from kinofleet.data.windows import WindowStore, split_trajectories
 from kinofleet.errors import KinofleetError
-from kinofleet.fleet_models import train_fleet_models
-from kinofleet.supervised import TrainConfig, train_model
+from kinofleet.fleet.vehicle_models import TrainConfig, train_fleet_models, train_model
+from kinofleet.models.kinodynamics import KinodynamicsConfig, KinodynamicsModel, load_model, rollout_sample_losses
 from kinofleet.training import BestWeights, flat_grad_buffer
-from kinofleet.transitions import Normalization, make_windows, next_state
-from kinofleet.windows import WindowStore, split_trajectories
 
 
 def _model(trajs, seed=0, **cfg) -> KinodynamicsModel:

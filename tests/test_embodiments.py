@@ -13,17 +13,9 @@ from typer.testing import CliRunner
 from benchmarks.embodiment_response import drive, heading_change, launch, wheel_lateral_slip
 from conftest import assert_user_error, drive_exploration_cleanly
 from kinofleet.cli import app
-from kinofleet.dataset import FleetDataset
-from kinofleet.driver import ExplorationDriver
-from kinofleet.embodiments import DEFAULT_EMBODIMENT, build_model, initial_suspension
-from kinofleet.errors import KinofleetError
-from kinofleet.experiments import load_profile
-from kinofleet.mjcf import build_model as build_from_xml
-from kinofleet.report import validate_results
-from kinofleet.reproduce import reproduce
-from kinofleet.schema import COL, DT
-from kinofleet.simulator import VehicleSimulator, trajectory_rng
-from kinofleet.vehicle import (
+from kinofleet.data.dataset import FleetDataset
+from kinofleet.data.schema import COL, DT
+from kinofleet.data.vehicle import (
     CONFIG_RANGES,
     EMBODIMENTS,
     NOMINAL_CONFIGURATION,
@@ -32,6 +24,14 @@ from kinofleet.vehicle import (
     load_fleet_file,
     parse_vehicle_arg,
 )
+from kinofleet.errors import KinofleetError
+from kinofleet.experiments.profiles import load_profile
+from kinofleet.experiments.report import validate_results
+from kinofleet.experiments.reproduce import reproduce
+from kinofleet.sim.driver import ExplorationDriver
+from kinofleet.sim.embodiments import DEFAULT_EMBODIMENT, build_model, initial_suspension
+from kinofleet.sim.mjcf import build_model as build_from_xml
+from kinofleet.sim.simulator import VehicleSimulator, trajectory_rng
 from test_import_csv import circle_csv
 
 runner = CliRunner()

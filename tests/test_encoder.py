@@ -4,8 +4,8 @@ import numpy as np
 import pytest
 import torch
 
-from kinofleet.encoder import AdaLNBlock, MobilityEncoder, MobilityEncoderConfig, TransformerBlock
-from kinofleet.encoder_training import (
+from kinofleet.data.transitions import Transitions
+from kinofleet.fleet.encoder_training import (
     EncoderTrainingConfig,
     TrajectoryEmbedder,
     VehicleTrajectories,
@@ -15,7 +15,7 @@ from kinofleet.encoder_training import (
     silhouette,
     train_encoder,
 )
-from kinofleet.transitions import Transitions
+from kinofleet.models.encoder import AdaLNBlock, MobilityEncoder, MobilityEncoderConfig, TransformerBlock
 
 
 def _enc(**kw):

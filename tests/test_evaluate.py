@@ -6,16 +6,16 @@ import numpy as np
 import pytest
 import torch
 
-from kinofleet.dynamics import KinodynamicsConfig, KinodynamicsModel
-from kinofleet.evaluate import (
+from kinofleet.data.frames import world_to_yaw_frame
+from kinofleet.data.transitions import Normalization, make_windows
+from kinofleet.fleet.evaluate import (
     evaluate_model,
     evaluate_windows,
     horizon_positions,
     rollout_predictions,
     score_predictions,
 )
-from kinofleet.frames import world_to_yaw_frame
-from kinofleet.transitions import Normalization, make_windows
+from kinofleet.models.kinodynamics import KinodynamicsConfig, KinodynamicsModel
 
 
 def test_score_matches_a_hand_computation():

@@ -1,4 +1,4 @@
-"""ONNX export (kinofleet.export_onnx) and the predictors behind it: onnxruntime equals PyTorch
+"""ONNX export (kinofleet.control.onnx_export) and the predictors behind it: onnxruntime equals PyTorch
 within 1e-5 for every model class kinofleet trains, the sidecar round-trips, bad cases fail in one line."""
 
 from __future__ import annotations
@@ -11,13 +11,8 @@ import pytest
 import torch
 from typer.testing import CliRunner
 
-from kinofleet.baselines.anycar_model import AnyCarConfig, AnyCarModel
-from kinofleet.baselines.bicycle import NOMINAL, PARAM_NAMES, BicycleModel
 from kinofleet.cli import app
-from kinofleet.dynamics import KinodynamicsConfig, KinodynamicsModel
-from kinofleet.errors import KinofleetError
-from kinofleet.evaluate import load_scorable
-from kinofleet.export_onnx import (
+from kinofleet.control.onnx_export import (
     TOLERANCE,
     OnnxPredictor,
     Sidecar,
@@ -25,10 +20,15 @@ from kinofleet.export_onnx import (
     read_sidecar,
     sidecar_path,
 )
-from kinofleet.history_mlp import HistoryMLP, HistoryMLPConfig
-from kinofleet.method_model import PlainMLP, PlainMLPConfig
-from kinofleet.predictors import History, lift_to_world, predictor_for, shift_history
-from kinofleet.transitions import Normalization, next_state
+from kinofleet.data.transitions import Normalization, next_state
+from kinofleet.errors import KinofleetError
+from kinofleet.models.anycar import AnyCarConfig, AnyCarModel
+from kinofleet.models.bicycle import NOMINAL, PARAM_NAMES, BicycleModel
+from kinofleet.models.folders import load_folder
+from kinofleet.models.history_mlp import HistoryMLP, HistoryMLPConfig
+from kinofleet.models.kinodynamics import KinodynamicsConfig, KinodynamicsModel
+from kinofleet.models.plain_mlp import PlainMLP, PlainMLPConfig
+from kinofleet.models.predictors import History, lift_to_world, predictor_for, shift_history
 
 runner = CliRunner()
 
@@ -87,7 +87,7 @@ def _random_history(k: int, s: int, batch: int, gen: torch.Generator) -> History
 def test_onnxruntime_equals_pytorch_on_random_batches(exported, name):
     model_dir, onnx_path, sidecar = exported[name]
     assert sidecar.check["max_abs_error"] <= TOLERANCE
-    model, meta, k = load_scorable(model_dir)
+    model, meta, k = load_folder(model_dir)
     torch_pred, ort_pred = predictor_for(model, k, meta), OnnxPredictor.open(onnx_path)
     assert (ort_pred.kind, ort_pred.history, ort_pred.extended) == (torch_pred.kind, k, torch_pred.extended)
     gen = torch.Generator().manual_seed(7)
@@ -143,7 +143,7 @@ def test_bicycle_is_refused_with_the_reason(tmp_path):
 
 def test_check_failure_writes_nothing(tmp_path, monkeypatch):
     KinodynamicsModel(KinodynamicsConfig(), _norm(4)).save(tmp_path / "m")
-    monkeypatch.setattr("kinofleet.export_onnx.TOLERANCE", -1.0)  # no graph can pass
+    monkeypatch.setattr("kinofleet.control.onnx_export.TOLERANCE", -1.0)  # no graph can pass
     with pytest.raises(KinofleetError, match="onnxruntime differs from PyTorch.*nothing written"):
         export_onnx(tmp_path / "m", tmp_path / "m.onnx")
     assert not list(tmp_path.glob("m.*")) and not list(tmp_path.glob(".m.*"))

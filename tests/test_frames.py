@@ -2,7 +2,7 @@ import warnings
 
 import numpy as np
 
-from kinofleet.frames import quat_to_rpy, rpy_to_quat, world_to_yaw_frame, wrap_angle, yaw_frame_to_world
+from kinofleet.data.frames import quat_to_rpy, rpy_to_quat, world_to_yaw_frame, wrap_angle, yaw_frame_to_world
 
 
 def _rot(rpy):

@@ -1,4 +1,4 @@
-"""History MLP (kinofleet.history_mlp): history windows, rollout, checkpoints, training and fine-tuning."""
+"""History MLP (kinofleet.models.history_mlp): history windows, rollout, checkpoints, training and fine-tuning."""
 
 from __future__ import annotations
 
@@ -8,9 +8,11 @@ import numpy as np
 import pytest
 import torch
 
+from kinofleet.adapt.history_mlp import MLPTrainConfig, finetune_history_mlp, train_history_mlp
+from kinofleet.data.transitions import Normalization, Transitions, make_windows, next_state
 from kinofleet.errors import KinofleetError
-from kinofleet.evaluate import evaluate_model
-from kinofleet.history_mlp import (
+from kinofleet.fleet.evaluate import evaluate_model
+from kinofleet.models.history_mlp import (
     HistoryMLP,
     HistoryMLPConfig,
     HistoryStore,
@@ -18,8 +20,6 @@ from kinofleet.history_mlp import (
     load_history_mlp,
     store_loss,
 )
-from kinofleet.history_mlp_training import MLPTrainConfig, finetune_history_mlp, train_history_mlp
-from kinofleet.transitions import Normalization, Transitions, make_windows, next_state
 
 TINY = MLPTrainConfig(steps=80, batch_size=32, lr=3e-3, eval_every=20, patience=100, val_windows=256)
 

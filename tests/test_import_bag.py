@@ -22,17 +22,17 @@ from typer.testing import CliRunner
 
 from conftest import assert_user_error, snapshot
 from kinofleet.cli import app
-from kinofleet.dataset import FleetDataset
+from kinofleet.data.dataset import FleetDataset
+from kinofleet.data.exporters import export_vehicle_bag, trajectory_streams, write_bag
+from kinofleet.data.frames import quat_to_rpy, rpy_to_quat
+from kinofleet.data.importers.bag import COMMAND_TYPES, POSE_TYPES, BagImportOptions, import_bag, typestore
+from kinofleet.data.importers.common import sha256_file
+from kinofleet.data.importers.extract import FieldReader, numeric_fields
+from kinofleet.data.importers.resample import NS, PoseStream
+from kinofleet.data.schema import COL
+from kinofleet.data.transitions import trajectory_transitions
+from kinofleet.data.vehicle import VehicleSpec
 from kinofleet.errors import KinofleetError
-from kinofleet.exporters import export_vehicle_bag, trajectory_streams, write_bag
-from kinofleet.frames import quat_to_rpy, rpy_to_quat
-from kinofleet.importers.bag import COMMAND_TYPES, POSE_TYPES, BagImportOptions, import_bag, typestore
-from kinofleet.importers.common import sha256_file
-from kinofleet.importers.extract import FieldReader, numeric_fields
-from kinofleet.importers.resample import NS, PoseStream
-from kinofleet.schema import COL
-from kinofleet.transitions import trajectory_transitions
-from kinofleet.vehicle import VehicleSpec
 
 FORMATS = ("ros1", "ros2", "mcap")
 MS = 1_000_000
@@ -362,7 +362,7 @@ def test_round_trip_with_pose_noise(small_fleet_dir, tmp_path, fmt):
 
 def test_export_of_an_imported_vehicle_without_velocities(tmp_path):
     """NaN velocities go out as an all-zero twist and come back as unknown; any export rate works."""
-    from kinofleet.dataset import add_vehicles
+    from kinofleet.data.dataset import add_vehicles
 
     src = bag_path(tmp_path, "src", "mcap")
     circle_bag(src, "mcap", pose_type="geometry_msgs/msg/PoseStamped", duration=4.0)

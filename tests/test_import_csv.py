@@ -1,4 +1,4 @@
-"""CSV import (kinofleet.importers.csvlog): default and renamed columns, orientation forms, merged
+"""CSV import (kinofleet.data.importers.csvlog): default and renamed columns, orientation forms, merged
 (sparse) CSVs, properties of the reader on odd but valid files, and bad input (exit code 2)."""
 
 import shutil
@@ -13,13 +13,13 @@ from typer.testing import CliRunner
 
 from conftest import snapshot
 from kinofleet.cli import app
-from kinofleet.dataset import FleetDataset
+from kinofleet.data.dataset import FleetDataset
+from kinofleet.data.frames import rpy_to_quat, wrap_angle
+from kinofleet.data.importers.commands import SteerOptions
+from kinofleet.data.importers.csvlog import CsvImportOptions, import_csv, parse_columns
+from kinofleet.data.schema import COL, FLOAT_COLUMNS, NAN_ALLOWED
+from kinofleet.data.vehicle import VehicleSpec
 from kinofleet.errors import KinofleetError
-from kinofleet.frames import rpy_to_quat, wrap_angle
-from kinofleet.importers.commands import SteerOptions
-from kinofleet.importers.csvlog import CsvImportOptions, import_csv, parse_columns
-from kinofleet.schema import COL, FLOAT_COLUMNS, NAN_ALLOWED
-from kinofleet.vehicle import VehicleSpec
 
 SPEC = VehicleSpec.create("csv", None)
 R, W = 5.0, 0.4  # circle of 5 m at 0.4 rad/s (2 m/s)
@@ -154,7 +154,7 @@ def odd_csvs(draw):
 
 
 def _ro(draw):
-    from kinofleet.importers.resample import ResampleOptions
+    from kinofleet.data.importers.resample import ResampleOptions
 
     return ResampleOptions(
         max_gap_s=draw(st.sampled_from([0.05, 0.2])), trajectory_length_s=draw(st.sampled_from([1, 20]))

@@ -35,12 +35,12 @@ import pytest
 
 from benchmarks.compare_results import compare
 from conftest import ADAPT_NEIGHBOURS, ADAPT_NEW, snapshot, write_synthetic_fleet
-from kinofleet.dataset import FleetDataset
-from kinofleet.exporters import export_vehicle_bag
-from kinofleet.fleet_models import train_fleet_models
-from kinofleet.kinofleet_method import PretrainConfig, pretrain
-from kinofleet.knowledge_base import KnowledgeBase, build_knowledge_base
-from kinofleet.schema import COL
+from kinofleet.adapt.pretrained_mlp import PretrainConfig, pretrain
+from kinofleet.data.dataset import FleetDataset
+from kinofleet.data.exporters import export_vehicle_bag
+from kinofleet.data.schema import COL
+from kinofleet.fleet.knowledge_base import KnowledgeBase, build_knowledge_base
+from kinofleet.fleet.vehicle_models import train_fleet_models
 from procs import HAS_PROC, Outcome, cli, cli_env, run_until
 from test_reproduce import _tiny_profile
 

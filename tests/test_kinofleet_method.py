@@ -9,10 +9,7 @@ import pytest
 import torch
 import torch.nn.functional as F
 
-from kinofleet.dataset import FleetDataset
-from kinofleet.errors import KinofleetError
-from kinofleet.evaluate import evaluate_model
-from kinofleet.kinofleet_method import (
+from kinofleet.adapt.pretrained_mlp import (
     LatentCondition,
     MethodConfig,
     Neighbour,
@@ -22,8 +19,11 @@ from kinofleet.kinofleet_method import (
     pretrain_vehicle_model,
     subset_conditions,
 )
-from kinofleet.method_model import PlainMLP, PlainMLPConfig, load_plain_mlp
-from kinofleet.transitions import Normalization, next_state
+from kinofleet.data.dataset import FleetDataset
+from kinofleet.data.transitions import Normalization, next_state
+from kinofleet.errors import KinofleetError
+from kinofleet.fleet.evaluate import evaluate_model
+from kinofleet.models.plain_mlp import PlainMLP, PlainMLPConfig, load_plain_mlp
 
 SMALL = PretrainConfig(width=32, steps=300, vehicle_steps=200, batch_size=64, subsets=4)
 
@@ -233,9 +233,9 @@ def test_configuration_conditioned_fleet_model(fleet_setup):
 def test_pretrain_and_adapt_new_vehicle_end_to_end(small_fleet_dir, tmp_path):
     """The folder API the CLI calls: a tiny knowledge base, both fleet models, auto conditioning."""
     from conftest import write_fleet
-    from kinofleet.kinofleet_method import adapt_new_vehicle, pretrain
-    from kinofleet.knowledge_base import KnowledgeBase, build_knowledge_base
-    from kinofleet.vehicle import VehicleSpec
+    from kinofleet.adapt.pretrained_mlp import adapt_new_vehicle, pretrain
+    from kinofleet.data.vehicle import VehicleSpec
+    from kinofleet.fleet.knowledge_base import KnowledgeBase, build_knowledge_base
 
     kb = build_knowledge_base(small_fleet_dir, tmp_path / "kb", profile="quick", max_iters=5, seed=0)
     fleet = FleetDataset.open(small_fleet_dir)

@@ -10,12 +10,12 @@ from typer.testing import CliRunner
 
 from conftest import assert_user_error, snapshot, write_fleet, write_synthetic_fleet
 from kinofleet.cli import app
-from kinofleet.dataset import FleetDataset
-from kinofleet.encoder_training import EncoderTrainingConfig
+from kinofleet.data.dataset import FleetDataset
+from kinofleet.data.vehicle import VehicleSpec
 from kinofleet.errors import KinofleetError
-from kinofleet.knowledge_base import KnowledgeBase, build_knowledge_base
-from kinofleet.neighbors import identify
-from kinofleet.vehicle import VehicleSpec
+from kinofleet.fleet.encoder_training import EncoderTrainingConfig
+from kinofleet.fleet.knowledge_base import KnowledgeBase, build_knowledge_base
+from kinofleet.fleet.neighbors import identify
 
 runner = CliRunner()
 # Four well-separated corners of the configuration box, and new vehicles near one and far outside.
@@ -67,7 +67,7 @@ def test_new_vehicle_near_a_training_vehicle(corner_fleet):
 
 def _with_latent(kb, dst, space):
     """A copy of ``kb`` whose conditional latent space is replaced (manifest re-hashed)."""
-    from kinofleet.knowledge_base import write_manifest
+    from kinofleet.fleet.knowledge_base import write_manifest
 
     shutil.copytree(kb.root, dst)
     latent = json.loads((dst / "latent.json").read_text())
@@ -86,7 +86,7 @@ def test_out_of_distribution_verdict_end_to_end(corner_fleet, tmp_path):
     docs/protocol.md §5 must say out of distribution. (On the simulated corner fleet no simulated vehicle we tried lands beyond
     eps: see docs/decisions.md.)
     """
-    from kinofleet.neighbors import LatentSpace
+    from kinofleet.fleet.neighbors import LatentSpace
 
     root, kb = corner_fleet
     new = FleetDataset.open(root / "new")
@@ -228,8 +228,8 @@ def test_neighbors_bad_input(corner_fleet, tmp_path):
 
 def test_short_new_vehicle_is_a_clear_error(small_fleet_dir, tmp_path):
     """A new vehicle with fewer transitions than one encoder window."""
-    from kinofleet.encoder import MobilityEncoder, MobilityEncoderConfig
-    from kinofleet.encoder_training import TrajectoryEmbedder
+    from kinofleet.fleet.encoder_training import TrajectoryEmbedder
+    from kinofleet.models.encoder import MobilityEncoder, MobilityEncoderConfig
 
     short = write_synthetic_fleet(tmp_path / "short", [VehicleSpec.create("stub", [1, 0.75, 1])], 1, duration=1.0)
     emb = TrajectoryEmbedder(MobilityEncoder(MobilityEncoderConfig()), np.zeros(12), np.ones(12), window=32)

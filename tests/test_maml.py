@@ -23,11 +23,11 @@ from kinofleet.baselines.maml_functional import (
     task_loss,
 )
 from kinofleet.cli import app
-from kinofleet.dynamics import KinodynamicsConfig, KinodynamicsModel, evaluate_loss, load_model
+from kinofleet.data.transitions import Normalization, Transitions
+from kinofleet.data.windows import WindowStore
 from kinofleet.errors import KinofleetError
-from kinofleet.evaluate import evaluate_model
-from kinofleet.transitions import Normalization, Transitions
-from kinofleet.windows import WindowStore
+from kinofleet.fleet.evaluate import evaluate_model
+from kinofleet.models.kinodynamics import KinodynamicsConfig, KinodynamicsModel, evaluate_loss, load_model
 
 TINY_NET = KinodynamicsConfig(branch_widths=(4, 8), head_widths=(8, 4), dropout=0.0)
 H = 4  # horizon of the hand-built batches

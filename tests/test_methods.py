@@ -1,4 +1,4 @@
-"""The method registry (kinofleet.methods): lookup, folder dispatch by format and method, the protocol's shape."""
+"""The method registry (kinofleet.methods): lookup, the protocol's shape; loading any model folder by its format."""
 
 from __future__ import annotations
 
@@ -11,12 +11,12 @@ import torch
 from kinofleet import methods
 from kinofleet.baselines import anycar as anycar_baseline
 from kinofleet.baselines import maml as maml_baseline
-from kinofleet.baselines.anycar_model import FORMAT as ANYCAR_FORMAT
-from kinofleet.dynamics import FORMAT, KinodynamicsConfig, KinodynamicsModel
+from kinofleet.data.transitions import Normalization
 from kinofleet.errors import KinofleetError
-from kinofleet.evaluate import load_scorable
 from kinofleet.methods import NewVehicle, anycar, car, check_model_out, kinodynamics, maml
-from kinofleet.transitions import Normalization
+from kinofleet.models.anycar import FORMAT as ANYCAR_FORMAT
+from kinofleet.models.folders import FORMATS, load_folder
+from kinofleet.models.kinodynamics import KinodynamicsConfig, KinodynamicsModel
 
 
 def _norm() -> Normalization:
@@ -45,7 +45,7 @@ def test_registry_names_and_order():
 def test_every_method_implements_the_protocol(method):
     assert isinstance(method.name, str) and methods.METHODS[method.name] is method
     assert isinstance(method.formats, tuple) and method.formats
-    for fn in ("adapt", "cell", "load"):
+    for fn in ("adapt", "cell"):
         assert callable(getattr(method, fn)), fn
     pre = method.pretraining
     if pre is not None:
@@ -59,36 +59,44 @@ def test_pretraining_steps_are_the_profiles_budgets():
     assert anycar.pretraining.label == "pre-trained AnyCar"
 
 
-def test_folder_dispatch_by_recorded_method_then_format(tmp_path):
-    assert methods.method_of_folder(_config(tmp_path, "a", format=ANYCAR_FORMAT)) is anycar
-    assert methods.method_of_folder(_config(tmp_path, "m", format=FORMAT, method="maml")) is maml
-    # CAR folders record "CAR (paper §III-D)": not a registry name, so the first method reading the format
-    assert methods.method_of_folder(_config(tmp_path, "c", format=FORMAT, method="CAR (paper §III-D)")) is kinodynamics
-    # a recorded method that does not read the folder's format does not get it
-    assert methods.method_of_folder(_config(tmp_path, "x", format=ANYCAR_FORMAT, method="maml")) is anycar
-    assert methods.method_of_folder(tmp_path / "missing") is kinodynamics
-    (tmp_path / "bad").mkdir()
-    (tmp_path / "bad" / "config.json").write_text("{not json")
-    assert methods.method_of_folder(tmp_path / "bad") is kinodynamics
+def test_every_method_writes_a_format_that_loads():
+    for method in methods.METHODS.values():
+        assert set(method.formats) <= set(FORMATS), method.name
 
 
 def test_load_reports_a_missing_or_malformed_folder(tmp_path):
     with pytest.raises(KinofleetError, match="does not exist"):
-        methods.load(tmp_path / "missing")
+        load_folder(tmp_path / "missing")
+    (tmp_path / "empty").mkdir()
+    with pytest.raises(KinofleetError, match=r"config.json: missing"):
+        load_folder(tmp_path / "empty")
     folder = _config(tmp_path, "a", format=ANYCAR_FORMAT, format_version=1)
     with pytest.raises(KinofleetError, match=str(folder / "config.json")):
-        methods.load(folder)
+        load_folder(folder)
 
 
-def test_a_saved_kinodynamics_folder_loads_through_the_registry(tmp_path):
+def test_an_unknown_folder_lists_every_accepted_format(tmp_path):
+    for name, meta in (("x", {"format": "pacejka-model"}), ("y", {"weights": 1})):
+        with pytest.raises(KinofleetError) as e:
+            load_folder(_config(tmp_path, name, **meta))
+        assert str(tmp_path / name / "config.json") in str(e.value) and "\n" not in str(e.value)
+        for fmt in FORMATS:
+            assert fmt in str(e.value)
+    (tmp_path / "bad").mkdir()
+    (tmp_path / "bad" / "config.json").write_text("{not json")
+    with pytest.raises(KinofleetError, match="expected a 'format' of kinofleet-kinodynamics-model"):
+        load_folder(tmp_path / "bad")
+
+
+def test_a_saved_kinodynamics_folder_loads_by_its_format(tmp_path):
     torch.manual_seed(0)
     model = KinodynamicsModel(KinodynamicsConfig(dropout=0.0), _norm()).eval()
     model.save(tmp_path / "m", record={"method": "maml"})
-    loaded = methods.load(tmp_path / "m")
+    loaded = load_folder(tmp_path / "m")
     assert loaded.history == 0 and loaded.meta["method"] == "maml"
     s, a = torch.randn(5, 4), torch.randn(5, 2)
     torch.testing.assert_close(loaded.model(s, a), model(s, a), rtol=0, atol=0)
-    again, meta, history = load_scorable(tmp_path / "m")
+    again, meta, history = load_folder(tmp_path / "m")  # unpacks as (model, meta, history)
     assert history == 0 and meta["method"] == "maml"
     torch.testing.assert_close(again(s, a), model(s, a), rtol=0, atol=0)
 

@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 
 from kinofleet.errors import KinofleetError
-from kinofleet.neighbors import (
+from kinofleet.fleet.neighbors import (
     LatentSpace,
     adaptive_threshold,
     cosine_distance_matrix,

@@ -1,4 +1,4 @@
-"""The out-of-distribution verdict (kinofleet.ood): the maths against hand-built tables, the
+"""The out-of-distribution verdict (kinofleet.fleet.ood): the maths against hand-built tables, the
 calibration cache, and the verdict through `neighbors --json` and `adapt` (exit 2 unless --force)."""
 
 from __future__ import annotations
@@ -10,13 +10,13 @@ import pytest
 from typer.testing import CliRunner
 
 from conftest import assert_user_error, write_synthetic_fleet
-from kinofleet import knowledge_base as kbm
-from kinofleet import ood
 from kinofleet.cli import app
-from kinofleet.dataset import FleetDataset
+from kinofleet.data.dataset import FleetDataset
+from kinofleet.data.vehicle import VehicleSpec
 from kinofleet.errors import KinofleetError
-from kinofleet.neighbors import NeighborResult
-from kinofleet.vehicle import VehicleSpec
+from kinofleet.fleet import knowledge_base as kbm
+from kinofleet.fleet import ood
+from kinofleet.fleet.neighbors import NeighborResult
 
 runner = CliRunner()
 
@@ -76,8 +76,7 @@ FLEET = (
 @pytest.fixture(scope="module")
 def kb_dirs(tmp_path_factory) -> dict[str, Path]:
     """Three synthetic vehicles x 6 trajectories, a barely trained encoder and models; two new vehicles."""
-    from kinofleet.fleet_models import train_fleet_models
-    from kinofleet.supervised import TrainConfig
+    from kinofleet.fleet.vehicle_models import TrainConfig, train_fleet_models
 
     root = tmp_path_factory.mktemp("ood")
     write_synthetic_fleet(root / "fleet", FLEET, 6)
@@ -181,7 +180,7 @@ def test_rollout_loss_is_the_fraction_of_variance_unexplained_without_dz():
     import numpy as np
     import torch
 
-    from kinofleet.transitions import Transitions, make_windows
+    from kinofleet.data.transitions import Transitions, make_windows
 
     rng = np.random.default_rng(0)
     trajs = [Transitions(rng.normal(size=(60, 4)), rng.normal(size=(60, 2)), rng.normal(2.0, 3.0, size=(60, 6)))

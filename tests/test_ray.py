@@ -111,8 +111,8 @@ def test_always_failing_task_is_named_and_nothing_written(ray_cluster, tmp_path,
 
 
 def test_simulate_fleet_opens_the_named_backend(ray_cluster):
-    from kinofleet.simulator import simulate_fleet
-    from kinofleet.vehicle import VehicleSpec
+    from kinofleet.data.vehicle import VehicleSpec
+    from kinofleet.sim.simulator import simulate_fleet
 
     specs = [VehicleSpec.create("a", [1, 0.75, 1])]
     ref = simulate_fleet(specs, 3, seed=2, duration=1.0, workers=1)[0]
@@ -125,10 +125,9 @@ def test_fleet_models_on_ray_equal_local(ray_cluster, local_fleet, tmp_path):
     import numpy as np
     from safetensors.numpy import load_file
 
-    from kinofleet.checkpoints import WEIGHTS_FILE
-    from kinofleet.dataset import FleetDataset
-    from kinofleet.fleet_models import train_fleet_models
-    from kinofleet.supervised import TrainConfig
+    from kinofleet.data.dataset import FleetDataset
+    from kinofleet.data.files import WEIGHTS_FILE
+    from kinofleet.fleet.vehicle_models import TrainConfig, train_fleet_models
 
     fleet, cfg = FleetDataset.open(local_fleet), TrainConfig(steps=12, batch_size=8, eval_every=6)
     local = train_fleet_models(fleet, tmp_path / "local", seed=2, workers=2, config=cfg)
@@ -192,8 +191,8 @@ def test_backend_that_starts_ray_shuts_it_down():
 
 def test_reproduce_cells_on_ray_give_the_local_numbers(ray_cluster, tmp_path):
     """Experiment cells (method x vehicle x seed) as Ray tasks: the same tables as the local pool."""
-    from kinofleet.experiments import load_profile
-    from kinofleet.reproduce import reproduce
+    from kinofleet.experiments.profiles import load_profile
+    from kinofleet.experiments.reproduce import reproduce
     from test_reproduce import _numbers, _tiny_profile
 
     profile = load_profile(_tiny_profile(tmp_path))

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import pytest
 
-from kinofleet.report import best_neighbor_comparison
+from kinofleet.experiments.report import best_neighbor_comparison
 
 
 def _row(method: str, mse: float) -> dict:

@@ -11,10 +11,10 @@ from typer.testing import CliRunner
 
 from kinofleet.cli import app
 from kinofleet.errors import KinofleetError
-from kinofleet.evaluate import horizon_positions
-from kinofleet.experiments import load_profile
-from kinofleet.figures import window_paths
-from kinofleet.report import _claim, build_claims, summarize, validate_results
+from kinofleet.experiments.figures import window_paths
+from kinofleet.experiments.profiles import load_profile
+from kinofleet.experiments.report import _claim, build_claims, summarize, validate_results
+from kinofleet.fleet.evaluate import horizon_positions
 
 
 def _run(*args):
@@ -60,8 +60,9 @@ def test_builtin_profiles_load_and_cover_every_table():
 
 def test_a_changed_kinofleet_recipe_re_runs_only_kinofleets_cells(monkeypatch):
     """The cache keys hold what a cell's result depends on: kinofleet's adaptation recipe is one of them."""
-    from kinofleet import cells, methods
-    from kinofleet.kinofleet_method import MethodConfig
+    from kinofleet import methods
+    from kinofleet.adapt.pretrained_mlp import MethodConfig
+    from kinofleet.experiments import cells
     from kinofleet.methods.base import CellInputs
 
     profile = load_profile("quick")
@@ -134,7 +135,7 @@ def test_unknown_profile_is_a_one_line_error(tmp_path):
 
 def test_a_folder_holding_another_profiles_run_is_refused(tmp_path):
     """Resuming is for the same profile; another one would silently replace that run's stages."""
-    from kinofleet.reproduce import StageLog
+    from kinofleet.experiments.reproduce import StageLog
 
     root = tmp_path / "r"
     root.mkdir()
@@ -237,7 +238,7 @@ def _numbers(results: dict) -> list[float]:
 
 @pytest.mark.slow
 def test_an_interrupted_run_resumes_and_gives_the_same_numbers(tmp_path):
-    from kinofleet.reproduce import reproduce
+    from kinofleet.experiments.reproduce import reproduce
 
     profile = load_profile(_tiny_profile(tmp_path))
     whole = reproduce(profile, tmp_path / "whole", workers=1)

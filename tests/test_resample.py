@@ -1,4 +1,4 @@
-"""Resampling of real streams to the 20 Hz grid (kinofleet.importers.resample): maths and properties."""
+"""Resampling of real streams to the 20 Hz grid (kinofleet.data.importers.resample): maths and properties."""
 
 import numpy as np
 import pytest
@@ -6,9 +6,9 @@ from hypothesis import event, given, settings
 from hypothesis import strategies as st
 from scipy.spatial.transform import Rotation
 
-from kinofleet.frames import quat_to_rpy, rpy_to_quat
-from kinofleet.importers.commands import SteerOptions, steer_command
-from kinofleet.importers.resample import (
+from kinofleet.data.frames import quat_to_rpy, rpy_to_quat
+from kinofleet.data.importers.commands import SteerOptions, steer_command
+from kinofleet.data.importers.resample import (
     NS,
     WINDOW_STEPS,
     CommandStream,
@@ -18,7 +18,7 @@ from kinofleet.importers.resample import (
     resample,
     sample_poses,
 )
-from kinofleet.schema import COL
+from kinofleet.data.schema import COL
 
 MS = 1_000_000
 

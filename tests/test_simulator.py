@@ -7,11 +7,11 @@ import numpy as np
 import pytest
 
 from conftest import drive_exploration_cleanly
-from kinofleet.driver import ExplorationDriver, SpeedController
-from kinofleet.mjcf import CORNERS, STEERED, build_mjcf, build_model
-from kinofleet.schema import COL, DT
-from kinofleet.simulator import VehicleSimulator, simulate_fleet, simulate_trajectory, trajectory_rng
-from kinofleet.vehicle import CONFIG_RANGES, NOMINAL_CONFIGURATION, VehicleSpec
+from kinofleet.data.schema import COL, DT
+from kinofleet.data.vehicle import CONFIG_RANGES, NOMINAL_CONFIGURATION, VehicleSpec
+from kinofleet.sim.driver import ExplorationDriver, SpeedController
+from kinofleet.sim.mjcf import CORNERS, STEERED, build_mjcf, build_model
+from kinofleet.sim.simulator import VehicleSimulator, simulate_fleet, simulate_trajectory, trajectory_rng
 
 BOX_CORNERS = list(itertools.product(*CONFIG_RANGES.values()))
 

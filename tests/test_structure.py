@@ -70,9 +70,9 @@ def test_no_import_cycles():
 def test_cycle_detection_sees_a_known_edge():
     """The graph is built from real imports (a guard against a test that cannot fail)."""
     graph = _graph()
-    assert "kinofleet.report" in graph["kinofleet.reproduce"]
-    assert "kinofleet.methods" in graph["kinofleet.cells"]
-    assert "kinofleet.reproduce" not in graph["kinofleet.report"]
+    assert "kinofleet.experiments.report" in graph["kinofleet.experiments.reproduce"]
+    assert "kinofleet.methods" in graph["kinofleet.experiments.cells"]
+    assert "kinofleet.experiments.reproduce" not in graph["kinofleet.experiments.report"]
 
 
 def test_project_modules_imported_at_the_top():

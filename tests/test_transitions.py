@@ -4,10 +4,9 @@ import numpy as np
 import pytest
 import torch
 
-from kinofleet.errors import KinofleetError
-from kinofleet.frames import wrap_angle, yaw_frame_to_world
-from kinofleet.schema import COL, DT, FLOAT_COLUMNS
-from kinofleet.transitions import (
+from kinofleet.data.frames import wrap_angle, yaw_frame_to_world
+from kinofleet.data.schema import COL, DT, FLOAT_COLUMNS
+from kinofleet.data.transitions import (
     Normalization,
     make_windows,
     metric_scales,
@@ -15,6 +14,7 @@ from kinofleet.transitions import (
     trajectory_targets,
     trajectory_transitions,
 )
+from kinofleet.errors import KinofleetError
 
 
 def _circle(n=50, v=4.0, omega=0.8, yaw0=2.9, z=0.1, roll=0.02, pitch=-0.01):

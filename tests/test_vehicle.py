@@ -2,8 +2,7 @@ import math
 
 import pytest
 
-from kinofleet.errors import KinofleetError
-from kinofleet.vehicle import (
+from kinofleet.data.vehicle import (
     CONFIG_RANGES,
     PAPER_NEW,
     PAPER_TRAIN,
@@ -13,6 +12,7 @@ from kinofleet.vehicle import (
     in_nominal_ranges,
     parse_vehicle_arg,
 )
+from kinofleet.errors import KinofleetError
 
 
 def test_parse_vehicle_arg():

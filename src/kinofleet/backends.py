@@ -524,7 +524,7 @@ def open_backend(
     for Ray the CPUs of the local instance it starts, or a cap on a cluster's CPUs). ``address``:
     a Ray cluster (``auto``, ``HOST:PORT``, ``ray://HOST:10001``; default ``RAY_ADDRESS`` or a new
     local instance); an existing ``ray.init`` in this process is reused and left open.
-    ``preload``: modules the local forkserver imports once (e.g. ``["kinofleet.simulator"]``).
+    ``preload``: modules the local forkserver imports once (e.g. ``["kinofleet.sim.simulator"]``).
     ``faults``: the test hook (default: ``KINOFLEET_FAULTS``).
     """
     check_backend(kind, workers=workers, address=address)

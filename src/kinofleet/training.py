@@ -1,8 +1,8 @@
 """The training engine: one gradient-descent loop, :func:`fit`, under every trainer of kinofleet.
 
-The kinodynamics model (:mod:`kinofleet.supervised`), CAR's adaptation (:mod:`kinofleet.adaptation`),
+The kinodynamics model (:mod:`kinofleet.fleet.vehicle_models`), CAR's adaptation (:mod:`kinofleet.adapt.car_adaptation`),
 the MAML and AnyCar baselines (meta-training, pre-training and their fine-tunings), the mobility
-encoder (:mod:`kinofleet.encoder_training`) and kinofleet's own method (:mod:`kinofleet.kinofleet_method`:
+encoder (:mod:`kinofleet.fleet.encoder_training`) and kinofleet's own method (:mod:`kinofleet.adapt.pretrained_mlp`:
 pretraining and adaptation) all train through :func:`fit`. It owns what they share:
 
 - **seeding**: the caller's global torch RNG is forked (left untouched), re-seeded with
@@ -30,6 +30,7 @@ its gradient), an evaluation and optionally a gradient transform (CAR's GEM proj
 from __future__ import annotations
 
 import copy
+import hashlib
 import math
 from collections.abc import Callable, Iterator
 from contextlib import contextmanager
@@ -45,6 +46,11 @@ from torch.optim import Optimizer
 def torch_seed(seed: int, *key: int) -> int:
     """A 63-bit torch seed from ``seed`` and an optional key (independent streams per purpose)."""
     return int(np.random.SeedSequence([seed, *key]).generate_state(2, np.uint64)[0] >> np.uint64(1))
+
+
+def vehicle_seed(seed: int, name: str) -> int:
+    """Seed of one vehicle's unit of work: independent of worker count and of the order of vehicles."""
+    return int.from_bytes(hashlib.sha256(f"{seed}:{name}".encode()).digest()[:4], "little")
 
 
 @contextmanager

@@ -1,6 +1,6 @@
 """AnyCar baseline training (paper §VI, docs/protocol.md §9; Xiao et al. 2025): pre-training on the
 union of the fleet and fine-tuning on a new vehicle with fleet rehearsal, both through
-:func:`kinofleet.training.fit`. The model is :mod:`kinofleet.baselines.anycar_model`.
+:func:`kinofleet.training.fit`. The model is :mod:`kinofleet.models.anycar`.
 
     >>> record = pretrain("fleet", "anycar", profile="quick", seed=0)               # doctest: +SKIP
     >>> record = finetune_dir("anycar", new_trajs[:3], "anycar-new", seed=0)       # doctest: +SKIP
@@ -18,14 +18,13 @@ import numpy as np
 import torch
 from torch import Tensor
 
-from kinofleet.baselines.anycar_model import AnyCarConfig, AnyCarModel, HistoryWindowStore, load_anycar
-from kinofleet.checkpoints import CONFIG_FILE
-from kinofleet.dataset import FleetDataset
+from kinofleet.data.dataset import FleetDataset
+from kinofleet.data.files import CONFIG_FILE
+from kinofleet.data.transitions import TARGET_NAMES, Normalization, Transitions
+from kinofleet.data.windows import evenly_spaced, split_trajectories
 from kinofleet.errors import KinofleetError
-from kinofleet.fleet_models import vehicle_seed
-from kinofleet.training import Evaluation, FitSettings, Task, fit, torch_seed, warmup_schedule
-from kinofleet.transitions import TARGET_NAMES, Normalization, Transitions
-from kinofleet.windows import evenly_spaced, split_trajectories
+from kinofleet.models.anycar import AnyCarConfig, AnyCarModel, HistoryWindowStore, load_anycar
+from kinofleet.training import Evaluation, FitSettings, Task, fit, torch_seed, vehicle_seed, warmup_schedule
 
 PROFILES: dict[str, AnyCarConfig] = {
     "quick": AnyCarConfig(

@@ -8,7 +8,7 @@ as 0, so its residual does not depend on the parameters and is left out). The se
 unit box (each parameter mapped linearly, or logarithmically where :data:`PARAMS` says so, onto
 [0, 1]) with ``scipy.optimize.least_squares`` (trust-region reflective); the finite-difference
 Jacobian evaluates all perturbed parameter vectors in one vectorised rollout
-(:func:`kinofleet.baselines.bicycle.simulate` runs P parameter sets on W windows at once).
+(:func:`kinofleet.models.bicycle.simulate` runs P parameter sets on W windows at once).
 
 Multi-start: the nominal parameters (with roll and pitch offsets from the data's means) and
 ``starts - 1`` seeded perturbations of them each get ``start_nfev`` evaluations; the best is then
@@ -32,7 +32,9 @@ from dataclasses import dataclass
 import numpy as np
 from scipy.optimize import least_squares
 
-from kinofleet.baselines.bicycle import (
+from kinofleet.data.transitions import Transitions, Windows, make_windows
+from kinofleet.errors import KinofleetError
+from kinofleet.models.bicycle import (
     LOWER,
     NOMINAL,
     PARAM_NAMES,
@@ -42,8 +44,6 @@ from kinofleet.baselines.bicycle import (
     params_array,
     simulate,
 )
-from kinofleet.errors import KinofleetError
-from kinofleet.transitions import Transitions, Windows, make_windows
 
 FIT_DIMS = (0, 1, 3, 4, 5)  # dx, dy, roll, pitch, dyaw (dz is predicted as 0)
 _LOG = np.array([p.log for p in PARAMS.values()])

@@ -49,13 +49,19 @@ from kinofleet.baselines.maml_functional import (
     split_state,
     stack_batches,
 )
-from kinofleet.checkpoints import CONFIG_FILE
-from kinofleet.dataset import FleetDataset
-from kinofleet.dynamics import KinodynamicsConfig, KinodynamicsModel, evaluate_loss, load_model, rollout_sample_losses
+from kinofleet.data.dataset import FleetDataset
+from kinofleet.data.files import CONFIG_FILE
+from kinofleet.data.transitions import TARGET_NAMES, Normalization, Transitions
+from kinofleet.data.windows import HORIZON, WindowStore, evenly_spaced, split_trajectories
 from kinofleet.errors import KinofleetError
+from kinofleet.models.kinodynamics import (
+    KinodynamicsConfig,
+    KinodynamicsModel,
+    evaluate_loss,
+    load_model,
+    rollout_sample_losses,
+)
 from kinofleet.training import Evaluation, FitSettings, Task, fit, torch_seed
-from kinofleet.transitions import TARGET_NAMES, Normalization, Transitions
-from kinofleet.windows import HORIZON, WindowStore, evenly_spaced, split_trajectories
 
 META_KIND = "maml-meta-training"  # training.kind of a meta-initialisation folder
 FINETUNE_KIND = "maml-finetune"  # training.kind of a fine-tuned folder

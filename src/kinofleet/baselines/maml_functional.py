@@ -2,7 +2,7 @@
 explicit parameters, the task sampler and the BatchNorm recomputation; the meta-training and
 fine-tuning loops that use them are :mod:`kinofleet.baselines.maml`.
 
-:func:`torch.func.functional_call` runs the same :class:`~kinofleet.dynamics.KinodynamicsModel`
+:func:`torch.func.functional_call` runs the same :class:`~kinofleet.models.kinodynamics.KinodynamicsModel`
 with explicit parameters, :func:`torch.func.grad` gives the inner gradient (differentiable:
 second-order MAML; detached with ``first_order``: FOMAML) and :func:`torch.func.vmap` runs the
 tasks side by side, each normalised by its own batch (:func:`meta_learning_copy`).
@@ -21,10 +21,10 @@ import torch
 from torch import Tensor, nn
 from torch.func import functional_call, grad, grad_and_value, vmap
 
-from kinofleet.dynamics import KinodynamicsModel, rollout_sample_losses
+from kinofleet.data.transitions import Normalization, Transitions
+from kinofleet.data.windows import WindowStore
 from kinofleet.errors import KinofleetError
-from kinofleet.transitions import Normalization, Transitions
-from kinofleet.windows import WindowStore
+from kinofleet.models.kinodynamics import KinodynamicsModel, rollout_sample_losses
 
 Batch = tuple[Tensor, Tensor, Tensor]  # s0 (..., B, S), actions (..., B, H, A), targets (..., B, H, 6)
 

@@ -13,15 +13,15 @@ from rich.table import Table
 
 from kinofleet.backends import open_backend
 from kinofleet.cli.common import app, console, fmt_config, fmt_range, progress_bar, user_errors
-from kinofleet.dataset import FleetDataset, add_vehicles, check_new_names, simulated_vehicles
+from kinofleet.data.dataset import FleetDataset, add_vehicles, check_new_names, simulated_vehicles
+from kinofleet.data.exporters import export_vehicle_bag
+from kinofleet.data.importers.bag import BagImportOptions, import_bag
+from kinofleet.data.importers.commands import SteerOptions
+from kinofleet.data.importers.csvlog import CsvImportOptions, import_csv, parse_columns
+from kinofleet.data.importers.resample import ResampleOptions
+from kinofleet.data.vehicle import EMBODIMENTS, VehicleSpec, fleet_specs, parse_vehicle_arg, validate_configuration
 from kinofleet.errors import KinofleetError
-from kinofleet.exporters import export_vehicle_bag
-from kinofleet.importers.bag import BagImportOptions, import_bag
-from kinofleet.importers.commands import SteerOptions
-from kinofleet.importers.csvlog import CsvImportOptions, import_csv, parse_columns
-from kinofleet.importers.resample import ResampleOptions
-from kinofleet.simulator import check_simulation_args, simulate_fleet
-from kinofleet.vehicle import EMBODIMENTS, VehicleSpec, fleet_specs, parse_vehicle_arg, validate_configuration
+from kinofleet.sim.simulator import check_simulation_args, simulate_fleet
 
 
 def _resolve_fleet(vehicles: list[str], fleets: list[str]):
@@ -67,7 +67,7 @@ def simulate(
         # local: no more processes than trajectories; ray: None = every CPU of the cluster
         n_workers = workers if backend == "ray" else min(n_workers, len(specs) * trajectories)
         with (
-            open_backend(backend, workers=n_workers, address=address, preload=["kinofleet.simulator"]) as runner,
+            open_backend(backend, workers=n_workers, address=address, preload=["kinofleet.sim.simulator"]) as runner,
             progress_bar() as progress,
         ):
             task = progress.add_task(

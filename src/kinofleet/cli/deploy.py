@@ -11,14 +11,14 @@ from rich.table import Table
 
 from kinofleet.cli.common import app, console, step_progress, user_errors
 from kinofleet.cli.data import export_app
-from kinofleet.closed_loop import DriveConfig, drive, write_drive
-from kinofleet.control import MPPIConfig
+from kinofleet.control.drive import DriveConfig, drive, write_drive
+from kinofleet.control.mppi import MPPIConfig
+from kinofleet.control.onnx_export import OnnxPredictor, export_onnx
+from kinofleet.control.paths import PATHS, make_path
+from kinofleet.data.vehicle import parse_vehicle_arg
 from kinofleet.errors import KinofleetError
-from kinofleet.evaluate import load_scorable
-from kinofleet.export_onnx import OnnxPredictor, export_onnx
-from kinofleet.paths import PATHS, make_path
-from kinofleet.predictors import model_rate_hz, predictor_for
-from kinofleet.vehicle import parse_vehicle_arg
+from kinofleet.models.folders import load_folder
+from kinofleet.models.predictors import model_rate_hz, predictor_for
 
 
 @export_app.command("onnx")
@@ -67,7 +67,7 @@ def drive_cmd(
             pred = OnnxPredictor.open(model)
             rate, source = pred.sidecar.rate_hz, pred.sidecar.source
         else:
-            m, meta, history = load_scorable(model)
+            m, meta, history = load_folder(model)
             pred = predictor_for(m, history, meta)
             rate, source = model_rate_hz(meta, str(model / "config.json")), {"model_dir": str(model.resolve())}
         if out is not None and out.exists() and not out.is_dir():

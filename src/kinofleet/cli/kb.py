@@ -11,16 +11,16 @@ import typer
 from rich.markup import escape
 from rich.table import Table
 
-from kinofleet import ood
 from kinofleet.backends import check_backend
 from kinofleet.cli.common import OOD_RULE_HELP, app, console, err_console, progress_bar, stop, user_errors
-from kinofleet.dataset import FleetDataset
-from kinofleet.encoder_training import PROFILES
+from kinofleet.data.dataset import FleetDataset
 from kinofleet.errors import KinofleetError
-from kinofleet.fleet_models import train_fleet_models
-from kinofleet.knowledge_base import KnowledgeBase, build_knowledge_base
-from kinofleet.latent_plot import plot_kb_latent
-from kinofleet.neighbors import identify
+from kinofleet.fleet import ood
+from kinofleet.fleet.encoder_training import PROFILES
+from kinofleet.fleet.knowledge_base import KnowledgeBase, build_knowledge_base
+from kinofleet.fleet.latent_plot import plot_kb_latent
+from kinofleet.fleet.neighbors import identify
+from kinofleet.fleet.vehicle_models import train_fleet_models
 
 
 @app.command("build-kb")

@@ -14,8 +14,8 @@ from typing import Annotated
 import typer
 from rich.table import Table
 
-from kinofleet import methods, ood
-from kinofleet.adaptation import DEFAULT_BATCH, DEFAULT_STEPS, AdaptationConfig
+from kinofleet import methods
+from kinofleet.adapt.car_adaptation import DEFAULT_BATCH, DEFAULT_STEPS, AdaptationConfig
 from kinofleet.cli.common import (
     OOD_RULE_HELP,
     STATE_HELP,
@@ -28,12 +28,14 @@ from kinofleet.cli.common import (
     step_progress,
     user_errors,
 )
-from kinofleet.dataset import FleetDataset
+from kinofleet.data.dataset import FleetDataset
 from kinofleet.errors import KinofleetError
-from kinofleet.evaluate import evaluate_folder, metric_scales_of
-from kinofleet.knowledge_base import KnowledgeBase
+from kinofleet.fleet import ood
+from kinofleet.fleet.evaluate import evaluate_folder, metric_scales_of
+from kinofleet.fleet.knowledge_base import KnowledgeBase
+from kinofleet.fleet.vehicle_models import TrainConfig
 from kinofleet.methods import NewVehicle, bicycle, car, check_model_out, kinodynamics, kinofleet, pretrained_methods
-from kinofleet.supervised import TrainConfig
+from kinofleet.models.folders import load_folder
 
 
 @app.command()
@@ -320,7 +322,7 @@ def finetune(
     with user_errors():
         positive(trajectories, "--trajectories")
         check_model_out(out)
-        meta = methods.load(model_dir).meta
+        meta = load_folder(model_dir).meta
         method = meta.get("method")
         if method not in pretrained_methods():
             raise KinofleetError(

@@ -8,16 +8,16 @@ from typing import Annotated
 import typer
 from rich.table import Table
 
-from kinofleet import __version__
+from kinofleet._version import __version__
 from kinofleet.cli.common import app, console, err_console, progress_bar, stop, user_errors
 from kinofleet.errors import KinofleetError
-from kinofleet.experiments import load_profile
-from kinofleet.report import best_neighbor_comparison, count_reproduced
-from kinofleet.reproduce import reproduce as run_reproduce
+from kinofleet.experiments.profiles import load_profile
+from kinofleet.experiments.report import best_neighbor_comparison, count_reproduced
+from kinofleet.experiments.reproduce import reproduce as run_reproduce
 
 
 def _run_reproduce(profile, out: Path, **kwargs):
-    """Run :func:`kinofleet.reproduce.reproduce` with a stage display; returns the run."""
+    """Run :func:`kinofleet.experiments.reproduce.reproduce` with a stage display; returns the run."""
     progress = progress_bar()
     tasks: dict[str, object] = {}
 

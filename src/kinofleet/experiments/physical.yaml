@@ -7,7 +7,7 @@ name: physical
 description: the paper's physical experiment (embodiments, configuration unknown) rebuilt in simulation
 seeds: 1
 fleet:
-  vehicles: physical-train     # four-wheeled, wheel-removed, tracked (kinofleet.vehicle.PHYSICAL_TRAIN)
+  vehicles: physical-train     # four-wheeled, wheel-removed, tracked (kinofleet.data.vehicle.PHYSICAL_TRAIN)
   trajectories: 30             # x 25 s = 750 s per embodiment
   duration_s: 25.0
   seed: 0

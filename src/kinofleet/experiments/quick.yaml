@@ -18,7 +18,7 @@ new:                           # the new vehicles
   duration_s: 20.0
   seed: 1
 knowledge_base:
-  encoder: quick               # encoder budget (kinofleet.encoder_training.PROFILES)
+  encoder: quick               # encoder budget (kinofleet.fleet.encoder_training.PROFILES)
   model_steps: 400             # training steps of each neighbour model (paper: 3000)
   seed: 0
 scratch:

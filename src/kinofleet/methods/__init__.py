@@ -1,14 +1,13 @@
 """The method registry: every way kinofleet gets a model of a new vehicle, behind one protocol.
 
-A method is one module of this package with three attributes and three functions
+A method is one module of this package with three attributes and two functions
 (:class:`~kinofleet.methods.base.Method`): ``name``, ``formats`` (the ``config.json`` formats its
 folders use), ``pretraining`` (a :class:`Pretraining` fleet-wide stage such as MAML meta-training,
 or None), ``adapt(new, out_dir, *, seed, settings, progress, warn) -> Adapted`` (train or adapt a
-model from a :class:`NewVehicle`'s first trajectories, save it), ``cell(vehicle, params, inputs)``
-(what a ``kinofleet reproduce`` cell of the method adapts from, and its settings) and
-``load(model_dir) -> Loaded`` (a scorable model and the history it needs). The CLI's ``train``,
-``adapt``, ``baseline``, ``finetune`` and ``evaluate``, :func:`kinofleet.cells.run_cell` and
-:func:`kinofleet.evaluate.load_scorable` all dispatch through :data:`METHODS`. Adding a method is
+model from a :class:`NewVehicle`'s first trajectories, save it) and ``cell(vehicle, params, inputs)``
+(what a ``kinofleet reproduce`` cell of the method adapts from, and its settings). A saved folder
+is loaded by its format, whatever the method (:func:`kinofleet.models.folders.load_folder`). The CLI's ``train``,
+``adapt``, ``baseline`` and ``finetune`` and :func:`kinofleet.experiments.cells.run_cell` dispatch through :data:`METHODS`. Adding a method is
 one new module plus one line in the tuple below, e.g. a fitted bicycle model::
 
     # kinofleet/methods/bicycle.py
@@ -17,32 +16,27 @@ one new module plus one line in the tuple below, e.g. a fitted bicycle model::
         model = fit_bicycle(new.transitions(), seed=seed); model.save(out_dir)
         return Adapted(model, model.record, {"fit": model.record["fit"]})
     def cell(vehicle, params, inputs): return NewVehicle(inputs.new, vehicle, params["trajectories"]), None
-    def load(model_dir): return Loaded(BicycleModel.load(model_dir), read_meta(model_dir), 0)
 """
 
 from __future__ import annotations
-
-from pathlib import Path
 
 from kinofleet.errors import KinofleetError
 from kinofleet.methods import anycar, bicycle, car, kinodynamics, kinofleet, maml, mlp
 from kinofleet.methods.base import (
     Adapted,
     CellInputs,
-    Loaded,
     Method,
     NewVehicle,
     Pretraining,
     check_model_out,
-    peek_folder,
 )
 
 METHODS: dict[str, Method] = {m.name: m for m in (kinodynamics, car, maml, anycar, bicycle, kinofleet, mlp)}
 ALIASES = {"scratch": "kinodynamics"}  # the paper's name of the method (reproduce's cell kind)
 
 __all__ = [
-    "ALIASES", "METHODS", "Adapted", "CellInputs", "Loaded", "Method", "NewVehicle", "Pretraining",
-    "check_model_out", "get", "load", "method_of_folder", "pretrained_methods",
+    "ALIASES", "METHODS", "Adapted", "CellInputs", "Method", "NewVehicle", "Pretraining", "check_model_out", "get",
+    "pretrained_methods",
 ]  # fmt: skip
 
 
@@ -57,19 +51,3 @@ def get(name: str) -> Method:
 def pretrained_methods() -> tuple[str, ...]:
     """Names of the methods pretrained on a fleet dataset (the ``kinofleet baseline`` ones), in registry order."""
     return tuple(n for n, m in METHODS.items() if m.pretraining is not None and m.pretraining.inputs == "fleet")
-
-
-def method_of_folder(model_dir: str | Path) -> Method:
-    """The method that reads a model folder: the one recorded in it if it reads its format, else by format.
-
-    A folder of no known format goes to the kinodynamics loader, which reports what is wrong with it.
-    """
-    fmt, recorded = peek_folder(Path(model_dir))
-    if recorded in METHODS and fmt in METHODS[recorded].formats:
-        return METHODS[recorded]
-    return next((m for m in METHODS.values() if fmt in m.formats), kinodynamics)
-
-
-def load(model_dir: str | Path) -> Loaded:
-    """Any saved model folder kinofleet writes, ready to score (:class:`Loaded`)."""
-    return method_of_folder(model_dir).load(Path(model_dir))

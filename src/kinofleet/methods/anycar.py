@@ -10,8 +10,8 @@ from collections.abc import Callable, Mapping
 from pathlib import Path
 
 from kinofleet.baselines import anycar as baseline
-from kinofleet.baselines.anycar_model import FORMAT, load_anycar
-from kinofleet.methods.base import Adapted, CellInputs, Loaded, NewVehicle, Pretraining, finetune_pretrained
+from kinofleet.methods.base import Adapted, CellInputs, NewVehicle, Pretraining, finetune_pretrained
+from kinofleet.models.anycar import FORMAT, load_anycar
 
 name = "anycar"
 formats = (FORMAT,)
@@ -43,8 +43,3 @@ def cell(vehicle: str, params: Mapping, inputs: CellInputs) -> tuple[NewVehicle,
     """A reproduce ``anycar`` cell: fine-tune ``models/anycar-pretrain`` on ``trajectories`` trajectories."""
     pretrained = inputs.models_dir / "anycar-pretrain"
     return NewVehicle(inputs.new, vehicle, params["trajectories"], pretrained=pretrained), None
-
-
-def load(model_dir: Path) -> Loaded:
-    model, meta = load_anycar(model_dir)
-    return Loaded(model, meta, int(model.history))

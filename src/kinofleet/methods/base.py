@@ -2,17 +2,15 @@
 
 from __future__ import annotations
 
-import json
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Protocol
 
-from kinofleet.checkpoints import CONFIG_FILE
-from kinofleet.dataset import FleetDataset
+from kinofleet.data.dataset import FleetDataset
+from kinofleet.data.transitions import Transitions
 from kinofleet.errors import KinofleetError
-from kinofleet.knowledge_base import KnowledgeBase
-from kinofleet.transitions import Transitions
+from kinofleet.fleet.knowledge_base import KnowledgeBase
 
 
 @dataclass(frozen=True)
@@ -53,18 +51,9 @@ class Adapted:
     neighbours).
     """
 
-    model: Any  # callable (state (B, S), action (B, A)) -> target (B, 6), see kinofleet.evaluate
+    model: Any  # callable (state (B, S), action (B, A)) -> target (B, 6), see kinofleet.fleet.evaluate
     record: dict
     summary: dict
-
-
-@dataclass(frozen=True)
-class Loaded:
-    """A saved model folder ready to score: the model, its ``config.json`` and the transitions it needs first."""
-
-    model: Any
-    meta: dict
-    history: int  # windows can only be scored from transition ``history`` on (0: any window)
 
 
 @dataclass(frozen=True)
@@ -92,7 +81,7 @@ class Method(Protocol):
     """One way to get a model of a new vehicle; registered in :data:`kinofleet.methods.METHODS`."""
 
     name: str  # registry key, and the ``method`` recorded in its folders
-    formats: tuple[str, ...]  # config.json ``format`` of the folders :meth:`load` reads
+    formats: tuple[str, ...]  # config.json ``format`` of the folders it writes (loaded by kinofleet.models.folders)
     pretraining: Pretraining | None  # fleet-wide stage, or None
 
     def adapt(
@@ -109,24 +98,8 @@ class Method(Protocol):
         ...
 
     def cell(self, vehicle: str, params: Mapping, inputs: CellInputs) -> tuple[NewVehicle, Any]:
-        """The ``(new vehicle, settings)`` of a reproduce cell, from the params ``kinofleet.reproduce`` planned."""
+        """The ``(new vehicle, settings)`` of a reproduce cell, from the params ``kinofleet.experiments.reproduce`` planned."""
         ...
-
-    def load(self, model_dir: Path) -> Loaded:
-        """Load a folder of one of :attr:`formats` (KinofleetError naming the file on anything malformed)."""
-        ...
-
-
-def peek_folder(model_dir: Path) -> tuple[str | None, str | None]:
-    """``(format, method)`` recorded in a model folder's config.json, None where unreadable (the loader says why)."""
-    path = Path(model_dir) / CONFIG_FILE
-    if not path.is_file():
-        return None, None
-    try:
-        meta = json.loads(path.read_text())
-        return meta.get("format"), meta.get("method")
-    except (OSError, ValueError, AttributeError):
-        return None, None
 
 
 def check_model_out(out: Path) -> None:

@@ -15,9 +15,9 @@ from pathlib import Path
 
 import numpy as np
 
-from kinofleet.baselines.bicycle import FORMAT, load_bicycle
 from kinofleet.baselines.bicycle_fit import fit_bicycle
-from kinofleet.methods.base import Adapted, CellInputs, Loaded, NewVehicle
+from kinofleet.methods.base import Adapted, CellInputs, NewVehicle
+from kinofleet.models.bicycle import FORMAT
 
 name = "bicycle"
 formats = (FORMAT,)
@@ -63,8 +63,3 @@ def cell(vehicle: str, params: Mapping, inputs: CellInputs) -> tuple[NewVehicle,
     return NewVehicle(inputs.new, vehicle, params["trajectories"]), Settings(
         metric_scales=scales, metric_scales_source="the knowledge base's training fleet"
     )
-
-
-def load(model_dir: Path) -> Loaded:
-    model, meta = load_bicycle(model_dir)
-    return Loaded(model, meta, 0)

@@ -1,6 +1,6 @@
 """CAR, the paper's method: mobility neighbours, then weighted aggregation, weighted loss and GR (paper §III).
 
-The work is :func:`kinofleet.car.adapt_new_vehicle`; this module fits it to the method protocol.
+The work is :func:`kinofleet.adapt.car.adapt_new_vehicle`; this module fits it to the method protocol.
 """
 
 from __future__ import annotations
@@ -9,13 +9,13 @@ from collections.abc import Callable, Mapping
 from dataclasses import dataclass
 from pathlib import Path
 
-from kinofleet import ood
-from kinofleet.adaptation import AdaptationConfig
-from kinofleet.car import ablation_config, adapt_new_vehicle
-from kinofleet.dynamics import FORMAT, load_model
+from kinofleet.adapt.car import ablation_config, adapt_new_vehicle
+from kinofleet.adapt.car_adaptation import AdaptationConfig
 from kinofleet.errors import KinofleetError
-from kinofleet.knowledge_base import KnowledgeBase
-from kinofleet.methods.base import Adapted, CellInputs, Loaded, NewVehicle
+from kinofleet.fleet import ood
+from kinofleet.fleet.knowledge_base import KnowledgeBase
+from kinofleet.methods.base import Adapted, CellInputs, NewVehicle
+from kinofleet.models.kinodynamics import FORMAT
 
 name = "car"
 formats = (FORMAT,)
@@ -28,7 +28,7 @@ class Settings:
     mobility_neighbors: bool = True  # False: the w/o-MN ablation (every fleet vehicle, uniform weights)
     unconditional: bool = False  # identify without the configuration
     force: bool = False  # adapt an out-of-distribution vehicle anyway
-    ood_rule: str = ood.DEFAULT_RULE  # the out-of-distribution rule (kinofleet.ood)
+    ood_rule: str = ood.DEFAULT_RULE  # the out-of-distribution rule (kinofleet.fleet.ood)
     extended: bool | None = None  # state kind of a cold start (None: the knowledge base models')
     identify_kb: KnowledgeBase | None = None  # another encoder chooses the neighbours (Table IV simple)
 
@@ -74,8 +74,3 @@ def cell(vehicle: str, params: Mapping, inputs: CellInputs) -> tuple[NewVehicle,
         identify_kb=KnowledgeBase.open(inputs.simple_kb_dir) if encoder == "simple" else None,
     )  # fmt: skip
     return NewVehicle(inputs.new, vehicle, params["new"]["adapt_trajectories"], kb=inputs.kb), settings
-
-
-def load(model_dir: Path) -> Loaded:
-    model, meta = load_model(model_dir)
-    return Loaded(model, meta, 0)

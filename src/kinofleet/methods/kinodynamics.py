@@ -10,10 +10,9 @@ from collections.abc import Callable, Mapping
 from dataclasses import dataclass
 from pathlib import Path
 
-from kinofleet.dynamics import FORMAT, load_model
-from kinofleet.fleet_models import train_vehicle
-from kinofleet.methods.base import Adapted, CellInputs, Loaded, NewVehicle, without_curve
-from kinofleet.supervised import TrainConfig
+from kinofleet.fleet.vehicle_models import TrainConfig, train_vehicle
+from kinofleet.methods.base import Adapted, CellInputs, NewVehicle, without_curve
+from kinofleet.models.kinodynamics import FORMAT, load_model
 
 name = "kinodynamics"
 formats = (FORMAT,)
@@ -49,8 +48,3 @@ def cell(vehicle: str, params: Mapping, inputs: CellInputs) -> tuple[NewVehicle,
     """A reproduce ``scratch`` cell: ``scratch_trajectories`` trajectories, ``steps`` gradient steps."""
     new = NewVehicle(inputs.new, vehicle, params["new"]["scratch_trajectories"])
     return new, Settings(config=TrainConfig(steps=params["steps"]))
-
-
-def load(model_dir: Path) -> Loaded:
-    model, meta = load_model(model_dir)
-    return Loaded(model, meta, 0)

@@ -4,7 +4,7 @@ A fleet-wide plain MLP on the extended state, conditioned on the vehicle (its co
 known, else the mobility latent of its trajectories), pretrained once per knowledge base; for a new
 vehicle it starts from the fleet model with the new vehicle's condition and fine-tunes on the few
 new trajectories, rehearsing CAR's mobility neighbours' data in proportion to their weights
-(:mod:`kinofleet.kinofleet_method`). Every default was chosen by leave-one-vehicle-out on the
+(:mod:`kinofleet.adapt.pretrained_mlp`). Every default was chosen by leave-one-vehicle-out on the
 training fleet (docs/results/lovo-method/results.md).
 """
 
@@ -16,13 +16,13 @@ from collections.abc import Callable, Mapping
 from dataclasses import dataclass
 from pathlib import Path
 
-from kinofleet import ood
-from kinofleet.dataset import FleetDataset
+from kinofleet.adapt.pretrained_mlp import MethodConfig, PretrainConfig, adapt_new_vehicle, pretrain
+from kinofleet.data.dataset import FleetDataset
 from kinofleet.errors import KinofleetError
-from kinofleet.kinofleet_method import MethodConfig, PretrainConfig, adapt_new_vehicle, pretrain
-from kinofleet.knowledge_base import KnowledgeBase
-from kinofleet.method_model import FORMAT, load_plain_mlp
-from kinofleet.methods.base import Adapted, CellInputs, Loaded, NewVehicle, Pretraining
+from kinofleet.fleet import ood
+from kinofleet.fleet.knowledge_base import KnowledgeBase
+from kinofleet.methods.base import Adapted, CellInputs, NewVehicle, Pretraining
+from kinofleet.models.plain_mlp import FORMAT
 
 name = "kinofleet"
 formats = (FORMAT,)
@@ -59,7 +59,7 @@ pretraining = Pretraining(
 class Settings:
     config: MethodConfig = MethodConfig()  # noqa: RUF009 (frozen)
     force: bool = False  # adapt an out-of-distribution vehicle anyway
-    ood_rule: str = ood.DEFAULT_RULE  # the out-of-distribution rule (kinofleet.ood)
+    ood_rule: str = ood.DEFAULT_RULE  # the out-of-distribution rule (kinofleet.fleet.ood)
 
 
 def ensure_pretrained(kb: KnowledgeBase, *, seed: int = 0, announce: Callable[[str], None] | None = None) -> Path:
@@ -120,8 +120,3 @@ def cell(vehicle: str, params: Mapping, inputs: CellInputs) -> tuple[NewVehicle,
     pretrained = inputs.models_dir / f"{name}-pretrain"
     new = NewVehicle(inputs.new, vehicle, params["trajectories"], kb=inputs.kb, pretrained=pretrained)
     return new, Settings(config=MethodConfig(**params["recipe"]), force=True)
-
-
-def load(model_dir: Path) -> Loaded:
-    model, meta = load_plain_mlp(model_dir)
-    return Loaded(model, meta, 0)

@@ -9,8 +9,8 @@ from collections.abc import Callable, Mapping
 from pathlib import Path
 
 from kinofleet.baselines import maml as baseline
-from kinofleet.dynamics import FORMAT, load_model
-from kinofleet.methods.base import Adapted, CellInputs, Loaded, NewVehicle, Pretraining, finetune_pretrained
+from kinofleet.methods.base import Adapted, CellInputs, NewVehicle, Pretraining, finetune_pretrained
+from kinofleet.models.kinodynamics import FORMAT, load_model
 
 name = "maml"
 formats = (FORMAT,)
@@ -41,8 +41,3 @@ def adapt(
 def cell(vehicle: str, params: Mapping, inputs: CellInputs) -> tuple[NewVehicle, None]:
     """A reproduce ``maml`` cell: fine-tune ``models/maml-pretrain`` on ``trajectories`` trajectories."""
     return NewVehicle(inputs.new, vehicle, params["trajectories"], pretrained=inputs.models_dir / "maml-pretrain"), None
-
-
-def load(model_dir: Path) -> Loaded:
-    model, meta = load_model(model_dir)
-    return Loaded(model, meta, 0)

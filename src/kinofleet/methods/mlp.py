@@ -13,10 +13,10 @@ from pathlib import Path
 
 import numpy as np
 
-from kinofleet.history_mlp import FORMAT, HistoryMLPConfig, load_history_mlp
-from kinofleet.history_mlp_training import MLPTrainConfig, train_history_mlp
-from kinofleet.methods.base import Adapted, CellInputs, Loaded, NewVehicle, without_curve
-from kinofleet.windows import split_trajectories
+from kinofleet.adapt.history_mlp import MLPTrainConfig, train_history_mlp
+from kinofleet.data.windows import split_trajectories
+from kinofleet.methods.base import Adapted, CellInputs, NewVehicle, without_curve
+from kinofleet.models.history_mlp import FORMAT, HistoryMLPConfig
 
 name = "mlp"
 formats = (FORMAT,)
@@ -55,8 +55,3 @@ def adapt(
 def cell(vehicle: str, params: Mapping, inputs: CellInputs) -> tuple[NewVehicle, Settings]:
     """A reproduce cell on ``trajectories`` trajectories (not in the paper's tables; for profiles that add it)."""
     return NewVehicle(inputs.new, vehicle, params["trajectories"]), Settings()
-
-
-def load(model_dir: Path) -> Loaded:
-    model, meta = load_history_mlp(model_dir)
-    return Loaded(model, meta, int(model.config.history))

@@ -1,0 +1,567 @@
+"""kinofleet's own adaptation method (beyond the paper): a fleet-wide plain MLP, fine-tuned on the new vehicle.
+
+The paper's CAR (:mod:`kinofleet.adapt.car`, ``--method paper``) adapts the highest-weight neighbour's
+model without ever training on the new vehicle's data; where no neighbour has the new vehicle's
+dynamics it cannot move far (docs/protocol.md §12). This method keeps CAR's mobility neighbours
+and their weights (paper §III-C, docs/protocol.md §5) and changes what is adapted and how:
+
+1. **pretraining** (:func:`pretrain`, once per fleet): fleet-wide :class:`~kinofleet.models.plain_mlp.PlainMLP`
+   models on the extended state (with ``v_lat``), one conditioned on the vehicle's configuration
+   ``(alpha_m, mu_f, alpha_s)`` and one on the mobility latent of its trajectories (the knowledge
+   base's encoder, :class:`kinofleet.fleet.encoder_training.TrajectoryEmbedder`; each training window sees
+   the standardised mean embedding of a random 3-trajectory subset of its vehicle). The condition
+   is replaced by the null vector with probability ``null_prob``, so the models also work
+   unconditioned. Optionally one plain MLP per fleet vehicle (the ``neighbor`` start);
+2. **adaptation** (:func:`adapt`): start from the fleet model with the new vehicle's condition
+   (``condition="auto"``: its configuration when known, else its latent), then fine-tune all
+   parameters on batches of which half (``new_share``) are windows of the new trajectories and half
+   a rehearsal of the neighbours' data, sampled in proportion to their weights (CAR's weighted
+   aggregation; each neighbour under its own condition), with the 16-step rollout loss and Adam
+   from 1e-3 on a half-cosine decay to 0 over 2400 steps (1200 on the quick profile's small fleet).
+   The decay matters most: at a constant rate the fine-tuned model ends wherever the last noisy
+   steps left it, and seeds differ by up to 3.6x on one vehicle.
+
+Every default of :class:`MethodConfig` was chosen by leave-one-vehicle-out on the training fleet
+(``python -m benchmarks.lovo_method``; docs/results/lovo-method/results.md and, for the schedule
+and step count at the paper profile's size, docs/results/lovo-method/paper-recipes.md), never on a
+new vehicle's test data. On the paper profile's fleet (8 vehicles, 400 trajectories each, 3 seeds)
+the cosine decay over 2400 steps has a mean rollout MSE of 0.046 against 0.067 for the earlier
+constant 1e-3 over 600 steps. On the quick profile's fleet (8 vehicles, 10 trajectories each, one seed) it
+had a mean 5-D rollout MSE of 0.138 and a position error of 0.24 m at 16 steps, against 0.364 /
+0.58 m for the paper's CAR and 0.407 / 0.64 m for the best neighbour's paper model. Training only
+on the new data (``new_share=1``) overfits the 3 trajectories (0.195 at best; from the
+configuration model it never beats its start, 0.165); fine-tuning only the output layer moves too
+little (0.179); the latent-conditioned model is the fallback (0.148 / 0.30 m).
+
+    >>> kb = KnowledgeBase.open("kb"); fleet = FleetDataset.open(kb.fleet_path)    # doctest: +SKIP
+    >>> pretrain(fleet, kb, "method-models", seed=0)                                 # doctest: +SKIP
+    >>> model, record = adapt_new_vehicle(kb, "method-models", new, "new1", seed=0)   # doctest: +SKIP
+"""
+
+from __future__ import annotations
+
+import copy
+import json
+import time
+from collections.abc import Callable, Sequence
+from dataclasses import asdict, dataclass, replace
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from kinofleet.adapt.car import choose_neighbors
+from kinofleet.adapt.car_adaptation import largest_remainder
+from kinofleet.data.dataset import FleetDataset
+from kinofleet.data.transitions import TARGET_NAMES, Normalization, Transitions
+from kinofleet.data.windows import HORIZON, WindowStore
+from kinofleet.errors import KinofleetError
+from kinofleet.fleet import ood
+from kinofleet.models.plain_mlp import PlainMLP, PlainMLPConfig, load_plain_mlp
+from kinofleet.training import (
+    Evaluation,
+    FitSettings,
+    Task,
+    WeightAverage,
+    cosine_schedule,
+    fit,
+    torch_seed,
+    torch_threads,
+)
+
+FLEET_MODEL = "fleet"  # sub-folder of the pretrained folder holding the fleet-wide model (latent-conditioned)
+CONDITIONS = ("latent", "configuration")  # what a fleet model is conditioned on
+VEHICLE_MODELS = "vehicles"  # sub-folder with one plain MLP per fleet vehicle (optional)
+LATENT_MODE = "unconditional"  # encoder mode of the conditioning latent: needs trajectories only
+
+
+@dataclass(frozen=True)
+class PretrainConfig:
+    """Settings of :func:`pretrain` (recorded in the models)."""
+
+    width: int = 128  # hidden width of the plain MLP (two layers)
+    steps: int = 1000  # fleet model: Adam steps, cosine decay
+    vehicle_steps: int = 500  # per-vehicle models
+    batch_size: int = 128
+    lr: float = 1e-3
+    horizon: int = HORIZON
+    null_prob: float = 0.2  # share of windows whose condition is the null vector
+    subset_size: int = 3  # trajectories per conditioning subset (the few a new vehicle brings)
+    subsets: int = 16  # conditioning subsets drawn per vehicle
+    vehicle_models: bool = False  # also train one plain MLP per fleet vehicle (the neighbor start)
+    condition: str = "latent"  # latent (trajectory embeddings) | configuration (alpha_m, mu_f, alpha_s)
+
+    def __post_init__(self) -> None:
+        if self.condition not in CONDITIONS:
+            raise KinofleetError(f"pretraining condition {self.condition!r}: expected one of {', '.join(CONDITIONS)}")
+
+    def to_json(self) -> dict:
+        return asdict(self)
+
+
+@dataclass(frozen=True)
+class MethodConfig:
+    """The adaptation recipe (defaults chosen by leave-one-vehicle-out, docs/results/lovo-method)."""
+
+    start: str = "fleet"  # fleet (fleet-wide model, conditioned) | fleet-null (unconditioned) | neighbor
+    new_share: float = 0.5  # share of every batch drawn from the new trajectories
+    rehearsal: bool = True  # the rest from the neighbours' data, in proportion to their weights
+    steps: int = 2400
+    lr: float = 1e-3
+    schedule: str = "cosine"  # learning rate: constant | cosine (half cosine to 0 at the last step)
+    average: float = 0.0  # EMA decay of the fine-tuned weights (0: off): the result is the average
+    batch_size: int = 128
+    finetune: str = "all"  # all parameters | head (output layer only)
+    horizon: int = HORIZON
+    condition: str = "auto"  # which fleet model: latent | configuration | auto (configuration if known)
+
+    def __post_init__(self) -> None:
+        if self.condition not in (*CONDITIONS, "auto"):
+            raise KinofleetError(f"method condition {self.condition!r}: expected one of {', '.join(CONDITIONS)}")
+        if self.start not in ("fleet", "fleet-null", "neighbor"):
+            raise KinofleetError(f"method start {self.start!r}: expected fleet, fleet-null or neighbor")
+        if self.finetune not in ("all", "head"):
+            raise KinofleetError(f"method finetune {self.finetune!r}: expected all or head")
+        if not 0.0 < self.new_share <= 1.0:
+            raise KinofleetError(f"method new_share must be in (0, 1], got {self.new_share}")
+        if self.new_share < 1.0 and not self.rehearsal:
+            raise KinofleetError("method new_share below 1 needs rehearsal of the neighbours' data")
+        if self.schedule not in ("constant", "cosine"):
+            raise KinofleetError(f"method schedule {self.schedule!r}: expected constant or cosine")
+        if not 0.0 <= self.average < 1.0:
+            raise KinofleetError(f"method average (an EMA decay) must be in [0, 1), got {self.average}")
+        if self.steps < 0 or self.batch_size < 2 or not self.lr > 0:
+            raise KinofleetError("method steps must be >= 0, batch_size >= 2 and lr positive")
+
+    def to_json(self) -> dict:
+        return asdict(self)
+
+
+@dataclass(frozen=True)
+class Group:
+    """Training data of one vehicle: its trajectories and its conditioning vectors (K, C), one drawn per window."""
+
+    name: str
+    trajectories: Sequence[Transitions]
+    conditions: np.ndarray  # (K, C); (1, 0) for an unconditioned model
+    share: float  # share of every batch
+
+
+# --- conditioning: the mobility latent of a vehicle's trajectories --------------------------
+@dataclass(frozen=True)
+class LatentCondition:
+    """Standardisation of trajectory-mean embeddings into conditioning vectors (fitted on the fleet)."""
+
+    mean: np.ndarray  # (D,)
+    std: np.ndarray  # (D,)
+    mode: str = LATENT_MODE
+
+    @classmethod
+    def fit(cls, embeddings: np.ndarray) -> LatentCondition:
+        return cls(embeddings.mean(0), np.maximum(embeddings.std(0), 1e-6))
+
+    def vector(self, embeddings: np.ndarray) -> np.ndarray:
+        """(n, D) trajectory embeddings -> (D,) conditioning vector of their vehicle."""
+        return ((np.asarray(embeddings).mean(0) - self.mean) / self.std).astype(np.float32)
+
+    def to_json(self) -> dict:
+        return {"mode": self.mode, "mean": self.mean.tolist(), "std": self.std.tolist()}
+
+    @classmethod
+    def from_json(cls, d: dict) -> LatentCondition:
+        return cls(np.asarray(d["mean"], dtype=np.float64), np.asarray(d["std"], dtype=np.float64), d["mode"])
+
+
+def subset_conditions(
+    latent: LatentCondition, embeddings: np.ndarray, subset_size: int, count: int, rng: np.random.Generator
+) -> np.ndarray:
+    """(count, D) conditioning vectors of random ``subset_size``-trajectory subsets of one vehicle."""
+    n = len(embeddings)
+    k = min(subset_size, n)
+    return np.stack([latent.vector(embeddings[rng.choice(n, k, replace=False)]) for _ in range(count)])
+
+
+# --- the training loop shared by pretraining and adaptation ---------------------------------
+def train_groups(
+    model: PlainMLP,
+    groups: Sequence[Group],
+    *,
+    steps: int,
+    batch_size: int,
+    lr: float,
+    seed: int,
+    horizon: int = HORIZON,
+    cosine: bool = False,
+    null_prob: float = 0.0,
+    params: Sequence[torch.nn.Parameter] | None = None,
+    average: float = 0.0,
+    checkpoints: Sequence[int] = (),
+    on_checkpoint: Callable[[int, PlainMLP], dict | None] | None = None,
+) -> list[dict]:
+    """Minimise the H-step rollout MSE (normalised targets) on batches mixing ``groups`` by their shares.
+
+    Each batch holds ``largest_remainder(batch_size, shares)`` windows of each group, drawn
+    uniformly from its windows, each with one of the group's conditioning vectors (or the null
+    vector, probability ``null_prob``). Adam on ``params`` (default all), constant or cosine
+    learning rate. ``average`` > 0: an exponential moving average of the weights (decay
+    ``average``, started from the initial weights) is kept after every step; it is what the
+    checkpoints score and what the model holds at the end. ``on_checkpoint(step, model)`` runs at
+    each of ``checkpoints`` (model in eval mode, RNG streams untouched); returns the curve of
+    recorded points. Trains in place.
+    """
+    norm = model.normalization
+    stores = [WindowStore.build(g.trajectories, norm, horizon) for g in groups]
+    counts = largest_remainder(batch_size, [g.share for g in groups], minimum=0)
+    conds = [torch.as_tensor(np.asarray(g.conditions, dtype=np.float32)) for g in groups]
+    c_dim = model.config.cond_dim
+    if any(c.shape[1] != c_dim for c in conds):
+        raise KinofleetError(f"conditioning vectors must have {c_dim} values, the model's cond_dim")
+
+    ema = WeightAverage(model, average) if average > 0 else None
+
+    def build(gen: torch.Generator) -> Task:
+        opt = torch.optim.Adam(list(params) if params is not None else model.parameters(), lr=lr)
+        if ema is not None:
+            opt = ema.wrap(opt)
+
+        def loss() -> torch.Tensor:
+            s0, acts, ys, cs = [], [], [], []
+            for store, cond, n in zip(stores, conds, counts):
+                if n == 0:
+                    continue
+                s, a, y = store.gather(torch.randint(len(store), (int(n),), generator=gen))
+                s0.append(s)
+                acts.append(a)
+                ys.append(y)
+                cs.append(cond[torch.randint(len(cond), (int(n),), generator=gen)])  # (n, C)
+            c = torch.cat(cs)  # (B, C)
+            if null_prob > 0 and c_dim:
+                c = c * (torch.rand(len(c), 1, generator=gen) >= null_prob)
+            pred = model.rollout_normalized(torch.cat(s0), torch.cat(acts), c if c_dim else None)  # (B, H, 6)
+            return (pred - torch.cat(ys)).pow(2).mean()
+
+        def evaluate(step: int, losses: list[float]) -> Evaluation:
+            point: dict = {"step": step}
+            if losses:
+                point["train_loss"] = sum(losses) / len(losses)
+            if on_checkpoint is not None:
+                model.eval()
+                with torch.no_grad(), torch.random.fork_rng(devices=[]):
+                    scored = model if ema is None else ema.averaged(model)  # what the run would return now
+                    point.update(on_checkpoint(step, scored) or {})
+                model.train()
+            return Evaluation(point)
+
+        model.train()
+        return Task(model, opt, evaluate, loss=loss)
+
+    settings = FitSettings(
+        steps=steps, eval_every=max(1, steps), seed=torch_seed(seed, 12), batch_seed=torch_seed(seed, 11),
+        threads=None, schedule=cosine_schedule(lr, steps) if cosine else None, eval_steps=frozenset(checkpoints),
+    )  # fmt: skip
+    curve = fit(build, settings).curve
+    if ema is not None:
+        ema.load_into(model)
+    model.eval()
+    return curve
+
+
+# --- pretraining on the fleet ---------------------------------------------------------------
+def fleet_condition_bank(
+    embeddings: dict[str, np.ndarray], config: PretrainConfig, seed: int
+) -> tuple[LatentCondition, dict[str, np.ndarray], dict[str, np.ndarray]]:
+    """``(latent, subset conditions per vehicle (K, D), full-data condition per vehicle (1, D))``."""
+    latent = LatentCondition.fit(np.concatenate(list(embeddings.values())))
+    rng = np.random.default_rng(np.random.SeedSequence([seed, 12]))
+    bank = {n: subset_conditions(latent, z, config.subset_size, config.subsets, rng) for n, z in embeddings.items()}
+    full = {n: latent.vector(z)[None] for n, z in embeddings.items()}
+    return latent, bank, full
+
+
+def pretrain_fleet_model(
+    trajectories: dict[str, Sequence[Transitions]],
+    embeddings: dict[str, np.ndarray],
+    *,
+    seed: int,
+    config: PretrainConfig = PretrainConfig(),  # noqa: B008
+    threads: int | None = 1,
+) -> tuple[PlainMLP, dict]:
+    """The fleet-wide conditioned model from each vehicle's (extended-state) trajectories and condition rows.
+
+    ``embeddings[name]`` (n, D): the vehicle's trajectory embeddings (``config.condition`` latent;
+    each window sees the standardised mean of a random ``subset_size`` of them) or its
+    configuration as one row (``configuration``).
+    """
+    t0 = time.perf_counter()
+    names = list(trajectories)
+    latent, bank, _ = fleet_condition_bank({n: embeddings[n] for n in names}, config, seed)
+    if config.condition == "configuration":  # one row per vehicle: its configuration
+        latent = LatentCondition(latent.mean, latent.std, "configuration")
+    flat = [t for n in names for t in trajectories[n]]
+    norm = Normalization.fit(flat)
+    sizes = [sum(max(0, len(t) - config.horizon + 1) for t in trajectories[n]) for n in names]
+    groups = [Group(n, trajectories[n], bank[n], s) for n, s in zip(names, sizes)]
+    with torch.random.fork_rng(devices=[]), torch_threads(threads):
+        torch.manual_seed(torch_seed(seed, 10))
+        model = PlainMLP(PlainMLPConfig(state_dim=flat[0].states.shape[1], width=config.width,
+                                        cond_dim=latent.mean.shape[0]), norm)  # fmt: skip
+        curve = train_groups(model, groups, steps=config.steps, batch_size=config.batch_size, lr=config.lr,
+                             seed=seed, horizon=config.horizon, cosine=True, null_prob=config.null_prob,
+                             checkpoints=[config.steps])  # fmt: skip
+    record = {
+        "pretraining": {
+            "kind": "fleet", "seed": seed, "settings": config.to_json(), "vehicles": names,
+            "trajectories": {n: len(trajectories[n]) for n in names},
+            "final_train_loss": curve[-1].get("train_loss"), "wall_s": time.perf_counter() - t0,
+        },
+        "conditioning": latent.to_json(),
+    }  # fmt: skip
+    return model, record
+
+
+def pretrain_vehicle_model(
+    trajectories: Sequence[Transitions],
+    *,
+    seed: int,
+    config: PretrainConfig = PretrainConfig(),  # noqa: B008
+    threads: int | None = 1,
+) -> tuple[PlainMLP, dict]:
+    """One vehicle's unconditioned plain MLP from its own (extended-state) trajectories."""
+    t0 = time.perf_counter()
+    norm = Normalization.fit(trajectories)
+    with torch.random.fork_rng(devices=[]), torch_threads(threads):
+        torch.manual_seed(torch_seed(seed, 13))
+        model = PlainMLP(PlainMLPConfig(state_dim=trajectories[0].states.shape[1], width=config.width), norm)
+        curve = train_groups(model, [Group("self", trajectories, np.zeros((1, 0)), 1.0)],
+                             steps=config.vehicle_steps, batch_size=config.batch_size, lr=config.lr, seed=seed,
+                             horizon=config.horizon, cosine=True, checkpoints=[config.vehicle_steps])  # fmt: skip
+    rec = {"kind": "vehicle", "seed": seed, "settings": config.to_json(), "trajectories": len(trajectories),
+           "final_train_loss": curve[-1].get("train_loss"), "wall_s": time.perf_counter() - t0}  # fmt: skip
+    return model, {"pretraining": rec}
+
+
+# --- adaptation -----------------------------------------------------------------------------
+@dataclass(frozen=True)
+class Neighbour:
+    """A mobility neighbour for :func:`adapt`: name, weight, trajectories (extended state) and embeddings."""
+
+    name: str
+    weight: float
+    trajectories: Sequence[Transitions]
+    embeddings: np.ndarray | None = None  # (n, D) trajectory embeddings, for a conditioned model
+    distance: float | None = None
+
+
+def adapt(
+    new_trajectories: Sequence[Transitions],
+    neighbours: Sequence[Neighbour],
+    start_model: PlainMLP,
+    *,
+    seed: int,
+    config: MethodConfig = MethodConfig(),  # noqa: B008
+    latent: LatentCondition | None = None,
+    new_embeddings: np.ndarray | None = None,
+    checkpoints: Sequence[int] = (),
+    on_checkpoint: Callable[[int, PlainMLP], dict | None] | None = None,
+    threads: int | None = 1,
+) -> tuple[PlainMLP, dict]:
+    """Fine-tune a copy of ``start_model`` to the vehicle of ``new_trajectories`` (see the module doc).
+
+    A conditioned ``start_model`` (the fleet model) needs ``latent`` and ``new_embeddings`` (the
+    new trajectories' embeddings) unless ``config.start`` is ``fleet-null``; rehearsed neighbours
+    are then conditioned on their own ``embeddings``. ``checkpoints``/``on_checkpoint`` record a
+    held-out curve (leave-one-vehicle-out). Deterministic for a ``seed`` and thread count; the
+    caller's torch RNG is untouched. Returns ``(adapted model, record)``.
+    """
+    t0 = time.perf_counter()
+    new_trajectories, neighbours = list(new_trajectories), list(neighbours)
+    if not new_trajectories:
+        raise KinofleetError("adaptation needs at least one trajectory of the new vehicle")
+    if config.rehearsal and not neighbours:
+        raise KinofleetError("rehearsal needs at least one mobility neighbour")
+    c_dim = start_model.config.cond_dim
+    conditioned = c_dim > 0 and config.start != "fleet-null"
+    if conditioned and (latent is None or new_embeddings is None):
+        raise KinofleetError("a conditioned start model needs the latent standardisation and the new embeddings")
+    null = np.zeros((1, c_dim), dtype=np.float32)
+    cond_new = latent.vector(new_embeddings)[None] if conditioned else null
+    groups = [Group("new", new_trajectories, cond_new, config.new_share)]
+    weights = np.array([n.weight for n in neighbours], dtype=np.float64)
+    if config.rehearsal and config.new_share < 1.0:
+        if not (np.isfinite(weights).all() and (weights > 0).all()):
+            raise KinofleetError(f"neighbour weights must be positive, got {weights.tolist()}")
+        weights = weights / weights.sum()
+        for n, w in zip(neighbours, weights):
+            if conditioned and n.embeddings is None:
+                raise KinofleetError(f"neighbour {n.name!r} has no embeddings for the conditioned model")
+            c = latent.vector(n.embeddings)[None] if conditioned else null
+            groups.append(Group(n.name, n.trajectories, c, (1.0 - config.new_share) * float(w)))
+    with torch.random.fork_rng(devices=[]), torch_threads(threads):
+        model = copy.deepcopy(start_model)
+        model.set_condition(cond_new[0])
+        params = model.head_parameters() if config.finetune == "head" else None
+        curve = train_groups(model, groups, steps=config.steps, batch_size=config.batch_size, lr=config.lr,
+                             seed=seed, horizon=config.horizon, cosine=config.schedule == "cosine", params=params,
+                             average=config.average, checkpoints=checkpoints, on_checkpoint=on_checkpoint)  # fmt: skip
+    record = {
+        "adaptation": {
+            "method": "kinofleet (fleet-wide plain MLP, fine-tuned with rehearsal)",
+            "seed": seed,
+            "settings": config.to_json(),
+            "conditioned": conditioned,
+            "condition": cond_new[0].tolist(),
+            "new_trajectories": len(new_trajectories),
+            "groups": [{"name": g.name, "batch_share": g.share} for g in groups],
+            "neighbors": [
+                {"name": n.name, "weight": float(w), "distance": n.distance} for n, w in zip(neighbours, weights)
+            ],  # fmt: skip
+            "wall_s": time.perf_counter() - t0,
+            "curve": curve,
+        }
+    }
+    return model, record
+
+
+# --- folders: what the CLI calls ------------------------------------------------------------
+def fleet_model_folder(condition: str) -> str:
+    """Sub-folder of a :func:`pretrain` folder with the fleet model conditioned on ``condition``."""
+    return FLEET_MODEL if condition == "latent" else f"{FLEET_MODEL}-{condition}"
+
+
+def configuration_rows(kb, names: Sequence[str]) -> dict[str, np.ndarray]:
+    """Each fleet vehicle's configuration as a (1, 3) row (the ``configuration`` condition)."""
+    rows = {}
+    for n in names:
+        c = kb.vehicle_configuration(n)
+        if c is None:
+            raise KinofleetError(f"{kb.root}: fleet vehicle {n!r} has no configuration to condition on")
+        rows[n] = np.asarray(c, dtype=np.float64)[None]
+    return rows
+
+
+def kb_embeddings(kb) -> dict[str, np.ndarray]:
+    """Per-vehicle trajectory embeddings (n, D) of the knowledge base's fleet in :data:`LATENT_MODE`."""
+    arrays = kb.embeddings()
+    z, owner = arrays[LATENT_MODE], arrays["vehicle"]
+    return {name: z[owner == i].astype(np.float64) for i, name in enumerate(kb.fleet_vehicles)}
+
+
+def pretrain(
+    fleet,
+    kb,
+    out_dir: str | Path,
+    *,
+    seed: int,
+    config: PretrainConfig = PretrainConfig(),  # noqa: B008
+    threads: int | None = 1,
+) -> Path:
+    """Train the fleet-wide models (and per-vehicle models) of ``fleet`` into ``out_dir``.
+
+    ``fleet/``: conditioned on the mobility latent (always); ``fleet-configuration/``: conditioned
+    on the configuration (when every fleet vehicle has one); ``vehicles/NAME/`` with
+    ``config.vehicle_models``. ``config.condition`` is ignored (both are trained).
+    """
+    out_dir = Path(out_dir)
+    trajs = {n: fleet.transitions(n, extended=True) for n in fleet.names}
+    emb = kb_embeddings(kb)
+    missing = [n for n in fleet.names if n not in emb]
+    if missing:
+        raise KinofleetError(f"{kb.root}: no embeddings of fleet vehicle(s) {', '.join(missing)}")
+    jobs = [("latent", emb)]
+    if all(kb.vehicle_configuration(n) is not None for n in fleet.names):
+        jobs.append(("configuration", configuration_rows(kb, fleet.names)))
+    for condition, rows in jobs:
+        cfg = replace(config, condition=condition)
+        model, rec = pretrain_fleet_model(trajs, rows, seed=seed, config=cfg, threads=threads)
+        model.save(out_dir / fleet_model_folder(condition), record=rec)
+    if config.vehicle_models:
+        for n in fleet.names:
+            m, r = pretrain_vehicle_model(trajs[n], seed=seed, config=config, threads=threads)
+            m.save(out_dir / VEHICLE_MODELS / n, record={**r, "vehicle": n})
+    return out_dir
+
+
+def load_pretrained(folder: str | Path, condition: str = "latent") -> tuple[PlainMLP, LatentCondition]:
+    """The fleet model of a :func:`pretrain` folder conditioned on ``condition``, and its standardisation."""
+    model, meta = load_plain_mlp(Path(folder) / fleet_model_folder(condition))
+    try:
+        latent = LatentCondition.from_json(meta["conditioning"])
+    except (KeyError, TypeError, ValueError) as e:
+        raise KinofleetError(
+            f"{Path(folder) / fleet_model_folder(condition) / 'config.json'}: field 'conditioning' is malformed ({e})"
+        ) from None
+    return model, latent
+
+
+def adapt_new_vehicle(
+    kb,
+    pretrained: str | Path | Callable[[], Path],
+    new,
+    vehicle: str | None,
+    *,
+    trajectories: int = 3,
+    seed: int,
+    config: MethodConfig = MethodConfig(),  # noqa: B008
+    force: bool = False,
+    ood_rule: str = ood.DEFAULT_RULE,
+    threads: int | None = 1,
+) -> tuple[PlainMLP, dict]:
+    """kinofleet's method for vehicle ``vehicle`` of dataset ``new`` from its first ``trajectories``.
+
+    Neighbours as CAR identifies them (:func:`kinofleet.adapt.car.choose_neighbors`; a vehicle ``ood_rule``
+    flags out of distribution is refused unless ``force``); the start model from ``pretrained`` (a :func:`pretrain` folder, or a
+    callable giving one, called once the vehicle is known not to be refused).
+    """
+    entry = new.resolve_vehicle(vehicle)
+    new_paper = new.first_transitions(entry.name, trajectories)
+    new_ext = new.first_transitions(entry.name, trajectories, extended=True)
+    chosen, result, verdict = choose_neighbors(
+        kb, new_paper, entry.spec.configuration, force=force, vehicle=entry.name, ood_rule=ood_rule,
+        new_trajectories_of=lambda e: new_ext if e else new_paper,
+    )  # fmt: skip
+    if callable(pretrained):
+        pretrained = pretrained()
+    fleet = FleetDataset.open(kb.fleet_path)
+    condition = config.condition
+    if condition == "auto":  # the configuration where it is known (and pretrained), else the latent
+        known = entry.spec.configuration is not None
+        condition = (
+            "configuration" if known and (Path(pretrained) / fleet_model_folder("configuration")).is_dir() else "latent"
+        )
+        config = replace(config, condition=condition)
+    if condition == "configuration" and config.start == "fleet":
+        if entry.spec.configuration is None:
+            raise KinofleetError(
+                f"new vehicle {entry.name!r} has no configuration; the configuration-conditioned fleet model needs it"
+            )
+        emb = configuration_rows(kb, [c.name for c in chosen])
+    else:
+        emb = kb_embeddings(kb)
+    neighbours = [Neighbour(n.name, n.weight, fleet.transitions(n.name, extended=True), emb[n.name], n.distance)
+                  for n in chosen]  # fmt: skip
+    if config.start == "neighbor":
+        top = max(chosen, key=lambda n: n.weight)
+        start, _ = load_plain_mlp(Path(pretrained) / VEHICLE_MODELS / top.name)
+        latent, z_new = None, None
+    else:
+        start, latent = load_pretrained(pretrained, config.condition)
+        if config.condition == "configuration":
+            z_new = np.asarray(entry.spec.configuration, dtype=np.float64)[None]
+        else:
+            z_new = kb.embedder.embed(new_paper, unconditional=True, where=f"new vehicle {entry.name!r}, trajectory")
+    model, record = adapt(new_ext, neighbours, start, seed=seed, config=config, latent=latent,
+                          new_embeddings=z_new, threads=threads)  # fmt: skip
+    record["identification"] = None if result is None else result.to_json()
+    record["out_of_distribution"] = {**verdict.to_json(), "forced": verdict.out_of_distribution}
+    record["vehicle"] = {
+        "name": entry.name,
+        "embodiment": entry.spec.embodiment,
+        "configuration": None if entry.spec.configuration is None else list(entry.spec.configuration),
+    }
+    record["data"] = {"dataset": str(Path(new.root).resolve()), "dataset_sha256": entry.sha256,
+                      "vehicle": entry.name, "trajectories": list(range(trajectories))}  # fmt: skip
+    record["pretrained"] = str(Path(pretrained).resolve())
+    record["metric_scales"] = {k: float(v) for k, v in zip(TARGET_NAMES, kb.metric_scales)}
+    record["metric_scales_source"] = f"training fleet {kb.fleet_path}"
+    json.dumps(record)  # the record must be JSON
+    return model, record

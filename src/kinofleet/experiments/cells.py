@@ -1,0 +1,258 @@
+"""The cells of ``kinofleet reproduce``: one method on one new vehicle with one seed (paper §VI, docs/protocol.md §10).
+
+:func:`plan_cells` lays out the grid the profile's tables need; :func:`run_cell` runs one cell in
+a worker through the method registry (:mod:`kinofleet.methods`): a ``<method>-pretrain`` cell
+runs the method's fleet-wide pretraining, a ``neighbor`` cell scores a knowledge-base model as it
+is, and any other cell adapts its method to the new vehicle and scores the result with
+:func:`kinofleet.fleet.evaluate.evaluate_model` on the held-out test trajectories
+(:func:`test_trajectories`) in the training fleet's metric scales. Each finished cell writes its
+model folder and ``cells/ID.json`` atomically, so a run resumes at its first unfinished cell.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+import shutil
+import tempfile
+import time
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+from datetime import UTC, datetime
+from pathlib import Path
+
+import torch
+
+from kinofleet import methods
+from kinofleet.data.dataset import FleetDataset
+from kinofleet.data.files import atomic_write_json, read_json_or_empty
+from kinofleet.experiments.profiles import Profile
+from kinofleet.fleet.knowledge_base import KnowledgeBase
+from kinofleet.methods import CellInputs
+from kinofleet.methods.base import without_curve
+from kinofleet.models.folders import load_folder
+from kinofleet.models.scoring import evaluate_model
+
+ABLATIONS = ("MN", "WD", "WL", "GR")
+PRETRAIN = "-pretrain"  # suffix of a pretraining cell's kind: maml-pretrain, anycar-pretrain
+
+
+def key_of(obj) -> str:
+    """A short stable hash of a JSON-able object (the cache key of a stage or a cell)."""
+    return hashlib.sha256(json.dumps(obj, sort_keys=True, default=str).encode()).hexdigest()[:16]
+
+
+def now() -> str:
+    return datetime.now(UTC).isoformat(timespec="seconds")
+
+
+def fresh_dir(path: Path) -> Path:
+    """A new empty temporary sibling of ``path`` (renamed into place when complete)."""
+    path.parent.mkdir(parents=True, exist_ok=True)
+    return Path(tempfile.mkdtemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent))
+
+
+def replace_dir(tmp: Path, path: Path) -> None:
+    if path.exists():
+        shutil.rmtree(path)
+    os.replace(tmp, path)
+
+
+@dataclass(frozen=True)
+class Cell:
+    """One unit of the experiment grid: a method on a new vehicle with a seed."""
+
+    id: str  # e.g. car@new2#s0, neighbor-train3@new1, maml-pretrain
+    kind: str  # neighbor | <method> | <method>-pretrain (scratch = the kinodynamics method)
+    vehicle: str | None
+    seed: int
+    params: dict = field(default_factory=dict)  # everything the cell's result depends on
+
+    @property
+    def key(self) -> str:
+        return key_of({"id": self.id, "kind": self.kind, "vehicle": self.vehicle, "seed": self.seed, **self.params})
+
+    @property
+    def folder(self) -> str:
+        return self.id.replace("@", "_at_").replace("#", "_")
+
+    def describe(self) -> str:
+        return f"cell {self.id}"
+
+    def to_json(self) -> dict:
+        return {"id": self.id, "kind": self.kind, "vehicle": self.vehicle, "seed": self.seed, "params": self.params}
+
+
+def test_trajectories(new: FleetDataset, vehicle: str, profile_new: dict, extended: bool = False):
+    """The new vehicle's held-out test trajectories: the ``test_trajectories`` after its From Scratch ones."""
+    first = profile_new["scratch_trajectories"]
+    return new.transitions(vehicle, list(range(first, first + profile_new["test_trajectories"])), extended)
+
+
+def _score(model, trajs, scales, ev: dict) -> dict:
+    return evaluate_model(
+        model, trajs, scales, horizon=ev["horizon"], stride=ev["stride"], min_start=ev["min_start"]
+    ).to_json()
+
+
+def run_cell(task: dict) -> dict:
+    """Run one cell (in a worker): train/adapt what it needs, score it, write its outputs atomically.
+
+    ``task`` = ``{"root": results folder, "cell": Cell fields}``. Returns the cell record, which is
+    also written to ``ROOT/cells/ID.json``.
+    """
+    torch.set_num_threads(1)
+    root = Path(task["root"])
+    cell = Cell(**task["cell"])
+    p = cell.params
+    t0 = time.perf_counter()
+    info: dict = {}
+    model_dir = root / "models" / cell.folder
+    tmp = fresh_dir(model_dir)
+    try:
+        score = None
+        if cell.kind.endswith(PRETRAIN):
+            pre = methods.get(cell.kind.removesuffix(PRETRAIN)).pretraining
+            rec = pre.run(root / "stages" / pre.inputs, tmp, profile=p["profile"], seed=cell.seed)
+            info["training"] = without_curve(rec.get("training"))
+        else:
+            kb = KnowledgeBase.open(root / "stages" / "kb")
+            new = FleetDataset.open(root / "stages" / "new")
+            if cell.kind == "neighbor":  # a knowledge-base model, scored as it is
+                model = load_folder(kb.model_dir(p["neighbor"])).model
+                shutil.rmtree(tmp)
+                tmp = None
+                info["model"] = str(kb.model_dir(p["neighbor"]))
+            else:
+                method = methods.get(cell.kind)
+                inputs = CellInputs(kb, new, root / "stages" / "kb-simple", root / "models")
+                target, settings = method.cell(cell.vehicle, p, inputs)
+                adapted = method.adapt(target, tmp, seed=cell.seed, settings=settings)
+                model = adapted.model
+                info.update(adapted.summary)
+            extended = bool(getattr(getattr(model, "config", None), "extended", False))  # the model's state kind
+            test = test_trajectories(new, cell.vehicle, p["new"], extended)
+            score = _score(model, test, kb.metric_scales, p["evaluation"])
+        if tmp is not None:
+            replace_dir(tmp, model_dir)
+            tmp = None
+    finally:
+        if tmp is not None:
+            shutil.rmtree(tmp, ignore_errors=True)
+    out = {
+        "id": cell.id,
+        "key": cell.key,
+        "kind": cell.kind,
+        "vehicle": cell.vehicle,
+        "seed": cell.seed,
+        "params": {k: v for k, v in p.items() if k not in ("new", "evaluation")},
+        "score": score,
+        "wall_s": time.perf_counter() - t0,
+        "finished": now(),
+        "info": info,
+        "model": str(model_dir) if model_dir.exists() else info.get("model"),
+    }
+    atomic_write_json(root / "cells" / f"{cell.folder}.json", out)
+    return out
+
+
+# --- the grid -----------------------------------------------------------------------------------
+def plan_cells(profile: Profile, seeds: Sequence[int], identification: dict, keys: dict) -> tuple[list, list]:
+    """The ``(train, adapt)`` cells the profile's tables need (``identification`` from the identify stage)."""
+    common = {
+        "new": {
+            "adapt_trajectories": profile.new.adapt_trajectories,
+            "scratch_trajectories": profile.new.scratch_trajectories,
+            "test_trajectories": profile.new.test_trajectories,
+        },
+        "evaluation": {"horizon": profile.horizon, "stride": profile.stride, "min_start": profile.min_start},
+        "upstream": {k: keys[k] for k in ("new", "kb")},
+    }
+    train: dict[str, Cell] = {}
+    adapt: dict[str, Cell] = {}
+    tables = profile.tables
+    pre = {}
+    beyond = tables.get("beyond", ())  # beyond the paper: every few-shot method on each vehicle
+    physical = tables.get("V", ())  # the physical experiment: CAR, its neighbours, From Scratch, kinofleet
+    if "II" in tables or beyond:
+        for method, prof in (("anycar", profile.anycar), ("maml", profile.maml)):
+            c = Cell(f"{method}-pretrain", f"{method}-pretrain", None, profile.kb_seed,
+                     {"profile": prof, "upstream": {"fleet": keys["fleet"]}})  # fmt: skip
+            train[c.id] = c
+            pre[method] = c.key
+    budget = profile.name if profile.name in ("quick", "paper") else "quick"  # kinofleet's: other profiles use quick's
+    if beyond or physical:  # kinofleet's fleet models, from the knowledge base (its fleet and embeddings)
+        steps = methods.get("kinofleet").pretraining.steps(budget)  # in the key: a changed budget re-runs the cell
+        c = Cell("kinofleet-pretrain", "kinofleet-pretrain", None, profile.kb_seed,
+                 {"profile": budget, "steps": steps, "upstream": {"kb": keys["kb"]}})  # fmt: skip
+        train[c.id] = c
+        pre["kinofleet"] = c.key
+    # kinofleet's adaptation recipe (its profile's) is in its cells' key: a changed recipe re-runs them
+    recipe = methods.get("kinofleet").ADAPTATION[budget].to_json()
+
+    def add(cells: dict, c: Cell) -> None:
+        cells.setdefault(c.id, c)
+
+    car = {"steps": profile.adaptation_steps, "batch": profile.adaptation_batch}
+    for s in seeds:
+        for v in tables.get("I", ()):
+            add(train, Cell(f"scratch@{v}#s{s}", "scratch", v, s, {**common, "steps": profile.scratch_steps}))
+            add(adapt, Cell(f"car@{v}#s{s}", "car", v, s, {**common, **car}))
+        for v in tables.get("II", ()):
+            add(adapt, Cell(f"car@{v}#s{s}", "car", v, s, {**common, **car}))
+            for method in ("maml", "anycar"):
+                for label, n in (("3", profile.new.adapt_trajectories), ("400", profile.new.scratch_trajectories)):
+                    params = {**common, "trajectories": n, "pretrain": pre[method]}
+                    add(adapt, Cell(f"{method}-{label}@{v}#s{s}", method, v, s, params))
+        for v in beyond:
+            add(train, Cell(f"scratch@{v}#s{s}", "scratch", v, s, {**common, "steps": profile.scratch_steps}))
+            add(adapt, Cell(f"car@{v}#s{s}", "car", v, s, {**common, **car}))
+            n3 = profile.new.adapt_trajectories
+            for method in ("maml", "anycar"):
+                params = {**common, "trajectories": n3, "pretrain": pre[method]}
+                add(adapt, Cell(f"{method}-3@{v}#s{s}", method, v, s, params))
+            add(adapt, Cell(f"bicycle-3@{v}#s{s}", "bicycle", v, s, {**common, "trajectories": n3}))
+            params = {**common, "trajectories": n3, "pretrain": pre["kinofleet"], "recipe": recipe}
+            add(adapt, Cell(f"kinofleet-3@{v}#s{s}", "kinofleet", v, s, params))
+        for v in physical:
+            add(train, Cell(f"scratch@{v}#s{s}", "scratch", v, s, {**common, "steps": profile.scratch_steps}))
+            add(adapt, Cell(f"car@{v}#s{s}", "car", v, s, {**common, **car}))
+            params = {**common, "trajectories": profile.new.adapt_trajectories, "pretrain": pre["kinofleet"],
+                      "recipe": recipe}  # fmt: skip
+            add(adapt, Cell(f"kinofleet-3@{v}#s{s}", "kinofleet", v, s, params))
+        for v in tables.get("III", ()):
+            add(adapt, Cell(f"car@{v}#s{s}", "car", v, s, {**common, **car}))
+            for w in ABLATIONS:
+                add(adapt, Cell(f"car-wo-{w}@{v}#s{s}", "car", v, s, {**common, **car, "without": w}))
+        for v in tables.get("IV", ()):
+            add(adapt, Cell(f"car@{v}#s{s}", "car", v, s, {**common, **car}))
+            add(adapt, Cell(f"car-unconditional@{v}#s{s}", "car", v, s, {**common, **car, "encoder": "unconditional"}))
+            simple = {
+                **common,
+                **car,
+                "encoder": "simple",
+                "upstream": {**common["upstream"], "kb-simple": keys["kb-simple"]},
+            }
+            add(adapt, Cell(f"car-simple@{v}#s{s}", "car", v, s, simple))
+    for v in dict.fromkeys((*tables.get("I", ()), *beyond, *physical)):  # neighbour models: deterministic, no seed
+        for n in identification[v]["conditional"]["neighbors"]:
+            add(adapt, Cell(f"neighbor-{n['name']}@{v}", "neighbor", v, 0, {**common, "neighbor": n["name"]}))
+    return list(train.values()), list(adapt.values())
+
+
+def cell_seconds(root: Path, cells: Sequence[Cell]) -> float:
+    """Total wall time of the finished cells (each on one worker): the stage's compute, whichever run did it."""
+    return sum(float(read_json_or_empty(root / "cells" / f"{c.folder}.json").get("wall_s", 0.0)) for c in cells)
+
+
+def cell_done(root: Path, c: Cell) -> bool:
+    """``cells/ID.json`` holds a finished record of this cell (same key)."""
+    path = root / "cells" / f"{c.folder}.json"
+    if not path.is_file():
+        return False
+    try:
+        rec = json.loads(path.read_text())
+    except (OSError, json.JSONDecodeError):
+        return False
+    return rec.get("key") == c.key

@@ -1,0 +1,167 @@
+"""The model class of kinofleet's own method: a plain MLP on the extended state, optionally conditioned.
+
+``f_θ(s_t, u_t, c) -> y_t`` with ``s_t = [roll, pitch, yaw_rate, v, v_lat]`` (docs/protocol.md §3),
+``u_t = [steer_cmd, speed_cmd]`` and an optional fixed conditioning vector ``c`` (for a fleet-wide
+model: the mobility latent of the vehicle's trajectories, paper §III-B). Two hidden layers with
+GELU, no BatchNorm and no dropout; the same normalisation-outside-the-network, next-state map and
+H-step rollout loss as :class:`kinofleet.models.kinodynamics.KinodynamicsModel` (docs/protocol.md §6), so
+:mod:`kinofleet.fleet.evaluate` scores it unchanged. Why this class and not the paper's architecture:
+docs/protocol.md §12 (the paper's narrow Tanh branches and BatchNorm/dropout heads cap accuracy;
+``v_lat`` matters for vehicles that drift).
+
+The model keeps the conditioning vector of the vehicle it models as a buffer (``condition``), so
+``rollout(state0, actions)`` needs nothing else; training passes one vector per window instead.
+A checkpoint folder holds ``model.safetensors`` and ``config.json`` (format, version, config,
+normalisation, record), written by :func:`kinofleet.models.kinodynamics.save_model_folder`.
+
+    >>> model = PlainMLP(PlainMLPConfig(cond_dim=3), Normalization.fit(trajs))   # doctest: +SKIP
+    >>> model.set_condition(z); y = model.rollout(state0, actions)                 # doctest: +SKIP
+    >>> model.save("m"); PlainMLP.load("m")                                        # doctest: +SKIP
+"""
+
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass
+from pathlib import Path
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+from torch import Tensor, nn
+
+from kinofleet.data.files import CONFIG_FILE, load_weights, read_model_config, save_model_folder
+from kinofleet.data.transitions import TARGET_NAMES, Normalization, model_io_fields, next_state
+from kinofleet.data.windows import HORIZON
+from kinofleet.errors import KinofleetError
+
+FORMAT = "kinofleet-plain-mlp-model"
+FORMAT_VERSION = 1
+
+
+@dataclass(frozen=True)
+class PlainMLPConfig:
+    """Architecture of :class:`PlainMLP`; stored in every checkpoint."""
+
+    state_dim: int = 5  # 5: extended state with v_lat (4: the paper's)
+    action_dim: int = 2
+    width: int = 128  # both hidden layers
+    cond_dim: int = 0  # length of the conditioning vector (0: none)
+
+    def __post_init__(self) -> None:
+        for name in ("state_dim", "action_dim", "width"):
+            v = getattr(self, name)
+            if isinstance(v, bool) or not isinstance(v, int) or v < 1:
+                raise ValueError(f"{name} must be a positive integer, got {v!r}")
+        if self.state_dim not in (4, 5):
+            raise ValueError(f"state_dim must be 4 (paper state) or 5 (extended), got {self.state_dim!r}")
+        if isinstance(self.cond_dim, bool) or not isinstance(self.cond_dim, int) or self.cond_dim < 0:
+            raise ValueError(f"cond_dim must be a non-negative integer, got {self.cond_dim!r}")
+
+    @property
+    def extended(self) -> bool:
+        return self.state_dim == 5
+
+    def to_json(self) -> dict:
+        return asdict(self)
+
+    @classmethod
+    def from_json(cls, d: dict) -> PlainMLPConfig:
+        return cls(**{k: d[k] for k in cls.__dataclass_fields__ if k in d})
+
+
+class PlainMLP(nn.Module):
+    """Plain MLP kinodynamics model in physical units: network + normalisation + rollout.
+
+    ``forward(state (B, S), action (B, A)) -> target (B, 6)`` uses the stored condition.
+    """
+
+    def __init__(self, config: PlainMLPConfig, normalization: Normalization) -> None:
+        super().__init__()
+        self.config = config
+        self.normalization = normalization
+        n = normalization
+        if len(n.state_mean) != config.state_dim or len(n.action_mean) != config.action_dim:
+            raise ValueError(
+                f"normalisation has {len(n.state_mean)} state / {len(n.action_mean)} action features, "
+                f"the model {config.state_dim} / {config.action_dim}"
+            )
+        w = config.width
+        self.fc1 = nn.Linear(config.state_dim + config.action_dim + config.cond_dim, w)
+        self.fc2 = nn.Linear(w, w)
+        self.out = nn.Linear(w, len(TARGET_NAMES))
+        f32 = lambda x: torch.as_tensor(np.asarray(x), dtype=torch.float32)  # noqa: E731
+        for name in n.__dataclass_fields__:
+            self.register_buffer(name, f32(getattr(n, name)), persistent=False)
+        self.register_buffer("condition", torch.zeros(config.cond_dim))  # (C,), saved with the weights
+        # next_state is affine in the target: in normalised units s_n = y_n @ W + b (as KinodynamicsModel)
+        d = lambda x: torch.as_tensor(np.asarray(x), dtype=torch.float64)  # noqa: E731
+        m0 = next_state(torch.zeros(1, 6, dtype=torch.float64), extended=config.extended)[0]  # (S,)
+        m = next_state(torch.eye(6, dtype=torch.float64), extended=config.extended) - m0  # (6, S)
+        wmat = d(n.target_std)[:, None] * m / d(n.state_std)[None, :]
+        bias = (d(n.target_mean) @ m + m0 - d(n.state_mean)) / d(n.state_std)
+        self.register_buffer("next_state_weight", wmat.float(), persistent=False)  # (6, S)
+        self.register_buffer("next_state_bias", bias.float(), persistent=False)  # (S,)
+
+    def set_condition(self, c) -> None:
+        """Store the conditioning vector (C,) of the vehicle this model is used for."""
+        c = torch.as_tensor(np.asarray(c, dtype=np.float32)).reshape(-1)
+        if c.numel() != self.config.cond_dim:
+            raise KinofleetError(f"conditioning vector has {c.numel()} values, the model takes {self.config.cond_dim}")
+        self.condition.copy_(c)
+
+    def head_parameters(self) -> list[nn.Parameter]:
+        """The output layer's parameters (the part a ``head`` fine-tuning trains)."""
+        return list(self.out.parameters())
+
+    def rollout_normalized(self, s0: Tensor, actions: Tensor, cond: Tensor | None = None) -> Tensor:
+        """s0 (B, S), actions (B, H, A), cond (B, C) or None (the stored one) -> targets (B, H, 6), normalised."""
+        b, h, _ = actions.shape
+        if self.config.cond_dim:
+            c = self.condition.expand(b, -1) if cond is None else cond  # (B, C)
+            # the first layer's conditioning part is the same at every step: one matmul per rollout
+            w_sa = self.fc1.weight[:, : -self.config.cond_dim]
+            bias = F.linear(c, self.fc1.weight[:, -self.config.cond_dim :], self.fc1.bias)  # (B, W)
+        else:
+            w_sa, bias = self.fc1.weight, self.fc1.bias.expand(b, -1)
+        sd = self.config.state_dim
+        act = F.linear(actions, w_sa[:, sd:])  # (B, H, W): the action part of layer 1, all steps at once
+        w_s = w_sa[:, :sd]
+        s, out = s0, []
+        for k in range(h):
+            x = F.gelu(torch.addmm(bias + act[:, k], s, w_s.t()))  # (B, W)
+            y = self.out(F.gelu(self.fc2(x)))  # (B, 6)
+            out.append(y)
+            s = torch.addmm(self.next_state_bias, y, self.next_state_weight)  # (B, S)
+        return torch.stack(out, dim=1)  # (B, H, 6)
+
+    def rollout(self, state0: Tensor, actions: Tensor) -> Tensor:
+        """Physical units: (B, S), (B, H, A) -> (B, H, 6), with the stored condition."""
+        s_n = (state0 - self.state_mean) / self.state_std
+        a_n = (actions - self.action_mean) / self.action_std
+        return self.rollout_normalized(s_n, a_n) * self.target_std + self.target_mean
+
+    def forward(self, state: Tensor, action: Tensor) -> Tensor:
+        return self.rollout(state, action[:, None])[:, 0]
+
+    # -- checkpoints --
+    def save(self, model_dir: str | Path, record: dict | None = None) -> Path:
+        fields = {"model": self.config.to_json(), **model_io_fields(self.config.extended, self.normalization, HORIZON)}
+        return save_model_folder(self, model_dir, FORMAT, FORMAT_VERSION, {**fields, **(record or {})})
+
+    @classmethod
+    def load(cls, model_dir: str | Path) -> PlainMLP:
+        return load_plain_mlp(model_dir)[0]
+
+
+def load_plain_mlp(model_dir: str | Path) -> tuple[PlainMLP, dict]:
+    """``(model in eval mode, config.json contents)`` of a saved :class:`PlainMLP` folder."""
+    meta = read_model_config(
+        model_dir, FORMAT, FORMAT_VERSION, ("model", "normalization", "weights"), "a plain-MLP model"
+    )
+    path = Path(model_dir) / CONFIG_FILE
+    try:
+        model = PlainMLP(PlainMLPConfig.from_json(meta["model"]), Normalization.from_json(meta["normalization"]))
+    except (KeyError, TypeError, ValueError, AttributeError) as e:
+        raise KinofleetError(f"{path}: fields 'model' and 'normalization' are malformed ({e})") from None
+    load_weights(model, model_dir, meta)
+    return model, meta
