@@ -23,7 +23,6 @@ from __future__ import annotations
 import os
 import re
 import shutil
-import tempfile
 from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -31,6 +30,7 @@ from pathlib import Path
 import numpy as np
 
 from kinofleet.data.dataset import FleetDataset
+from kinofleet.data.files import temp_dir_for
 from kinofleet.data.frames import rpy_to_quat
 from kinofleet.data.importers.bag import typestore
 from kinofleet.data.importers.resample import NS, CommandStream, PoseStream, quat_rotate, sample_poses
@@ -129,7 +129,7 @@ def write_bag(
     path.parent.mkdir(parents=True, exist_ok=True)
     ros1 = fmt == "ros1"
     ts = typestore(ros1=ros1)
-    tmpdir = Path(tempfile.mkdtemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent))
+    tmpdir = temp_dir_for(path)
     tmp = tmpdir / path.name
     try:
         if ros1:

@@ -18,6 +18,7 @@ from __future__ import annotations
 import hashlib
 import json
 import os
+import re
 import shutil
 import tempfile
 from collections.abc import Sequence
@@ -35,10 +36,52 @@ WEIGHTS_FILE = "model.safetensors"
 
 
 # --- atomic writes and versioned JSON -------------------------------------------------------------
+# A temporary sibling is named .NAME.PID-XXXXXXXX.tmp: the writer's process id lets the next writer
+# of NAME sweep what a killed one left (its process is gone) without touching a live writer's.
+_TEMP = re.compile(r"^\.(?P<name>.+)\.(?P<pid>\d+)-[^.]*\.tmp$")
+
+
+def _process_alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:  # another user's process
+        return True
+    return True
+
+
+def sweep_temps(path: Path) -> list[Path]:
+    """Remove the hidden temporaries of ``path`` whose writer is gone (what a SIGKILL left); returns them."""
+    try:
+        entries = list(path.parent.iterdir())
+    except OSError:
+        return []
+    swept = []
+    for p in entries:
+        m = _TEMP.match(p.name)
+        if m is None or m["name"] != path.name or int(m["pid"]) == os.getpid() or _process_alive(int(m["pid"])):
+            continue
+        if p.is_dir() and not p.is_symlink():
+            shutil.rmtree(p, ignore_errors=True)
+        else:
+            p.unlink(missing_ok=True)
+        swept.append(p)
+    return swept
+
+
+def temp_dir_for(path: Path) -> Path:
+    """A new empty hidden folder beside ``path``, to fill and rename onto it (stale ones of ``path`` swept first)."""
+    path.parent.mkdir(parents=True, exist_ok=True)
+    sweep_temps(path)
+    return Path(tempfile.mkdtemp(prefix=f".{path.name}.{os.getpid()}-", suffix=".tmp", dir=path.parent))
+
+
 def atomic_write_bytes(path: Path, data: bytes) -> None:
     """Write ``data`` to ``path`` through a temporary file in the same folder and a rename."""
     path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+    sweep_temps(path)
+    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.{os.getpid()}-", suffix=".tmp", dir=path.parent)
     try:
         with os.fdopen(fd, "wb") as f:
             f.write(data)
@@ -85,6 +128,19 @@ def read_json_or_empty(path: str | Path) -> dict:
     except (OSError, ValueError):
         return {}
     return data if isinstance(data, dict) else {}
+
+
+def read_yaml(path: str | Path, what: str = "file"):
+    """The parsed YAML document at ``path``; :class:`KinofleetError` naming the file if unreadable or invalid."""
+    import yaml
+
+    path = Path(path)
+    try:
+        return yaml.safe_load(path.read_text())
+    except OSError as e:
+        raise KinofleetError(f"{path}: cannot read the {what} ({e.strerror})") from None
+    except yaml.YAMLError as e:
+        raise KinofleetError(f"{path}: not valid YAML ({str(e).splitlines()[0]})") from None
 
 
 # --- model folders ---------------------------------------------------------------------------
@@ -137,8 +193,7 @@ def save_model_folder(model: nn.Module, model_dir: str | Path, fmt: str, version
     # Both files go into a temporary sibling folder renamed into place, so that a kill between the
     # two writes leaves no folder of weights without config.json (a re-run would refuse it as not
     # empty); an existing model folder is replaced file by file, weights first.
-    model_dir.parent.mkdir(parents=True, exist_ok=True)
-    tmp = Path(tempfile.mkdtemp(prefix=f".{model_dir.name}.", suffix=".tmp", dir=model_dir.parent))
+    tmp = temp_dir_for(model_dir)
     try:
         atomic_write_bytes(tmp / WEIGHTS_FILE, blob)
         atomic_write_json(tmp / CONFIG_FILE, meta)

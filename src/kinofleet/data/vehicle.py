@@ -19,6 +19,7 @@ from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
 
+from kinofleet.data.files import read_yaml
 from kinofleet.errors import KinofleetError
 
 CONFIG_FIELDS: tuple[str, str, str] = ("alpha_m", "mu_f", "alpha_s")
@@ -199,19 +200,6 @@ NAMED_FLEETS: dict[str, tuple[VehicleSpec, ...]] = {
     "physical-train": PHYSICAL_TRAIN,
     "physical-new": PHYSICAL_NEW,
 }
-
-
-def read_yaml(path: str | Path, what: str = "file"):
-    """The parsed YAML document at ``path``; :class:`KinofleetError` naming the file if unreadable or invalid."""
-    import yaml
-
-    path = Path(path)
-    try:
-        return yaml.safe_load(path.read_text())
-    except OSError as e:
-        raise KinofleetError(f"{path}: cannot read the {what} ({e.strerror})") from None
-    except yaml.YAMLError as e:
-        raise KinofleetError(f"{path}: not valid YAML ({str(e).splitlines()[0]})") from None
 
 
 def load_fleet_file(path: str | Path) -> list[VehicleSpec]:

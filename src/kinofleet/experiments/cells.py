@@ -15,7 +15,6 @@ import hashlib
 import json
 import os
 import shutil
-import tempfile
 import time
 from collections.abc import Sequence
 from dataclasses import dataclass, field
@@ -26,7 +25,7 @@ import torch
 
 from kinofleet import methods
 from kinofleet.data.dataset import FleetDataset
-from kinofleet.data.files import atomic_write_json, read_json_or_empty
+from kinofleet.data.files import atomic_write_json, read_json_or_empty, temp_dir_for
 from kinofleet.experiments.profiles import Profile
 from kinofleet.fleet.knowledge_base import KnowledgeBase
 from kinofleet.methods import CellInputs
@@ -49,8 +48,7 @@ def now() -> str:
 
 def fresh_dir(path: Path) -> Path:
     """A new empty temporary sibling of ``path`` (renamed into place when complete)."""
-    path.parent.mkdir(parents=True, exist_ok=True)
-    return Path(tempfile.mkdtemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent))
+    return temp_dir_for(path)
 
 
 def replace_dir(tmp: Path, path: Path) -> None:

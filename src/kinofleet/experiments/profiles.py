@@ -19,7 +19,7 @@ from pathlib import Path
 from kinofleet.baselines.anycar import PROFILES as anycar_profiles
 from kinofleet.baselines.maml import PROFILES as maml_profiles
 from kinofleet.control.paths import PATHS
-from kinofleet.data.vehicle import read_yaml
+from kinofleet.data.files import read_yaml
 from kinofleet.errors import KinofleetError
 from kinofleet.fleet.encoder_training import PROFILES as encoder_profiles
 

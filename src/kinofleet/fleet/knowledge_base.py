@@ -15,7 +15,6 @@ import hashlib
 import json
 import os
 import shutil
-import tempfile
 from collections.abc import Callable
 from dataclasses import replace
 from datetime import UTC, datetime
@@ -25,7 +24,7 @@ import numpy as np
 
 from kinofleet._version import __version__
 from kinofleet.data.dataset import FleetDataset
-from kinofleet.data.files import atomic_write_bytes, atomic_write_json, read_versioned_json
+from kinofleet.data.files import atomic_write_bytes, atomic_write_json, read_versioned_json, temp_dir_for
 from kinofleet.data.transitions import read_metric_scales
 from kinofleet.errors import KinofleetError
 from kinofleet.fleet.encoder_training import (
@@ -214,8 +213,7 @@ def build_knowledge_base(
     embedder, curves = train_encoder(train, val, cfg, seed=seed, architecture=architecture, progress=progress)
     embedder.training["profile"] = profile
 
-    out_dir.parent.mkdir(parents=True, exist_ok=True)
-    tmp = Path(tempfile.mkdtemp(prefix=f".{out_dir.name}.", suffix=".tmp", dir=out_dir.parent))
+    tmp = temp_dir_for(out_dir)
     try:
         embedder.save(tmp / "encoder")
         atomic_write_json(tmp / "encoder" / "curves.json", {"curves": curves})

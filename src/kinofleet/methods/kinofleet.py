@@ -11,13 +11,13 @@ training fleet (docs/results/lovo-method/results.md).
 from __future__ import annotations
 
 import shutil
-import tempfile
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass
 from pathlib import Path
 
 from kinofleet.adapt.pretrained_mlp import MethodConfig, PretrainConfig, adapt_new_vehicle, pretrain
 from kinofleet.data.dataset import FleetDataset
+from kinofleet.data.files import temp_dir_for
 from kinofleet.errors import KinofleetError
 from kinofleet.fleet import ood
 from kinofleet.fleet.knowledge_base import KnowledgeBase
@@ -68,7 +68,7 @@ def ensure_pretrained(kb: KnowledgeBase, *, seed: int = 0, announce: Callable[[s
     if not folder.is_dir():
         if announce is not None:
             announce(f"pretraining kinofleet's fleet models into {folder} (once per knowledge base)")
-        tmp = Path(tempfile.mkdtemp(prefix=f".{PRETRAINED}.", suffix=".tmp", dir=kb.root))  # one per process
+        tmp = temp_dir_for(folder)  # one per process
         try:
             _pretrain_kb(Path(kb.root), tmp, profile="paper", seed=seed)
             tmp.rename(folder)
