@@ -14,9 +14,12 @@ builds a MuJoCo model fails, naming this file. ``make test`` runs both tiers.
 
 from __future__ import annotations
 
+import fcntl
 import functools
 import math
+import os
 import shutil
+from collections.abc import Callable
 from pathlib import Path
 
 import mujoco
@@ -79,6 +82,37 @@ def pytest_configure(config):
     simulator.map_on = _refused_in_the_fast_tier(simulator.map_on)  # simulate_fleet's dispatch
 
 
+def pytest_sessionstart(session):
+    # one torch thread per test process: `make test` runs two pytest-xdist workers on two cores
+    import torch
+
+    torch.set_num_threads(1)
+
+
+# --- read-only data built once per test run ---------------------------------------------------
+def shared_dir(tmp_path_factory, name: str, build: Callable[[Path], object]) -> Path:
+    """A read-only folder built once per test run, shared by the pytest-xdist workers.
+
+    The first worker to ask builds it under a lock (``build(folder)``) in the run's common temporary
+    folder; the others wait and reuse it. Without xdist it is a plain per-session folder.
+    """
+    base = tmp_path_factory.getbasetemp()
+    if os.environ.get("PYTEST_XDIST_WORKER"):
+        base = base.parent  # the folder every worker's basetemp lives in
+    root = base / f"shared-{name}"
+    with open(base / f"shared-{name}.lock", "w") as lock:
+        fcntl.flock(lock, fcntl.LOCK_EX)
+        try:
+            if not (root / ".built").exists():
+                shutil.rmtree(root, ignore_errors=True)
+                root.mkdir()
+                build(root)
+                (root / ".built").touch()
+        finally:
+            fcntl.flock(lock, fcntl.LOCK_UN)
+    return root
+
+
 # --- simulated fleets (MuJoCo, slow) -------------------------------------------------------------
 def write_fleet(root: Path, specs, n_traj: int, *, seed: int = 0, duration: float = 10.0, workers: int = 1):
     results = simulate_fleet(specs, n_traj, seed=seed, duration=duration, workers=workers)
@@ -95,9 +129,7 @@ def write_fleet(root: Path, specs, n_traj: int, *, seed: int = 0, duration: floa
 @pytest.fixture(scope="session")
 def sim_fleet_dir(tmp_path_factory) -> Path:
     """``small_fleet_dir``'s two vehicles simulated by MuJoCo, 3 trajectories of 10 s (read-only)."""
-    root = tmp_path_factory.mktemp("simfleet") / "fleet"
-    write_fleet(root, SMALL_FLEET, 3)
-    return root
+    return shared_dir(tmp_path_factory, "simfleet", lambda d: write_fleet(d / "fleet", SMALL_FLEET, 3)) / "fleet"
 
 
 @pytest.fixture(scope="session")
@@ -182,9 +214,7 @@ def write_synthetic_fleet(root: Path, specs, n_traj: int, *, seed: int = 0, dura
 @pytest.fixture(scope="session")
 def small_fleet_dir(tmp_path_factory) -> Path:
     """A synthetic two-vehicle dataset, 3 trajectories of 10 s each (read-only: copy it before changing it)."""
-    root = tmp_path_factory.mktemp("fleet") / "fleet"
-    write_synthetic_fleet(root, SMALL_FLEET, 3)
-    return root
+    return shared_dir(tmp_path_factory, "fleet", lambda d: write_synthetic_fleet(d / "fleet", SMALL_FLEET, 3)) / "fleet"
 
 
 @pytest.fixture
@@ -218,10 +248,13 @@ ADAPT_NEW = VehicleSpec.create("mid", [2.0, 0.75, 1.0])
 def adapt_dirs(tmp_path_factory) -> dict[str, Path]:
     """A two-vehicle fleet (8 x 20 s each), a new vehicle between them: 3 adaptation trajectories
     (seed 1) and 4 test trajectories (seed 2) in separate datasets (read-only)."""
-    root = tmp_path_factory.mktemp("adapt")
-    write_fleet(root / "fleet", ADAPT_NEIGHBOURS, 8, seed=0, duration=20.0)
-    write_fleet(root / "new", (ADAPT_NEW,), 3, seed=1, duration=20.0)
-    write_fleet(root / "test", (ADAPT_NEW,), 4, seed=2, duration=20.0)
+
+    def build(root: Path) -> None:
+        write_fleet(root / "fleet", ADAPT_NEIGHBOURS, 8, seed=0, duration=20.0)
+        write_fleet(root / "new", (ADAPT_NEW,), 3, seed=1, duration=20.0)
+        write_fleet(root / "test", (ADAPT_NEW,), 4, seed=2, duration=20.0)
+
+    root = shared_dir(tmp_path_factory, "adapt", build)
     return {"fleet": root / "fleet", "new": root / "new", "test": root / "test"}
 
 

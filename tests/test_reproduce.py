@@ -87,6 +87,26 @@ def test_a_changed_kinofleet_recipe_re_runs_only_kinofleets_cells(monkeypatch):
     assert settings.config == MethodConfig(steps=7, average=0.9) and settings.force
 
 
+def test_the_demos_restriction_plans_only_its_vehicles_cells_and_reuses_a_full_runs():
+    """`kinofleet demo`: Table I and kinofleet's beyond row for one vehicle; the cells (and keys) of a full run."""
+    from kinofleet.experiments import cells
+
+    profile = load_profile("quick")
+    ident = {v: {"conditional": {"neighbors": [{"name": "train3"}]}} for v in profile.new_vehicles}
+    keys = {k: k for k in ("fleet", "new", "kb", "kb-simple")}
+    demo = profile.restricted({"I": ("new1",), "beyond": ("new1",)}, beyond_methods=("kinofleet",))
+    train, adapt = cells.plan_cells(demo, [0], ident, keys)
+    assert {c.id for c in train} == {"kinofleet-pretrain", "scratch@new1#s0"}
+    assert {c.id for c in adapt} == {"car@new1#s0", "kinofleet-3@new1#s0", "neighbor-train3@new1"}
+    full_train, full_adapt = cells.plan_cells(profile, [0], ident, keys)
+    full = {c.id: c.key for c in (*full_train, *full_adapt)}
+    assert all(full[c.id] == c.key for c in (*train, *adapt))  # a demo in a full run's folder runs nothing
+    assert demo.to_json()["beyond_methods"] == ["kinofleet"] and "beyond_methods" not in profile.to_json()
+    assert demo.restricted(demo.tables, seeds=2).beyond_methods == ("kinofleet",)  # kept by a further restriction
+    with pytest.raises(KinofleetError, match="'nope' is not one of kinofleet, car"):
+        profile.restricted(profile.tables, beyond_methods=("nope",))
+
+
 @pytest.mark.parametrize(
     ("edit", "fragment"),
     [
@@ -326,5 +346,12 @@ def test_quick_profile_end_to_end_then_the_demo(tmp_path):
     r = _run("demo", "--out", out)
     assert r.exit_code == 0, r.output
     assert "mobility neighbours" in r.stdout and "From Scratch" in r.stdout
+    # kinofleet's own method beside CAR, the best neighbour and From Scratch, and the closing comparison
+    assert "kinofleet (3 traj.)" in r.stdout and "CAR, the paper's method" in r.stdout and "Best neighbour" in r.stdout
+    assert "kinofleet's own method (the default of `kinofleet adapt`)" in " ".join(r.stdout.split())
+    demo = json.loads((out / "results.json").read_text())
+    assert [row["method"] for row in demo["tables"]["beyond"]][0] == "kinofleet-3"
+    assert demo["tables"]["beyond"][-1]["method"] == "scratch" and set(demo["tables"]) == {"I", "beyond"}
     stages = [line for line in (out / "stages.log").read_text().splitlines() if "T" in line]
     assert any("fleet: cached" in line for line in stages[-8:])
+    assert all("cached" in line for line in stages[-8:] if " train:" in line or " adapt:" in line)

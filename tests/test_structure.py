@@ -1,87 +1,108 @@
-"""The package's import structure: no import cycles (at the top of files or inside functions), and none of the project's modules imported
-inside functions in the modules listed here (issue 12: the dependency graph is visible at the top of each file)."""
+"""The package's import structure, enforced by import-linter (issue 21): the layering of
+docs/architecture.md (the contracts of ``[tool.importlinter]`` in pyproject.toml) and no import cycles.
+
+``lint-imports`` (the import-linter CLI, beside this interpreter) checks every import, at the top of a
+file and inside functions alike, so the CLI may import the library inside its commands (fast
+``--help``, tests/test_cli_start.py) and still be held to the layers. The last tests plant a
+forbidden import in a copy of the package to show the contracts can fail.
+"""
 
 from __future__ import annotations
 
-import ast
+import json
+import os
+import shutil
+import subprocess
+import sys
+import tomllib
 from pathlib import Path
 
 import kinofleet
 
-ROOT = Path(kinofleet.__file__).parent
-# modules whose project imports are all at the top (extend as the other modules are moved over)
-TOP_LEVEL_ONLY = sorted(str(p.relative_to(ROOT)) for p in ROOT.rglob("*.py"))  # every module of the package
+PACKAGE = Path(kinofleet.__file__).parent
+PYPROJECT = PACKAGE.parents[1] / "pyproject.toml"
+LINT_IMPORTS = Path(sys.executable).parent / "lint-imports"
+# No import cycles: between the modules of each package and between sibling packages, at every level.
+# Checked from the project's config when it has an acyclic_siblings contract, else from this one.
+ACYCLIC = {"name": "no import cycles between sibling modules or packages", "type": "acyclic_siblings",
+           "ancestors": ["kinofleet"]}  # fmt: skip
 
 
-def _module_name(path: Path) -> str:
-    parts = list(path.relative_to(ROOT.parent).with_suffix("").parts)
-    return ".".join(parts[:-1] if parts[-1] == "__init__" else parts)
+def _config() -> dict:
+    return tomllib.loads(PYPROJECT.read_text())["tool"]["importlinter"]
 
 
-def _project_imports(node: ast.AST) -> list[str]:
-    """Names of the kinofleet modules an import statement imports (``from kinofleet import x`` -> kinofleet.x if a module)."""
-    if isinstance(node, ast.Import):
-        return [a.name for a in node.names if a.name.startswith("kinofleet")]
-    if isinstance(node, ast.ImportFrom) and node.module and node.module.startswith("kinofleet"):
-        out = [node.module]
-        for a in node.names:
-            sub = f"{node.module}.{a.name}"
-            if (ROOT.parent / sub.replace(".", "/")).with_suffix(".py").is_file() or (
-                ROOT.parent / sub.replace(".", "/") / "__init__.py"
-            ).is_file():
-                out.append(sub)
-        return out
-    return []
+def _write_toml(path: Path, root_package: str, contracts: list[dict]) -> Path:
+    """An import-linter TOML config (strings, numbers, booleans and lists of them: JSON's literals are TOML's)."""
+    lines = ["[tool.importlinter]", f"root_package = {json.dumps(root_package)}"]
+    for c in contracts:
+        lines += ["", "[[tool.importlinter.contracts]]"]
+        lines += [f"{k} = {json.dumps(v, ensure_ascii=False)}" for k, v in c.items()]
+    path.write_text("\n".join(lines) + "\n")
+    return path
 
 
-def _graph() -> dict[str, set[str]]:
-    graph: dict[str, set[str]] = {}
-    for path in ROOT.rglob("*.py"):
-        tree = ast.parse(path.read_text())
-        deps: set[str] = set()
-        for node in ast.walk(tree):  # at the top and inside functions: a cycle either way
-            deps.update(_project_imports(node))
-        name = _module_name(path)
-        graph[name] = {d for d in deps if d not in ("kinofleet", name)}
-    return graph
+def _lint(*args: str, cwd: Path, pythonpath: Path | None = None) -> subprocess.CompletedProcess:
+    assert LINT_IMPORTS.is_file(), f"{LINT_IMPORTS}: missing; install the dev extras (pip install -e '.[dev]')"
+    env = dict(os.environ, COLUMNS="400")  # one contract per line in the report
+    if pythonpath is not None:
+        env["PYTHONPATH"] = str(pythonpath)
+    return subprocess.run([str(LINT_IMPORTS), "--no-logo", "--no-cache", *args], cwd=cwd, env=env,
+                          capture_output=True, text=True, timeout=300)  # fmt: skip
 
 
-def test_no_import_cycles():
-    graph = _graph()
-    state: dict[str, int] = {}
-    stack: list[str] = []
-
-    def visit(m: str) -> None:
-        state[m] = 1
-        stack.append(m)
-        for d in sorted(graph.get(m, ())):
-            if state.get(d) == 1:
-                raise AssertionError("import cycle: " + " -> ".join([*stack[stack.index(d) :], d]))
-            if d not in state:
-                visit(d)
-        stack.pop()
-        state[m] = 2
-
-    for m in sorted(graph):
-        if m not in state:
-            visit(m)
+def _said(p: subprocess.CompletedProcess, name: str, verdict: str) -> bool:
+    """The report names contract ``name`` with ``verdict`` (KEPT or BROKEN), however it wraps lines."""
+    return " ".join(f"{name} {verdict}".split()) in " ".join(p.stdout.split())
 
 
-def test_cycle_detection_sees_a_known_edge():
-    """The graph is built from real imports (a guard against a test that cannot fail)."""
-    graph = _graph()
-    assert "kinofleet.experiments.report" in graph["kinofleet.experiments.reproduce"]
-    assert "kinofleet.methods" in graph["kinofleet.experiments.cells"]
-    assert "kinofleet.experiments.reproduce" not in graph["kinofleet.experiments.report"]
+def _acyclic_contract() -> dict:
+    return next((c for c in _config()["contracts"] if c["type"] == "acyclic_siblings"), ACYCLIC)
 
 
-def test_project_modules_imported_at_the_top():
-    inside = []
-    for rel in TOP_LEVEL_ONLY:
-        tree = ast.parse((ROOT / rel).read_text())
-        for fn in ast.walk(tree):
-            if isinstance(fn, ast.FunctionDef | ast.AsyncFunctionDef):
-                for node in ast.walk(fn):
-                    if _project_imports(node):
-                        inside.append(f"{rel}:{node.lineno}")
-    assert not inside, f"project modules imported inside functions: {inside}"
+def test_the_import_contracts_hold():
+    """``lint-imports`` on the project itself, with its own config (what ``make test`` runs)."""
+    p = _lint(cwd=PYPROJECT.parent)
+    assert p.returncode == 0, p.stdout + p.stderr
+    contracts = _config()["contracts"]
+    assert any(c["type"] == "layers" for c in contracts)
+    for c in contracts:
+        assert _said(p, c["name"], "KEPT"), c["name"]
+
+
+def test_no_import_cycles(tmp_path):
+    c = _acyclic_contract()
+    p = _lint("--config", str(_write_toml(tmp_path / "cycles.toml", "kinofleet", [c])), cwd=PYPROJECT.parent)
+    assert p.returncode == 0 and _said(p, c["name"], "KEPT"), p.stdout + p.stderr
+
+
+def _planted_copy(tmp_path: Path, module: str, line: str) -> Path:
+    """A copy of the package under ``tmp_path/src`` with ``line`` appended to ``module`` (a path in it)."""
+    src = tmp_path / "src"
+    shutil.copytree(PACKAGE, src / "kinofleet", ignore=shutil.ignore_patterns("__pycache__"))
+    target = src / "kinofleet" / module
+    target.write_text(target.read_text() + f"\n{line}  # planted by tests/test_structure.py\n")
+    return src
+
+
+def test_a_forbidden_import_breaks_the_layers(tmp_path):
+    """The simulator importing the CLI: a lower layer importing the top one, and a module importing the CLI."""
+    src = _planted_copy(tmp_path, "sim/simulator.py", "import kinofleet.cli")
+    config = _config()
+    cfg = _write_toml(tmp_path / "contracts.toml", config["root_package"], config["contracts"])
+    p = _lint("--config", str(cfg), cwd=tmp_path, pythonpath=src)
+    assert p.returncode != 0, p.stdout + p.stderr
+    by_type = {c["type"]: c["name"] for c in config["contracts"]}
+    assert _said(p, by_type["layers"], "BROKEN"), p.stdout
+    assert _said(p, "nothing but the CLI's own modules imports the CLI", "BROKEN"), p.stdout
+    assert "kinofleet.sim.simulator -> kinofleet.cli" in p.stdout
+    assert _said(p, "models import no fleet, adaptation, method, experiment or CLI", "KEPT"), p.stdout
+
+
+def test_an_import_cycle_breaks_the_acyclic_contract(tmp_path):
+    """The report importing the reproduce run that imports it: a cycle inside kinofleet.experiments."""
+    src = _planted_copy(tmp_path, "experiments/report.py", "import kinofleet.experiments.reproduce")
+    c = _acyclic_contract()
+    p = _lint("--config", str(_write_toml(tmp_path / "cycles.toml", "kinofleet", [c])), cwd=tmp_path, pythonpath=src)
+    assert p.returncode != 0 and _said(p, c["name"], "BROKEN"), p.stdout + p.stderr
+    assert "in kinofleet.experiments" in p.stdout and ".reproduce -> .report" in p.stdout

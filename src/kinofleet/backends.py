@@ -1,46 +1,22 @@
 """Execution backends: run independent units of work (trajectory chunks, experiment cells) in parallel.
 
-Issue 8. A backend maps a top-level (picklable) function over a sequence of items and returns the
-results **in item order**; the caller (the driver) gathers them and writes every file itself, so a
-dataset or a result table does not depend on the backend, the worker count or the order in which
-units finish. Two kinds:
+A backend maps a top-level (picklable) function over items and returns the results **in item
+order**; the driver writes every file itself, so no output depends on the backend, the worker
+count or the completion order. ``local``: a ``forkserver`` process pool, one torch thread per
+worker (in-process when ``workers == 1``); its workers exit when the driver dies, ``kill -9``
+included. ``ray`` (extra ``kinofleet[ray]``): Ray tasks of one CPU on a cluster at ``address`` or
+a local instance it starts; every node needs the same kinofleet and the paths in the items
+(docs/ray.md). ``progress(i)`` is called as item ``i`` finishes; ``describe(item)`` names a unit.
 
-- ``local``: a ``forkserver`` process pool on this machine (safe when the parent has imported
-  torch), one torch thread per worker; serial and in-process when ``workers == 1``.
-- ``ray``: Ray tasks (one CPU each) on a cluster at ``address``, or on a local Ray instance that
-  the backend starts (``num_cpus = workers``) and shuts down again. Ray is the optional extra
-  ``kinofleet[ray]``. Every node needs the same kinofleet installed (tasks import their function
-  by name; no code is shipped), and a path inside an item must exist on the node that runs it
-  (shared storage on a multi-node cluster).
-
-``progress(i)`` is called in the driver with the index of each item as it finishes (completion
-order); ``describe(item)`` names a unit in errors.
-
-Failures (the same rules for both kinds):
-
-- A unit whose worker process dies (killed, ``os._exit``, out of memory) or that raises an
-  exception is re-run, at most ``retries`` more times; then the run stops with a
-  :class:`BackendError` naming the unit, e.g. ``vehicle train3, trajectories 8-15 failed after 3
-  attempts: its worker process died``. Outstanding units are cancelled and nothing is returned, so
-  a caller that writes only after ``map`` returns never writes a partial result.
-- A :class:`~kinofleet.errors.KinofleetError` raised by a unit (bad input, an unsimulatable
-  configuration) is deterministic: it is re-raised at once, unchanged, without retries.
-- Retries are counted by the driver, not by Ray (its own ``max_retries`` is 0), so both kinds
-  report the same attempt counts. A broken local pool does not say which unit killed it: when
-  several units were running, none is charged and each is re-run alone, so a crash is always
-  attributed to the unit that caused it.
-- ``KeyboardInterrupt`` (or any exception in the driver) cancels outstanding units, terminates
-  the local pool's workers, and shuts Ray down only if this backend started or connected it.
-- A local pool's workers die with the driver (issue 14): each worker watches a pipe whose only
-  writing end the driver holds, and exits when it reads end-of-file, however the driver ended
-  (``kill -9`` included). The forkserver and the resource tracker then exit by themselves: they
-  run only while a driver or a worker holds their pipes.
-
-Fault injection (the test hook): ``faults`` — or, when not given, the environment variable
-``KINOFLEET_FAULTS`` holding a JSON list of ``{"unit": ..., "mode": "exit"|"raise", "runs": N}`` —
-makes the first ``N`` runs of the unit whose description is ``unit`` die (``exit``: the worker
-calls ``os._exit``) or raise (``raise``). The driver decides and sends the decision with the
-task, so the hook needs no shared files and works on any cluster.
+Failures, alike for both kinds: a unit whose worker dies or that raises is re-run at most
+``retries`` more times, then :class:`BackendError` names it (``vehicle train3, trajectories 8-15
+failed after 3 attempts: its worker process died``), outstanding units are cancelled and nothing
+is returned; a :class:`~kinofleet.errors.KinofleetError` is re-raised at once, without retries;
+``KeyboardInterrupt`` cancels outstanding units, ends the pool's workers and shuts Ray down only
+if this backend started or connected it. Test hook: ``faults`` or ``KINOFLEET_FAULTS`` (JSON list
+of ``{"unit": ..., "mode": "exit"|"raise", "runs": N}``) makes the first ``N`` runs of a unit die
+or raise. Why: docs/decisions.md, 'Backends and benchmarks (issue 8)' and 'Workers die with their
+parent (issue 14)'.
 
     >>> with open_backend("local", workers=2) as backend:                          # doctest: +SKIP
     ...     squares = backend.map(square, [1, 2, 3], describe=lambda x: f"item {x}")

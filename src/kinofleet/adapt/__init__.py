@@ -1,3 +1,2 @@
-"""Adapting to a new vehicle: CAR (weighted aggregation, weighted loss, GEM; paper §III-D),
-kinofleet's fleet-pretrained MLP with rehearsal, and the history MLP's training. Imports
-:mod:`kinofleet.fleet` and below; never the baselines, methods, experiments or CLI."""
+"""Adapting to a new vehicle: CAR (paper §III-C, §III-D), kinofleet's fleet-pretrained MLP, the history MLP's training.
+May import ``kinofleet.fleet`` and everything below it; never its siblings ``baselines`` and ``control``, nor anything above."""

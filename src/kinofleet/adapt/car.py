@@ -2,7 +2,7 @@
 
 The knowledge base supplies the encoder, the fleet's latent space and one kinodynamics model per
 training vehicle; the new vehicle supplies a few trajectories (and its configuration, if known).
-:func:`adapt_new_vehicle` is what ``kinofleet adapt`` and ``kinofleet reproduce`` both run:
+:func:`adapt_new_vehicle` is what ``kinofleet adapt --method paper`` and ``kinofleet reproduce`` run:
 
 1. mobility neighbours from the encoder (docs/protocol.md §5) — or, for the w/o-MN ablation, every fleet
    vehicle with uniform weights; a vehicle the out-of-distribution rule (:mod:`kinofleet.fleet.ood`:

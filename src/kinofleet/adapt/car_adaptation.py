@@ -20,8 +20,8 @@ few trajectories ``D_new``, :func:`adapt` trains the new vehicle's kinodynamics 
 
 The model starts from the highest-weight neighbour's model (warm start; keeping its
 normalisation) or from scratch (``warm_start=False``), and trains 2000 steps with Adam from 1e-3
-on a cosine decay (the steps, schedule and batch were chosen by leave-one-vehicle-out on the
-training fleet, docs/decisions.md). Each component can be switched off for the ablations of paper
+on a cosine decay (why these steps, schedule and batch: docs/decisions.md, 'Adaptation (paper
+§III-D, docs/protocol.md §7)'). Each component can be switched off for the ablations of paper
 Table III: MN (every fleet vehicle, uniform weights: :func:`uniform_neighbors`), WD (uniform
 aggregation), WL (unweighted loss ``sum_i L_i / K``), GR (no projection). As in the paper,
 ``D_new`` is not a training target by default: it gives the constraints and, at each refresh,
@@ -41,45 +41,19 @@ import copy
 import math
 import time
 from collections.abc import Callable, Sequence
-from dataclasses import asdict, dataclass
+from dataclasses import dataclass
 
 import numpy as np
 import torch
 from torch import Tensor
 
+from kinofleet.adapt.config import DEFAULT_BATCH, DEFAULT_STEPS, AdaptationConfig  # noqa: F401  (re-exported)
 from kinofleet.adapt.gem import FlatAdam, GradientProjector
 from kinofleet.data.transitions import Normalization, Transitions
-from kinofleet.data.windows import HORIZON, WindowStore
+from kinofleet.data.windows import WindowStore
 from kinofleet.errors import KinofleetError
 from kinofleet.models.kinodynamics import KinodynamicsConfig, KinodynamicsModel, rollout_sample_losses
 from kinofleet.training import Evaluation, FitSettings, Task, cosine_schedule, fit, torch_seed
-
-# Defaults chosen by leave-one-vehicle-out on the training fleet (docs/decisions.md).
-DEFAULT_STEPS = 2000
-DEFAULT_BATCH = 256
-
-
-@dataclass(frozen=True)
-class AdaptationConfig:
-    """Settings of :func:`adapt` (paper §III-D, §IV-C); recorded in the adapted model."""
-
-    steps: int = DEFAULT_STEPS  # gradient steps (paper: 2000)
-    batch_size: int = DEFAULT_BATCH  # windows per step, over all neighbours' mini-batches
-    lr: float = 1e-3  # Adam (paper)
-    horizon: int = HORIZON  # rollout steps of the loss (paper: 16)
-    refresh_every: int = 100  # steps between constraint-gradient refreshes (paper: 100)
-    weighted_aggregation: bool = True  # WD: subset sizes proportional to the weights (else equal)
-    weighted_loss: bool = True  # WL: sum_i w_i L_i (else sum_i L_i / K)
-    gradient_regulation: bool = True  # GR: GEM projection against the new vehicle's gradients
-    warm_start: bool = True  # start from the highest-weight neighbour's model (else from scratch)
-    select_best: bool = True  # keep the parameters with the lowest D_new loss among refresh points
-    lr_schedule: str = "cosine"  # cosine (lr decays to 0 over `steps`) or constant (the paper's)
-    projection: str = "gradient"  # GR projects the gradient (paper, then Adam) or Adam's update
-    new_data_weight: float = 0.0  # beyond the paper: D_new as one more mini-batch, this loss weight
-    patience: int | None = None  # stop after this many refreshes without a better D_new loss
-
-    def to_json(self) -> dict:
-        return asdict(self)
 
 
 @dataclass(frozen=True)

@@ -4,8 +4,8 @@
 constraint losses (Gradient Episodic Memory, Lopez-Paz & Ranzato 2017; the constraints are the
 new vehicle's per-trajectory gradients, :func:`kinofleet.adapt.car_adaptation.constraint_gradients`).
 :class:`FlatAdam` is Adam on one flat parameter vector, so that the projection can act on the
-step Adam takes (``projection="update"``) rather than on the raw gradient (kept hand-written for
-that reason, docs/decisions.md).
+step Adam takes (``projection="update"``) rather than on the raw gradient, which is why it is
+hand-written (docs/decisions.md, 'Adaptation (paper §III-D, docs/protocol.md §7)').
 """
 
 from __future__ import annotations

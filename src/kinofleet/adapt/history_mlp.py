@@ -3,7 +3,7 @@
 From Scratch on one vehicle (or a fleet, conditioned) with the 16-step rollout loss, Adam with
 cosine decay and held-out early stopping; fine-tuning a trained model on a few new trajectories
 with optional rehearsal and a trainable subset of parameters (the model study's entries,
-``benchmarks/model_study.py``).
+``benchmarks/model_study.py``; its results: docs/decisions.md, "kinofleet's method (issue 13)").
 """
 
 from __future__ import annotations

@@ -18,20 +18,11 @@ and their weights (paper §III-C, docs/protocol.md §5) and changes what is adap
    a rehearsal of the neighbours' data, sampled in proportion to their weights (CAR's weighted
    aggregation; each neighbour under its own condition), with the 16-step rollout loss and Adam
    from 1e-3 on a half-cosine decay to 0 over 2400 steps (1200 on the quick profile's small fleet).
-   The decay matters most: at a constant rate the fine-tuned model ends wherever the last noisy
-   steps left it, and seeds differ by up to 3.6x on one vehicle.
 
 Every default of :class:`MethodConfig` was chosen by leave-one-vehicle-out on the training fleet
-(``python -m benchmarks.lovo_method``; docs/results/lovo-method/results.md and, for the schedule
-and step count at the paper profile's size, docs/results/lovo-method/paper-recipes.md), never on a
-new vehicle's test data. On the paper profile's fleet (8 vehicles, 400 trajectories each, 3 seeds)
-the cosine decay over 2400 steps has a mean rollout MSE of 0.046 against 0.067 for the earlier
-constant 1e-3 over 600 steps. On the quick profile's fleet (8 vehicles, 10 trajectories each, one seed) it
-had a mean 5-D rollout MSE of 0.138 and a position error of 0.24 m at 16 steps, against 0.364 /
-0.58 m for the paper's CAR and 0.407 / 0.64 m for the best neighbour's paper model. Training only
-on the new data (``new_share=1``) overfits the 3 trajectories (0.195 at best; from the
-configuration model it never beats its start, 0.165); fine-tuning only the output layer moves too
-little (0.179); the latent-conditioned model is the fallback (0.148 / 0.30 m).
+(``python -m benchmarks.lovo_method``), never on a new vehicle's test data. Why, with the numbers:
+docs/decisions.md, "kinofleet's method (issue 13)", "kinofleet's fine-tuning schedule and step
+count (issue 13)" and "kinofleet's method: figures moved from its docstring (issue 21)".
 
     >>> kb = KnowledgeBase.open("kb"); fleet = FleetDataset.open(kb.fleet_path)    # doctest: +SKIP
     >>> pretrain(fleet, kb, "method-models", seed=0)                                 # doctest: +SKIP

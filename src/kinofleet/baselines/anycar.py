@@ -1,4 +1,4 @@
-"""AnyCar baseline training (paper §VI, docs/protocol.md §9; Xiao et al. 2025): pre-training on the
+"""AnyCar baseline training (paper §V-B, docs/protocol.md §9; Xiao et al. 2025): pre-training on the
 union of the fleet and fine-tuning on a new vehicle with fleet rehearsal, both through
 :func:`kinofleet.training.fit`. The model is :mod:`kinofleet.models.anycar`.
 

@@ -14,9 +14,8 @@ Multi-start: the nominal parameters (with roll and pitch offsets from the data's
 ``starts - 1`` seeded perturbations of them each get ``start_nfev`` evaluations; the best is then
 continued up to ``max_nfev``. The evaluation caps bound the work (and keep a fit deterministic);
 an optional ``time_limit_s`` also stops new starts after half of it and skips the continuation
-after all of it (then the result depends on the machine's speed). With the defaults, a fit of 3
-trajectories of 20 s (568 windows at stride 2) took 96–129 evaluations and 14–18 s of CPU on the
-quick profile's new vehicles (``python -m benchmarks.bicycle_check``).
+after all of it (then the result depends on the machine's speed). Cost of a fit: docs/decisions.md,
+'Bicycle baseline (issue 13)' and 'Baselines: notes moved from their docstrings (issue 21)'.
 
     >>> fit = fit_bicycle(new_trajs[:3], fleet.metric_scales, seed=0)   # doctest: +SKIP
     >>> fit.record["fit_mse_5d"], fit.record["nfev"], fit.record["wall_s"]  # doctest: +SKIP

@@ -1,4 +1,4 @@
-"""MAML baseline (Finn et al. 2017; paper §VI, docs/protocol.md §9): a meta-learned initialisation of the
+"""MAML baseline (Finn et al. 2017; paper §V-B, docs/protocol.md §9): a meta-learned initialisation of the
 kinodynamics model, fine-tuned on a new vehicle's few (3) or many (400) trajectories.
 
 Tasks are training vehicles. One meta-step draws ``meta_batch`` vehicles; for each, a support
@@ -12,12 +12,12 @@ the query rollout loss at the adapted parameters, averaged over tasks, minimised
 this module holds the settings and the meta-training and fine-tuning loops, both run by
 :func:`kinofleet.training.fit`, and the model folders.
 
-BatchNorm (see docs/decisions.md): while meta-learning, the network's BatchNorm layers use the
-statistics of each task's batch and track none (:func:`~kinofleet.baselines.maml_functional.meta_learning_copy`),
-so under ``vmap`` every task is normalised by its own batch and no running statistic is written in place. The saved meta-initialisation is an ordinary ``KinodynamicsModel`` whose
-running statistics are recomputed afterwards on fleet windows (cumulative average, train mode);
-fine-tuning recomputes them on the new vehicle's training windows before its first step and then
-trains as ordinary training does, so every saved model works in eval mode.
+BatchNorm: while meta-learning each task is normalised by its own batch and no running statistic
+is tracked (:func:`~kinofleet.baselines.maml_functional.meta_learning_copy`); the saved
+meta-initialisation is an ordinary ``KinodynamicsModel`` whose running statistics are recomputed on
+fleet windows, and fine-tuning recomputes them on the new vehicle's training windows first, so
+every saved model works in eval mode. Why: docs/decisions.md, 'MAML (docs/protocol.md §9)' and
+'Baselines: notes moved from their docstrings (issue 21)'.
 
     >>> init, record = meta_train(fleet_trajs, seed=0, config=PROFILES["paper"])    # doctest: +SKIP
     >>> model, ft = finetune(init, new_trajs[:3], seed=0, config=PROFILES["paper"])   # doctest: +SKIP

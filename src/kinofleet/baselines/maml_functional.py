@@ -1,4 +1,4 @@
-"""MAML's functional core (Finn et al. 2017; paper §VI, docs/protocol.md §9): pure functions of
+"""MAML's functional core (Finn et al. 2017; paper §V-B, docs/protocol.md §9): pure functions of
 explicit parameters, the task sampler and the BatchNorm recomputation; the meta-training and
 fine-tuning loops that use them are :mod:`kinofleet.baselines.maml`.
 

@@ -11,17 +11,12 @@ from typing import Annotated
 import typer
 from rich.table import Table
 
-from kinofleet.backends import open_backend
 from kinofleet.cli.common import app, console, fmt_config, fmt_range, progress_bar, user_errors
-from kinofleet.data.dataset import FleetDataset, add_vehicles, check_new_names, simulated_vehicles
-from kinofleet.data.exporters import export_vehicle_bag
-from kinofleet.data.importers.bag import BagImportOptions, import_bag
-from kinofleet.data.importers.commands import SteerOptions
-from kinofleet.data.importers.csvlog import CsvImportOptions, import_csv, parse_columns
-from kinofleet.data.importers.resample import ResampleOptions
 from kinofleet.data.vehicle import EMBODIMENTS, VehicleSpec, fleet_specs, parse_vehicle_arg, validate_configuration
 from kinofleet.errors import KinofleetError
-from kinofleet.sim.simulator import check_simulation_args, simulate_fleet
+
+# The library modules that load mujoco, torch or pyarrow are imported inside the commands, so that
+# `kinofleet --help` and every `--help` start at once (tests/test_cli_start.py); data.vehicle is light.
 
 
 def _resolve_fleet(vehicles: list[str], fleets: list[str]):
@@ -59,6 +54,10 @@ def simulate(
     ] = None,
 ) -> None:
     """Simulate vehicles with the exploration driver and write (or append to) a fleet dataset."""
+    from kinofleet.backends import open_backend
+    from kinofleet.data.dataset import add_vehicles, check_new_names, simulated_vehicles
+    from kinofleet.sim.simulator import check_simulation_args, simulate_fleet
+
     with user_errors():
         specs = _resolve_fleet(vehicle, fleet)
         n_workers = check_simulation_args(trajectories, duration, workers)
@@ -101,6 +100,8 @@ def inspect(
     as_json: Annotated[bool, typer.Option("--json", help="Print JSON instead of a table.")] = False,
 ) -> None:
     """Show a fleet dataset: vehicles, configurations, counts, duration and motion ranges."""
+    from kinofleet.data.dataset import FleetDataset
+
     with user_errors():
         ds = FleetDataset.open(dataset)
         summaries = [ds.summary(n) for n in ds.names]
@@ -182,6 +183,8 @@ _STEER_UNIT_HELP = "Steering value's unit: angle (rad, / --max-steer), normalize
 
 def _new_vehicle(out: Path, vehicle: str, config: str | None, embodiment: str) -> VehicleSpec:
     """The imported vehicle's VehicleSpec, its name checked to be new in the dataset ``out``."""
+    from kinofleet.data.dataset import check_new_names
+
     spec = VehicleSpec.create(vehicle, _parse_config(config), embodiment)
     check_new_names(out, [spec.name])
     return spec
@@ -189,6 +192,8 @@ def _new_vehicle(out: Path, vehicle: str, config: str | None, embodiment: str) -
 
 def _import_into(out: Path, run_import) -> None:
     """Run an importer, append its vehicle to ``out`` atomically and print the summary."""
+    from kinofleet.data.dataset import add_vehicles
+
     t0 = time.perf_counter()
     result = run_import()
     ds = add_vehicles(out, [result.vehicle])
@@ -221,6 +226,9 @@ def import_bag_cmd(
     time_source: Annotated[str, typer.Option(help="header (header stamps, else bag time) or bag.")] = "header",
 ) -> None:
     """Import a vehicle from ROS 1 / ROS 2 (sqlite3, MCAP) bags into a fleet dataset."""
+    from kinofleet.data.importers.bag import BagImportOptions, import_bag
+    from kinofleet.data.importers.resample import ResampleOptions
+
     with user_errors():
         spec = _new_vehicle(out, vehicle, config, embodiment)
         options = BagImportOptions(
@@ -255,6 +263,10 @@ def import_csv_cmd(
     max_gap: Annotated[float, typer.Option(help=_GAP_HELP)] = 0.2,
 ) -> None:
     """Import a vehicle from CSV logs into a fleet dataset."""
+    from kinofleet.data.importers.commands import SteerOptions
+    from kinofleet.data.importers.csvlog import CsvImportOptions, import_csv, parse_columns
+    from kinofleet.data.importers.resample import ResampleOptions
+
     with user_errors():
         spec = _new_vehicle(out, vehicle, config, embodiment)
         options = CsvImportOptions(
@@ -279,6 +291,8 @@ def export_bag_cmd(
     max_steer: Annotated[float, typer.Option(help="Steering angle at full lock, rad.")] = 0.45,
 ) -> None:
     """Write a vehicle's trajectories as a ROS bag (Odometry + AckermannDriveStamped)."""
+    from kinofleet.data.exporters import export_vehicle_bag
+
     with user_errors():
         t0 = time.perf_counter()
         s = export_vehicle_bag(

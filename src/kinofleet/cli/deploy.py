@@ -11,14 +11,11 @@ from rich.table import Table
 
 from kinofleet.cli.common import app, console, step_progress, user_errors
 from kinofleet.cli.data import export_app
-from kinofleet.control.drive import DriveConfig, drive, write_drive
-from kinofleet.control.mppi import MPPIConfig
-from kinofleet.control.onnx_export import OnnxPredictor, export_onnx
-from kinofleet.control.paths import PATHS, make_path
+from kinofleet.control.config import PATHS
 from kinofleet.data.vehicle import parse_vehicle_arg
 from kinofleet.errors import KinofleetError
-from kinofleet.models.folders import load_folder
-from kinofleet.models.predictors import model_rate_hz, predictor_for
+
+# The library modules that load torch, mujoco or onnx are imported inside the commands (fast --help).
 
 
 @export_app.command("onnx")
@@ -31,6 +28,8 @@ def export_onnx_cmd(
 ) -> None:
     """Export a model as a single-file ONNX graph (normalisation folded in) and a JSON sidecar; checks
     onnxruntime against PyTorch (within 1e-5) before writing (docs/deployment.md)."""
+    from kinofleet.control.onnx_export import export_onnx
+
     with user_errors():
         t0 = time.perf_counter()
         sc = export_onnx(model_dir, out, seed=seed)
@@ -60,6 +59,13 @@ def drive_cmd(
     out: Annotated[Path | None, typer.Option("--out", help="Folder for tracking.csv, summary.json, path.png.")] = None,
 ) -> None:
     """Drive a simulated vehicle along a path in closed loop with MPPI over the model (docs/deployment.md)."""
+    from kinofleet.control.drive import DriveConfig, drive, write_drive
+    from kinofleet.control.mppi import MPPIConfig
+    from kinofleet.control.onnx_export import OnnxPredictor
+    from kinofleet.control.paths import make_path
+    from kinofleet.models.folders import load_folder
+    from kinofleet.models.predictors import model_rate_hz, predictor_for
+
     with user_errors():
         spec = parse_vehicle_arg(vehicle)
         ref = make_path(path, size=size)

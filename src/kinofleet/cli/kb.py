@@ -11,16 +11,11 @@ import typer
 from rich.markup import escape
 from rich.table import Table
 
-from kinofleet.backends import check_backend
 from kinofleet.cli.common import OOD_RULE_HELP, app, console, err_console, progress_bar, stop, user_errors
-from kinofleet.data.dataset import FleetDataset
 from kinofleet.errors import KinofleetError
-from kinofleet.fleet import ood
-from kinofleet.fleet.encoder_training import PROFILES
-from kinofleet.fleet.knowledge_base import KnowledgeBase, build_knowledge_base
-from kinofleet.fleet.latent_plot import plot_kb_latent
-from kinofleet.fleet.neighbors import identify
-from kinofleet.fleet.vehicle_models import train_fleet_models
+from kinofleet.fleet.config import DEFAULT_RULE, RULES
+
+# The library modules that load torch or pyarrow are imported inside the commands (fast --help).
 
 
 @app.command("build-kb")
@@ -46,6 +41,11 @@ def build_kb(
     address: Annotated[str | None, typer.Option(help="Ray cluster address (with --backend ray).")] = None,
 ) -> None:
     """Train the mobility encoder (and the per-vehicle kinodynamics models) on a fleet into a knowledge base."""
+    from kinofleet.backends import check_backend
+    from kinofleet.fleet.encoder_training import PROFILES
+    from kinofleet.fleet.knowledge_base import build_knowledge_base
+    from kinofleet.fleet.vehicle_models import train_fleet_models
+
     with user_errors():
         if profile not in PROFILES:
             raise KinofleetError(f"--profile {profile!r}: expected one of {', '.join(PROFILES)}")
@@ -107,6 +107,8 @@ def build_kb(
 
 
 def _load_new(new_dir: Path, vehicle: str | None, trajectories: int):
+    from kinofleet.data.dataset import FleetDataset
+
     ds = FleetDataset.open(new_dir)
     entry = ds.resolve_vehicle(vehicle)
     return entry, ds.first_transitions(entry.name, trajectories)
@@ -119,13 +121,18 @@ def neighbors(
     vehicle: Annotated[str | None, typer.Option(help="The new vehicle (default: the dataset's only one).")] = None,
     trajectories: Annotated[int, typer.Option(help="How many of its first trajectories to use.")] = 3,
     unconditional: Annotated[bool, typer.Option("--unconditional", help="Ignore the configuration.")] = False,
-    ood_rule: Annotated[str, typer.Option("--ood-rule", help=OOD_RULE_HELP)] = ood.DEFAULT_RULE,
+    ood_rule: Annotated[str, typer.Option("--ood-rule", help=OOD_RULE_HELP)] = DEFAULT_RULE,
     as_json: Annotated[bool, typer.Option("--json", help="Print JSON (with the verdict's evidence).")] = False,
 ) -> None:
     """Mobility neighbours of a new vehicle, with distances and weights, and the out-of-distribution verdict."""
+    from kinofleet.data.dataset import FleetDataset
+    from kinofleet.fleet import ood
+    from kinofleet.fleet.knowledge_base import KnowledgeBase
+    from kinofleet.fleet.neighbors import identify
+
     with user_errors():
-        if ood_rule not in ood.RULES:
-            raise KinofleetError(f"--ood-rule {ood_rule!r}: expected one of {', '.join(ood.RULES)}")
+        if ood_rule not in RULES:
+            raise KinofleetError(f"--ood-rule {ood_rule!r}: expected one of {', '.join(RULES)}")
         kb = KnowledgeBase.open(kb_dir)
         ds = FleetDataset.open(new_dir)
         entry = ds.resolve_vehicle(vehicle)
@@ -170,6 +177,9 @@ def plot_latent_cmd(
     unconditional: Annotated[bool, typer.Option("--unconditional", help="Plot the unconditional space.")] = False,
 ) -> None:
     """The latent-space figure: fleet embeddings and centroids in two PCs, the new vehicle linked to its neighbours."""
+    from kinofleet.fleet.knowledge_base import KnowledgeBase
+    from kinofleet.fleet.latent_plot import plot_kb_latent
+
     with user_errors():
         kb = KnowledgeBase.open(kb_dir)
         new = None if new_dir is None else _load_new(new_dir, vehicle, trajectories)

@@ -14,8 +14,7 @@ from typing import Annotated
 import typer
 from rich.table import Table
 
-from kinofleet import methods
-from kinofleet.adapt.car_adaptation import DEFAULT_BATCH, DEFAULT_STEPS, AdaptationConfig
+from kinofleet.adapt.config import DEFAULT_BATCH, DEFAULT_STEPS, AdaptationConfig
 from kinofleet.cli.common import (
     OOD_RULE_HELP,
     STATE_HELP,
@@ -28,14 +27,11 @@ from kinofleet.cli.common import (
     step_progress,
     user_errors,
 )
-from kinofleet.data.dataset import FleetDataset
 from kinofleet.errors import KinofleetError
-from kinofleet.fleet import ood
-from kinofleet.fleet.evaluate import evaluate_folder, metric_scales_of
-from kinofleet.fleet.knowledge_base import KnowledgeBase
-from kinofleet.fleet.vehicle_models import TrainConfig
-from kinofleet.methods import NewVehicle, bicycle, car, check_model_out, kinodynamics, kinofleet, pretrained_methods
-from kinofleet.models.folders import load_folder
+from kinofleet.fleet.config import DEFAULT_RULE, RULES, TrainConfig
+
+# The method registry and the library modules (torch, pyarrow) are imported inside the commands, so that
+# `kinofleet --help` and every `--help` start at once (tests/test_cli_start.py); the settings above are light.
 
 
 @app.command()
@@ -48,12 +44,16 @@ def train(
     ] = None,
     steps: Annotated[
         int, typer.Option(help="Maximum gradient steps (validation early stopping may stop sooner).")
-    ] = 3000,
-    batch: Annotated[int, typer.Option(help="Windows of 16 steps per gradient step.")] = 256,
+    ] = TrainConfig.steps,
+    batch: Annotated[int, typer.Option(help="Windows of 16 steps per gradient step.")] = TrainConfig.batch_size,
     state: Annotated[str, typer.Option(help=STATE_HELP)] = "paper",
     seed: Annotated[int, typer.Option(help="Seed of every random draw.", min=0)] = 0,
 ) -> None:
     """Train a kinodynamics model on one vehicle's data (From Scratch baseline, neighbour models)."""
+    from kinofleet import methods
+    from kinofleet.data.dataset import FleetDataset
+    from kinofleet.methods import NewVehicle, check_model_out, kinodynamics
+
     with user_errors():
         extended = parse_state(state)
         positive(steps, "--steps")
@@ -112,6 +112,8 @@ def evaluate(
     as_json: Annotated[bool, typer.Option("--json", help="Print JSON instead of a table.")] = False,
 ) -> None:
     """Score a model on every 16-step window of a vehicle's test trajectories (rollout MSE, docs/protocol.md §8)."""
+    from kinofleet.fleet.evaluate import evaluate_folder
+
     with user_errors():
         res = evaluate_folder(model_dir, test_dir, vehicle=vehicle, scales=scales, min_start=min_start)
         score, name, source, min_start = res.score, res.vehicle, res.metric_scales_source, res.min_start
@@ -151,7 +153,7 @@ def adapt(
     ] = False,
     unconditional: Annotated[bool, typer.Option("--unconditional", help="Ignore the configuration.")] = False,
     force: Annotated[bool, typer.Option("--force", help="Adapt an out-of-distribution vehicle anyway.")] = False,
-    ood_rule: Annotated[str, typer.Option("--ood-rule", help=OOD_RULE_HELP)] = ood.DEFAULT_RULE,
+    ood_rule: Annotated[str, typer.Option("--ood-rule", help=OOD_RULE_HELP)] = DEFAULT_RULE,
     new_weight: Annotated[
         float,
         typer.Option(
@@ -173,11 +175,16 @@ def adapt(
     ] = None,
 ) -> None:
     """Adapt a model to a new vehicle from its few trajectories: kinofleet's method, or the paper's CAR (§III-D)."""
+    from kinofleet import methods
+    from kinofleet.data.dataset import FleetDataset
+    from kinofleet.fleet.knowledge_base import KnowledgeBase
+    from kinofleet.methods import NewVehicle, car, check_model_out
+
     with user_errors():
         if method not in ("kinofleet", "paper"):
             raise KinofleetError(f"--method {method!r}: expected kinofleet or paper")
-        if ood_rule not in ood.RULES:
-            raise KinofleetError(f"--ood-rule {ood_rule!r}: expected one of {', '.join(ood.RULES)}")
+        if ood_rule not in RULES:
+            raise KinofleetError(f"--ood-rule {ood_rule!r}: expected one of {', '.join(RULES)}")
         if method == "kinofleet":
             _adapt_kinofleet(kb_dir, new_dir, out, vehicle=vehicle, trajectories=trajectories, steps=steps,
                              batch=batch, force=force, ood_rule=ood_rule, pretrained=pretrained, seed=seed,
@@ -246,6 +253,11 @@ def _adapt_kinofleet(
     kb_dir, new_dir, out, *, vehicle, trajectories, steps, batch, force, ood_rule, pretrained, seed, paper_only
 ):
     """``adapt --method kinofleet``: the fleet model fine-tuned with rehearsal (kinofleet.methods.kinofleet)."""
+    from kinofleet import methods
+    from kinofleet.data.dataset import FleetDataset
+    from kinofleet.fleet.knowledge_base import KnowledgeBase
+    from kinofleet.methods import NewVehicle, check_model_out, kinofleet
+
     given = [opt for opt, on in paper_only.items() if on]
     if given:
         raise KinofleetError(f"{', '.join(given)}: options of the paper's CAR; add --method paper")
@@ -290,6 +302,9 @@ def baseline(
     seed: Annotated[int, typer.Option(help="Seed of every random draw.", min=0)] = 0,
 ) -> None:
     """Meta-train MAML or pre-train AnyCar on a fleet (paper §VI, docs/protocol.md §9); fine-tune with `finetune`."""
+    from kinofleet import methods
+    from kinofleet.methods import check_model_out, pretrained_methods
+
     with user_errors():
         baselines = pretrained_methods()
         if method not in baselines:
@@ -319,6 +334,11 @@ def finetune(
     seed: Annotated[int, typer.Option(help="Seed of every random draw.", min=0)] = 0,
 ) -> None:
     """Fine-tune a MAML or AnyCar baseline on a new vehicle's first N trajectories (paper §VI)."""
+    from kinofleet import methods
+    from kinofleet.data.dataset import FleetDataset
+    from kinofleet.methods import NewVehicle, check_model_out, pretrained_methods
+    from kinofleet.models.folders import load_folder
+
     with user_errors():
         positive(trajectories, "--trajectories")
         check_model_out(out)
@@ -358,6 +378,11 @@ def fit(
     seed: Annotated[int, typer.Option(help="Seed of every random draw.", min=0)] = 0,
 ) -> None:
     """Fit a physics baseline to a new vehicle's first N trajectories (no fleet; docs/protocol.md §12)."""
+    from kinofleet import methods
+    from kinofleet.data.dataset import FleetDataset
+    from kinofleet.fleet.evaluate import metric_scales_of
+    from kinofleet.methods import NewVehicle, bicycle, check_model_out
+
     with user_errors():
         if method != "bicycle":
             raise KinofleetError(f"fit {method!r}: expected bicycle")

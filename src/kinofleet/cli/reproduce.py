@@ -11,13 +11,14 @@ from rich.table import Table
 from kinofleet._version import __version__
 from kinofleet.cli.common import app, console, err_console, progress_bar, stop, user_errors
 from kinofleet.errors import KinofleetError
-from kinofleet.experiments.profiles import load_profile
-from kinofleet.experiments.report import best_neighbor_comparison, count_reproduced
-from kinofleet.experiments.reproduce import reproduce as run_reproduce
+
+# The experiments (torch, mujoco, pyarrow) are imported inside the commands (fast --help).
 
 
 def _run_reproduce(profile, out: Path, **kwargs):
     """Run :func:`kinofleet.experiments.reproduce.reproduce` with a stage display; returns the run."""
+    from kinofleet.experiments.reproduce import reproduce as run_reproduce
+
     progress = progress_bar()
     tasks: dict[str, object] = {}
 
@@ -64,6 +65,9 @@ def reproduce(
     fresh: Annotated[bool, typer.Option("--fresh", help="Ignore (and delete) the cached stages.")] = False,
 ) -> None:
     """Regenerate the paper's Tables I-IV and figures on our simulator (paper §VI, docs/protocol.md §10)."""
+    from kinofleet.experiments.profiles import load_profile
+    from kinofleet.experiments.report import count_reproduced
+
     with user_errors():
         prof = load_profile(profile)
         wanted = None if tables is None else [t.strip() for t in tables.split(",") if t.strip()]
@@ -89,20 +93,30 @@ def demo(
     vehicle: Annotated[str, typer.Option(help="The new vehicle of the paper to adapt to.")] = "new1",
     workers: Annotated[int | None, typer.Option(help="Worker processes (default: all cores).")] = None,
 ) -> None:
-    """The main job on a built-in default: the quick profile's Table I for one new vehicle, and its latent figure."""
+    """The main job on a built-in default: for one new vehicle of the quick profile, kinofleet's method (the
+    default of `kinofleet adapt`) beside CAR, the best neighbour model and From Scratch, and its latent figure."""
+    from kinofleet.experiments.profiles import load_profile
+    from kinofleet.experiments.report import best_neighbor_comparison, kinofleet_comparison
+
     with user_errors():
         prof = load_profile("quick")
         if vehicle not in prof.tables["I"]:
             raise KinofleetError(f"--vehicle {vehicle!r}: expected one of {', '.join(prof.tables['I'])}")
-        run = _run_reproduce(prof.restricted({"I": (vehicle,)}), out, workers=workers)
+        # Table I (CAR, its neighbours, From Scratch) and, of the beyond table, kinofleet's method only: the
+        # same cells as a full quick run's, so a demo in a full run's folder only re-renders its report
+        demo_prof = prof.restricted({"I": (vehicle,), "beyond": (vehicle,)}, beyond_methods=("kinofleet",))
+        run = _run_reproduce(demo_prof, out, workers=workers)
         res = run.results
         cmp = best_neighbor_comparison(res["tables"]["I"])
+        mine = kinofleet_comparison(res["tables"]["beyond"])
         table = Table(title=f"{vehicle}: rollout MSE on its held-out test trajectories (lower is better)")
         for col in ("model", "latent distance", "rollout MSE ± std", "position error at 16 steps"):
             table.add_column(col)
-        for r in res["tables"]["I"]:
-            dist = "-" if r["distance"] is None else f"{r['distance']:.4f}"
-            table.add_row(r["label"], dist, f"{r['mse']:.3f} ± {r['mse_std']:.3f}", f"{r['pos_err_m']:.3f} m")
+        for key in ("kinofleet", "car", "best_neighbor", "scratch"):
+            if (r := mine[key]) is not None:
+                dist = "-" if r["distance"] is None else f"{r['distance']:.4f}"
+                table.add_row(r["label"], dist, f"{r['mse']:.3f} ± {r['mse_std']:.3f}", f"{r['pos_err_m']:.3f} m")
+        table.caption = "kinofleet: the default of `kinofleet adapt`; CAR: `kinofleet adapt --method paper`"
         console.print(table)
         ident = res["identification"][vehicle]["conditional"]
         p = res["profile"]
@@ -119,14 +133,36 @@ def demo(
             )
         else:
             verdict = "no neighbour model to compare with"
+        n3, n_many = p["new"]["adapt_trajectories"], p["new"]["scratch_trajectories"]
+        refs = {"car": "CAR's", "best_neighbor": "its best neighbour's model",
+                "scratch": f"From Scratch on {n_many} trajectories"}  # fmt: skip
+        versus = [_versus(mine["change"][k], name, mine[k]["mse"]) for k, name in refs.items() if k in mine["change"]]
+        ours = (
+            f"kinofleet's own method (the default of `kinofleet adapt`), from the same {n3} trajectories, has a rollout "
+            f"error of {mine['kinofleet']['mse']:.3f}: {_joined(versus)}."
+            if mine["kinofleet"] is not None
+            else "kinofleet's own method did not run."
+        )
         console.print(
             f"Simulated the paper's 8 training vehicles ({p['fleet']['trajectories']} trajectories of "
             f"{p['fleet']['duration_s']:.0f} s each) and the new vehicle {vehicle}, trained the mobility encoder "
-            f"and one kinodynamics model per training vehicle (quick budget), and from {p['new']['adapt_trajectories']} "
-            f"trajectories (one minute) of {vehicle} found its mobility neighbours: {found}. {verdict} "
-            f"(From Scratch on {p['new']['scratch_trajectories']} trajectories: {cmp['scratch']['mse']:.3f}). "
+            f"and one kinodynamics model per training vehicle (quick budget), and from {n3} "
+            f"trajectories (one minute) of {vehicle} found its mobility neighbours: {found}. {verdict}. {ours} "
             f"Results: [bold]{run.results_md}[/]; latent-space figure: [bold]{run.root / 'figures' / f'latent-{vehicle}.png'}[/]."
         )
+
+
+def _versus(change: float, name: str, mse: float) -> str:
+    """``21 % lower than CAR's (0.089)``: a relative change of the rollout error, in words."""
+    if abs(change) < 0.005:
+        return f"on par with {name} ({mse:.3f})"
+    return f"{100 * abs(change):.0f} % {'lower' if change > 0 else 'higher'} than {name} ({mse:.3f})"
+
+
+def _joined(parts: list[str]) -> str:
+    if not parts:
+        return "nothing to compare with"
+    return parts[0] if len(parts) == 1 else ", ".join(parts[:-1]) + " and " + parts[-1]
 
 
 @app.command()

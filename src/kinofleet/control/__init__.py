@@ -1,3 +1,2 @@
-"""Driving with any model: reference paths, MPPI path tracking, the closed loop in the simulator
-and ONNX export. Works on any :class:`~kinofleet.models.predictors.Predictor`; imports no method,
-adaptation or experiment."""
+"""Driving with any model (a :class:`~kinofleet.models.predictors.Predictor`): paths, MPPI, the closed loop, ONNX export.
+May import ``kinofleet.models``, ``.sim``, ``.data``, ``.training``, ``.backends``, ``.errors``, ``._version``; never ``fleet`` or above."""

@@ -9,12 +9,11 @@ lifts them to world poses ``x, y, yaw`` from the current pose
 the first action of the cost-weighted mean sequence; the nominal sequence then shifts one step.
 
 The sampling, the exponential weighting (temperature ``lambda_``), the noise cost and the
-receding horizon are ``pytorch_mppi.MPPI``'s. Its rollout calls a one-step ``dynamics(state,
-action)`` per step; here the whole sampled sequence is predicted at once by the model's own
-rollout — the same call the evaluator scores (docs/protocol.md §8), faster for every model, and
-the only form AnyCar has (it predicts a window from a fixed history in one pass) — so the
-per-step dynamics holds the pose and the cost of the sequence enters as MPPI's terminal cost,
-which it calls with every sampled action sequence (docs/decisions.md).
+receding horizon are ``pytorch_mppi.MPPI``'s. The whole sampled sequence is predicted at once by
+the model's own rollout (the call the evaluator scores, docs/protocol.md §8): MPPI's per-step
+dynamics holds the pose and the sequence's cost enters as its terminal cost, which it calls with
+every sampled action sequence. Why: docs/decisions.md, 'Closed loop: ONNX export, MPPI, `drive`
+(issue 16)'.
 
 Random draws: MPPI samples with torch's global generator; the controller runs it on its own
 generator state, seeded by ``MPPIConfig.seed``, and leaves the caller's untouched.

@@ -26,9 +26,8 @@ import numpy as np
 import torch
 from torch import Tensor
 
+from kinofleet.control.config import PATHS  # the names live there (re-exported)
 from kinofleet.errors import KinofleetError
-
-PATHS: tuple[str, ...] = ("figure8", "oval", "slalom")
 
 
 @dataclass(frozen=True)

@@ -1,2 +1,2 @@
-"""Data: the row schema, frames, vehicle specs, transitions and windows, the fleet dataset, model
-folders, and the log importers and exporters. Imports only :mod:`kinofleet.errors` (no learning code)."""
+"""Data: row schema, frames, vehicle specs, transitions, windows, the fleet dataset, model-folder files, log import/export.
+May import only ``kinofleet.backends``, ``.errors``, ``._version``: no training or other learning code (pyproject.toml ``[tool.importlinter]``)."""

@@ -1,4 +1,4 @@
-"""Export a fleet dataset's vehicle as a ROS bag (``kinofleet export bag``, issue 7).
+"""Export a fleet dataset's vehicle as a ROS bag (``kinofleet export bag``, docs/import.md).
 
 Writes each trajectory as ``nav_msgs/Odometry`` poses and ``ackermann_msgs/AckermannDriveStamped``
 commands at ``rate_hz`` (default 100 Hz, a mocap-like rate), so users can try the import path and

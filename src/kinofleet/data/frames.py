@@ -1,11 +1,12 @@
-"""Rotations and frames.
+"""Rotations and frames: roll/pitch/yaw, quaternions and the gravity-aligned body frame (paper §IV-A).
 
 Orientation is logged as roll, pitch, yaw in the intrinsic z-y'-x'' convention (yaw about the
 world z axis, then pitch, then roll), i.e. ``R = Rz(yaw) · Ry(pitch) · Rx(roll)`` — the ROS
 ``tf`` RPY convention and scipy's intrinsic ``"ZYX"`` Euler sequence. Quaternions are
 ``(w, x, y, z)`` as in MuJoCo. The *gravity-aligned body frame* at step t (docs/protocol.md §3) is
 the frame at the vehicle's position rotated by its yaw only; the planar rotations into and out of
-it stay hand-written (two multiply-adds per vector on the transition hot path, docs/decisions.md).
+it stay hand-written (two multiply-adds per vector on the transition hot path; docs/decisions.md,
+'Kept libraries and test tiers (issue 12)').
 
     >>> import numpy as np
     >>> rpy = np.array([[0.1, -0.2, 3.0]])

@@ -9,6 +9,8 @@ from __future__ import annotations
 
 RATE_HZ = 20.0  # logging rate of every fleet dataset
 DT = 1.0 / RATE_HZ
+# H: steps of a training/scoring window, the rollout of the loss (paper: T_pred = 16; kinofleet.data.windows)
+HORIZON = 16
 
 INDEX_COLUMNS: tuple[str, ...] = ("traj", "step")
 POSE_COLUMNS: tuple[str, ...] = ("x", "y", "z", "roll", "pitch", "yaw")

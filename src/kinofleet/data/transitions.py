@@ -1,4 +1,4 @@
-"""Transitions: states, actions, body-frame targets and H-step windows (paper §V-A, docs/protocol.md §3, §8).
+"""Transitions: states, actions, body-frame targets and H-step windows (paper §IV-A, docs/protocol.md §3, §8).
 
 For a trajectory of logged poses ``p_t = (x, y, z, roll, pitch, yaw)`` and commands ``u_t``:
 

@@ -1,4 +1,4 @@
-"""Vehicles and physical configurations (paper §V-A, docs/protocol.md §1).
+"""Vehicles and physical configurations (paper §IV-A, docs/protocol.md §1).
 
 A vehicle is data: a name, an embodiment and a configuration ``c = [alpha_m, mu_f, alpha_s]``
 (chassis-mass scale, tire friction coefficient, suspension spring-stiffness scale). The MJCF
@@ -24,7 +24,7 @@ from kinofleet.errors import KinofleetError
 
 CONFIG_FIELDS: tuple[str, str, str] = ("alpha_m", "mu_f", "alpha_s")
 
-# Nominal ranges of the paper (§V-A); also the encoder's min-max normalisation ranges (docs/protocol.md §1).
+# Nominal ranges of the paper (§IV-A); also the encoder's min-max normalisation ranges (docs/protocol.md §1).
 CONFIG_RANGES: dict[str, tuple[float, float]] = {
     "alpha_m": (0.5, 4.0),
     "mu_f": (0.6, 0.9),
@@ -185,7 +185,7 @@ def draw_paper_train(seed: int = PAPER_TRAIN_SEED, n: int = 8) -> list[tuple[flo
     return out
 
 
-# The paper's physical fleet (§VI-D) in simulation (docs/protocol.md §11): embodiments at the
+# The paper's physical fleet (§V-D) in simulation (docs/protocol.md §11): embodiments at the
 # nominal configuration, recorded as unknown.
 PHYSICAL_TRAIN: tuple[VehicleSpec, ...] = (
     VehicleSpec("four-wheeled", None, "four_wheel"),

@@ -17,10 +17,9 @@ import numpy as np
 import torch
 from torch import Tensor
 
+from kinofleet.data.schema import HORIZON  # H: steps of a window (defined with the schema: no torch to read it)
 from kinofleet.data.transitions import Normalization, Transitions
 from kinofleet.errors import KinofleetError
-
-HORIZON = 16  # H: steps of a window, the rollout of the loss (paper: T_pred = 16)
 
 
 @dataclass(frozen=True)

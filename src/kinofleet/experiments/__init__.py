@@ -1,2 +1,2 @@
-"""``kinofleet reproduce``: profiles (YAML), the cell grid, cached stages, the report, figures and
-the closed-loop stage. Imports everything below it except the CLI."""
+"""``kinofleet reproduce`` (paper §V): profiles (YAML), the cell grid, cached stages, report, figures, the closed loop.
+May import ``kinofleet.methods`` and everything below it; never ``kinofleet.api`` or ``kinofleet.cli``."""

@@ -1,4 +1,4 @@
-"""The cells of ``kinofleet reproduce``: one method on one new vehicle with one seed (paper §VI, docs/protocol.md §10).
+"""The cells of ``kinofleet reproduce``: one method on one new vehicle with one seed (paper §V, docs/protocol.md §10).
 
 :func:`plan_cells` lays out the grid the profile's tables need; :func:`run_cell` runs one cell in
 a worker through the method registry (:mod:`kinofleet.methods`): a ``<method>-pretrain`` cell
@@ -26,7 +26,7 @@ import torch
 from kinofleet import methods
 from kinofleet.data.dataset import FleetDataset
 from kinofleet.data.files import atomic_write_json, read_json_or_empty, temp_dir_for
-from kinofleet.experiments.profiles import Profile
+from kinofleet.experiments.profiles import FEW_SHOT_METHODS, Profile
 from kinofleet.fleet.knowledge_base import KnowledgeBase
 from kinofleet.methods import CellInputs
 from kinofleet.methods.base import without_curve
@@ -172,15 +172,17 @@ def plan_cells(profile: Profile, seeds: Sequence[int], identification: dict, key
     tables = profile.tables
     pre = {}
     beyond = tables.get("beyond", ())  # beyond the paper: every few-shot method on each vehicle
+    # the few-shot methods the beyond table runs (a restricted profile's, e.g. the demo's kinofleet only)
+    few = set(profile.beyond_methods or FEW_SHOT_METHODS) if beyond else set()
     physical = tables.get("V", ())  # the physical experiment: CAR, its neighbours, From Scratch, kinofleet
-    if "II" in tables or beyond:
-        for method, prof in (("anycar", profile.anycar), ("maml", profile.maml)):
+    for method, prof in (("anycar", profile.anycar), ("maml", profile.maml)):
+        if "II" in tables or method in few:
             c = Cell(f"{method}-pretrain", f"{method}-pretrain", None, profile.kb_seed,
                      {"profile": prof, "upstream": {"fleet": keys["fleet"]}})  # fmt: skip
             train[c.id] = c
             pre[method] = c.key
     budget = profile.name if profile.name in ("quick", "paper") else "quick"  # kinofleet's: other profiles use quick's
-    if beyond or physical:  # kinofleet's fleet models, from the knowledge base (its fleet and embeddings)
+    if "kinofleet" in few or physical:  # kinofleet's fleet models, from the knowledge base (its fleet and embeddings)
         steps = methods.get("kinofleet").pretraining.steps(budget)  # in the key: a changed budget re-runs the cell
         c = Cell("kinofleet-pretrain", "kinofleet-pretrain", None, profile.kb_seed,
                  {"profile": budget, "steps": steps, "upstream": {"kb": keys["kb"]}})  # fmt: skip
@@ -203,16 +205,20 @@ def plan_cells(profile: Profile, seeds: Sequence[int], identification: dict, key
                 for label, n in (("3", profile.new.adapt_trajectories), ("400", profile.new.scratch_trajectories)):
                     params = {**common, "trajectories": n, "pretrain": pre[method]}
                     add(adapt, Cell(f"{method}-{label}@{v}#s{s}", method, v, s, params))
-        for v in beyond:
+        for v in beyond:  # its references (From Scratch; the neighbours below) and the methods in `few`
             add(train, Cell(f"scratch@{v}#s{s}", "scratch", v, s, {**common, "steps": profile.scratch_steps}))
-            add(adapt, Cell(f"car@{v}#s{s}", "car", v, s, {**common, **car}))
+            if "car" in few:
+                add(adapt, Cell(f"car@{v}#s{s}", "car", v, s, {**common, **car}))
             n3 = profile.new.adapt_trajectories
             for method in ("maml", "anycar"):
-                params = {**common, "trajectories": n3, "pretrain": pre[method]}
-                add(adapt, Cell(f"{method}-3@{v}#s{s}", method, v, s, params))
-            add(adapt, Cell(f"bicycle-3@{v}#s{s}", "bicycle", v, s, {**common, "trajectories": n3}))
-            params = {**common, "trajectories": n3, "pretrain": pre["kinofleet"], "recipe": recipe}
-            add(adapt, Cell(f"kinofleet-3@{v}#s{s}", "kinofleet", v, s, params))
+                if method in few:
+                    params = {**common, "trajectories": n3, "pretrain": pre[method]}
+                    add(adapt, Cell(f"{method}-3@{v}#s{s}", method, v, s, params))
+            if "bicycle" in few:
+                add(adapt, Cell(f"bicycle-3@{v}#s{s}", "bicycle", v, s, {**common, "trajectories": n3}))
+            if "kinofleet" in few:
+                params = {**common, "trajectories": n3, "pretrain": pre["kinofleet"], "recipe": recipe}
+                add(adapt, Cell(f"kinofleet-3@{v}#s{s}", "kinofleet", v, s, params))
         for v in physical:
             add(train, Cell(f"scratch@{v}#s{s}", "scratch", v, s, {**common, "steps": profile.scratch_steps}))
             add(adapt, Cell(f"car@{v}#s{s}", "car", v, s, {**common, **car}))

@@ -1,11 +1,11 @@
-"""Figures of a reproduce run (paper §VI): latent spaces, rollout overlays, the Table III bar chart.
+"""Figures of a reproduce run (paper §V): latent spaces, rollout overlays, the Table III bar chart.
 
 - ``latent-VEHICLE.png``: the paper's latent-space figure (:mod:`kinofleet.fleet.latent_plot`) with the
   new vehicle and its mobility neighbours;
 - ``rollouts-VEHICLE.png``: predicted against true paths over the horizon for CAR, the best
   neighbour and From Scratch on the same test windows (seed 0's models);
-- ``table3-ablations.png``: Table III as bars relative to CAR, ours beside the paper's (the paper's
-  own figures are not distributed with it, so its numbers stand in for them).
+- ``table3-ablations.png``: Table III as bars relative to CAR, ours beside the paper's numbers
+  (why numbers: docs/decisions.md, 'Reproducing the paper (issue 6)').
 
 Paths are chained from body-frame targets exactly as the metric's horizon position is
 (:func:`window_paths`). Every figure is written to a temporary file and renamed.

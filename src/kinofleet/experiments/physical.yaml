@@ -1,4 +1,4 @@
-# The physical profile: the paper's physical experiment (§VI-D, Table V and its latent-space figure)
+# The physical profile: the paper's physical experiment (§V-D, Table V and its latent-space figure)
 # rebuilt in simulation, docs/protocol.md §11. Three training embodiments (four-wheeled, rear-right
 # wheel removed, tracked) with 750 s of driving each, and the new heavy-payload vehicle with 45 s
 # of adaptation data; every configuration is unknown, so the encoder runs unconditionally. From

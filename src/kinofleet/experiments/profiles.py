@@ -27,6 +27,8 @@ HERE = Path(__file__).parent
 PROFILE_NAMES = ("quick", "paper", "physical")
 # beyond: the few-shot comparison beyond the paper; V: the physical experiment (docs/protocol.md §11)
 TABLES = ("I", "II", "III", "IV", "V", "beyond")
+# the few-shot methods of the beyond table, best tool first (each from the new vehicle's few trajectories)
+FEW_SHOT_METHODS = ("kinofleet", "car", "anycar", "maml", "bicycle")
 
 
 @dataclass(frozen=True)
@@ -84,10 +86,17 @@ class Profile:
     min_start: int  # windows need this many transitions before them (AnyCar's history)
     tables: dict[str, tuple[str, ...]]  # table -> new vehicles it covers
     closed_loop: ClosedLoopSettings | None = None  # the closed-loop section, if the profile has one
+    # the few-shot methods the beyond table runs (of FEW_SHOT_METHODS; None: all); From Scratch and the
+    # best neighbour, its references, always run. Set by restricted() (the demo: kinofleet's only)
+    beyond_methods: tuple[str, ...] | None = None
 
     def to_json(self) -> dict:
         d = asdict(self)
         d["tables"] = {k: list(v) for k, v in self.tables.items()}
+        if self.beyond_methods is None:
+            del d["beyond_methods"]  # a full profile's results.json: unchanged
+        else:
+            d["beyond_methods"] = list(self.beyond_methods)
         if self.closed_loop is None:
             del d["closed_loop"]
         else:
@@ -95,14 +104,27 @@ class Profile:
                                 "paths": list(self.closed_loop.paths)}  # fmt: skip
         return d
 
-    def restricted(self, tables: dict[str, tuple[str, ...]], seeds: int | None = None) -> Profile:
-        """The same profile covering only ``tables`` (e.g. the demo's Table I for one vehicle); the
-        closed-loop section keeps the vehicles those tables still cover (none: no section)."""
+    def restricted(
+        self,
+        tables: dict[str, tuple[str, ...]],
+        seeds: int | None = None,
+        beyond_methods: tuple[str, ...] | None = None,
+    ) -> Profile:
+        """The same profile covering only ``tables`` (e.g. the demo's Tables I and beyond for one vehicle),
+        and with ``beyond_methods``, only those few-shot methods of the beyond table (the demo: kinofleet);
+        the closed-loop section keeps the vehicles those tables still cover (none: no section)."""
         cl = self.closed_loop
         if cl is not None:
             kept = tuple(v for v in cl.vehicles if any(v in vs for vs in tables.values()))
             cl = replace(cl, vehicles=kept) if kept else None
-        return replace(self, tables=dict(tables), seeds=self.seeds if seeds is None else seeds, closed_loop=cl)
+        if beyond_methods is not None:
+            if bad := [m for m in beyond_methods if m not in FEW_SHOT_METHODS]:
+                raise KinofleetError(f"beyond methods: {bad[0]!r} is not one of {', '.join(FEW_SHOT_METHODS)}")
+            beyond_methods = tuple(beyond_methods)
+        return replace(
+            self, tables=dict(tables), seeds=self.seeds if seeds is None else seeds, closed_loop=cl,
+            beyond_methods=self.beyond_methods if beyond_methods is None else beyond_methods,
+        )  # fmt: skip
 
     @property
     def new_vehicles(self) -> tuple[str, ...]:

@@ -1,7 +1,7 @@
 # The quick profile: the paper's experiments (docs/protocol.md §10) scaled down to finish in a few minutes on
 # 2 CPU cores. Same fleets, same methods, same tables; fewer trajectories and training steps, so
-# the numbers are noisier than the paper profile's. `kinofleet demo` runs it restricted to Table I
-# for one new vehicle.
+# the numbers are noisier than the paper profile's. `kinofleet demo` runs it restricted to one new
+# vehicle: Table I (CAR, its neighbours, From Scratch) and kinofleet's row of the beyond table.
 name: quick
 description: paper experiments scaled down to a few minutes on 2 cores
 seeds: 1                       # seeds of the cells (method x vehicle x seed); --seeds overrides

@@ -318,6 +318,28 @@ def best_neighbor_comparison(rows: list[dict]) -> dict:
     return {"car": by["car"], "scratch": by["scratch"], "best_neighbor": best, "change": change}
 
 
+def kinofleet_comparison(rows: list[dict]) -> dict:
+    """kinofleet's method against CAR, the best neighbour and From Scratch in beyond rows of one vehicle
+    (what ``kinofleet demo`` reports).
+
+    ``{"kinofleet", "car", "best_neighbor", "scratch"}`` rows (None where absent) and ``change``: per
+    reference present, 1 - kinofleet's MSE / the reference's (positive: kinofleet's is lower; empty
+    without a kinofleet row).
+    """
+    by = {r["method"]: r for r in rows}
+    nbrs = [r for m, r in by.items() if m.startswith("neighbor-")]
+    out = {
+        "kinofleet": by.get("kinofleet-3"),
+        "car": by.get("car"),
+        "best_neighbor": min(nbrs, key=lambda r: r["mse"]) if nbrs else None,
+        "scratch": by.get("scratch"),
+    }
+    mine = out["kinofleet"]
+    refs = ("car", "best_neighbor", "scratch")
+    out["change"] = {} if mine is None else {k: 1 - mine["mse"] / out[k]["mse"] for k in refs if out[k] is not None}
+    return out
+
+
 def count_reproduced(claims: list[dict]) -> tuple[int, int]:
     """``(reproduced, testable)`` claim counts."""
     testable = [c for c in claims if c["reproduced"] is not None]

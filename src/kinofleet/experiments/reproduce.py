@@ -1,4 +1,4 @@
-"""``kinofleet reproduce``: the paper's Tables I-IV and figures, regenerated on our simulator (paper §VI, docs/protocol.md §10).
+"""``kinofleet reproduce``: the paper's Tables I-IV and figures, regenerated on our simulator (paper §V, docs/protocol.md §10).
 
 A run is a chain of **stages**, each caching its artefacts in the results folder under a key made
 from everything it depends on (its settings and the keys of the stages before it):

@@ -1,3 +1,2 @@
-"""The fleet's knowledge: encoder training, the mobility latent space and neighbours, the
-knowledge base, the out-of-distribution verdict, the per-vehicle models and scoring a model folder.
-Imports :mod:`kinofleet.models` and below."""
+"""The fleet's knowledge: encoder training, latent space and neighbours, knowledge base, OOD verdict, per-vehicle models, scoring.
+May import ``kinofleet.models``, ``.sim``, ``.data``, ``.training``, ``.backends``, ``.errors``, ``._version``; nothing above."""

@@ -6,10 +6,10 @@ the unconditional path (null embedding) and the conditional path (configuration,
 null embedding with probability 0.1) — go through the encoder in **one** batched call, and the
 loss is ``L_u + L_c``, each a triplet margin loss (margin 4.0, Euclidean).
 
-Validation **separation** (docs/protocol.md §4 asks to define it): the mean silhouette coefficient, with
-cosine distance (the distance neighbour identification uses), of held-out trajectory embeddings
-grouped by vehicle; averaged over the conditional and unconditional paths (the simple encoder has
-only the latter). It lies in [-1, 1]; 1 means every held-out trajectory is far nearer its own
+Validation **separation** (docs/protocol.md §4 asks to define it; docs/decisions.md, 'Mobility
+representation (issue 3)'): the mean silhouette coefficient, with cosine distance (the distance
+neighbour identification uses), of held-out trajectory embeddings grouped by vehicle; averaged
+over the conditional and unconditional paths (the simple encoder has only the latter). It lies in [-1, 1]; 1 means every held-out trajectory is far nearer its own
 vehicle's trajectories than any other's. Training stops early when it has not improved for
 ``patience`` evaluations, and the best weights are kept.
 

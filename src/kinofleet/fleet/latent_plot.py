@@ -1,4 +1,4 @@
-"""The paper's latent-space figure (Fig. 3 / §VI): fleet trajectory embeddings and centroids in the
+"""The paper's latent-space figure (Fig. 3, paper §V-D): fleet trajectory embeddings and centroids in the
 first two principal components, a new vehicle highlighted and linked to its mobility neighbours.
 
     >>> plot_latent(kb, "latent.png", new_z=z_new, result=result, new_name="new1")   # doctest: +SKIP

@@ -3,11 +3,9 @@
 1. A centroid per training vehicle: the mean of its trajectories' embeddings.
 2. PCA fitted on all training trajectory embeddings, keeping the fewest components that explain
    at least 90 % of the variance; centroids are projected onto those components. The PCA is
-   *uncentred* (an SVD of the raw embeddings, so "variance" is the second moment about zero):
-   cosine distance is a statement about directions from the latent origin, and re-centring on the
-   fleet mean would spread any fleet's centroids around the new origin, push the inter-centroid
-   distances towards their maximum and make ``mean + 2·std`` admit every vehicle — nothing could
-   ever be out of distribution (docs/decisions.md).
+   *uncentred* (an SVD of the raw embeddings, so "variance" is the second moment about zero; why:
+   docs/decisions.md, 'Mobility representation (issue 3)' and 'Fleet modules: notes moved from
+   their docstrings (issue 21)').
 3. The pairwise cosine distances ``d_ij`` (i < j) between training centroids give the adaptive
    threshold ``eps = mean(d) + 2·std(d)`` (population std).
 4. The new vehicle's centroid (from its few trajectories) is compared with every training

@@ -1,12 +1,11 @@
 """The out-of-distribution verdict: may the fleet be trusted for a new vehicle? (paper §III-C,
-docs/protocol.md §5; the calibrated rule is beyond the paper, docs/decisions.md).
+docs/protocol.md §5; the calibrated rule is beyond the paper).
 
 Two rules, each giving a :class:`Verdict` (rule, statistic, threshold, verdict, evidence):
 
 - ``paper`` — the paper's latent test: out of distribution when no training centroid lies within
   ``eps = mean + 2·std`` of the inter-centroid cosine distances (:mod:`kinofleet.fleet.neighbors`).
-  Statistic: the cosine distance to the nearest centroid. On our fleets ``eps`` lands at or above
-  2.0 (the largest cosine distance there is), so it never fires.
+  Statistic: the cosine distance to the nearest centroid.
 - ``calibrated`` (the default) — two tests, each calibrated on the training fleet by
   leave-one-vehicle-out (each training vehicle ``j`` in turn plays the new vehicle against the
   rest) with the threshold ``MARGIN ×`` the largest value any training vehicle reaches; the
@@ -24,7 +23,9 @@ Two rules, each giving a :class:`Verdict` (rule, statistic, threshold, verdict, 
      encoder's range for it (``CONFIG_RANGES``), the largest over parameters (0 inside the range).
 
 The calibration needs the fleet dataset once; it is cached beside the knowledge base
-(``KB_DIR/ood.json``, with the fleet fingerprint, written atomically).
+(``KB_DIR/ood.json``, with the fleet fingerprint, written atomically). Why two rules, why this
+default and its margin: docs/decisions.md, 'Out of distribution (issue 14)' and 'Fleet modules:
+notes moved from their docstrings (issue 21)'.
 
     >>> v = calibrated_verdict(kb, lambda extended: new.first_transitions("new2", 3, extended))  # doctest: +SKIP
     >>> v.out_of_distribution, v.statistic, v.threshold                                          # doctest: +SKIP
@@ -46,12 +47,11 @@ from kinofleet.data.files import atomic_write_json
 from kinofleet.data.transitions import Transitions, make_windows
 from kinofleet.data.vehicle import CONFIG_FIELDS, CONFIG_RANGES
 from kinofleet.errors import KinofleetError
+from kinofleet.fleet.config import DEFAULT_RULE, RULES  # noqa: F401  (re-exported)
 from kinofleet.fleet.neighbors import NeighborResult
 from kinofleet.models.kinodynamics import load_model
 from kinofleet.models.scoring import FIVE_DIMS, rollout_predictions
 
-RULES: tuple[str, ...] = ("calibrated", "paper")
-DEFAULT_RULE = "calibrated"
 MARGIN = 1.5  # threshold = MARGIN x the worst leave-one-vehicle-out value (docs/decisions.md: measured)
 MIN_CONFIG_EXCESS = 0.05  # floor of the configuration threshold (5 % of a parameter's range)
 GROUP = 3  # trajectories per leave-one-out group: the few trajectories `adapt` uses by default

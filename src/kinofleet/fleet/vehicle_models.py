@@ -13,7 +13,7 @@ from __future__ import annotations
 
 import time
 from collections.abc import Callable, Sequence
-from dataclasses import asdict, dataclass
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
@@ -22,27 +22,11 @@ import torch
 from kinofleet.backends import map_on
 from kinofleet.data.dataset import FleetDataset
 from kinofleet.data.transitions import TARGET_NAMES, Normalization, Transitions
-from kinofleet.data.windows import HORIZON, WindowStore, evenly_spaced, split_trajectories
+from kinofleet.data.windows import WindowStore, evenly_spaced, split_trajectories
 from kinofleet.errors import KinofleetError
+from kinofleet.fleet.config import TrainConfig  # the settings live there (re-exported)
 from kinofleet.models.kinodynamics import KinodynamicsConfig, KinodynamicsModel, evaluate_loss, rollout_sample_losses
 from kinofleet.training import Evaluation, FitSettings, Task, fit, torch_seed, torch_threads, vehicle_seed
-
-
-@dataclass(frozen=True)
-class TrainConfig:
-    """Settings of :func:`train_model` (docs/protocol.md §6); recorded in the checkpoint."""
-
-    steps: int = 3000  # maximum gradient steps (docs/protocol.md §6 prototype: 3000 at batch 256)
-    batch_size: int = 256  # windows per step
-    lr: float = 1e-3  # Adam (paper §IV-C)
-    horizon: int = HORIZON  # rollout steps of the loss (paper: T_pred = 16)
-    eval_every: int = 100  # steps between validation evaluations
-    patience: int = 10  # evaluations without improvement before stopping early
-    val_fraction: float = 0.1  # share of trajectories held out for validation (at least one)
-    val_windows: int = 4096  # at most this many validation windows (evenly spaced, for speed)
-
-    def to_json(self) -> dict:
-        return asdict(self)
 
 
 @dataclass(frozen=True)
@@ -223,7 +207,7 @@ def train_fleet_models(
     out_dir = Path(out_dir)
     tasks = [(str(fleet.root), name, str(out_dir / name), seed, config, extended) for name in fleet.names]
     records = map_on(
-        backend, _train_vehicle_unit, tasks, workers=workers, address=address, preload=["kinofleet.fleet_models"],
+        backend, _train_vehicle_unit, tasks, workers=workers, address=address, preload=["kinofleet.fleet.vehicle_models"],
         describe=lambda t: f"vehicle {t[1]} (model training)", progress=(lambda _i: progress(1)) if progress else None,
     )  # fmt: skip
     return dict(zip(fleet.names, records))

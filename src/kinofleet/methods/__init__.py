@@ -1,4 +1,5 @@
 """The method registry: every way kinofleet gets a model of a new vehicle, behind one protocol.
+May import ``kinofleet.adapt``, ``.baselines``, ``.control`` and everything below them; never ``experiments``, ``api`` or ``cli``.
 
 A method is one module of this package with three attributes and two functions
 (:class:`~kinofleet.methods.base.Method`): ``name``, ``formats`` (the ``config.json`` formats its

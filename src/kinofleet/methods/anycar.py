@@ -1,4 +1,4 @@
-"""AnyCar baseline: a history-conditioned Transformer pre-trained on the fleet, fine-tuned with rehearsal (paper §VI).
+"""AnyCar baseline: a history-conditioned Transformer pre-trained on the fleet, fine-tuned with rehearsal (paper §V-B).
 
 The work is :mod:`kinofleet.baselines.anycar`; this module fits it to the method protocol. Its
 models need ``history`` transitions before a window, so they are scored from there on.

@@ -2,9 +2,8 @@
 
 The practitioner's physics baseline (docs/protocol.md §12): no fleet, no learning, a handful of
 physical parameters identified by least squares on the 16-step rollout error in the metric's own
-standardised units (:mod:`kinofleet.baselines.bicycle_fit`). It is fitted on the extended state by
-default: lateral velocity is one of the model's states, so it starts each window from the logged
-``v_lat`` instead of guessing it (docs/decisions.md, "Bicycle baseline").
+standardised units (:mod:`kinofleet.baselines.bicycle_fit`), on the extended state by default (each
+window starts from the logged ``v_lat``). Why: docs/decisions.md, 'Bicycle baseline (issue 13)'.
 """
 
 from __future__ import annotations

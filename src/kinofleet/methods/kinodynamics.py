@@ -1,4 +1,4 @@
-"""From Scratch: the paper's kinodynamics MLP trained on the vehicle's own trajectories (paper §IV-C, §VI).
+"""From Scratch: the paper's kinodynamics MLP trained on the vehicle's own trajectories (paper §IV-C, §V-A).
 
 Also the loader of every kinodynamics-model folder (neighbour models of a knowledge base, CAR and
 MAML folders hold the same model format).

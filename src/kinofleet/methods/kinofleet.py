@@ -5,7 +5,7 @@ known, else the mobility latent of its trajectories), pretrained once per knowle
 vehicle it starts from the fleet model with the new vehicle's condition and fine-tunes on the few
 new trajectories, rehearsing CAR's mobility neighbours' data in proportion to their weights
 (:mod:`kinofleet.adapt.pretrained_mlp`). Every default was chosen by leave-one-vehicle-out on the
-training fleet (docs/results/lovo-method/results.md).
+training fleet (docs/results/lovo-method/results.md); why: docs/decisions.md, "kinofleet's method (issue 13)".
 """
 
 from __future__ import annotations

@@ -1,4 +1,4 @@
-"""MAML baseline: first-order meta-training on the fleet, then fine-tuning on the new vehicle (paper §VI).
+"""MAML baseline: first-order meta-training on the fleet, then fine-tuning on the new vehicle (paper §V-B).
 
 The work is :mod:`kinofleet.baselines.maml`; this module fits it to the method protocol.
 """

@@ -1,4 +1,2 @@
-"""Every model class (the paper's MLP, the plain and history MLPs, the mobility encoder, AnyCar's
-transformer, the bicycle), the predictor interface, the metric and loading any model folder.
-Imports :mod:`kinofleet.data` and :mod:`kinofleet.training`; never the fleet, adaptation, methods,
-experiments or CLI."""
+"""Every model class (paper MLP, plain and history MLPs, encoder, AnyCar, bicycle), predictors, the metric, folder loading.
+May import only ``kinofleet.data``, ``.training``, ``.backends``, ``.errors``, ``._version``; never ``sim`` or anything above."""

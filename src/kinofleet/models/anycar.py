@@ -1,4 +1,4 @@
-"""AnyCar: a universal history-conditioned dynamics Transformer (paper §VI, docs/protocol.md §9; Xiao et al. 2025).
+"""AnyCar: a universal history-conditioned dynamics Transformer (paper §V-B, docs/protocol.md §9; Xiao et al. 2025).
 
 One model for the whole fleet, with no vehicle identity: what the vehicle is must be read from
 the last K steps of its own driving. A window whose targets are ``y_t .. y_{t+H-1}`` is predicted
@@ -16,16 +16,14 @@ u_{t+H-1}``, all H targets in one pass (no autoregressive rollout):
 - **decoder**: 2 pre-LayerNorm blocks of causal self-attention over the queries, cross-attention
   to the history tokens and an MLP (256, GELU), 4 heads, dropout 0.1; a final LayerNorm and a
   linear layer give the H normalised targets. Dropout acts on the residual branches, not on the
-  attention weights: attention dropout forces PyTorch's slow unfused attention path on CPU (measured
-  ~30 % of a training step for bernoulli masks alone).
+  attention weights.
 
-Speed on one CPU core: the history tokens are a linear function of the inputs (embedding plus
-position, no normalisation or dropout before the cross-attention), so the key/value projections
-of both blocks are folded into the embeddings — one ``(K, S+6+A) @ (S+6+A, 2·L·2D)`` matmul per
-window builds every key and value of every block, already interleaved, instead of embedding 2K
-tokens to width D and projecting them twice. :meth:`AnyCarNet.forward_reference` computes the
-same net the plain way (the reference the tests compare to). Attention runs through
-``scaled_dot_product_attention`` (``is_causal`` for the queries), batch first, one thread.
+The key/value projections of both blocks are folded into the history embeddings (the tokens are
+linear in the inputs): one ``(K, S+6+A) @ (S+6+A, 2·L·2D)`` matmul per window builds every key and
+value, already interleaved; :meth:`AnyCarNet.forward_reference` computes the same net the plain
+way (the tests compare the two). Attention runs through ``scaled_dot_product_attention``
+(``is_causal`` for the queries), batch first, one thread. Why (dropout, folding): docs/decisions.md,
+'AnyCar (docs/protocol.md §9)' and 'Model modules: notes moved from their docstrings (issue 21)'.
 
 Pre-training and fine-tuning are :mod:`kinofleet.baselines.anycar`.
 

@@ -19,23 +19,16 @@ semi-implicit Euler steps of
 
 with ``a_x, a_y`` the body accelerations the tyres produce. The pose change over the step
 (``dx, dy, dyaw`` in the yaw frame at t) is integrated with the velocities; ``dz`` is predicted
-as 0 (flat ground: per-step ``dz`` is suspension noise with zero mean that a planar model has no
-state for). Roll and pitch use the first-order fit rather than zero or the held value: both follow
-the lateral and longitudinal acceleration, and on the quick profile's new vehicles the fit gives
-per-dimension MSEs of 0.03–0.10 (roll) and 0.06–0.22 (pitch) against 0.15–1.17 and 0.73–1.39 with
-roll and pitch held (``python -m benchmarks.bicycle_check``). The fitted parameters are
-effective values of this simple model (several end on a bound), not the vehicle's geometry.
+as 0 (flat ground). A lateral tyre force is also limited to what stops that axle's lateral sliding
+within one substep (``|F_y,i| ≤ |v_lat,i| / (h (1 + l_i²/i_z))``). The fitted parameters are
+effective values of this simple model, not the vehicle's geometry.
 
-A lateral tyre force is also limited to what stops that axle's lateral sliding within one
-substep (``|F_y,i| ≤ |v_lat,i| / (h (1 + l_i²/i_z))``), so that the explicit integration cannot
-overshoot at low speed, where the slip dynamics are faster than an affordable substep (the
-simulated light vehicles spin, and their forward speed passes through zero).
-
-**Lateral velocity through a rollout.** The model keeps its own ``vy`` from step to step (it
-never re-reads it from its predicted targets). It starts from the extended state's ``v_lat``
-when the window has one (docs/protocol.md §3); the paper state has none, so the model starts from
-``vy = k_vy · r`` with ``k_vy`` a fitted parameter (a rear axle that does not slide gives
-``k_vy = l_r``; a drifting vehicle fits a negative value). Steering starts at ``k_δ·steer_cmd``.
+The model keeps its own ``vy`` through a rollout (never re-read from its predicted targets),
+starting from the extended state's ``v_lat`` when the window has one (docs/protocol.md §3), else
+from ``vy = k_vy · r`` with ``k_vy`` fitted (``l_r`` for a rear axle that does not slide; negative
+for a drifting vehicle). Steering starts at ``k_δ·steer_cmd``. Why (first-order roll and pitch,
+the force cap, the ``v_lat`` start): docs/decisions.md, 'Bicycle baseline (issue 13)' and
+'Baselines: notes moved from their docstrings (issue 21)'.
 
     >>> fit = fit_bicycle(new_trajs[:3], fleet.metric_scales, seed=0)        # doctest: +SKIP
     >>> fit.model.save("models/bicycle-new1", record=fit.record)              # doctest: +SKIP

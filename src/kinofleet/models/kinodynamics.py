@@ -20,10 +20,10 @@ and training record, and :meth:`KinodynamicsModel.load` rebuilds the model from 
     >>> model = KinodynamicsModel.load("models/train1")                   # doctest: +SKIP
     >>> y = model.rollout(state0, actions)  # (B, S), (B, H, 2) -> (B, H, 6), physical units
 
-Speed (docs/protocol.md §7: one rollout step is dominated by per-operation overhead): the two heads are
-evaluated as one block-diagonal network — the same maths in a third of the kernel launches — the
-action branch runs once over all H steps, the next-state map is a single ``addmm`` and training
-gathers windows from flat preloaded tensors (:class:`kinofleet.data.windows.WindowStore`).
+The two heads run as one block-diagonal network, the action branch once over all H steps, the
+next-state map as one ``addmm``; training gathers windows from flat preloaded tensors
+(:class:`kinofleet.data.windows.WindowStore`). Why: docs/decisions.md, 'Kinodynamics model (paper
+§IV-C, docs/protocol.md §6)' and 'Model modules: notes moved from their docstrings (issue 21)'.
 """
 
 from __future__ import annotations

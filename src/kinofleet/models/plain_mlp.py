@@ -6,13 +6,13 @@ model: the mobility latent of the vehicle's trajectories, paper §III-B). Two hi
 GELU, no BatchNorm and no dropout; the same normalisation-outside-the-network, next-state map and
 H-step rollout loss as :class:`kinofleet.models.kinodynamics.KinodynamicsModel` (docs/protocol.md §6), so
 :mod:`kinofleet.fleet.evaluate` scores it unchanged. Why this class and not the paper's architecture:
-docs/protocol.md §12 (the paper's narrow Tanh branches and BatchNorm/dropout heads cap accuracy;
-``v_lat`` matters for vehicles that drift).
+docs/protocol.md §12 and docs/decisions.md, 'Two plain-MLP model classes (issue 13)' and 'Model
+modules: notes moved from their docstrings (issue 21)'.
 
 The model keeps the conditioning vector of the vehicle it models as a buffer (``condition``), so
 ``rollout(state0, actions)`` needs nothing else; training passes one vector per window instead.
 A checkpoint folder holds ``model.safetensors`` and ``config.json`` (format, version, config,
-normalisation, record), written by :func:`kinofleet.models.kinodynamics.save_model_folder`.
+normalisation, record), written by :func:`kinofleet.data.files.save_model_folder`.
 
     >>> model = PlainMLP(PlainMLPConfig(cond_dim=3), Normalization.fit(trajs))   # doctest: +SKIP
     >>> model.set_condition(z); y = model.rollout(state0, actions)                 # doctest: +SKIP

@@ -13,7 +13,7 @@ compared with the true ones in units standardised by fixed fleet-wide scales (do
 - **horizon position error**: the distance in metres between the predicted and the true position
   after H steps (body-frame steps chained through the predicted and true yaw changes).
 
-Models are composed, not inherited (STYLE): anything callable as ``model(state (B, S), action (B,
+Models are composed, not inherited: anything callable as ``model(state (B, S), action (B,
 A)) -> target (B, 6)`` on torch tensors in physical units works — a :class:`KinodynamicsModel`, a
 baseline, an analytic model. A model with a ``rollout(state0, actions)`` method (B, S), (B, H, A)
 -> (B, H, 6) is rolled out by that method (same maths, faster); a model that predicts whole

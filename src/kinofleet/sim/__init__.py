@@ -1,2 +1,2 @@
-"""The MuJoCo fleet simulator: vehicle spec -> MJCF / MjSpec, embodiments, the exploration driver
-and seeded collection. Imports :mod:`kinofleet.data` and :mod:`kinofleet.backends` (no learning code)."""
+"""The MuJoCo fleet simulator: vehicle spec -> MJCF / MjSpec, embodiments, the exploration driver, seeded collection.
+May import only ``kinofleet.data``, ``.backends``, ``.errors``, ``._version``: no learning code (pyproject.toml ``[tool.importlinter]``)."""

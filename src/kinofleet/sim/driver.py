@@ -1,4 +1,4 @@
-"""The paper's sinusoidal exploration driver and the speed controller (paper §V-A, docs/protocol.md §2).
+"""The paper's sinusoidal exploration driver and the speed controller (paper §IV-A, docs/protocol.md §2).
 
 Steering ``u_steer(t) = sin(2π f_s t + φ_s)`` with ``f_s ~ U(0.1, 0.5)`` Hz; speed
 ``u_speed(t) = v_c + A sin(2π f_v t + φ_v)`` with ``f_v ~ U(0.1, 2.5)`` Hz, where ``v_c`` and ``A``

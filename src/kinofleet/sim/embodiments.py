@@ -1,6 +1,6 @@
 """Embodiments: the simulated vehicle's body plans, as ``mujoco.MjSpec`` edits (docs/protocol.md §11).
 
-The paper's physical experiment (§VI-D) runs a fleet of Four-Wheeled, Rear-Right-Wheel-Removed and
+The paper's physical experiment (§V-D) runs a fleet of Four-Wheeled, Rear-Right-Wheel-Removed and
 Four-Tracked Verti-4-Wheelers and a new Heavy-Payload vehicle. Each embodiment here starts from
 the nominal four-wheel model of :mod:`kinofleet.sim.mjcf` (same chassis, springs, tires, motors and
 the same configuration parameters) and edits its spec:

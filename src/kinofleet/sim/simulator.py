@@ -1,6 +1,6 @@
 """MuJoCo fleet simulator: drives vehicles with the exploration driver and logs trajectories.
 
-Paper §V-A, docs/protocol.md §2. One trajectory: the vehicle is placed at rest with its springs at static
+Paper §IV-A, docs/protocol.md §2. One trajectory: the vehicle is placed at rest with its springs at static
 compression, settles for ``settle_s`` with zero commands, then drives a run-up of ``runup_s``
 with the trajectory's own exploration commands (so logging starts in motion, not from rest), then
 ``duration`` seconds are logged at 20 Hz. A trajectory in which the vehicle rolls over (tilt

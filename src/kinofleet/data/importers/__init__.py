@@ -1,4 +1,5 @@
-"""Importers of real vehicle logs (ROS 1 / ROS 2 bags, CSV) into fleet datasets (docs/protocol.md §3, issue 7).
+"""Importers of real vehicle logs (ROS 1 / ROS 2 bags, CSV) into fleet datasets (docs/protocol.md §3, docs/import.md).
+May import the rest of ``kinofleet.data`` and ``kinofleet.backends``, ``.errors``, ``._version``; no learning code.
 
 A real log is two streams — poses (with optional velocities) and commands — at whatever rates
 the robot recorded them. Every importer reads its format into the same two containers,

@@ -1,4 +1,4 @@
-"""Import ROS 1 ``.bag``, ROS 2 sqlite3 and MCAP bags into a fleet dataset (docs/protocol.md §3, issue 7).
+"""Import ROS 1 ``.bag``, ROS 2 sqlite3 and MCAP bags into a fleet dataset (docs/protocol.md §3, docs/import.md).
 
 Reads one pose topic and one command topic with ``rosbags`` (no ROS install), checks them, puts
 them on the 20 Hz grid (:mod:`kinofleet.data.importers.resample`) and returns the vehicle to append

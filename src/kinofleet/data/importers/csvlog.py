@@ -1,4 +1,4 @@
-"""Import CSV logs into a fleet dataset (docs/protocol.md §3, issue 7).
+"""Import CSV logs into a fleet dataset (docs/protocol.md §3, docs/import.md).
 
 One CSV file is one log: a header row, then one row per sample. The default column set
 (rename any of them with ``columns={"t": "time", ...}``, ``--columns t=time,...`` on the CLI):

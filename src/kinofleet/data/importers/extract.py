@@ -1,14 +1,14 @@
 """Bulk extraction of numeric fields from serialised ROS messages (the speed path of bag import).
 
-Deserialising every message into Python objects costs about 10 µs for an Odometry. An importer
-needs a dozen numbers from each, and within one topic nearly every message has the same layout
-(the only variable-length parts are strings such as ``frame_id``). :class:`FieldReader`
-therefore walks the type definition once on the first message to find the byte offset of every
-wanted field, and for each later message only checks that the layout is the same — the CDR
+An importer needs a dozen numbers from each message, and within one topic nearly every message
+has the same layout (the only variable-length parts are strings such as ``frame_id``).
+:class:`FieldReader` therefore walks the type definition once on the first message to find the
+byte offset of every wanted field, and for each later message only checks that the layout is the same — the CDR
 encapsulation header and every string length before the wanted fields match the first
 message's — before keeping the bytes. Kept messages are decoded in blocks with numpy views.
 A message whose layout differs is deserialised with ``rosbags`` instead, so the result is always
-what ``rosbags`` would give; only the speed differs.
+what ``rosbags`` would give; only the speed differs (why: docs/decisions.md, 'Importing real logs
+(issue 7)', "Reading speed", and 'Data modules: notes moved from their docstrings (issue 21)').
 
 Offsets follow the two wire formats: ROS 1 (packed little-endian, ``uint32`` length before every
 string) and CDR as used by ROS 2 (4-byte encapsulation header; every primitive

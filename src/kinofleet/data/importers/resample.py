@@ -1,4 +1,4 @@
-"""Resampling of real pose and command streams to fleet-dataset rows (docs/protocol.md §3, issue 7).
+"""Resampling of real pose and command streams to fleet-dataset rows (docs/protocol.md §3, docs/import.md).
 
 Real logs arrive at their own rates (mocap at 100-360 Hz, odometry at 30-100 Hz, commands at
 10-50 Hz) with jitter and gaps. :func:`resample` puts them on the dataset's 20 Hz grid:
