@@ -20,9 +20,10 @@ install: $(STAMP)
 demo: $(STAMP)
 	$(VENV)/bin/kinofleet demo --out demo-out
 
+# -n auto: one pytest-xdist worker per core; worksteal keeps both cores busy to the end
 test: $(STAMP)
 	$(VENV)/bin/ruff check src tests benchmarks
-	$(VENV)/bin/python -m pytest -q
+	$(VENV)/bin/python -m pytest -q -n auto --dist worksteal
 
 lint: $(STAMP)
 	$(VENV)/bin/ruff check src tests benchmarks

@@ -89,6 +89,33 @@ def pytest_sessionstart(session):
     torch.set_num_threads(1)
 
 
+# --- smaller named budgets for reproduce runs in tests ---------------------------------------
+def small_kinofleet_budget(monkeypatch, *, steps: int = 60, adapt_steps: int = 20) -> None:
+    """kinofleet's pretraining and adaptation on a test budget for reproduce runs in this process.
+
+    A profile other than ``paper`` runs kinofleet's method on the ``quick`` budget; its 1,000
+    pretraining steps dominate a small test profile's run. Needs ``workers=1`` (the cells run here).
+    """
+    from kinofleet.adapt.pretrained_mlp import MethodConfig, PretrainConfig
+    from kinofleet.methods import kinofleet as kf
+
+    monkeypatch.setitem(kf.PROFILES, "quick", PretrainConfig(steps=steps, vehicle_steps=steps // 2))
+    monkeypatch.setitem(kf.ADAPTATION, "quick", MethodConfig(steps=adapt_steps))
+
+
+def small_baseline_budgets(monkeypatch) -> None:
+    """MAML's and AnyCar's ``quick`` budgets shrunk to a few steps, for runs in this process whose
+    tests check what is written and how it is wired, not how well the baselines learn."""
+    import dataclasses
+
+    from kinofleet.baselines import anycar, maml
+
+    small_maml = dict(meta_iterations=10, eval_every=5, finetune_steps=10, finetune_eval_every=5)
+    monkeypatch.setitem(maml.PROFILES, "quick", dataclasses.replace(maml.PROFILES["quick"], **small_maml))
+    small_anycar = dict(steps=20, warmup_steps=5, eval_every=10, finetune_steps=10, finetune_eval_every=5)
+    monkeypatch.setitem(anycar.PROFILES, "quick", dataclasses.replace(anycar.PROFILES["quick"], **small_anycar))
+
+
 # --- read-only data built once per test run ---------------------------------------------------
 def shared_dir(tmp_path_factory, name: str, build: Callable[[Path], object]) -> Path:
     """A read-only folder built once per test run, shared by the pytest-xdist workers.

@@ -7,7 +7,7 @@ import json
 import pytest
 from typer.testing import CliRunner
 
-from conftest import assert_user_error
+from conftest import assert_user_error, small_baseline_budgets
 from kinofleet.cli import app
 
 
@@ -17,7 +17,8 @@ def _run(*args):
 
 @pytest.mark.slow
 @pytest.mark.parametrize("method", ["maml", "anycar"])
-def test_baseline_then_finetune_then_evaluate(adapt_dirs, tmp_path, method):
+def test_baseline_then_finetune_then_evaluate(adapt_dirs, tmp_path, method, monkeypatch):
+    small_baseline_budgets(monkeypatch)  # what is written and how it is wired, on a few steps
     pre, tuned = tmp_path / "pre", tmp_path / "tuned"
     r = _run("baseline", method, adapt_dirs["fleet"], "--out", pre, "--profile", "quick")
     assert r.exit_code == 0, r.output

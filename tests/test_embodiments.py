@@ -11,7 +11,7 @@ import yaml
 from typer.testing import CliRunner
 
 from benchmarks.embodiment_response import drive, heading_change, launch, wheel_lateral_slip
-from conftest import assert_user_error, drive_exploration_cleanly
+from conftest import assert_user_error, drive_exploration_cleanly, small_kinofleet_budget
 from kinofleet.cli import app
 from kinofleet.data.dataset import FleetDataset
 from kinofleet.data.schema import COL, DT
@@ -266,7 +266,8 @@ def test_physical_profile_is_the_protocols():
 
 
 @pytest.mark.slow
-def test_physical_profile_end_to_end_reduced(tmp_path):
+def test_physical_profile_end_to_end_reduced(tmp_path, monkeypatch):
+    small_kinofleet_budget(monkeypatch)  # kinofleet's pretraining, like every budget here, reduced
     p = load_profile("physical")
     small = replace(
         p,

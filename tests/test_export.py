@@ -65,6 +65,11 @@ def _models():
 MODELS = list(_models())
 
 
+# The torch.onnx exporter takes ~20 s for the six models: the tests that request them are an
+# integration tier (slow), beside the fast tier's single-model export tests below
+SLOW_EXPORT = pytest.mark.slow
+
+
 @pytest.fixture(scope="module")
 def exported(tmp_path_factory):
     """Every model saved and exported once: name -> (model folder, onnx path, sidecar)."""
@@ -83,6 +88,7 @@ def _random_history(k: int, s: int, batch: int, gen: torch.Generator) -> History
                    0.1 * torch.randn(batch, k, 6, generator=gen))  # fmt: skip
 
 
+@SLOW_EXPORT
 @pytest.mark.parametrize("name", MODELS)
 def test_onnxruntime_equals_pytorch_on_random_batches(exported, name):
     model_dir, onnx_path, sidecar = exported[name]
@@ -101,6 +107,7 @@ def test_onnxruntime_equals_pytorch_on_random_batches(exported, name):
         assert float(((got - ref).abs() / ref.abs().clamp(min=1.0)).max()) <= 1e-5
 
 
+@SLOW_EXPORT
 def test_sidecar_round_trips_and_describes_the_graph(exported):
     _, onnx_path, sidecar = exported["history-mlp-k3"]
     on_disk = json.loads(sidecar_path(onnx_path).read_text())
@@ -119,6 +126,7 @@ def test_sidecar_round_trips_and_describes_the_graph(exported):
     assert [i.name for i in anycar.inputs] == ["history_states", "history_actions", "history_targets", "actions"]
 
 
+@SLOW_EXPORT
 def test_read_sidecar_rejects_malformed(tmp_path, exported):
     _, onnx_path, _ = exported["plain-mlp"]
     bad = json.loads(sidecar_path(onnx_path).read_text())

@@ -305,10 +305,47 @@ def _is_png(path: Path) -> bool:
     return path.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n" and matplotlib.image.imread(path).ndim == 3
 
 
+# The quick profile's shape (its fleets, tables, methods, closed loop) on a smaller budget: fewer and
+# shorter trajectories, fewer training steps, one worker (in this process, so the budgets patched
+# below reach every cell). The real quick profile runs in ~12 min on 2 cores, too long for the
+# suite; benchmarks/compare_results.py compares two real runs (docs/decisions.md, test budget).
+SCALED_QUICK = """
+name: quick
+description: the quick profile's shape on a test budget
+seeds: 1
+fleet: {vehicles: paper-train, trajectories: 4, duration_s: 10.0, seed: 0}
+new: {vehicles: paper-new, adapt_trajectories: 3, scratch_trajectories: 6, test_trajectories: 3, duration_s: 10.0,
+      seed: 1}
+knowledge_base: {encoder: quick, encoder_max_iters: 30, model_steps: 40, seed: 0}
+scratch: {steps: 40}
+adaptation: {steps: 30, batch: 64}
+baselines: {maml: quick, anycar: quick}
+evaluation: {horizon: 16, stride: 8, min_start: 60}
+tables: {I: [new1, new2, new3], II: [new2], III: [new2], IV: [new2], beyond: [new1, new2, new3]}
+closed_loop: {vehicles: [new2], paths: [figure8], speed: 5.0, size: 6.0, samples: 64, horizon: 16, seed: 0,
+              max_time_s: 4.0}
+"""
+
+
+@pytest.fixture
+def scaled_quick(tmp_path, monkeypatch):
+    """``load_profile("quick")`` gives :data:`SCALED_QUICK`, and the named budgets it uses shrink."""
+    from conftest import small_baseline_budgets, small_kinofleet_budget
+    from kinofleet.experiments import profiles
+
+    path = tmp_path / "scaled-quick.yaml"
+    path.write_text(SCALED_QUICK)
+    real = profiles.load_profile
+    monkeypatch.setattr(profiles, "load_profile", lambda name: real(path if str(name) == "quick" else name))
+    small_kinofleet_budget(monkeypatch)
+    small_baseline_budgets(monkeypatch)
+    return path
+
+
 @pytest.mark.slow
-def test_quick_profile_end_to_end_then_the_demo(tmp_path):
+def test_quick_profile_end_to_end_then_the_demo(tmp_path, scaled_quick):
     out = tmp_path / "quick"
-    r = _run("reproduce", "--profile", "quick", "--out", out, "--workers", 2)
+    r = _run("reproduce", "--profile", "quick", "--out", out, "--workers", 1)
     assert r.exit_code == 0, r.output
     results = json.loads((out / "results.json").read_text())
     assert validate_results(results) == []
@@ -343,7 +380,7 @@ def test_quick_profile_end_to_end_then_the_demo(tmp_path):
     assert {f.name for f in figures} >= {"latent-new1.png", "rollouts-new1.png", "table3-ablations.png"}
     assert all(_is_png(f) for f in figures)
     # the demo on the same folder reuses every stage and only re-renders its report
-    r = _run("demo", "--out", out)
+    r = _run("demo", "--out", out, "--workers", 1)
     assert r.exit_code == 0, r.output
     assert "mobility neighbours" in r.stdout and "From Scratch" in r.stdout
     # kinofleet's own method beside CAR, the best neighbour and From Scratch, and the closing comparison
