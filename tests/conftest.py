@@ -45,6 +45,9 @@ def pytest_collection_modifyitems(config, items):
     for item in items:
         if MUJOCO_FIXTURES & set(item.fixturenames):
             item.add_marker(pytest.mark.slow)
+    # slow tests first (in their order), then the fast ones: with pytest-xdist's worksteal the
+    # minutes-long tests start at once and the short ones fill the workers' ends
+    items.sort(key=lambda item: item.get_closest_marker("slow") is None)
 
 
 # The fast-tier guard: while a test outside ``slow`` runs (its fixtures included), compiling a
@@ -76,6 +79,10 @@ def _refused_in_the_fast_tier(real):
 
 
 def pytest_configure(config):
+    # one OpenMP thread in every process the tests start (CLI subprocesses, pool and Ray workers):
+    # `make test` runs one pytest-xdist worker per core, and two threads each oversubscribe the cores
+    # (measured on a clean clone with 2 cores: 682 s of pytest with the default, 430 s with one thread)
+    os.environ.setdefault("OMP_NUM_THREADS", "1")
     mujoco.MjModel.from_xml_string = _refused_in_the_fast_tier(mujoco.MjModel.from_xml_string)
     mujoco.MjModel.from_xml_path = _refused_in_the_fast_tier(mujoco.MjModel.from_xml_path)
     mujoco.MjSpec.compile = _refused_in_the_fast_tier(mujoco.MjSpec.compile)  # kinofleet.sim.embodiments
@@ -104,16 +111,22 @@ def small_kinofleet_budget(monkeypatch, *, steps: int = 60, adapt_steps: int = 2
 
 
 def small_baseline_budgets(monkeypatch) -> None:
-    """MAML's and AnyCar's ``quick`` budgets shrunk to a few steps, for runs in this process whose
-    tests check what is written and how it is wired, not how well the baselines learn."""
+    """MAML's and AnyCar's ``quick`` budgets shrunk to a few steps and the bicycle's fit to a few
+    evaluations, for runs in this process whose tests check what is written and how it is wired,
+    not how well the baselines learn."""
     import dataclasses
 
     from kinofleet.baselines import anycar, maml
+    from kinofleet.methods import bicycle
 
     small_maml = dict(meta_iterations=10, eval_every=5, finetune_steps=10, finetune_eval_every=5)
     monkeypatch.setitem(maml.PROFILES, "quick", dataclasses.replace(maml.PROFILES["quick"], **small_maml))
     small_anycar = dict(steps=20, warmup_steps=5, eval_every=10, finetune_steps=10, finetune_eval_every=5)
     monkeypatch.setitem(anycar.PROFILES, "quick", dataclasses.replace(anycar.PROFILES["quick"], **small_anycar))
+    # the bicycle's fit: one start of a few evaluations (a full fit is ~10-25 s of least squares)
+    monkeypatch.setattr(
+        bicycle, "fit_bicycle", functools.partial(bicycle.fit_bicycle, starts=1, start_nfev=8, max_nfev=8)
+    )
 
 
 # --- read-only data built once per test run ---------------------------------------------------

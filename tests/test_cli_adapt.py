@@ -128,7 +128,12 @@ def test_evaluate_bad_input(trained_model, small_fleet_dir, tmp_path):
     # a negative seed is refused when the arguments are parsed (numpy seeds are non-negative)
     r = _run("train", small_fleet_dir, "--vehicle", "light", "--out", tmp_path / "m", "--seed", "-1")
     said = " ".join(r.output.split())
-    assert r.exit_code == 2 and "--seed" in said and "-1 is not in the range x>=0" in said and not (tmp_path / "m").exists()
+    assert (
+        r.exit_code == 2
+        and "--seed" in said
+        and "-1 is not in the range x>=0" in said
+        and not (tmp_path / "m").exists()
+    )
 
 
 def test_evaluate_checks_the_metric_scales_recorded_in_the_model(trained_model, small_fleet_dir, tmp_path):

@@ -226,7 +226,10 @@ def test_history_models_and_onnx_drive_in_closed_loop(tmp_path):
 
 # The closed-loop test's setting (docs/deployment.md): the heavy vehicle on the slalom at 6 m/s, MPPI
 # 512 samples. Measured (seed 0): 0.111 m mean |cross-track| with its own model, 0.168 m with the light
-# vehicle's (controller seeds 1, 2: 0.116 / 0.193 and 0.117 / 0.184).
+# vehicle's (controller seeds 1, 2: 0.116 / 0.193 and 0.117 / 0.184); re-measured for issue 21 (seed 0):
+# 0.122 / 0.164 m. Smaller budgets do not keep the ordering: 10 trajectories and 1,000 steps (256
+# samples) or 20 and 1,000 (512) gave matched models worse than the mismatched one on controller
+# seeds 0-2 (this test's commands with those flags), so the test keeps its budget.
 MATCHED_MEAN_M = 0.15  # the stated tracking error of a well-matched model
 WORSE_FACTOR = 1.3  # the mismatched model's mean |cross-track| is at least this much larger
 
