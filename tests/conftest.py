@@ -14,10 +14,17 @@ builds a MuJoCo model fails, naming this file. ``make test`` runs both tiers.
 
 from __future__ import annotations
 
+import os
+
+# One OpenMP/BLAS thread in every test process and in every process the tests start (CLI
+# subprocesses, pool and Ray workers), set before numpy and torch load: `make test` runs one
+# pytest-xdist worker per core, and two threads each oversubscribe the cores (issue 21: on a clean
+# clone with 2 cores, 682 s of pytest with the default threads, 430 s with one).
+os.environ.setdefault("OMP_NUM_THREADS", "1")
+
 import fcntl
 import functools
 import math
-import os
 import shutil
 from collections.abc import Callable
 from pathlib import Path
@@ -45,9 +52,6 @@ def pytest_collection_modifyitems(config, items):
     for item in items:
         if MUJOCO_FIXTURES & set(item.fixturenames):
             item.add_marker(pytest.mark.slow)
-    # slow tests first (in their order), then the fast ones: with pytest-xdist's worksteal the
-    # minutes-long tests start at once and the short ones fill the workers' ends
-    items.sort(key=lambda item: item.get_closest_marker("slow") is None)
 
 
 # The fast-tier guard: while a test outside ``slow`` runs (its fixtures included), compiling a
@@ -79,10 +83,6 @@ def _refused_in_the_fast_tier(real):
 
 
 def pytest_configure(config):
-    # one OpenMP thread in every process the tests start (CLI subprocesses, pool and Ray workers):
-    # `make test` runs one pytest-xdist worker per core, and two threads each oversubscribe the cores
-    # (measured on a clean clone with 2 cores: 682 s of pytest with the default, 430 s with one thread)
-    os.environ.setdefault("OMP_NUM_THREADS", "1")
     mujoco.MjModel.from_xml_string = _refused_in_the_fast_tier(mujoco.MjModel.from_xml_string)
     mujoco.MjModel.from_xml_path = _refused_in_the_fast_tier(mujoco.MjModel.from_xml_path)
     mujoco.MjSpec.compile = _refused_in_the_fast_tier(mujoco.MjSpec.compile)  # kinofleet.sim.embodiments

@@ -239,13 +239,25 @@ def test_adapt_default_is_kinofleets_method(tiny_kb, new_dirs, tmp_path, monkeyp
     a = meta["adaptation"]
     assert a["settings"]["steps"] == 12 and a["settings"]["condition"] == "configuration"  # newbie's is known
     assert {n["name"] for n in a["neighbors"]} <= {"light", "heavy"} and meta["data"]["trajectories"] == [0, 1, 2]
+    # the held-out error estimate: one fold per trajectory, printed in one line and recorded
+    est = meta["estimate"]
+    assert est["method"] == "leave-one-trajectory-out" and [f["held_out"] for f in est["folds"]] == [0, 1, 2]
+    assert est["rollout_mse"] > 0 and set(est["coverage"]) == {"v", "yaw_rate", "v_lat"}
+    assert f"{out}: estimated rollout MSE {est['rollout_mse']:.3f}" in " ".join(r.stdout.split())
     r = _run("evaluate", out, new_dirs["test"], "--json")
     assert r.exit_code == 0, r.output
     score = json.loads(r.stdout)
     assert score["method"] == "kinofleet" and score["state_kind"] == "extended" and score["rollout_mse"] > 0
-    # a second adaptation reuses the pretrained models; CAR-only options are refused in one line
-    r = _run("adapt", kb, new_dirs["new"], "--out", tmp_path / "kf2", "--steps", 3, "--batch", 16, "--force")
+    assert score["estimate"] == est
+    r = _run("evaluate", out, new_dirs["test"])
+    assert r.exit_code == 0 and "estimated when made" in r.stdout, r.output
+    ratio = score["rollout_mse"] / est["rollout_mse"]
+    assert f"{est['rollout_mse']:.4f} ({ratio:.2f}x)" in r.stdout
+    # a second adaptation reuses the pretrained models; --no-estimate records none
+    r = _run("adapt", kb, new_dirs["new"], "--out", tmp_path / "kf2", "--steps", 3, "--batch", 16, "--force",
+             "--no-estimate")  # fmt: skip
     assert r.exit_code == 0 and "pretraining" not in r.stderr, r.output
+    assert "estimate" not in json.loads((tmp_path / "kf2" / "config.json").read_text())
     assert_user_error(_run("adapt", kb, new_dirs["new"], "--out", tmp_path / "x", "--no-gr"), "--method paper")
     assert_user_error(
         _run("adapt", kb, new_dirs["new"], "--out", tmp_path / "x", "--method", "maml"), "expected kinofleet or paper"

@@ -48,6 +48,8 @@ from kinofleet.data.transitions import TARGET_NAMES, Normalization, Transitions
 from kinofleet.data.windows import HORIZON, WindowStore
 from kinofleet.errors import KinofleetError
 from kinofleet.fleet import ood
+from kinofleet.fleet.envelope import envelope
+from kinofleet.fleet.estimate import leave_one_out
 from kinofleet.models.plain_mlp import PlainMLP, PlainMLPConfig, load_plain_mlp
 from kinofleet.training import (
     Evaluation,
@@ -496,12 +498,16 @@ def adapt_new_vehicle(
     force: bool = False,
     ood_rule: str = ood.DEFAULT_RULE,
     threads: int | None = 1,
+    estimate: bool = False,
 ) -> tuple[PlainMLP, dict]:
     """kinofleet's method for vehicle ``vehicle`` of dataset ``new`` from its first ``trajectories``.
 
     Neighbours as CAR identifies them (:func:`kinofleet.adapt.car.choose_neighbors`; a vehicle ``ood_rule``
     flags out of distribution is refused unless ``force``); the start model from ``pretrained`` (a :func:`pretrain` folder, or a
-    callable giving one, called once the vehicle is known not to be refused).
+    callable giving one, called once the vehicle is known not to be refused). With ``estimate``, the
+    record's ``estimate`` is the held-out error estimate (:func:`kinofleet.fleet.estimate.leave_one_out`:
+    the same recipe from the same start on all but one trajectory, the neighbours kept) and the
+    coverage of the fleet's driving envelope by the new trajectories.
     """
     entry = new.resolve_vehicle(vehicle)
     new_paper = new.first_transitions(entry.name, trajectories)
@@ -542,6 +548,19 @@ def adapt_new_vehicle(
             z_new = kb.embedder.embed(new_paper, unconditional=True, where=f"new vehicle {entry.name!r}, trajectory")
     model, record = adapt(new_ext, neighbours, start, seed=seed, config=config, latent=latent,
                           new_embeddings=z_new, threads=threads)  # fmt: skip
+    if estimate:
+
+        def fit_on(indices: Sequence[int]) -> PlainMLP:
+            z = z_new
+            if latent is not None and config.condition != "configuration":  # the subset's own latent
+                z = kb.embedder.embed([new_paper[i] for i in indices], unconditional=True,
+                                      where=f"new vehicle {entry.name!r}, trajectory")  # fmt: skip
+            fold, _ = adapt([new_ext[i] for i in indices], neighbours, start, seed=seed, config=config,
+                            latent=latent, new_embeddings=z, threads=threads)  # fmt: skip
+            return fold
+
+        fleet_env = envelope([t for n in fleet.names for t in fleet.transitions(n, extended=True)])
+        record["estimate"] = leave_one_out(fit_on, new_ext, kb.metric_scales, fleet_envelope=fleet_env).to_json()
     record["identification"] = None if result is None else result.to_json()
     record["out_of_distribution"] = {**verdict.to_json(), "forced": verdict.out_of_distribution}
     record["vehicle"] = {

@@ -122,16 +122,31 @@ def evaluate(
             sys.stdout.write(json.dumps(out, indent=2) + "\n")
             return
         table = Table(title=f"{model_dir} on {name!r} ({res.trajectories} test trajectories, {score.windows} windows)")
+        est = res.estimate
         table.add_column("metric")
         table.add_column("mean ± std over windows")
-        table.add_row("rollout MSE (6 dims, standardised)", f"{score.rollout_mse:.4f} ± {score.rollout_mse_std:.4f}")
-        table.add_row("rollout MSE (5 dims, no dz)", f"{score.rollout_mse_5d:.4f} ± {score.rollout_mse_5d_std:.4f}")
-        table.add_row(
+        if est is not None:
+            table.add_column("estimated when made (measured / estimated)")
+
+        def row(label: str, measured: str, value: float | None = None, key: str | None = None, unit: str = "") -> None:
+            cells = [label, measured]
+            if est is not None:
+                cells.append("-" if key is None else f"{est[key]:.4f}{unit} ({value / est[key]:.2f}x)")
+            table.add_row(*cells)
+
+        row("rollout MSE (6 dims, standardised)", f"{score.rollout_mse:.4f} ± {score.rollout_mse_std:.4f}",
+            score.rollout_mse, "rollout_mse")  # fmt: skip
+        row("rollout MSE (5 dims, no dz)", f"{score.rollout_mse_5d:.4f} ± {score.rollout_mse_5d_std:.4f}",
+            score.rollout_mse_5d, "rollout_mse_5d")  # fmt: skip
+        row(
             f"position error at the horizon ({score.horizon} steps)",
             f"{score.horizon_position_error_m:.3f} ± {score.horizon_position_error_std_m:.3f} m",
-        )
-        table.add_row("MSE per dimension", ", ".join(f"{k} {v:.3f}" for k, v in score.per_dimension.items()))
+            score.horizon_position_error_m, "position_error_m", " m",
+        )  # fmt: skip
+        row("MSE per dimension", ", ".join(f"{k} {v:.3f}" for k, v in score.per_dimension.items()))
         table.caption = f"metric scales: {source}" + (f"; windows from transition {min_start} on" if min_start else "")
+        if est is not None:
+            table.caption += f"; estimate: {est['method']}, {len(est['folds'])} folds"
         console.print(table)
 
 
@@ -173,6 +188,13 @@ def adapt(
         Path | None,
         typer.Option(help="kinofleet's pretrained fleet models (default: KB_DIR/kinofleet, trained on first use)."),
     ] = None,
+    estimate: Annotated[
+        bool,
+        typer.Option(
+            "--estimate/--no-estimate",
+            help="kinofleet's method: estimate the model's error, leaving one trajectory out (one adaptation per trajectory).",
+        ),
+    ] = True,
 ) -> None:
     """Adapt a model to a new vehicle from its few trajectories: kinofleet's method, or the paper's CAR (§III-D)."""
     from kinofleet import methods
@@ -188,6 +210,7 @@ def adapt(
         if method == "kinofleet":
             _adapt_kinofleet(kb_dir, new_dir, out, vehicle=vehicle, trajectories=trajectories, steps=steps,
                              batch=batch, force=force, ood_rule=ood_rule, pretrained=pretrained, seed=seed,
+                             estimate=estimate,
                              paper_only={"--no-mn": no_mn, "--no-wd": no_wd, "--no-wl": no_wl, "--no-gr": no_gr,
                                          "--cold-start": cold_start, "--unconditional": unconditional,
                                          "--new-weight": new_weight != 0.0, "--state": state != "auto"})  # fmt: skip
@@ -250,8 +273,9 @@ def adapt(
 
 
 def _adapt_kinofleet(
-    kb_dir, new_dir, out, *, vehicle, trajectories, steps, batch, force, ood_rule, pretrained, seed, paper_only
-):
+    kb_dir, new_dir, out, *, vehicle, trajectories, steps, batch, force, ood_rule, pretrained, seed, paper_only,
+    estimate=True,
+):  # fmt: skip
     """``adapt --method kinofleet``: the fleet model fine-tuned with rehearsal (kinofleet.methods.kinofleet)."""
     from kinofleet import methods
     from kinofleet.data.dataset import FleetDataset
@@ -276,7 +300,8 @@ def _adapt_kinofleet(
     with step_progress(f"adapting to {entry.name}", config.steps) as on_steps:
         adapted = methods.get("kinofleet").adapt(
             NewVehicle(new, entry.name, trajectories, kb=kb, pretrained=pretrained), out, seed=seed,
-            settings=kinofleet.Settings(config=config, force=force, ood_rule=ood_rule), progress=on_steps,
+            settings=kinofleet.Settings(config=config, force=force, ood_rule=ood_rule, estimate=estimate),
+            progress=on_steps,
             warn=lambda w: err_console.print(w, highlight=False),
         )  # fmt: skip
     a = adapted.record["adaptation"]
@@ -291,6 +316,10 @@ def _adapt_kinofleet(
         f"half of each batch from the {trajectories} new trajectories, half rehearsing the neighbours"
     )
     console.print(table)
+    if (est := adapted.record.get("estimate")) is not None:
+        from kinofleet.fleet.estimate import ErrorEstimate
+
+        console.print(f"{out}: {ErrorEstimate.from_json(est).line()}", highlight=False)
 
 
 @app.command()

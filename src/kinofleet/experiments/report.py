@@ -401,6 +401,7 @@ def render_markdown(results: dict) -> str:
             lines.append("")
     n_ok, n_test = count_reproduced(results["claims"])
     lines += [f"**{n_ok} of {n_test} testable claims reproduced on our simulator.**", ""]
+    lines += render_estimates(results.get("estimates", []))
     if results.get("closed_loop"):
         lines += render_closed_loop(results["closed_loop"])
     lines += [
@@ -471,6 +472,54 @@ def _non_finite(x, where: str):
             yield from _non_finite(v, f"{where}[{i}]")
 
 
+def estimate_rows(cells: dict) -> list[dict]:
+    """Estimated vs measured: one row per cell whose model recorded a held-out error estimate
+    (kinofleet's method, :mod:`kinofleet.fleet.estimate`), with its measured test score."""
+    rows = []
+    for cid, c in sorted(cells.items()):
+        est = (c.get("info") or {}).get("estimate")
+        score = c.get("score")
+        if not est or not score:
+            continue
+        cov = est.get("coverage")
+        rows.append({
+            "cell": cid, "vehicle": c["vehicle"], "method": cid.split("@")[0], "seed": c.get("seed"),
+            "estimated_mse": est["rollout_mse"], "measured_mse": score["rollout_mse"],
+            "ratio": score["rollout_mse"] / est["rollout_mse"] if est["rollout_mse"] > 0 else None,
+            "estimated_pos_err_m": est["position_error_m"], "measured_pos_err_m": score["horizon_position_error_m"],
+            "lowest_coverage": None if not cov else min(cov.items(), key=lambda kv: kv[1]),
+        })  # fmt: skip
+    return rows
+
+
+def render_estimates(rows: list[dict]) -> list[str]:
+    """The report's "Estimated vs measured" section (empty without estimates)."""
+    if not rows:
+        return []
+    lines = [
+        "## Estimated vs measured",
+        "",
+        "The error estimate each model recorded when it was made (leave one of its few trajectories out, "
+        "windows from transition 100), against its measured error on the held-out test trajectories. "
+        "measured / estimated within [0.5, 2] is the target; the lowest coverage of the fleet's driving "
+        "envelope by the few trajectories says where the estimate cannot see.",
+        "",
+        "| vehicle | model | seed | estimated MSE | measured MSE | measured / estimated | estimated pos. err. (m) "
+        "| measured pos. err. (m) | lowest coverage |",
+        "|---|---|---|---|---|---|---|---|---|",
+    ]
+    for r in rows:
+        cov = (
+            "-" if r["lowest_coverage"] is None else f"{r['lowest_coverage'][0]} {100 * r['lowest_coverage'][1]:.0f} %"
+        )
+        ratio = "-" if r["ratio"] is None else f"{r['ratio']:.2f}"
+        lines.append(
+            f"| {r['vehicle']} | {r['method']} | {r['seed']} | {r['estimated_mse']:.4f} | {r['measured_mse']:.4f} | "
+            f"{ratio} | {r['estimated_pos_err_m']:.3f} | {r['measured_pos_err_m']:.3f} | {cov} |"
+        )
+    return [*lines, ""]
+
+
 def write_report(
     root: Path, profile: Profile, seeds, cells: dict, identification: dict, timing, stages, *,
     closed_loop: dict | None = None,
@@ -498,6 +547,8 @@ def write_report(
         "figures": [str(Path(f).relative_to(root)) for f in figures],
         **({"closed_loop": closed_loop} if closed_loop is not None else {}),
     }
+    if rows := estimate_rows(cells):
+        results["estimates"] = rows
     errors = validate_results(results)
     if errors:  # a bug, not a user error: never write a results.json that does not validate
         raise AssertionError("results.json does not validate: " + "; ".join(errors[:5]))

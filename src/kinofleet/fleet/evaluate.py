@@ -46,6 +46,7 @@ class FolderScore:
     min_start: int
     metric_scales: np.ndarray  # (6,)
     metric_scales_source: str
+    estimate: dict | None = None  # the model's recorded error estimate (kinofleet.fleet.estimate), if any
 
     def to_json(self, model_dir, test_dir) -> dict:
         return {
@@ -59,6 +60,7 @@ class FolderScore:
             **self.score.to_json(),
             "metric_scales": {k: float(v) for k, v in zip(TARGET_NAMES, self.metric_scales)},
             "metric_scales_source": self.metric_scales_source,
+            "estimate": self.estimate,
         }
 
 
@@ -122,5 +124,5 @@ def evaluate_folder(
         raise KinofleetError(f"{test_dir}: vehicle {name!r}: {e}") from None
     return FolderScore(
         score, name, len(trajs), model.config.extended, meta.get("method", "kinodynamics"), min_start,
-        metric_scales, source,
+        metric_scales, source, meta.get("estimate"),
     )  # fmt: skip

@@ -60,6 +60,7 @@ class Settings:
     config: MethodConfig = MethodConfig()  # noqa: RUF009 (frozen)
     force: bool = False  # adapt an out-of-distribution vehicle anyway
     ood_rule: str = ood.DEFAULT_RULE  # the out-of-distribution rule (kinofleet.fleet.ood)
+    estimate: bool = True  # record a held-out error estimate (leave one trajectory out: one adaptation per fold)
 
 
 def ensure_pretrained(kb: KnowledgeBase, *, seed: int = 0, announce: Callable[[str], None] | None = None) -> Path:
@@ -98,7 +99,7 @@ def adapt(
     pretrained = new.pretrained if new.pretrained is not None else (lambda: ensure_pretrained(kb, announce=warn))
     model, record = adapt_new_vehicle(
         new.kb, pretrained, new.dataset, new.vehicle, trajectories=new.trajectories, seed=seed, config=s.config,
-        force=s.force, ood_rule=s.ood_rule,
+        force=s.force, ood_rule=s.ood_rule, estimate=s.estimate and new.trajectories >= 2,
     )  # fmt: skip
     record["method"] = name
     model.save(out_dir, record=record)
@@ -110,6 +111,7 @@ def adapt(
             {"name": n["name"], "distance": n.get("distance"), "weight": n["weight"]} for n in a.get("neighbors", [])
         ],
         "adaptation": {k: v for k, v in a.items() if k not in ("curve", "neighbors")},
+        "estimate": record.get("estimate"),
     }
     return Adapted(model, record, summary)
 
