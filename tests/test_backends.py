@@ -186,10 +186,10 @@ def test_interrupt_cancels_outstanding_units_and_kills_the_pool(tmp_path):
         raise KeyboardInterrupt
 
     with open_backend("local", workers=2) as b:
-        t0 = time.perf_counter()
+        # (no wall-clock bound: the pool's start-up under a loaded CI machine took 2.1 s once; the
+        # count of finished units below is what shows the cancellation)
         with pytest.raises(KeyboardInterrupt):
             b.map(sleep_and_mark, items, progress=interrupt)
-        assert time.perf_counter() - t0 < 2.0
         assert b._pool is None  # workers terminated, not left running
         time.sleep(0.7)  # a unit still running somewhere would finish in this time
         assert len(list(tmp_path.glob("done-*"))) <= 3  # 10 units, 2 workers: only the first ones ran
