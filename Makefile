@@ -21,10 +21,11 @@ install: $(STAMP)
 demo: $(STAMP)
 	$(VENV)/bin/kinofleet demo --out demo-out
 
-# -n auto: one pytest-xdist worker per core; worksteal keeps both cores busy to the end
+# -n auto: one pytest-xdist worker per core; worksteal keeps both cores busy to the end; the 15
+# slowest tests are listed (CI's log shows where the time went)
 test: $(STAMP)
 	$(VENV)/bin/ruff check src tests benchmarks
-	$(VENV)/bin/python -m pytest -q -n auto --dist worksteal
+	$(VENV)/bin/python -m pytest -q -n auto --dist worksteal --durations=15
 
 lint: $(STAMP)
 	$(VENV)/bin/ruff check src tests benchmarks
