@@ -297,7 +297,9 @@ def test_train(pristine, tmp_path):
 
 @pytest.mark.parametrize("method", ["kinofleet", "paper"])
 def test_adapt(pristine, tmp_path, method):
-    extra = ["--method", "paper"] if method == "paper" else ["--pretrained", tmp_path / "pretrained"]
+    # kinofleet's error estimate (three more adaptations before the same write) is left out: what is
+    # tested is the write
+    extra = ["--method", "paper"] if method == "paper" else ["--pretrained", tmp_path / "pretrained", "--no-estimate"]
     args = ["adapt", tmp_path / "kb", tmp_path / "new", "--out", tmp_path / "model", "--steps", "10", "--batch",
             "32", "--force", *extra]  # fmt: skip
     copies = {k: pristine[k] for k in ("kb", "new", "pretrained")}
