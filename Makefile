@@ -1,7 +1,8 @@
 # kinofleet: `make demo` runs the main job on a built-in default, `make test` runs the tests.
 # Both create (or reuse) .venv and install what they need: torch==2.13.0 first so pip takes the
 # CPU wheel, then the project with its dev, ray and export extras (the Ray backend, ONNX export: their tests).
-# --no-compile: Python compiles only the modules it imports, on first import (a clean install here: about 110 s -> 75 s)
+# pip byte-compiles what it installs: with PYTHONDONTWRITEBYTECODE set (as on these machines) nothing is
+# compiled later, and every process the tests start would compile torch again (3.5 s -> 6.7 s an import)
 PYTHON ?= python3
 VENV ?= .venv
 PY := $(VENV)/bin/python
@@ -12,8 +13,8 @@ STAMP := $(VENV)/.kinofleet-installed
 $(STAMP): pyproject.toml
 	test -x $(PY) || $(PYTHON) -m venv $(VENV)
 	$(PY) -m pip install --quiet --disable-pip-version-check --upgrade pip
-	$(PY) -m pip install --quiet --no-compile torch==2.13.0
-	$(PY) -m pip install --quiet --no-compile -e '.[dev,ray,export]'
+	$(PY) -m pip install --quiet torch==2.13.0
+	$(PY) -m pip install --quiet -e '.[dev,ray,export]'
 	touch $(STAMP)
 
 install: $(STAMP)
