@@ -174,14 +174,21 @@ def test_adapt_end_to_end_records_neighbours_weights_and_trajectories(tiny_kb, n
     assert a["warm_start_from"] == max(a["neighbors"], key=lambda n: n["weight"])["name"]
     assert meta["data"]["trajectories"] == [0, 1, 2] and meta["vehicle"]["name"] == "newbie"
     assert "threshold" in meta["identification"] and meta["knowledge_base"]["fingerprint"]
+    # CAR's model carries the same held-out estimate (paper state: the coverage from the extended one)
+    est = meta["estimate"]
+    assert [f["fitted_on"] for f in est["folds"]] == [[1, 2], [0, 2], [0, 1]] and est["rollout_mse"] > 0
+    assert set(est["coverage"]) == {"v", "yaw_rate", "v_lat"}
+    assert f"{out}: estimated rollout MSE {est['rollout_mse']:.3f}" in " ".join(r.stdout.split())
     r = _run("evaluate", out, new_dirs["test"], "--json")
     assert r.exit_code == 0, r.output
-    assert json.loads(r.stdout)["vehicle"] == "newbie"
+    assert json.loads(r.stdout)["vehicle"] == "newbie" and json.loads(r.stdout)["estimate"] == est
     # ablations: all fleet vehicles with uniform weights, no projection, a cold start
     out2 = tmp_path / "abl"
     r = _run("adapt", tiny_kb, new_dirs["new"], "--out", out2, "--steps", 10, "--batch", 32, "--no-mn", "--no-gr",
-             "--cold-start", "--no-wd", "--no-wl", "--trajectories", 2, "--new-weight", 0.25, "--method", "paper")  # fmt: skip
+             "--cold-start", "--no-wd", "--no-wl", "--trajectories", 2, "--new-weight", 0.25, "--method", "paper",
+             "--no-estimate")  # fmt: skip
     assert r.exit_code == 0, r.output
+    assert "estimate" not in json.loads((out2 / "config.json").read_text())
     a = json.loads((out2 / "config.json").read_text())["adaptation"]
     assert [(n["name"], n["weight"]) for n in a["neighbors"]] == [("light", 0.5), ("heavy", 0.5)]
     assert a["projections"] is None and a["warm_start_from"] is None and a["mobility_neighbors"] is False

@@ -36,6 +36,8 @@ from kinofleet.data.transitions import TARGET_NAMES
 from kinofleet.errors import KinofleetError
 from kinofleet.fleet import neighbors as nb
 from kinofleet.fleet import ood
+from kinofleet.fleet.envelope import fleet_envelope
+from kinofleet.fleet.estimate import leave_one_out
 from kinofleet.fleet.neighbors import Neighbor, NeighborResult, inverse_square_weights, select_cumulative
 from kinofleet.fleet.ood import Verdict
 from kinofleet.models.kinodynamics import load_model
@@ -140,12 +142,15 @@ def adapt_new_vehicle(
     warn: Callable[[str], None] | None = None,
     progress: Callable[[int], None] | None = None,
     threads: int | None = 1,
+    estimate: bool = False,
 ) -> CarRun:
     """Adapt a model to vehicle ``vehicle`` of the fleet dataset ``new`` from its first ``trajectories``.
 
     ``kb`` is a :class:`~kinofleet.fleet.knowledge_base.KnowledgeBase`; ``config.warm_start`` False is the
     cold-start ablation (then ``extended`` picks the state kind; with a warm start it must match the
-    models' or be None). ``warn(message)`` receives identification warnings.
+    models' or be None). ``warn(message)`` receives identification warnings. With ``estimate``, the
+    record's ``estimate`` is the held-out error estimate (:func:`kinofleet.fleet.estimate.leave_one_out`:
+    the same adaptation from the same start and neighbours on all but one trajectory).
     """
 
     cold_start = not config.warm_start
@@ -181,6 +186,15 @@ def adapt_new_vehicle(
         neighbours, new_trans, seed=seed, config=config, initial_model=initial, progress=progress, threads=threads
     )
     rec = res.record
+    if estimate and trajectories >= 2:
+
+        def fit_on(indices: Sequence[int]):
+            fold = [new_trans[i] for i in indices]
+            return adapt(neighbours, fold, seed=seed, config=config, initial_model=initial, threads=threads).model
+
+        reach = new_trans if extended else new.first_transitions(entry.name, trajectories, True)
+        est = leave_one_out(fit_on, new_trans, kb.metric_scales, fleet_envelope=fleet_envelope(fleet), reach=reach)
+        rec["estimate"] = est.to_json()
     rec["adaptation"]["mobility_neighbors"] = mobility_neighbors
     rec["adaptation"]["forced_out_of_distribution"] = bool(verdict is not None and verdict.out_of_distribution)
     rec["identification"] = None if result is None else result.to_json()

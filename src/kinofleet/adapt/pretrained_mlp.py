@@ -48,7 +48,7 @@ from kinofleet.data.transitions import TARGET_NAMES, Normalization, Transitions
 from kinofleet.data.windows import HORIZON, WindowStore
 from kinofleet.errors import KinofleetError
 from kinofleet.fleet import ood
-from kinofleet.fleet.envelope import envelope
+from kinofleet.fleet.envelope import fleet_envelope
 from kinofleet.fleet.estimate import leave_one_out
 from kinofleet.models.plain_mlp import PlainMLP, PlainMLPConfig, load_plain_mlp
 from kinofleet.training import (
@@ -559,8 +559,8 @@ def adapt_new_vehicle(
                             latent=latent, new_embeddings=z, threads=threads)  # fmt: skip
             return fold
 
-        fleet_env = envelope([t for n in fleet.names for t in fleet.transitions(n, extended=True)])
-        record["estimate"] = leave_one_out(fit_on, new_ext, kb.metric_scales, fleet_envelope=fleet_env).to_json()
+        est = leave_one_out(fit_on, new_ext, kb.metric_scales, fleet_envelope=fleet_envelope(fleet))
+        record["estimate"] = est.to_json()
     record["identification"] = None if result is None else result.to_json()
     record["out_of_distribution"] = {**verdict.to_json(), "forced": verdict.out_of_distribution}
     record["vehicle"] = {

@@ -192,7 +192,7 @@ def adapt(
         bool,
         typer.Option(
             "--estimate/--no-estimate",
-            help="kinofleet's method: estimate the model's error, leaving one trajectory out (one adaptation per trajectory).",
+            help="Estimate the model's error, leaving one trajectory out (one more adaptation per trajectory).",
         ),
     ] = True,
 ) -> None:
@@ -240,6 +240,7 @@ def adapt(
             force=force,
             ood_rule=ood_rule,
             extended=want_extended,
+            estimate=estimate,
         )
         with step_progress(f"adapting to {entry.name}", steps) as on_steps:
             adapted = methods.get("car").adapt(
@@ -270,6 +271,7 @@ def adapt(
         ]
         table.caption = "; ".join(parts)
         console.print(table)
+        _print_estimate(out, rec)
 
 
 def _adapt_kinofleet(
@@ -316,7 +318,12 @@ def _adapt_kinofleet(
         f"half of each batch from the {trajectories} new trajectories, half rehearsing the neighbours"
     )
     console.print(table)
-    if (est := adapted.record.get("estimate")) is not None:
+    _print_estimate(out, adapted.record)
+
+
+def _print_estimate(out: Path, record: dict) -> None:
+    """``OUT: estimated rollout MSE ...``: the model's recorded error estimate, if it has one."""
+    if (est := record.get("estimate")) is not None:
         from kinofleet.fleet.estimate import ErrorEstimate
 
         console.print(f"{out}: {ErrorEstimate.from_json(est).line()}", highlight=False)

@@ -15,6 +15,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from kinofleet.data.dataset import FleetDataset
 from kinofleet.data.transitions import EXTENDED_STATE_NAMES, Transitions
 
 QUANTITIES = ("v", "yaw_rate", "v_lat")  # columns of the extended state
@@ -45,6 +46,11 @@ def envelope(trajectories: Sequence[Transitions]) -> Envelope:
         lo, hi = np.percentile(states[:, EXTENDED_STATE_NAMES.index(q)], PERCENTILES)
         out[q] = (float(lo), float(hi))
     return Envelope(out)
+
+
+def fleet_envelope(fleet: FleetDataset) -> Envelope:
+    """The envelope of every trajectory of every vehicle of ``fleet`` (its usual driving)."""
+    return envelope([t for name in fleet.names for t in fleet.transitions(name, extended=True)])
 
 
 def coverage(new: Envelope, reference: Envelope) -> dict[str, float]:

@@ -66,6 +66,7 @@ def leave_one_out(
     scales: Sequence[float],
     *,
     fleet_envelope: Envelope | None = None,
+    reach: Sequence[Transitions] | None = None,
     horizon: int = 16,
     stride: int = 4,
     min_start: int = 100,
@@ -75,7 +76,9 @@ def leave_one_out(
     ``fit(indices)`` fits on the trajectories at ``indices`` and returns a model that
     :func:`kinofleet.models.scoring.evaluate_model` scores (``trajectories`` must be of its state
     kind); each trajectory is held out once. Needs at least two trajectories, each with one window
-    after ``min_start`` (a shorter one is scored from its start, where it has one).
+    after ``min_start`` (a shorter one is scored from its start, where it has one). The coverage of
+    ``fleet_envelope`` is that of ``reach`` (the same trajectories with extended states; default
+    ``trajectories`` when they are extended).
     """
     trajectories = list(trajectories)
     if len(trajectories) < 2:
@@ -101,8 +104,9 @@ def leave_one_out(
         return float(sum(wi * f[key] for wi, f in zip(w, folds)))
 
     cov = None
-    if fleet_envelope is not None and trajectories[0].states.shape[1] == 5:
-        cov = coverage(envelope(trajectories), fleet_envelope)
+    reach = trajectories if reach is None else list(reach)
+    if fleet_envelope is not None and reach[0].states.shape[1] == 5:
+        cov = coverage(envelope(reach), fleet_envelope)
     return ErrorEstimate(
         rollout_mse=mean("rollout_mse"), rollout_mse_5d=mean("rollout_mse_5d"),
         position_error_m=mean("position_error_m"), folds=folds, coverage=cov, horizon=horizon, stride=stride,

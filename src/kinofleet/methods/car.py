@@ -31,6 +31,7 @@ class Settings:
     ood_rule: str = ood.DEFAULT_RULE  # the out-of-distribution rule (kinofleet.fleet.ood)
     extended: bool | None = None  # state kind of a cold start (None: the knowledge base models')
     identify_kb: KnowledgeBase | None = None  # another encoder chooses the neighbours (Table IV simple)
+    estimate: bool = False  # record a held-out error estimate (one more adaptation per trajectory; `adapt` sets it)
 
 
 def adapt(
@@ -50,7 +51,7 @@ def adapt(
         new.kb, new.dataset, new.vehicle, trajectories=new.trajectories, seed=seed, config=s.config,
         mobility_neighbors=s.mobility_neighbors, unconditional=s.unconditional, force=s.force, ood_rule=s.ood_rule,
         extended=s.extended,
-        identify_kb=s.identify_kb, warn=warn, progress=progress,
+        identify_kb=s.identify_kb, warn=warn, progress=progress, estimate=s.estimate,
     )  # fmt: skip
     run.model.save(out_dir, record=run.record)
     a = run.record["adaptation"]
