@@ -188,13 +188,13 @@ def adapt(
         Path | None,
         typer.Option(help="kinofleet's pretrained fleet models (default: KB_DIR/kinofleet, trained on first use)."),
     ] = None,
-    estimate: Annotated[
+    no_estimate: Annotated[
         bool,
         typer.Option(
-            "--estimate/--no-estimate",
-            help="Estimate the model's error, leaving one trajectory out (one more adaptation per trajectory).",
+            "--no-estimate",
+            help="Skip the model's error estimate (leave one trajectory out: one more adaptation per trajectory).",
         ),
-    ] = True,
+    ] = False,
 ) -> None:
     """Adapt a model to a new vehicle from its few trajectories: kinofleet's method, or the paper's CAR (§III-D)."""
     from kinofleet import methods
@@ -210,7 +210,7 @@ def adapt(
         if method == "kinofleet":
             _adapt_kinofleet(kb_dir, new_dir, out, vehicle=vehicle, trajectories=trajectories, steps=steps,
                              batch=batch, force=force, ood_rule=ood_rule, pretrained=pretrained, seed=seed,
-                             estimate=estimate,
+                             estimate=not no_estimate,
                              paper_only={"--no-mn": no_mn, "--no-wd": no_wd, "--no-wl": no_wl, "--no-gr": no_gr,
                                          "--cold-start": cold_start, "--unconditional": unconditional,
                                          "--new-weight": new_weight != 0.0, "--state": state != "auto"})  # fmt: skip
@@ -240,7 +240,7 @@ def adapt(
             force=force,
             ood_rule=ood_rule,
             extended=want_extended,
-            estimate=estimate,
+            estimate=not no_estimate,
         )
         with step_progress(f"adapting to {entry.name}", steps) as on_steps:
             adapted = methods.get("car").adapt(
