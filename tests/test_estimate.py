@@ -64,6 +64,10 @@ def test_a_short_trajectory_is_scored_from_its_start_and_one_trajectory_is_refus
     trajs = [_traj(60, 0), _traj(200, 1)]
     est = leave_one_out(lambda idx: _Scaled(1.0), trajs, SCALES, min_start=100, stride=4)
     assert [f["min_start"] for f in est.folds] == [0, 100]
+    # a trajectory without one window is neither scored nor fitted for
+    calls = []
+    est = leave_one_out(lambda idx: calls.append(list(idx)) or _Scaled(1.0), [_traj(10, 5), *trajs], SCALES)
+    assert calls == [[0, 2], [0, 1]] and [f["held_out"] for f in est.folds] == [1, 2]
     with pytest.raises(KinofleetError, match="needs at least 2"):
         leave_one_out(lambda idx: _Scaled(1.0), trajs[:1], SCALES)
 

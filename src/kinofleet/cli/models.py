@@ -276,7 +276,7 @@ def adapt(
 
 def _adapt_kinofleet(
     kb_dir, new_dir, out, *, vehicle, trajectories, steps, batch, force, ood_rule, pretrained, seed, paper_only,
-    estimate=True,
+    estimate,
 ):  # fmt: skip
     """``adapt --method kinofleet``: the fleet model fine-tuned with rehearsal (kinofleet.methods.kinofleet)."""
     from kinofleet import methods

@@ -85,13 +85,12 @@ def leave_one_out(
         raise KinofleetError(f"an error estimate leaves one trajectory out: needs at least 2, got {len(trajectories)}")
     folds, weights = [], []
     for held in range(len(trajectories)):
-        rest = [i for i in range(len(trajectories)) if i != held]
-        model = fit(rest)
         t = trajectories[held]
-        start = min_start if len(t) >= min_start + horizon else 0
         if len(t) < horizon:
-            continue  # too short for one window: nothing to score
-        s = evaluate_model(model, [t], scales, horizon=horizon, stride=stride, min_start=start)
+            continue  # too short for one window: nothing to score, so no fit for it
+        rest = [i for i in range(len(trajectories)) if i != held]
+        start = min_start if len(t) >= min_start + horizon else 0
+        s = evaluate_model(fit(rest), [t], scales, horizon=horizon, stride=stride, min_start=start)
         folds.append({"held_out": held, "fitted_on": rest, "windows": s.windows, "min_start": start,
                       "rollout_mse": s.rollout_mse, "rollout_mse_5d": s.rollout_mse_5d,
                       "position_error_m": s.horizon_position_error_m})  # fmt: skip
