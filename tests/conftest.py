@@ -118,15 +118,16 @@ def small_baseline_budgets(monkeypatch) -> None:
 
     from kinofleet.baselines import anycar, maml
     from kinofleet.methods import bicycle
+    from kinofleet.methods import kinofleet as kf
 
     small_maml = dict(meta_iterations=10, eval_every=5, finetune_steps=10, finetune_eval_every=5)
     monkeypatch.setitem(maml.PROFILES, "quick", dataclasses.replace(maml.PROFILES["quick"], **small_maml))
     small_anycar = dict(steps=20, warmup_steps=5, eval_every=10, finetune_steps=10, finetune_eval_every=5)
     monkeypatch.setitem(anycar.PROFILES, "quick", dataclasses.replace(anycar.PROFILES["quick"], **small_anycar))
     # the bicycle's fit: one start of a few evaluations (a full fit is ~10-25 s of least squares)
-    monkeypatch.setattr(
-        bicycle, "fit_bicycle", functools.partial(bicycle.fit_bicycle, starts=1, start_nfev=8, max_nfev=8)
-    )
+    small_fit = functools.partial(bicycle.fit_bicycle, starts=1, start_nfev=8, max_nfev=8)
+    monkeypatch.setattr(bicycle, "fit_bicycle", small_fit)
+    monkeypatch.setattr(kf, "fit_bicycle", small_fit)  # kinofleet's fleet-free candidate (out of distribution)
 
 
 # --- read-only data built once per test run ---------------------------------------------------

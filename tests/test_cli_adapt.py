@@ -3,16 +3,22 @@
 from __future__ import annotations
 
 import json
+import math
 import shutil
 from pathlib import Path
 
+import numpy as np
 import pytest
+import torch
 from typer.testing import CliRunner
 
 from conftest import assert_user_error, write_synthetic_fleet
 from kinofleet.cli import app
+from kinofleet.data.dataset import FleetDataset
+from kinofleet.data.transitions import make_windows
 from kinofleet.data.vehicle import VehicleSpec
 from kinofleet.fleet import knowledge_base as kbm
+from kinofleet.models import spread
 
 runner = CliRunner()
 TINY_TRAIN = ["--steps", "20", "--batch", "16"]
@@ -25,7 +31,7 @@ def _run(*args):
 @pytest.fixture(scope="module")
 def trained_model(small_fleet_dir, tmp_path_factory) -> Path:
     out = tmp_path_factory.mktemp("model") / "light"
-    r = _run("train", small_fleet_dir, "--vehicle", "light", "--out", out, *TINY_TRAIN)
+    r = _run("train", small_fleet_dir, "--vehicle", "light", "--out", out, *TINY_TRAIN, "--no-estimate")
     assert r.exit_code == 0, r.output
     return out
 
@@ -77,7 +83,7 @@ def test_evaluate_with_scales_from_another_dataset(trained_model, small_fleet_di
 def test_train_extended_state(small_fleet_dir, tmp_path):
     out = tmp_path / "ext"
     r = _run("train", small_fleet_dir, "--vehicle", "heavy", "--out", out, "--state", "extended", "--trajectories", 2,
-             *TINY_TRAIN)  # fmt: skip
+             "--no-estimate", *TINY_TRAIN)  # fmt: skip
     assert r.exit_code == 0, r.output
     meta = json.loads((out / "config.json").read_text())
     assert meta["state_kind"] == "extended" and meta["model"]["state_dim"] == 5
@@ -195,8 +201,8 @@ def test_adapt_end_to_end_records_neighbours_weights_and_trajectories(tiny_kb, n
     assert a["new_data_in_loss"]["weight"] == 0.25 and a["new_trajectories"] == 2
 
 
-@pytest.mark.slow
-def test_adapt_refuses_an_out_of_distribution_vehicle_unless_forced(tiny_kb, new_dirs, tmp_path, monkeypatch):
+def _flag_every_vehicle(monkeypatch) -> None:
+    """The paper's rule with every centroid beyond its threshold: every new vehicle is out of distribution."""
     import kinofleet.fleet.neighbors as nb
 
     real = nb.identify
@@ -207,17 +213,72 @@ def test_adapt_refuses_an_out_of_distribution_vehicle_unless_forced(tiny_kb, new
         return nb.NeighborResult([], res.threshold, res.pca_dim, True, far, mode=res.mode, vehicle=res.vehicle)
 
     monkeypatch.setattr(nb, "identify", ood)
-    for method in ("paper", "kinofleet"):  # both methods refuse it in one line under the paper's rule
+
+
+@pytest.mark.slow
+def test_adapt_refuses_an_out_of_distribution_vehicle_unless_forced(tiny_kb, new_dirs, tmp_path, monkeypatch):
+    _flag_every_vehicle(monkeypatch)
+    # the paper's CAR refuses it in one line under the paper's rule, and kinofleet's method with --strict
+    for method, strict, hint in (("paper", [], "Pass --force"), ("kinofleet", ["--strict"], "Without --strict")):
         r = _run("adapt", tiny_kb, new_dirs["new"], "--out", tmp_path / "m", "--steps", 5, "--batch", 16,
-                 "--method", method, "--ood-rule", "paper")  # fmt: skip
+                 "--method", method, "--ood-rule", "paper", *strict)  # fmt: skip
         assert_user_error(r, "is out of distribution")
-        assert "paper rule: nearest training centroid" in r.stderr
-    assert "--force" in r.stderr and not (tmp_path / "m").exists()
+        assert "paper rule: nearest training centroid" in r.stderr and hint in r.stderr
+        assert not (tmp_path / "m").exists()
     r = _run("adapt", tiny_kb, new_dirs["new"], "--out", tmp_path / "m", "--steps", 5, "--batch", 16, "--force",
              "--method", "paper", "--ood-rule", "paper")  # fmt: skip
     assert r.exit_code == 0, r.output
     a = json.loads((tmp_path / "m" / "config.json").read_text())["adaptation"]
     assert a["forced_out_of_distribution"] is True and a["neighbors"][0]["name"] == "light"  # the nearer one
+
+
+@pytest.mark.slow
+def test_adapt_out_of_distribution_writes_the_best_candidate_with_a_warning(tiny_kb, new_dirs, tmp_path, monkeypatch):
+    """kinofleet's method does not refuse: it writes the candidate with the lowest held-out estimate, exit 0."""
+    from conftest import small_baseline_budgets
+    from kinofleet.adapt.pretrained_mlp import PretrainConfig
+    from kinofleet.methods import kinofleet as kinofleet_method
+    from kinofleet.models.folders import load_folder
+
+    monkeypatch.setitem(kinofleet_method.PROFILES, "paper", PretrainConfig(steps=20, batch_size=16))
+    small_baseline_budgets(monkeypatch)
+    _flag_every_vehicle(monkeypatch)
+    kb = tmp_path / "kb"
+    shutil.copytree(tiny_kb, kb)
+    out = tmp_path / "m"
+    # out of distribution the estimates are made even with --no-estimate: the choice needs them
+    r = _run("adapt", kb, new_dirs["new"], "--out", out, "--steps", 12, "--batch", 16, "--ood-rule", "paper",
+             "--no-estimate")  # fmt: skip
+    assert r.exit_code == 0, r.output
+    warning = [line for line in r.stderr.splitlines() if line.startswith("warning: newbie is out of distribution")]
+    assert len(warning) == 1 and "paper rule: nearest training centroid" in warning[0]
+    assert "--strict refuses such a vehicle" in warning[0]
+    meta = json.loads((out / "config.json").read_text())
+    choice = meta["choice"]
+    cands = {c["name"]: c["estimate"] for c in choice["candidates"]}
+    assert list(cands) == ["fleet", "bicycle", "scratch"]
+    for est in cands.values():  # each candidate estimated the same way: each trajectory held out once
+        assert est["method"] == "leave-one-trajectory-out" and [f["held_out"] for f in est["folds"]] == [0, 1, 2]
+    best = min(cands, key=lambda c: cands[c]["rollout_mse"])
+    assert choice["chosen"] == best and meta["estimate"] == cands[best] and meta["method"] == "kinofleet"
+    assert f"estimated rollout MSE {cands[best]['rollout_mse']:.3f}" in warning[0]
+    assert meta["format"] == ("kinofleet-bicycle-model" if best == "bicycle" else "kinofleet-plain-mlp-model")
+    assert meta["out_of_distribution"]["out_of_distribution"] is True and meta["data"]["trajectories"] == [0, 1, 2]
+    load_folder(out)  # the written folder loads by its format and scores
+    r = _run("evaluate", out, new_dirs["test"], "--json")
+    assert r.exit_code == 0 and json.loads(r.stdout)["estimate"] == cands[best], r.output
+    # --force: the fine-tuned fleet model regardless, no candidates; --strict with --force is a contradiction
+    r = _run("adapt", kb, new_dirs["new"], "--out", tmp_path / "f", "--steps", 12, "--batch", 16, "--ood-rule",
+             "paper", "--force", "--no-estimate")  # fmt: skip
+    assert r.exit_code == 0 and "fine-tuned from the fleet anyway (--force)" in r.stderr, r.output
+    meta = json.loads((tmp_path / "f" / "config.json").read_text())
+    assert meta["choice"] == {"chosen": "fleet", "candidates": None, "reason": "--force"} and "estimate" not in meta
+    assert_user_error(
+        _run("adapt", kb, new_dirs["new"], "--out", tmp_path / "x", "--force", "--strict"), "contradict each other"
+    )
+    assert_user_error(_run("adapt", kb, new_dirs["new"], "--out", tmp_path / "x", "--strict", "--method", "paper"),
+                      "refuses an out-of-distribution vehicle already")  # fmt: skip
+    assert not (tmp_path / "x").exists()
 
 
 @pytest.mark.slow
@@ -256,6 +317,16 @@ def test_adapt_default_is_kinofleets_method(tiny_kb, new_dirs, tmp_path, monkeyp
     score = json.loads(r.stdout)
     assert score["method"] == "kinofleet" and score["state_kind"] == "extended" and score["rollout_mse"] > 0
     assert score["estimate"] == est
+    # the fold models are kept as the members of the model's predictive spread, which evaluate scores
+    assert meta["spread"]["members"] == 3 and [json.loads((out / "members" / str(i) / "config.json").read_text())[
+        "held_out_trajectory"] for i in range(3)] == [0, 1, 2]  # fmt: skip
+    sp = score["spread"]
+    assert 0.0 <= sp["coverage_90"] <= 1.0 and math.isfinite(sp["nll"]) and sp["windows"] == score["windows"]
+    sm = spread.load_spread(out)
+    w = make_windows(FleetDataset.open(new_dirs["test"]).transitions("newbie", extended=True), 16, 8)
+    mean, std = sm.rollout_spread(torch.as_tensor(w.state0), torch.as_tensor(w.actions))
+    assert mean.shape == (len(w.state0), 16, 6) and std.shape == (len(w.state0), 16, 3)
+    assert (std.numpy() >= np.asarray(meta["spread"]["residual_std"]) - 1e-12).all()  # widened, never narrowed
     r = _run("evaluate", out, new_dirs["test"])
     assert r.exit_code == 0 and "estimated when made" in r.stdout, r.output
     ratio = score["rollout_mse"] / est["rollout_mse"]

@@ -23,7 +23,7 @@ def test_baseline_then_finetune_then_evaluate(adapt_dirs, tmp_path, method, monk
     r = _run("baseline", method, adapt_dirs["fleet"], "--out", pre, "--profile", "quick")
     assert r.exit_code == 0, r.output
     assert json.loads((pre / "config.json").read_text())["method"] == method
-    r = _run("finetune", pre, adapt_dirs["new"], "--trajectories", 3, "--out", tuned)
+    r = _run("finetune", pre, adapt_dirs["new"], "--trajectories", 3, "--out", tuned, "--no-estimate")
     assert r.exit_code == 0, r.output
     meta = json.loads((tuned / "config.json").read_text())
     assert meta["method"] == method and meta["data"]["trajectories"] == [0, 1, 2]

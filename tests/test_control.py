@@ -246,7 +246,8 @@ def test_closed_loop_matched_model_tracks_and_mismatched_does_worse(tmp_path):
     summaries = {}
     for name in ("heavy", "light"):
         res = runner.invoke(
-            app, ["train", str(fleet), "--vehicle", name, "--out", str(tmp_path / name), "--steps", "2000"]
+            app,
+            ["train", str(fleet), "--vehicle", name, "--out", str(tmp_path / name), "--steps", "2000", "--no-estimate"],
         )
         assert res.exit_code == 0, res.output
         out = tmp_path / f"drive-{name}"

@@ -1,5 +1,5 @@
 """The out-of-distribution verdict (kinofleet.fleet.ood): the maths against hand-built tables, the
-calibration cache, and the verdict through `neighbors --json` and `adapt` (exit 2 unless --force)."""
+calibration cache, and the verdict through `neighbors --json` and `adapt` (CAR: exit 2 unless --force)."""
 
 from __future__ import annotations
 
@@ -151,12 +151,13 @@ def test_neighbors_json_gives_the_rule_statistic_threshold_and_verdict(kb_dirs, 
 
 def test_adapt_refuses_a_flagged_vehicle_in_one_line_and_force_records_the_evidence(kb_dirs, tmp_path, monkeypatch):
     monkeypatch.setattr(ood, "MARGIN", 1e-9)  # every vehicle is now beyond the threshold
-    for method in ("kinofleet", "paper"):
+    # the paper's CAR refuses it, and kinofleet's method with --strict (without it, it chooses a model: test_cli_adapt)
+    for method, strict, hint in (("kinofleet", ["--strict"], "Without --strict"), ("paper", [], "--force")):
         r = _run("adapt", kb_dirs["kb"], kb_dirs["new"], "--out", tmp_path / "m", "--method", method,
-                 "--steps", 3, "--batch", 16, "--pretrained", tmp_path / "never-made")  # fmt: skip
+                 "--steps", 3, "--batch", 16, "--pretrained", tmp_path / "never-made", *strict)  # fmt: skip
         assert_user_error(r, "newbie is out of distribution")
         assert "calibrated rule: prediction over threshold: the best-fitting fleet model" in r.stderr
-        assert "--force" in r.stderr
+        assert hint in r.stderr
         assert not (tmp_path / "m").exists() and not (tmp_path / "never-made").exists()
     r = _run("adapt", kb_dirs["kb"], kb_dirs["new"], "--out", tmp_path / "m", "--method", "paper", "--steps", 3,
              "--batch", 16, "--force")  # fmt: skip

@@ -249,7 +249,9 @@ def adapt_vehicle(
     steps: int | None = None,
     batch: int | None = None,
     force: bool = False,
+    strict: bool = False,
     ood_rule: str = ood.DEFAULT_RULE,
+    estimate: bool = True,
     seed: int = 0,
     pretrained: PathLike | None = None,
     without: Sequence[str] = (),
@@ -268,8 +270,12 @@ def adapt_vehicle(
     neighbours' data; its fleet models come from ``pretrained``, default ``KB/kinofleet``, pretrained
     there on first use) or ``"car"`` (the paper's CAR, paper §III-D: mobility neighbours, weighted
     aggregation, weighted loss, gradient regulation; ``"paper"`` is the same). ``steps`` and ``batch``
-    default to the method's decided values. A vehicle the ``ood_rule`` finds out of distribution is
-    refused (:class:`~kinofleet.fleet.ood.OutOfDistributionError`) unless ``force``.
+    default to the method's decided values. A vehicle the ``ood_rule`` finds out of distribution:
+    kinofleet's method writes the most accurate of the fine-tuned fleet model, a bicycle model fitted
+    without the fleet and a plain MLP from scratch, by held-out estimate, and tells ``warn`` (``force``:
+    the fleet model regardless; ``strict``: refused, :class:`~kinofleet.fleet.ood.OutOfDistributionError`);
+    CAR refuses it unless ``force``. ``estimate`` records the model's held-out error estimate (one more
+    adaptation per trajectory; kinofleet's method estimates an out-of-distribution vehicle's anyway).
 
     CAR only: ``without`` ablates components (any of ``"MN"``, ``"WD"``, ``"WL"``, ``"GR"``, paper
     Table III), ``cold_start`` starts from a new model instead of the top neighbour's,
@@ -298,10 +304,13 @@ def adapt_vehicle(
         config = replace(
             base, steps=base.steps if steps is None else steps, batch_size=base.batch_size if batch is None else batch
         )
-        settings: Any = kinofleet_method.Settings(config=config, force=force, ood_rule=ood_rule)
+        settings: Any = kinofleet_method.Settings(
+            config=config, force=force, strict=strict, ood_rule=ood_rule, estimate=estimate
+        )
     else:
-        if pretrained is not None:
-            raise KinofleetError("pretrained: an option of kinofleet's method; CAR starts from the knowledge base")
+        if pretrained is not None or strict:
+            what = "pretrained" if pretrained is not None else "strict"
+            raise KinofleetError(f"{what}: an option of kinofleet's method (CAR refuses out of distribution already)")
         if not 0.0 <= new_weight <= 0.9:
             raise KinofleetError(f"new_weight: expected a share between 0 and 0.9, got {new_weight}")
         config = AdaptationConfig(
@@ -314,7 +323,7 @@ def adapt_vehicle(
             with_mn = with_mn and keep
         settings = car.Settings(
             config=config, mobility_neighbors=with_mn, unconditional=unconditional, force=force, ood_rule=ood_rule,
-            extended=extended,
+            extended=extended, estimate=estimate,
         )  # fmt: skip
     check_model_out(out)
     ds = _dataset(new)

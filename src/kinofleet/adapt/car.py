@@ -83,6 +83,7 @@ def choose_neighbors(
     identify_kb=None,
     ood_rule: str = ood.DEFAULT_RULE,
     new_trajectories_of: Callable[[bool], Sequence] | None = None,
+    refusal_hint: str = "Pass --force to adapt anyway",
 ) -> tuple[list[Neighbor], NeighborResult | None, Verdict | None]:
     """The neighbours CAR adapts from (step 1 above): ``(chosen, identification, verdict)``.
 
@@ -113,7 +114,7 @@ def choose_neighbors(
     if verdict.out_of_distribution and not force:
         raise ood.OutOfDistributionError(
             f"{vehicle or 'the new vehicle'} is out of distribution for the fleet of {kb.root} ({verdict.describe()}); "
-            "adapting from this fleet would likely hurt. Pass --force to adapt anyway"
+            f"adapting from this fleet would likely hurt. {refusal_hint}"
         )
     chosen = list(result.neighbors)
     if result.out_of_distribution:  # no centroid within eps: the nearest ones, by the same weights

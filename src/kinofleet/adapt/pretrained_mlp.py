@@ -415,6 +415,33 @@ def adapt(
     return model, record
 
 
+def train_from_scratch(
+    new_trajectories: Sequence[Transitions],
+    *,
+    seed: int,
+    config: MethodConfig = MethodConfig(),  # noqa: B008
+    width: int = PretrainConfig.width,
+    threads: int | None = 1,
+) -> tuple[PlainMLP, dict]:
+    """The method's recipe without the fleet: a new, unconditioned plain MLP (normalised on the new
+    trajectories) trained on them alone with ``config``'s steps, batch, learning rate and schedule.
+
+    The fleet-free candidate that ``kinofleet adapt`` weighs against the fine-tuned fleet model for
+    an out-of-distribution vehicle (:mod:`kinofleet.methods.kinofleet`). Deterministic for a ``seed``.
+    """
+    new_trajectories = list(new_trajectories)
+    if not new_trajectories:
+        raise KinofleetError("training from scratch needs at least one trajectory of the new vehicle")
+    with torch.random.fork_rng(devices=[]):
+        torch.manual_seed(torch_seed(seed, 14))
+        start = PlainMLP(PlainMLPConfig(state_dim=new_trajectories[0].states.shape[1], width=width),
+                         Normalization.fit(new_trajectories))  # fmt: skip
+    recipe = replace(config, start="fleet-null", new_share=1.0, rehearsal=False, condition="latent")
+    model, record = adapt(new_trajectories, [], start, seed=seed, config=recipe, threads=threads)
+    record["adaptation"]["method"] = "plain MLP from scratch on the new trajectories alone (no fleet)"
+    return model, record
+
+
 # --- folders: what the CLI calls ------------------------------------------------------------
 def fleet_model_folder(condition: str) -> str:
     """Sub-folder of a :func:`pretrain` folder with the fleet model conditioned on ``condition``."""
@@ -499,15 +526,19 @@ def adapt_new_vehicle(
     ood_rule: str = ood.DEFAULT_RULE,
     threads: int | None = 1,
     estimate: bool = False,
+    estimate_if_out: bool = False,
+    fold_models: list | None = None,
 ) -> tuple[PlainMLP, dict]:
     """kinofleet's method for vehicle ``vehicle`` of dataset ``new`` from its first ``trajectories``.
 
     Neighbours as CAR identifies them (:func:`kinofleet.adapt.car.choose_neighbors`; a vehicle ``ood_rule``
     flags out of distribution is refused unless ``force``); the start model from ``pretrained`` (a :func:`pretrain` folder, or a
-    callable giving one, called once the vehicle is known not to be refused). With ``estimate``, the
-    record's ``estimate`` is the held-out error estimate (:func:`kinofleet.fleet.estimate.leave_one_out`:
-    the same recipe from the same start on all but one trajectory, the neighbours kept) and the
-    coverage of the fleet's driving envelope by the new trajectories.
+    callable giving one, called once the vehicle is known not to be refused). With ``estimate`` (or
+    ``estimate_if_out`` and a vehicle found out of distribution), the record's ``estimate`` is the
+    held-out error estimate (:func:`kinofleet.fleet.estimate.leave_one_out`: the same recipe from the
+    same start on all but one trajectory, the neighbours kept) and the coverage of the fleet's driving
+    envelope by the new trajectories; ``fold_models``, a list, receives the estimate's fold models in
+    fold order (the members of the model's spread, :mod:`kinofleet.models.spread`).
     """
     entry = new.resolve_vehicle(vehicle)
     new_paper = new.first_transitions(entry.name, trajectories)
@@ -515,6 +546,7 @@ def adapt_new_vehicle(
     chosen, result, verdict = choose_neighbors(
         kb, new_paper, entry.spec.configuration, force=force, vehicle=entry.name, ood_rule=ood_rule,
         new_trajectories_of=lambda e: new_ext if e else new_paper,
+        refusal_hint="Without --strict, adapt writes the most accurate model it can, with a warning",
     )  # fmt: skip
     if callable(pretrained):
         pretrained = pretrained()
@@ -548,7 +580,7 @@ def adapt_new_vehicle(
             z_new = kb.embedder.embed(new_paper, unconditional=True, where=f"new vehicle {entry.name!r}, trajectory")
     model, record = adapt(new_ext, neighbours, start, seed=seed, config=config, latent=latent,
                           new_embeddings=z_new, threads=threads)  # fmt: skip
-    if estimate:
+    if estimate or (estimate_if_out and verdict is not None and verdict.out_of_distribution):
 
         def fit_on(indices: Sequence[int]) -> PlainMLP:
             z = z_new
@@ -557,6 +589,8 @@ def adapt_new_vehicle(
                                       where=f"new vehicle {entry.name!r}, trajectory")  # fmt: skip
             fold, _ = adapt([new_ext[i] for i in indices], neighbours, start, seed=seed, config=config,
                             latent=latent, new_embeddings=z, threads=threads)  # fmt: skip
+            if fold_models is not None:
+                fold_models.append(fold)
             return fold
 
         est = leave_one_out(fit_on, new_ext, kb.metric_scales, fleet_envelope=fleet_envelope(fleet))

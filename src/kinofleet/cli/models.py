@@ -12,6 +12,7 @@ from pathlib import Path
 from typing import Annotated
 
 import typer
+from rich.markup import escape
 from rich.table import Table
 
 from kinofleet.adapt.config import DEFAULT_BATCH, DEFAULT_STEPS, AdaptationConfig
@@ -48,6 +49,13 @@ def train(
     batch: Annotated[int, typer.Option(help="Windows of 16 steps per gradient step.")] = TrainConfig.batch_size,
     state: Annotated[str, typer.Option(help=STATE_HELP)] = "paper",
     seed: Annotated[int, typer.Option(help="Seed of every random draw.", min=0)] = 0,
+    no_estimate: Annotated[
+        bool,
+        typer.Option(
+            "--no-estimate",
+            help="Skip the model's error estimate (one more training per fold of trajectories, at most 3 folds).",
+        ),
+    ] = False,
 ) -> None:
     """Train a kinodynamics model on one vehicle's data (From Scratch baseline, neighbour models)."""
     from kinofleet import methods
@@ -69,9 +77,11 @@ def train(
                 f"{fleet_dir / 'fleet.json'}: vehicle {vehicle!r} has {entry.trajectories} trajectories, "
                 f"--trajectories asks for {n}"
             )
-        settings = kinodynamics.Settings(config=TrainConfig(steps=steps, batch_size=batch), extended=extended)
+        settings = kinodynamics.Settings(
+            config=TrainConfig(steps=steps, batch_size=batch), extended=extended, estimate=not no_estimate
+        )
         with progress_bar() as progress:
-            task = progress.add_task(f"training {vehicle}", total=steps)
+            task = progress.add_task(f"training {vehicle}{'' if no_estimate else ' (then its estimate)'}", total=steps)
             adapted = methods.get("kinodynamics").adapt(
                 NewVehicle(ds, vehicle, n), out, seed=seed, settings=settings,
                 progress=lambda k: progress.advance(task, k),
@@ -88,6 +98,7 @@ def train(
         )  # fmt: skip
         table.caption = "validation loss: rollout MSE over 16 steps in the model's own normalised units"
         console.print(table)
+        _print_estimate(out, adapted.record)
 
 
 @app.command()
@@ -144,9 +155,14 @@ def evaluate(
             score.horizon_position_error_m, "position_error_m", " m",
         )  # fmt: skip
         row("MSE per dimension", ", ".join(f"{k} {v:.3f}" for k, v in score.per_dimension.items()))
+        if (sp := res.spread) is not None:
+            rx, ry = sp["radius_90_m"]
+            row(f"predictive spread: 90 % region of the position at {score.horizon} steps",
+                f"covers {100 * sp['coverage_90']:.0f} % of windows (NLL {sp['nll']:.2f}; mean radii {rx:.2f} x {ry:.2f} m)")  # fmt: skip
         table.caption = f"metric scales: {source}" + (f"; windows from transition {min_start} on" if min_start else "")
         if est is not None:
-            table.caption += f"; estimate: {est['method']}, {len(est['folds'])} folds"
+            folds = "" if "fold" in est["method"] else f", {len(est['folds'])} folds"  # "3-fold by trajectory" says it
+            table.caption += f"; estimate: {est['method']}{folds}"
         console.print(table)
 
 
@@ -167,7 +183,18 @@ def adapt(
         bool, typer.Option("--cold-start", help="Start from a new model, not a neighbour's.")
     ] = False,
     unconditional: Annotated[bool, typer.Option("--unconditional", help="Ignore the configuration.")] = False,
-    force: Annotated[bool, typer.Option("--force", help="Adapt an out-of-distribution vehicle anyway.")] = False,
+    force: Annotated[
+        bool,
+        typer.Option(
+            "--force",
+            help="Out of distribution: paper, adapt anyway (else refused); kinofleet, fine-tune from the fleet "
+            "anyway (else the most accurate of it, a bicycle fit and a model from scratch, by held-out estimate).",
+        ),
+    ] = False,
+    strict: Annotated[
+        bool,
+        typer.Option("--strict", help="kinofleet: refuse an out-of-distribution vehicle (exit 2), as the paper does."),
+    ] = False,
     ood_rule: Annotated[str, typer.Option("--ood-rule", help=OOD_RULE_HELP)] = DEFAULT_RULE,
     new_weight: Annotated[
         float,
@@ -209,12 +236,14 @@ def adapt(
             raise KinofleetError(f"--ood-rule {ood_rule!r}: expected one of {', '.join(RULES)}")
         if method == "kinofleet":
             _adapt_kinofleet(kb_dir, new_dir, out, vehicle=vehicle, trajectories=trajectories, steps=steps,
-                             batch=batch, force=force, ood_rule=ood_rule, pretrained=pretrained, seed=seed,
-                             estimate=not no_estimate,
+                             batch=batch, force=force, strict=strict, ood_rule=ood_rule, pretrained=pretrained,
+                             seed=seed, estimate=not no_estimate,
                              paper_only={"--no-mn": no_mn, "--no-wd": no_wd, "--no-wl": no_wl, "--no-gr": no_gr,
                                          "--cold-start": cold_start, "--unconditional": unconditional,
                                          "--new-weight": new_weight != 0.0, "--state": state != "auto"})  # fmt: skip
             return
+        if strict:
+            raise KinofleetError("--strict: the paper's CAR refuses an out-of-distribution vehicle already")
         steps = DEFAULT_STEPS if steps is None else steps
         batch = DEFAULT_BATCH if batch is None else batch
         positive(steps, "--steps")
@@ -275,8 +304,8 @@ def adapt(
 
 
 def _adapt_kinofleet(
-    kb_dir, new_dir, out, *, vehicle, trajectories, steps, batch, force, ood_rule, pretrained, seed, paper_only,
-    estimate,
+    kb_dir, new_dir, out, *, vehicle, trajectories, steps, batch, force, strict, ood_rule, pretrained, seed,
+    paper_only, estimate,
 ):  # fmt: skip
     """``adapt --method kinofleet``: the fleet model fine-tuned with rehearsal (kinofleet.methods.kinofleet)."""
     from kinofleet import methods
@@ -287,6 +316,8 @@ def _adapt_kinofleet(
     given = [opt for opt, on in paper_only.items() if on]
     if given:
         raise KinofleetError(f"{', '.join(given)}: options of the paper's CAR; add --method paper")
+    if force and strict:
+        raise KinofleetError("--force and --strict contradict each other: give one")
     base = kinofleet.Settings().config
     config = replace(
         base, steps=base.steps if steps is None else steps, batch_size=base.batch_size if batch is None else batch
@@ -302,10 +333,16 @@ def _adapt_kinofleet(
     with step_progress(f"adapting to {entry.name}", config.steps) as on_steps:
         adapted = methods.get("kinofleet").adapt(
             NewVehicle(new, entry.name, trajectories, kb=kb, pretrained=pretrained), out, seed=seed,
-            settings=kinofleet.Settings(config=config, force=force, ood_rule=ood_rule, estimate=estimate),
+            settings=kinofleet.Settings(config=config, force=force, strict=strict, ood_rule=ood_rule,
+                                        estimate=estimate),  # fmt: skip
             progress=on_steps,
-            warn=lambda w: err_console.print(w, highlight=False),
+            warn=lambda w: err_console.print(escape(w), highlight=False, soft_wrap=True),
         )  # fmt: skip
+    choice = adapted.record.get("choice") or {}
+    if choice.get("chosen", "fleet") != "fleet":  # out of distribution: a fleet-free model was more accurate
+        console.print(f"{out}: {kinofleet.CANDIDATES[choice['chosen']]} of {entry.name} on {trajectories} trajectories")
+        _print_estimate(out, adapted.record)
+        return
     a = adapted.record["adaptation"]
     table = Table(title=f"{out}: {entry.name} adapted by kinofleet's method from {len(a['neighbors'])} neighbour(s)")
     for col in ("neighbour", "distance", "weight"):
@@ -368,11 +405,19 @@ def finetune(
     trajectories: Annotated[int, typer.Option(help="Fine-tune on its first N trajectories.")] = 3,
     vehicle: Annotated[str | None, typer.Option(help="The new vehicle (default: the dataset's only one).")] = None,
     seed: Annotated[int, typer.Option(help="Seed of every random draw.", min=0)] = 0,
+    no_estimate: Annotated[
+        bool,
+        typer.Option(
+            "--no-estimate",
+            help="Skip the model's error estimate (one more fine-tuning per trajectory held out, at most 3 folds).",
+        ),
+    ] = False,
 ) -> None:
     """Fine-tune a MAML or AnyCar baseline on a new vehicle's first N trajectories (paper §VI)."""
     from kinofleet import methods
     from kinofleet.data.dataset import FleetDataset
     from kinofleet.methods import NewVehicle, check_model_out, pretrained_methods
+    from kinofleet.methods.base import FinetuneSettings
     from kinofleet.models.folders import load_folder
 
     with user_errors():
@@ -388,13 +433,15 @@ def finetune(
         entry = new.resolve_vehicle(vehicle)
         target = NewVehicle(new, entry.name, trajectories, pretrained=model_dir)
         with step_progress(f"fine-tuning {method} on {entry.name}", None) as on_steps:
-            rec = methods.get(method).adapt(target, out, seed=seed, progress=on_steps).record
+            settings = FinetuneSettings(estimate=not no_estimate)
+            rec = methods.get(method).adapt(target, out, seed=seed, settings=settings, progress=on_steps).record
         ft = rec.get("finetuning") or rec.get("training") or {}
         console.print(
             f"{out}: {method} fine-tuned on {trajectories} trajectories of {entry.name} "
             f"({ft.get('steps_run', '?')} steps, best at {ft.get('best_step', '?')}, {ft.get('wall_s', float('nan')):.1f} s). "
             f"Score it: kinofleet evaluate {out} TEST_DIR --min-start 100"
         )
+        _print_estimate(out, rec)
 
 
 @app.command()
@@ -412,11 +459,19 @@ def fit(
         str, typer.Option(help=STATE_HELP + " The bicycle model reads v_lat from the extended one.")
     ] = "extended",
     seed: Annotated[int, typer.Option(help="Seed of every random draw.", min=0)] = 0,
+    no_estimate: Annotated[
+        bool,
+        typer.Option(
+            "--no-estimate",
+            help="Skip the model's error estimate (one more fit per trajectory held out, at most 3 folds).",
+        ),
+    ] = False,
 ) -> None:
     """Fit a physics baseline to a new vehicle's first N trajectories (no fleet; docs/protocol.md §12)."""
     from kinofleet import methods
     from kinofleet.data.dataset import FleetDataset
     from kinofleet.fleet.evaluate import metric_scales_of
+    from kinofleet.fleet.knowledge_base import KnowledgeBase
     from kinofleet.methods import NewVehicle, bicycle, check_model_out
 
     with user_errors():
@@ -428,9 +483,14 @@ def fit(
         new = FleetDataset.open(new_dir)
         entry = new.resolve_vehicle(vehicle)
         given = None if scales is None else tuple(float(x) for x in metric_scales_of(scales))
+        fleet = None  # of the given scales: the estimate's coverage is of its driving, where it is at hand
+        if scales is not None:
+            fleet = KnowledgeBase.open(scales).fleet_path if (scales / "manifest.json").is_file() else scales
+            fleet = fleet if (fleet / "fleet.json").is_file() else None
         settings = bicycle.Settings(
-            extended=extended, metric_scales=given, metric_scales_source=None if scales is None else str(scales)
-        )
+            extended=extended, metric_scales=given, metric_scales_source=None if scales is None else str(scales),
+            estimate=not no_estimate, fleet=fleet,
+        )  # fmt: skip
         with step_progress(f"fitting a bicycle model to {entry.name}", None) as on_steps:
             adapted = methods.get("bicycle").adapt(
                 NewVehicle(new, entry.name, trajectories), out, seed=seed, settings=settings, progress=on_steps
@@ -441,3 +501,4 @@ def fit(
             f"{f['windows']} windows, {f['nfev']} evaluations, {f['wall_s']:.1f} s; fit 5-D MSE {f['fit_mse_5d']:.4f}). "
             f"Score it: kinofleet evaluate {out} TEST_DIR"
         )
+        _print_estimate(out, adapted.record)

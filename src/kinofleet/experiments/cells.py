@@ -27,6 +27,7 @@ from kinofleet import methods
 from kinofleet.data.dataset import FleetDataset
 from kinofleet.data.files import atomic_write_json, read_json_or_empty, temp_dir_for
 from kinofleet.experiments.profiles import FEW_SHOT_METHODS, Profile
+from kinofleet.fleet.evaluate import spread_calibration
 from kinofleet.fleet.knowledge_base import KnowledgeBase
 from kinofleet.methods import CellInputs
 from kinofleet.methods.base import without_curve
@@ -132,6 +133,8 @@ def run_cell(task: dict) -> dict:
             extended = bool(getattr(getattr(model, "config", None), "extended", False))  # the model's state kind
             test = test_trajectories(new, cell.vehicle, p["new"], extended)
             score = _score(model, test, kb.metric_scales, p["evaluation"])
+            if tmp is not None and (cal := spread_calibration(tmp, test, **p["evaluation"])) is not None:
+                score["spread"] = cal  # the predictive spread's coverage of the test positions
         if tmp is not None:
             replace_dir(tmp, model_dir)
             tmp = None

@@ -402,6 +402,7 @@ def render_markdown(results: dict) -> str:
     n_ok, n_test = count_reproduced(results["claims"])
     lines += [f"**{n_ok} of {n_test} testable claims reproduced on our simulator.**", ""]
     lines += render_estimates(results.get("estimates", []))
+    lines += render_spread(results.get("spread", []))
     if results.get("closed_loop"):
         lines += render_closed_loop(results["closed_loop"])
     lines += [
@@ -482,12 +483,14 @@ def estimate_rows(cells: dict) -> list[dict]:
         if not est or not score:
             continue
         cov = est.get("coverage")
+        chosen = ((c.get("info") or {}).get("choice") or {}).get("chosen")  # out of distribution: the model written
         rows.append({
             "cell": cid, "vehicle": c["vehicle"], "method": cid.split("@")[0], "seed": c.get("seed"),
             "estimated_mse": est["rollout_mse"], "measured_mse": score["rollout_mse"],
             "ratio": score["rollout_mse"] / est["rollout_mse"] if est["rollout_mse"] > 0 else None,
             "estimated_pos_err_m": est["position_error_m"], "measured_pos_err_m": score["horizon_position_error_m"],
             "lowest_coverage": None if not cov else min(cov.items(), key=lambda kv: kv[1]),
+            "chosen": chosen,
         })  # fmt: skip
     return rows
 
@@ -513,9 +516,49 @@ def render_estimates(rows: list[dict]) -> list[str]:
             "-" if r["lowest_coverage"] is None else f"{r['lowest_coverage'][0]} {100 * r['lowest_coverage'][1]:.0f} %"
         )
         ratio = "-" if r["ratio"] is None else f"{r['ratio']:.2f}"
+        model = (
+            r["method"] if r.get("chosen") in (None, "fleet") else f"{r['method']} ({r['chosen']}, out of distribution)"
+        )
         lines.append(
-            f"| {r['vehicle']} | {r['method']} | {r['seed']} | {r['estimated_mse']:.4f} | {r['measured_mse']:.4f} | "
+            f"| {r['vehicle']} | {model} | {r['seed']} | {r['estimated_mse']:.4f} | {r['measured_mse']:.4f} | "
             f"{ratio} | {r['estimated_pos_err_m']:.3f} | {r['measured_pos_err_m']:.3f} | {cov} |"
+        )
+    return [*lines, ""]
+
+
+def spread_rows(cells: dict) -> list[dict]:
+    """The predictive spread's calibration on the test trajectories: one row per cell whose model has
+    one (kinofleet's method, :mod:`kinofleet.models.spread`)."""
+    rows = []
+    for cid, c in sorted(cells.items()):
+        sp = (c.get("score") or {}).get("spread")
+        if sp:
+            rows.append({"cell": cid, "vehicle": c["vehicle"], "method": cid.split("@")[0], "seed": c.get("seed"),
+                         "coverage_90": sp["coverage_90"], "nll": sp["nll"], "radius_90_m": sp["radius_90_m"],
+                         "rule": sp["rule"], "members": sp["members"], "windows": sp["windows"]})  # fmt: skip
+    return rows
+
+
+def render_spread(rows: list[dict]) -> list[str]:
+    """The report's "Predictive spread" section (empty without a spread)."""
+    if not rows:
+        return []
+    lines = [
+        "## Predictive spread",
+        "",
+        "Each model's predictive spread (its leave-one-trajectory-out fold models, calibrated jackknife) on "
+        "the held-out test trajectories: the share of windows whose true position after 16 steps lies in "
+        "the nominal 90 % region (target 80-95 %), the mean negative log-likelihood of that position "
+        "(nats) and the region's mean radii.",
+        "",
+        "| vehicle | model | seed | coverage of the 90 % region | NLL | mean radii (m) | rule |",
+        "|---|---|---|---|---|---|---|",
+    ]
+    for r in rows:
+        rx, ry = r["radius_90_m"]
+        lines.append(
+            f"| {r['vehicle']} | {r['method']} | {r['seed']} | {100 * r['coverage_90']:.0f} % | {r['nll']:.2f} | "
+            f"{rx:.2f} x {ry:.2f} | {r['rule']}, {r['members']} members |"
         )
     return [*lines, ""]
 
@@ -549,6 +592,8 @@ def write_report(
     }
     if rows := estimate_rows(cells):
         results["estimates"] = rows
+    if rows := spread_rows(cells):
+        results["spread"] = rows
     errors = validate_results(results)
     if errors:  # a bug, not a user error: never write a results.json that does not validate
         raise AssertionError("results.json does not validate: " + "; ".join(errors[:5]))

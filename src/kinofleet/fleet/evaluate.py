@@ -17,9 +17,10 @@ from pathlib import Path
 import numpy as np
 
 from kinofleet.data.dataset import FleetDataset
-from kinofleet.data.transitions import TARGET_NAMES, read_metric_scales
+from kinofleet.data.transitions import TARGET_NAMES, make_windows, read_metric_scales
 from kinofleet.errors import KinofleetError
 from kinofleet.fleet.knowledge_base import KnowledgeBase
+from kinofleet.models import spread
 from kinofleet.models.folders import load_folder
 from kinofleet.models.scoring import (  # noqa: F401 (re-exported)
     DZ,
@@ -47,6 +48,7 @@ class FolderScore:
     metric_scales: np.ndarray  # (6,)
     metric_scales_source: str
     estimate: dict | None = None  # the model's recorded error estimate (kinofleet.fleet.estimate), if any
+    spread: dict | None = None  # how well its predictive spread covers the test positions (kinofleet.models.spread)
 
     def to_json(self, model_dir, test_dir) -> dict:
         return {
@@ -61,6 +63,7 @@ class FolderScore:
             "metric_scales": {k: float(v) for k, v in zip(TARGET_NAMES, self.metric_scales)},
             "metric_scales_source": self.metric_scales_source,
             "estimate": self.estimate,
+            "spread": self.spread,
         }
 
 
@@ -124,5 +127,16 @@ def evaluate_folder(
         raise KinofleetError(f"{test_dir}: vehicle {name!r}: {e}") from None
     return FolderScore(
         score, name, len(trajs), model.config.extended, meta.get("method", "kinodynamics"), min_start,
-        metric_scales, source, meta.get("estimate"),
+        metric_scales, source, meta.get("estimate"), spread_calibration(model_dir, trajs, min_start=min_start),
     )  # fmt: skip
+
+
+def spread_calibration(model_dir: Path, trajectories, *, horizon: int = 16, stride: int = 1, min_start: int = 0):
+    """The calibration (:func:`kinofleet.models.spread.calibration`) of a folder's predictive spread on
+    the windows of ``trajectories`` (its model's state kind), or None when the folder records none."""
+    sm = spread.load_spread(model_dir)
+    if sm is None:
+        return None
+    w = make_windows(list(trajectories), horizon, stride, min_start)
+    mean, std = spread.predict(sm.model, sm.members, sm.tables, w.state0, w.actions)
+    return {**spread.calibration(mean, std, w.targets), "rule": sm.tables.rule, "members": sm.tables.members}

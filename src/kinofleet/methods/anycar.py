@@ -10,7 +10,14 @@ from collections.abc import Callable, Mapping
 from pathlib import Path
 
 from kinofleet.baselines import anycar as baseline
-from kinofleet.methods.base import Adapted, CellInputs, NewVehicle, Pretraining, finetune_pretrained
+from kinofleet.methods.base import (
+    Adapted,
+    CellInputs,
+    FinetuneSettings,
+    NewVehicle,
+    Pretraining,
+    finetune_pretrained,
+)
 from kinofleet.models.anycar import FORMAT, load_anycar
 
 name = "anycar"
@@ -22,19 +29,22 @@ pretraining = Pretraining(
     run=baseline.pretrain,
 )
 
+Settings = FinetuneSettings  # estimate: record a held-out error estimate (`finetune` sets it)
+
 
 def adapt(
     new: NewVehicle,
     out_dir: Path,
     *,
     seed: int,
-    settings: None = None,
+    settings: Settings | None = None,
     progress: Callable[[int], None] | None = None,
     warn: Callable[[str], None] | None = None,
 ) -> Adapted:
     """Fine-tune the pre-trained ``new.pretrained`` (rehearsing its fleet); saved to ``out_dir``."""
     return finetune_pretrained(
         new, out_dir, seed=seed, finetune_dir=baseline.finetune_dir, load=load_anycar, progress=progress,
+        settings=settings,
         missing="AnyCar fine-tunes a pre-trained model (make one with kinofleet baseline anycar)",
     )  # fmt: skip
 

@@ -2,14 +2,20 @@
 
 from __future__ import annotations
 
+import json
+import os
+import shutil
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Protocol
 
 from kinofleet.data.dataset import FleetDataset
-from kinofleet.data.transitions import Transitions
+from kinofleet.data.files import CONFIG_FILE, atomic_write_json, read_json_or_empty, temp_dir_for
+from kinofleet.data.transitions import Transitions, read_metric_scales
 from kinofleet.errors import KinofleetError
+from kinofleet.fleet.envelope import Envelope, envelope
+from kinofleet.fleet.estimate import ErrorEstimate, k_fold
 from kinofleet.fleet.knowledge_base import KnowledgeBase
 
 
@@ -115,6 +121,56 @@ def without_curve(record: Mapping | None) -> dict:
     return {k: v for k, v in (record or {}).items() if k != "curve"}
 
 
+def write_with_estimate(
+    out_dir: Path, write: Callable[[Path], dict], estimate: Callable[[Path], ErrorEstimate]
+) -> dict:
+    """``write(folder) -> record`` writes a model folder, ``estimate(folder)`` its held-out error
+    estimate; the folder (written into a hidden temporary sibling of ``out_dir``, its ``config.json``
+    then given the ``estimate``) appears at ``out_dir`` (absent or empty) complete, or not at all: a
+    kill during the estimate's fits leaves no model without its estimate. Returns the record with it."""
+    out_dir = Path(out_dir)
+    check_model_out(out_dir)
+    tmp = temp_dir_for(out_dir)
+    try:
+        record = write(tmp)
+        est = estimate(tmp).to_json()
+        meta = json.loads((tmp / CONFIG_FILE).read_text())
+        atomic_write_json(tmp / CONFIG_FILE, {**meta, "estimate": est})
+        umask = os.umask(0)
+        os.umask(umask)
+        os.chmod(tmp, 0o777 & ~umask)  # mkdtemp creates 0700; give the folder normal permissions
+        os.replace(tmp, out_dir)
+    finally:
+        shutil.rmtree(tmp, ignore_errors=True)  # gone after the rename
+    return {**record, "estimate": est}
+
+
+def pretraining_envelope(pretrained: Path) -> Envelope | None:
+    """The driving envelope of the fleet a pretraining folder (MAML, AnyCar) was trained on: its
+    recorded vehicles' trajectories, where that dataset is at hand and they are unchanged (same
+    sha256); else None (an estimate then records no coverage)."""
+    data = read_json_or_empty(Path(pretrained) / CONFIG_FILE).get("data")
+    if not isinstance(data, dict) or not isinstance(data.get("dataset"), str):
+        return None
+    names, sha = data.get("vehicles"), data.get("sha256")
+    if not isinstance(names, list) or not isinstance(sha, dict) or not (Path(data["dataset"]) / "fleet.json").is_file():
+        return None
+    try:
+        fleet = FleetDataset.open(data["dataset"])
+        if any(n not in fleet.names or fleet.vehicle(n).sha256 != sha.get(n) for n in names):
+            return None
+        return envelope([t for n in names for t in fleet.transitions(n, extended=True)])
+    except (KinofleetError, ValueError):
+        return None
+
+
+@dataclass(frozen=True)
+class FinetuneSettings:
+    """Settings of MAML's and AnyCar's fine-tuning (the rest is recorded in the pretraining folder)."""
+
+    estimate: bool = False  # record a held-out error estimate (one more fine-tuning per fold; `finetune` sets it)
+
+
 def finetune_pretrained(
     new: NewVehicle,
     out_dir: Path,
@@ -124,12 +180,44 @@ def finetune_pretrained(
     load: Callable[[Path], tuple[Any, dict]],
     missing: str,
     progress: Callable[[int], None] | None = None,
+    settings: FinetuneSettings | None = None,
 ) -> Adapted:
     """What MAML and AnyCar share: fine-tune the pretraining folder ``new.pretrained`` on ``new``'s
     trajectories with the baseline's ``finetune_dir`` into ``out_dir`` and load the result
-    (``missing``: the one-line error when no pretraining folder is given)."""
+    (``missing``: the one-line error when no pretraining folder is given).
+
+    With ``settings.estimate`` (and two trajectories or more), the record's ``estimate`` is the
+    held-out error estimate (:func:`kinofleet.fleet.estimate.k_fold`: the same fine-tuning of the
+    same folder, same seed, on the other trajectories, scored in the record's metric scales from the
+    model's history on) with the coverage of the pretraining fleet's envelope where it is at hand.
+    """
+    s = settings or FinetuneSettings()
     if new.pretrained is None:
         raise KinofleetError(missing)
-    rec = finetune_dir(new.pretrained, new.transitions(), out_dir, seed=seed, data=new.provenance(), progress=progress)
+    pretrained, trajs = new.pretrained, new.transitions()
+
+    def write(folder: Path) -> dict:
+        return finetune_dir(pretrained, trajs, folder, seed=seed, data=new.provenance(), progress=progress)
+
+    def estimate(folder: Path) -> ErrorEstimate:
+        written, meta = load(folder)
+
+        def fit_on(indices) -> Any:
+            tmp = temp_dir_for(Path(out_dir))
+            try:
+                finetune_dir(pretrained, [trajs[i] for i in indices], tmp, seed=seed, data=new.provenance())
+                return load(tmp)[0]
+            finally:
+                shutil.rmtree(tmp, ignore_errors=True)
+
+        scales = (
+            read_metric_scales(meta["metric_scales"], str(folder / CONFIG_FILE))
+            if meta.get("metric_scales")
+            else new.dataset.metric_scales
+        )
+        return k_fold(fit_on, trajs, scales, fleet_envelope=pretraining_envelope(pretrained),
+                      reach=new.transitions(extended=True), history=int(getattr(written, "history", 0)))  # fmt: skip
+
+    rec = write_with_estimate(out_dir, write, estimate) if s.estimate and len(trajs) >= 2 else write(out_dir)
     model, _ = load(out_dir)
     return Adapted(model, rec, {"finetuning": without_curve(rec.get("finetuning") or rec.get("training"))})

@@ -10,9 +10,16 @@ from collections.abc import Callable, Mapping
 from dataclasses import dataclass
 from pathlib import Path
 
-from kinofleet.fleet.vehicle_models import TrainConfig, train_vehicle
-from kinofleet.methods.base import Adapted, CellInputs, NewVehicle, without_curve
-from kinofleet.models.kinodynamics import FORMAT, load_model
+import numpy as np
+
+from kinofleet.data.transitions import Transitions
+from kinofleet.data.windows import split_trajectories
+from kinofleet.fleet.envelope import fleet_envelope
+from kinofleet.fleet.estimate import ErrorEstimate, k_fold
+from kinofleet.fleet.vehicle_models import TrainConfig, train_model, train_vehicle
+from kinofleet.methods.base import Adapted, CellInputs, NewVehicle, without_curve, write_with_estimate
+from kinofleet.models.kinodynamics import FORMAT, KinodynamicsConfig, KinodynamicsModel, load_model
+from kinofleet.training import vehicle_seed
 
 name = "kinodynamics"
 formats = (FORMAT,)
@@ -23,6 +30,7 @@ pretraining = None
 class Settings:
     config: TrainConfig = TrainConfig()  # noqa: RUF009 (frozen)
     extended: bool = False  # state kind: paper (False) or extended
+    estimate: bool = False  # record a held-out error estimate (up to 3 more trainings; `train` sets it)
 
 
 def adapt(
@@ -34,14 +42,42 @@ def adapt(
     progress: Callable[[int], None] | None = None,
     warn: Callable[[str], None] | None = None,
 ) -> Adapted:
-    """Train a model on ``new``'s first trajectories (a seeded 10 % held out for early stopping), saved to ``out_dir``."""
+    """Train a model on ``new``'s first trajectories (a seeded 10 % held out for early stopping), saved to ``out_dir``.
+
+    With ``settings.estimate`` (and two trajectories or more), the record's ``estimate`` is the
+    held-out error estimate (:func:`kinofleet.fleet.estimate.k_fold`: at most 3 folds of contiguous
+    trajectory groups, each trained the same way on the others) in the dataset's metric scales, with
+    the coverage of the dataset's driving envelope (all its vehicles).
+    """
     s = settings or Settings()
-    rec = train_vehicle(
-        new.dataset.root, new.vehicle, out_dir, seed=seed, config=s.config, extended=s.extended,
-        trajectories=new.trajectories, progress=progress,
-    )  # fmt: skip
+
+    def write(folder: Path) -> dict:
+        return train_vehicle(
+            new.dataset.root, new.vehicle, folder, seed=seed, config=s.config, extended=s.extended,
+            trajectories=new.trajectories, progress=progress,
+        )  # fmt: skip
+
+    def estimate(folder: Path) -> ErrorEstimate:
+        trajs = new.transitions(s.extended)
+        reach = trajs if s.extended else new.transitions(extended=True)
+        return k_fold(lambda idx: fit_on([trajs[i] for i in idx], new.vehicle, seed=seed, settings=s), trajs,
+                      new.dataset.metric_scales, fleet_envelope=fleet_envelope(new.dataset), reach=reach)  # fmt: skip
+
+    rec = write_with_estimate(out_dir, write, estimate) if s.estimate and new.trajectories >= 2 else write(out_dir)
     model, _ = load_model(out_dir)
     return Adapted(model, rec, {"training": without_curve(rec["training"])})
+
+
+def fit_on(trajectories: list[Transitions], vehicle: str, *, seed: int, settings: Settings) -> KinodynamicsModel:
+    """The model :func:`adapt` trains on ``trajectories`` of ``vehicle`` (what
+    :func:`kinofleet.fleet.vehicle_models.train_vehicle` does with its first ones, without a folder:
+    the same seeded validation split and training); an estimate's fold."""
+    vseed = vehicle_seed(seed, vehicle)
+    tr, va = split_trajectories(len(trajectories), settings.config.val_fraction, np.random.default_rng(vseed))
+    return train_model(
+        [trajectories[i] for i in tr], [trajectories[i] for i in va], seed=vseed, config=settings.config,
+        model_config=KinodynamicsConfig.for_state(settings.extended),
+    ).model  # fmt: skip
 
 
 def cell(vehicle: str, params: Mapping, inputs: CellInputs) -> tuple[NewVehicle, Settings]:

@@ -15,13 +15,25 @@ from collections.abc import Callable, Mapping
 from dataclasses import dataclass
 from pathlib import Path
 
-from kinofleet.adapt.pretrained_mlp import MethodConfig, PretrainConfig, adapt_new_vehicle, pretrain
+import numpy as np
+
+from kinofleet.adapt.pretrained_mlp import (
+    MethodConfig,
+    PretrainConfig,
+    adapt_new_vehicle,
+    pretrain,
+    train_from_scratch,
+)
+from kinofleet.baselines.bicycle_fit import fit_bicycle
 from kinofleet.data.dataset import FleetDataset
 from kinofleet.data.files import temp_dir_for
 from kinofleet.errors import KinofleetError
 from kinofleet.fleet import ood
+from kinofleet.fleet.envelope import fleet_envelope
+from kinofleet.fleet.estimate import ErrorEstimate, leave_one_out
 from kinofleet.fleet.knowledge_base import KnowledgeBase
 from kinofleet.methods.base import Adapted, CellInputs, NewVehicle, Pretraining
+from kinofleet.models import spread
 from kinofleet.models.plain_mlp import FORMAT
 
 name = "kinofleet"
@@ -58,9 +70,23 @@ pretraining = Pretraining(
 @dataclass(frozen=True)
 class Settings:
     config: MethodConfig = MethodConfig()  # noqa: RUF009 (frozen)
-    force: bool = False  # adapt an out-of-distribution vehicle anyway
+    force: bool = False  # out of distribution: fine-tune from the fleet anyway (no fleet-free candidates)
+    strict: bool = False  # out of distribution: refuse (OutOfDistributionError, exit 2), as the paper does
     ood_rule: str = ood.DEFAULT_RULE  # the out-of-distribution rule (kinofleet.fleet.ood)
     estimate: bool = True  # record a held-out error estimate (leave one trajectory out: one adaptation per fold)
+
+    def __post_init__(self) -> None:
+        if self.force and self.strict:
+            raise KinofleetError("--force and --strict contradict each other: give one")
+
+
+# the candidates weighed for an out-of-distribution vehicle, by held-out estimate (docs/decisions.md)
+CANDIDATES = {
+    "fleet": "fleet model fine-tuned with rehearsal",
+    "bicycle": "bicycle model fitted without the fleet",
+    "scratch": "plain MLP trained from scratch without the fleet",
+}
+SHORT = {"fleet": "fine-tuned from the fleet", "bicycle": "for the bicycle", "scratch": "from scratch"}
 
 
 def ensure_pretrained(kb: KnowledgeBase, *, seed: int = 0, announce: Callable[[str], None] | None = None) -> Path:
@@ -91,18 +117,35 @@ def adapt(
     warn: Callable[[str], None] | None = None,
 ) -> Adapted:
     """Adapt the pretrained fleet model to ``new`` (needs ``new.kb``; ``new.pretrained`` or the KB's own,
-    pretrained on first use once the vehicle is known not to be out of distribution; ``warn`` hears of it)."""
+    pretrained on first use once the vehicle is known not to be refused; ``warn`` hears of it).
+
+    An out-of-distribution vehicle is not an error (unless ``strict``): the fine-tuned fleet model,
+    a bicycle model fitted without the fleet and a plain MLP trained from scratch are each estimated
+    by leaving one trajectory out, the lowest estimated rollout MSE is written, and ``warn`` hears one
+    line with the verdict's evidence, the chosen model and the estimates (``force``: the fleet model
+    regardless). The record's ``choice`` keeps all of it.
+    """
     s = settings or Settings()
     if new.kb is None:
         raise KinofleetError("kinofleet's method adapts from a knowledge base (make one with kinofleet build-kb)")
     kb = new.kb
     pretrained = new.pretrained if new.pretrained is not None else (lambda: ensure_pretrained(kb, announce=warn))
+    can_estimate = new.trajectories >= 2
+    members: list = []
     model, record = adapt_new_vehicle(
         new.kb, pretrained, new.dataset, new.vehicle, trajectories=new.trajectories, seed=seed, config=s.config,
-        force=s.force, ood_rule=s.ood_rule, estimate=s.estimate and new.trajectories >= 2,
+        force=not s.strict, ood_rule=s.ood_rule, estimate=s.estimate and can_estimate,
+        estimate_if_out=can_estimate and not s.force, fold_models=members,
     )  # fmt: skip
     record["method"] = name
+    verdict = record["out_of_distribution"]
+    if verdict["out_of_distribution"]:
+        model, record, members = _out_of_distribution(new, model, record, members, seed=seed, settings=s, warn=warn)
+    if "estimate" in record:  # its fold models give the model's predictive spread
+        record["spread"] = spread.from_folds(members, new.transitions(extended=True), record["estimate"]).to_json()
     model.save(out_dir, record=record)
+    if "spread" in record:
+        spread.save_members(out_dir, members, [f["held_out"] for f in record["estimate"]["folds"]])
     if progress is not None:
         progress(s.config.steps)
     a = record.get("adaptation", {})
@@ -112,8 +155,90 @@ def adapt(
         ],
         "adaptation": {k: v for k, v in a.items() if k not in ("curve", "neighbors")},
         "estimate": record.get("estimate"),
+        **({"choice": _brief(record["choice"])} if "choice" in record else {}),
     }
     return Adapted(model, record, summary)
+
+
+def _brief(choice: dict) -> dict:
+    """A choice without the estimates' folds (what a reproduce cell keeps)."""
+    cands = choice["candidates"]
+    return {**choice, "candidates": None if cands is None else [
+        {"name": c["name"], "rollout_mse": c["estimate"]["rollout_mse"]} for c in cands]}  # fmt: skip
+
+
+def _keeping(make: Callable, folds: list) -> Callable:
+    """A fold fit for :func:`leave_one_out` that keeps each fold model in ``folds``."""
+
+    def fit(indices):
+        folds.append(make(indices)[0])
+        return folds[-1]
+
+    return fit
+
+
+def fleet_free_candidates(trajectories, scales, *, seed: int, config: MethodConfig, envelope=None) -> dict:
+    """``{name: (model, record, estimate, fold models)}`` of the models made without the fleet from the
+    (extended-state) ``trajectories``: the bicycle fit and the plain MLP from scratch (``config``'s recipe),
+    each with its leave-one-trajectory-out estimate in ``scales`` (the coverage of ``envelope``, the fleet's)."""
+    trajs = list(trajectories)
+
+    def bicycle(indices):
+        fit = fit_bicycle([trajs[i] for i in indices], scales, seed=seed)
+        fit.model.metric_scales = np.asarray(scales, dtype=np.float64)
+        return fit.model, fit.record
+
+    def scratch(indices):
+        return train_from_scratch([trajs[i] for i in indices], seed=seed, config=config)
+
+    out = {}
+    for c, make in (("bicycle", bicycle), ("scratch", scratch)):
+        model, rec = make(list(range(len(trajs))))
+        folds: list = []
+        est = leave_one_out(_keeping(make, folds), trajs, scales, fleet_envelope=envelope)
+        out[c] = (model, rec, est, folds)
+    return out
+
+
+def _out_of_distribution(new: NewVehicle, model, record: dict, members: list, *, seed: int, settings: Settings,
+                         warn) -> tuple:  # fmt: skip
+    """The most accurate model by held-out estimate for an out-of-distribution vehicle: (model, record, fold models)."""
+    verdict = record["out_of_distribution"]
+    evidence = ood.Verdict(**{k: verdict[k] for k in ("rule", "statistic", "threshold", "out_of_distribution",
+                                                      "evidence")}).describe()  # fmt: skip
+    head = f"warning: {new.vehicle} is out of distribution for the fleet ({evidence})"
+    if settings.force or "estimate" not in record:
+        why = "--force" if settings.force else "with one trajectory no held-out estimate can weigh a fleet-free model"
+        record["choice"] = {"chosen": "fleet", "candidates": None, "reason": why}
+        if warn is not None:
+            warn(f"{head}; fine-tuned from the fleet anyway ({why})")
+        return model, record, members
+    kb = new.kb
+    env = fleet_envelope(FleetDataset.open(kb.fleet_path))
+    fits = fleet_free_candidates(new.transitions(extended=True), kb.metric_scales, seed=seed, config=settings.config,
+                                 envelope=env)  # fmt: skip
+    models = {"fleet": model, **{c: m for c, (m, _, _, _) in fits.items()}}
+    estimates = {"fleet": ErrorEstimate.from_json(record["estimate"]), **{c: e for c, (_, _, e, _) in fits.items()}}
+    folds = {"fleet": members, **{c: f for c, (_, _, _, f) in fits.items()}}
+    chosen = min(CANDIDATES, key=lambda c: estimates[c].rollout_mse)  # ties: the fleet model (first)
+    choice = {
+        "chosen": chosen,
+        "reason": "out of distribution: the lowest estimated rollout MSE (leave-one-trajectory-out) of the candidates",
+        "candidates": [{"name": c, "label": CANDIDATES[c], "estimate": estimates[c].to_json()} for c in CANDIDATES],
+    }
+    if chosen == "bicycle":
+        record = {**fits["bicycle"][1], "metric_scales_source": record["metric_scales_source"],
+                  "data": record["data"], "vehicle": record["vehicle"], "identification": record["identification"]}  # fmt: skip
+    elif chosen == "scratch":
+        record = {**{k: v for k, v in record.items() if k != "pretrained"}, **fits["scratch"][1]}
+    record.update(method=name, estimate=estimates[chosen].to_json(), out_of_distribution=verdict, choice=choice)
+    if warn is not None:
+        others = " and ".join(f"{estimates[c].rollout_mse:.3f} {SHORT[c]}" for c in CANDIDATES if c != chosen)
+        warn(
+            f"{head}; wrote the {CANDIDATES[chosen]} (estimated rollout MSE {estimates[chosen].rollout_mse:.3f}, "
+            f"against {others}); --strict refuses such a vehicle"
+        )
+    return models[chosen], record, folds[chosen]
 
 
 def cell(vehicle: str, params: Mapping, inputs: CellInputs) -> tuple[NewVehicle, Settings]:
@@ -121,4 +246,4 @@ def cell(vehicle: str, params: Mapping, inputs: CellInputs) -> tuple[NewVehicle,
     with the ``recipe`` (:class:`MethodConfig` fields) of the cell's profile (:data:`ADAPTATION`)."""
     pretrained = inputs.models_dir / f"{name}-pretrain"
     new = NewVehicle(inputs.new, vehicle, params["trajectories"], kb=inputs.kb, pretrained=pretrained)
-    return new, Settings(config=MethodConfig(**params["recipe"]), force=True)
+    return new, Settings(config=MethodConfig(**params["recipe"]))

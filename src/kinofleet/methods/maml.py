@@ -9,7 +9,14 @@ from collections.abc import Callable, Mapping
 from pathlib import Path
 
 from kinofleet.baselines import maml as baseline
-from kinofleet.methods.base import Adapted, CellInputs, NewVehicle, Pretraining, finetune_pretrained
+from kinofleet.methods.base import (
+    Adapted,
+    CellInputs,
+    FinetuneSettings,
+    NewVehicle,
+    Pretraining,
+    finetune_pretrained,
+)
 from kinofleet.models.kinodynamics import FORMAT, load_model
 
 name = "maml"
@@ -21,19 +28,22 @@ pretraining = Pretraining(
     run=baseline.pretrain,
 )
 
+Settings = FinetuneSettings  # estimate: record a held-out error estimate (`finetune` sets it)
+
 
 def adapt(
     new: NewVehicle,
     out_dir: Path,
     *,
     seed: int,
-    settings: None = None,
+    settings: Settings | None = None,
     progress: Callable[[int], None] | None = None,
     warn: Callable[[str], None] | None = None,
 ) -> Adapted:
     """Fine-tune the meta-initialisation ``new.pretrained`` with its recorded settings; saved to ``out_dir``."""
     return finetune_pretrained(
         new, out_dir, seed=seed, finetune_dir=baseline.finetune_dir, load=load_model, progress=progress,
+        settings=settings,
         missing="MAML fine-tunes a meta-initialisation (make one with kinofleet baseline maml)",
     )  # fmt: skip
 
