@@ -18,9 +18,11 @@ from kinofleet.models.bicycle import (
     FORMAT,
     NOMINAL,
     PARAM_NAMES,
+    BicycleGraph,
     BicycleModel,
     load_bicycle,
     simulate,
+    simulate_torch,
 )
 
 SCALES = np.array([0.05, 0.035, 0.001, 0.055, 0.016, 0.08])  # of the order of a simulated fleet's
@@ -131,6 +133,34 @@ def test_extended_state_sets_the_initial_lateral_velocity():
     y_paper = simulate(x, np.array([[0.0, 0.0, 0.0, 3.0]]), acts)[0]
     assert 0.03 < y_ext[0, 0, 1] < 0.05  # decelerating from 1 m/s over 50 ms
     assert y_paper[0, 0, 1] == 0.0  # v_lat = 0.3 m x yaw rate 0
+
+
+# The torch maths (the ONNX export's graph) against simulate on the same inputs: in float64 to
+# rounding; in float32 the first step to float32 rounding, a 16-step window to what the tyre dynamics
+# grow that rounding to (measured over 8 seeds x 512 windows, both parameter sets, both state kinds:
+# <= 3e-14 in float64; <= 7e-8 after one step, <= 1.0e-5 after 16 in float32, largest on dyaw)
+TORCH_F64_ATOL, TORCH_F32_STEP_ATOL, TORCH_F32_WINDOW_ATOL = 1e-12, 1e-6, 1e-4
+
+
+@pytest.mark.parametrize("extended", [False, True])
+def test_torch_maths_equal_simulate(extended):
+    for x, substeps in ((X_TRUE, 5), (NOMINAL, 3)):
+        s0, acts = _inputs(256, seed=11, extended=extended)
+        y64 = simulate_torch(x, torch.from_numpy(s0), torch.from_numpy(acts), substeps=substeps)
+        assert y64.dtype == torch.float64 and y64.shape == (256, 16, 6)
+        ref = simulate(x, s0, acts, substeps=substeps)[0]
+        np.testing.assert_allclose(y64.numpy(), ref, rtol=0, atol=TORCH_F64_ATOL)
+        s32, a32 = torch.from_numpy(s0).float(), torch.from_numpy(acts).float()
+        ref = simulate(x, s32.double().numpy(), a32.double().numpy(), substeps=substeps)[0]  # the float32 inputs
+        y32 = simulate_torch(x, s32, a32, substeps=substeps)
+        assert y32.dtype == torch.float32
+        np.testing.assert_allclose(y32[:, 0].double().numpy(), ref[:, 0], rtol=0, atol=TORCH_F32_STEP_ATOL)
+        np.testing.assert_allclose(y32.double().numpy(), ref, rtol=0, atol=TORCH_F32_WINDOW_ATOL)
+        # the export's module runs these steps (eagerly in a loop; traced, scanned: tests/test_export.py)
+        model = BicycleModel(dict(zip(PARAM_NAMES, x)), substeps=substeps)
+        torch.testing.assert_close(BicycleGraph(model)(s32, a32), y32, rtol=0, atol=0)
+    with pytest.raises(ValueError, match="20 entries"):
+        simulate_torch(NOMINAL[:-1], s32, a32)
 
 
 def test_unit_box_maps_back_and_forth():

@@ -1,5 +1,6 @@
 """ONNX export (kinofleet.control.onnx_export) and the predictors behind it: onnxruntime equals PyTorch
-within 1e-5 for every model class kinofleet trains, the sidecar round-trips, bad cases fail in one line."""
+within 1e-5 for every model class kinofleet trains, the fitted bicycle's graph rolls out as its numpy
+model and drives, the sidecar round-trips, bad cases fail in one line."""
 
 from __future__ import annotations
 
@@ -28,7 +29,7 @@ from kinofleet.models.folders import load_folder
 from kinofleet.models.history_mlp import HistoryMLP, HistoryMLPConfig
 from kinofleet.models.kinodynamics import KinodynamicsConfig, KinodynamicsModel
 from kinofleet.models.plain_mlp import PlainMLP, PlainMLPConfig
-from kinofleet.models.predictors import History, lift_to_world, predictor_for, shift_history
+from kinofleet.models.predictors import History, PlainPredictor, lift_to_world, predictor_for, shift_history
 
 runner = CliRunner()
 
@@ -142,11 +143,105 @@ def test_read_sidecar_rejects_malformed(tmp_path, exported):
         read_sidecar(tmp_path / "none.onnx")
 
 
-def test_bicycle_is_refused_with_the_reason(tmp_path):
-    BicycleModel(dict(zip(PARAM_NAMES, NOMINAL))).save(tmp_path / "bike")
-    with pytest.raises(KinofleetError, match="not a torch module.*analytic"):
-        export_onnx(tmp_path / "bike", tmp_path / "bike.onnx")
-    assert not list(tmp_path.glob("bike.*"))
+# --- the fitted dynamic bicycle: a window graph of its numpy model (slow: ~20 s of export each) -----
+BIKE_SCALES = np.array([0.05, 0.035, 0.001, 0.055, 0.016, 0.08])
+# A vehicle unlike the nominal parameters (tests/test_bicycle.py's TRUE), for the extended state.
+BIKE_TRUE = {
+    "steer_gain": 0.32, "steer_tau": 0.04, "lf": 0.15, "lr": 0.19, "iz": 0.015, "mu": 0.7,
+    "b_front": 10.0, "b_rear": 12.0, "c_shape": 1.5, "speed_tau": 0.4, "accel_max": 5.0,
+    "brake_max": 8.0, "drag": 0.1, "vy_per_yaw_rate": 0.12, "roll0": 0.005, "roll_gain": 0.006,
+    "roll_tau": 0.08, "pitch0": -0.01, "pitch_gain": -0.002, "pitch_tau": 0.06,
+}  # fmt: skip
+# The float32 graph against the float64 numpy model on the same inputs: one step within the export
+# check's TOLERANCE; a 16-step window within 1e-4, what the tyre dynamics grow float32 rounding to
+# (measured: <= 7e-8 after one step, <= 1.1e-5 after 16, on dyaw; tests/test_bicycle.py's float32 bounds)
+BIKE_WINDOW_ATOL = 1e-4
+
+
+@pytest.fixture(scope="module")
+def exported_bicycles(tmp_path_factory):
+    """A paper-state and an extended-state bicycle folder, each exported once: kind -> (model, onnx path, sidecar)."""
+    root = tmp_path_factory.mktemp("bike")
+    out = {}
+    for kind, params in (("paper", dict(zip(PARAM_NAMES, NOMINAL))), ("extended", BIKE_TRUE)):
+        model = BicycleModel(params, state_kind=kind, metric_scales=BIKE_SCALES)
+        model.save(root / kind, record={"fit_mse_5d": 0.5, "nfev": 0})
+        out[kind] = (model, root / f"{kind}.onnx", export_onnx(root / kind, root / f"{kind}.onnx"))
+    return out
+
+
+def _driving(n: int, s: int, steps: int, seed: int) -> tuple[np.ndarray, np.ndarray]:
+    """Exploration-like float32 inputs (n, s), (n, steps, 2): 2-8 m/s, up to 2 rad/s of yaw rate,
+    sinusoidal steering over the full range, speed commands of 3-13 m/s (the tyres saturate in some)."""
+    rng = np.random.default_rng(seed)
+    cols = [rng.normal(0, 0.02, n), rng.normal(-0.01, 0.01, n), rng.uniform(-2, 2, n), rng.uniform(2, 8, n)]
+    s0 = np.stack(cols + [rng.normal(0, 0.3, n)] * (s == 5), axis=1)
+    t, phase = np.arange(steps) * 0.05, rng.uniform(0, 2 * np.pi, (n, 1))
+    steer = np.sin(2 * np.pi * rng.uniform(0.2, 1.0, (n, 1)) * t + phase)
+    swing = np.sin(2 * np.pi * rng.uniform(0.2, 2.5, (n, 1)) * t)
+    speed = rng.uniform(3, 10, (n, 1)) + rng.uniform(0, 3, (n, 1)) * swing
+    return s0.astype(np.float32), np.stack([steer, speed], axis=-1).astype(np.float32)
+
+
+@SLOW_EXPORT
+def test_bicycle_exports_a_window_graph_of_state_and_actions(exported_bicycles):
+    for kind, (_, onnx_path, sidecar) in exported_bicycles.items():
+        s = 5 if kind == "extended" else 4
+        assert sidecar.check["max_abs_error"] <= TOLERANCE and read_sidecar(onnx_path) == sidecar
+        assert (sidecar.kind, sidecar.state_kind, sidecar.history, sidecar.max_steps) == ("window", kind, 0, None)
+        inputs = [(i.name, i.shape) for i in sidecar.inputs]
+        assert inputs == [("state0", ("batch", s)), ("actions", ("batch", "steps", 2))]
+        assert (sidecar.output.name, sidecar.output.shape) == ("targets", ("batch", "steps", 6))
+        src = sidecar.source
+        assert (src["model_class"], src["method"], src["format"], src["weights_sha256"]) == (
+            "BicycleModel", "bicycle", "kinofleet-bicycle-model", None,
+        )  # fmt: skip
+
+
+@SLOW_EXPORT
+@pytest.mark.parametrize("kind", ["paper", "extended"])
+def test_bicycle_onnx_rolls_out_as_the_numpy_model(exported_bicycles, kind):
+    model, onnx_path, _ = exported_bicycles[kind]
+    ort_pred, torch_pred = OnnxPredictor.open(onnx_path), predictor_for(model, 0)
+    assert (ort_pred.kind, ort_pred.extended, ort_pred.max_steps) == ("window", kind == "extended", None)
+    for batch, steps, seed in ((1, 1, 0), (64, 5, 1), (512, 16, 2)):
+        s0, acts = _driving(batch, ort_pred.state_dim, steps, seed)
+        ref = model.predict(s0.astype(np.float64), acts.astype(np.float64))  # the numpy model, float64
+        got = ort_pred.rollout(torch.from_numpy(s0), torch.from_numpy(acts)).double().numpy()
+        assert got.shape == ref.shape == (batch, steps, 6)
+        np.testing.assert_allclose(got[:, 0], ref[:, 0], rtol=0, atol=TOLERANCE)
+        np.testing.assert_allclose(got, ref, rtol=0, atol=BIKE_WINDOW_ATOL)
+        np.testing.assert_allclose(torch_pred.rollout(torch.from_numpy(s0), torch.from_numpy(acts)), ref, atol=1e-6)
+    # any number of steps (a Scan): a longer window's first 16 steps are the 16-step window's
+    long = _driving(512, ort_pred.state_dim, 40, 2)[1]
+    long[:, :16] = acts
+    got40 = ort_pred.rollout(torch.from_numpy(s0), torch.from_numpy(long)).double().numpy()
+    assert got40.shape == (512, 40, 6) and np.isfinite(got40).all()
+    np.testing.assert_allclose(got40[:, :16], got, rtol=0, atol=1e-7)
+
+
+@SLOW_EXPORT
+def test_exported_bicycle_drives_in_closed_loop(exported_bicycles):
+    """A few controller steps on the simulator through the exported graph, as through the numpy model."""
+    from kinofleet.control.drive import DriveConfig, drive
+    from kinofleet.control.mppi import MPPIConfig
+    from kinofleet.control.paths import make_path
+    from kinofleet.data.vehicle import VehicleSpec
+
+    model, onnx_path, _ = exported_bicycles["extended"]
+    spec = VehicleSpec.create("v", [1.0, 0.75, 1.0])
+    cfg = DriveConfig(speed=4.0, max_time_s=1.0, mppi=MPPIConfig(samples=32, horizon=8))
+    a = drive(predictor_for(model, 0), spec, make_path("oval"), cfg)
+    b = drive(OnnxPredictor.open(onnx_path), spec, make_path("oval"), cfg)
+    assert b.summary["steps"] == a.summary["steps"] > b.summary["runup_steps"]
+    assert b.summary["failure"] == "timeout" and np.isfinite(b.log).all()  # stopped by max_time_s, on course
+    np.testing.assert_allclose(a.column("x"), b.column("x"), atol=1e-3)
+    np.testing.assert_allclose(a.column("y"), b.column("y"), atol=1e-3)
+
+
+def test_a_model_without_a_graph_is_refused_with_the_reason():
+    with pytest.raises(KinofleetError, match="not a torch module and has no predictor of its own"):
+        PlainPredictor(lambda s, u: s[:, :1].expand(-1, 6), extended=False).export_module()
 
 
 def test_check_failure_writes_nothing(tmp_path, monkeypatch):

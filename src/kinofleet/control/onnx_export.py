@@ -1,7 +1,9 @@
 """ONNX export of a saved kinodynamics model, its JSON sidecar, and an onnxruntime predictor
 (docs/deployment.md; ``kinofleet export onnx``).
 
-:func:`export_onnx` writes ``FILE.onnx`` — a single-file graph of the model's one-step form
+:func:`export_onnx` writes ``FILE.onnx`` — a single-file graph of the model's one-step form, or of
+its window form for a model that predicts a whole window per call (AnyCar; the dynamic bicycle,
+whose velocities and wheel angle carry through the window: a ``Scan`` of its step)
 (:meth:`kinofleet.models.predictors.Predictor.export_module`) in physical units, the normalisation folded
 in, batch dimension dynamic — and ``FILE.json`` (:class:`Sidecar`): the inputs and outputs with
 their feature names, the state/action/target definitions (docs/protocol.md §3), the history the
@@ -68,7 +70,7 @@ class Sidecar:
     """What a program needs to run an exported graph without kinofleet (``FILE.json``)."""
 
     onnx_file: str  # the graph's file name, beside the sidecar
-    kind: str  # "step": (state, action[, history]) -> target; "window": history + actions -> targets
+    kind: str  # "step": (state, action[, history]) -> target; "window": [state0,] [history,] actions -> targets
     inputs: tuple[InputSpec, ...]
     output: InputSpec
     state_kind: str  # "paper" or "extended" (docs/protocol.md §3)
@@ -194,9 +196,7 @@ def _random_inputs(pred: Predictor, specs: list[InputSpec], batch: int, seed: in
 def _export_bytes(module: torch.nn.Module, specs: list[InputSpec], example: dict[str, np.ndarray], output: str,
                   max_steps: int | None) -> bytes:  # fmt: skip
     """The ONNX model (bytes) of ``module`` traced on ``example``; the batch (and steps) dimensions dynamic."""
-    dim = {"batch": torch.export.Dim("batch", min=1)}
-    if max_steps is not None:
-        dim["steps"] = torch.export.Dim("steps", min=1, max=max_steps)
+    dim = {"batch": torch.export.Dim("batch", min=1), "steps": torch.export.Dim("steps", min=1, max=max_steps)}
     dims = tuple({i: dim[d] for i, d in enumerate(s.shape) if isinstance(d, str)} for s in specs)
     args = tuple(torch.from_numpy(example[s.name]) for s in specs)
     quiet = contextlib.redirect_stdout(io.StringIO())
@@ -228,8 +228,11 @@ def _session(onnxruntime, model: bytes | str):
 def export_onnx(model_dir: str | Path, out: str | Path, *, check_batch: int = 64, seed: int = 0) -> Sidecar:
     """Export the model folder ``model_dir`` to ``out`` (``.onnx``) and its sidecar; returns the sidecar.
 
-    Raises KinofleetError (nothing written) when onnx is missing, the model has no graph (the
-    analytic bicycle) or onnxruntime's outputs differ from PyTorch's by more than :data:`TOLERANCE`.
+    Every model folder kinofleet writes exports, the fitted dynamic bicycle included: its graph is
+    :class:`kinofleet.models.bicycle.BicycleGraph`, the numpy model's maths in float32 torch scanned over
+    the steps (a ``window`` graph ``state0 (B, S), actions (B, h, 2) -> targets (B, h, 6)``, any h).
+    Raises KinofleetError (nothing written) when onnx is missing, the model has no graph or
+    onnxruntime's outputs differ from PyTorch's by more than :data:`TOLERANCE`.
     """
     model_dir, out = Path(model_dir), Path(out)
     if out.suffix != ".onnx":
@@ -298,6 +301,9 @@ class OnnxPredictor(Predictor):
         self.session, self.sidecar = session, sidecar
         self.kind, self.history_fields = sidecar.kind, sidecar.history_fields
         self._names = [i.name for i in sidecar.inputs]
+        known = {"state0", "actions", *(f"history_{f}" for f in self.history_fields)}
+        if self.kind == WINDOW and not set(self._names) <= known:
+            raise KinofleetError(f"window graph inputs {self._names}: expected state0, actions, history_<field>")
 
     @classmethod
     def open(cls, onnx_path: str | Path) -> OnnxPredictor:
@@ -319,9 +325,10 @@ class OnnxPredictor(Predictor):
 
     def rollout(self, state0: Tensor, actions: Tensor, history: History | None = None) -> Tensor:
         self.check_history(history)
-        if self.kind == WINDOW:
-            h = history.expand(len(actions))
-            return self._run(*(h.field(f) for f in self.history_fields), actions)
+        if self.kind == WINDOW:  # inputs by name: state0 (the bicycle), history_<field> (AnyCar), actions
+            h = history.expand(len(actions)) if self.history_fields else None
+            given = {"state0": state0, "actions": actions, **{f"history_{f}": h.field(f) for f in self.history_fields}}
+            return self._run(*(given[n] for n in self._names))
         return rollout_steps(
             self._run, state0, actions, history, fields=self.history_fields, extended=self.extended,
             dt=1.0 / self.sidecar.rate_hz,

@@ -28,7 +28,9 @@ starting from the extended state's ``v_lat`` when the window has one (docs/proto
 from ``vy = k_vy · r`` with ``k_vy`` fitted (``l_r`` for a rear axle that does not slide; negative
 for a drifting vehicle). Steering starts at ``k_δ·steer_cmd``. Why (first-order roll and pitch,
 the force cap, the ``v_lat`` start): docs/decisions.md, 'Bicycle baseline (issue 13)' and
-'Baselines: notes moved from their docstrings (issue 21)'.
+'Baselines: notes moved from their docstrings (issue 21)'. :func:`simulate` (numpy, many parameter
+vectors at once) is the fit's and the evaluator's; :class:`TorchBicycle`, the same maths in torch, is
+the graph of the ONNX export (:class:`BicycleGraph`, docs/deployment.md).
 
     >>> fit = fit_bicycle(new_trajs[:3], fleet.metric_scales, seed=0)        # doctest: +SKIP
     >>> fit.model.save("models/bicycle-new1", record=fit.record)              # doctest: +SKIP
@@ -45,12 +47,15 @@ from pathlib import Path
 
 import numpy as np
 import torch
+from torch import Tensor, nn
+from torch._higher_order_ops.scan import scan  # torch.scan's home in torch 2.13 (prototype, exported as ONNX Scan)
 
 from kinofleet._version import __version__
 from kinofleet.data.files import CONFIG_FILE, atomic_write_json, read_model_config
 from kinofleet.data.schema import DT
 from kinofleet.data.transitions import ACTION_NAMES, TARGET_NAMES, read_metric_scales, state_names
 from kinofleet.errors import KinofleetError
+from kinofleet.models.predictors import WINDOW, History, InputSpec, Predictor
 
 FORMAT = "kinofleet-bicycle-model"
 FORMAT_VERSION = 1
@@ -201,6 +206,108 @@ def simulate(x: np.ndarray, state0: np.ndarray, actions: np.ndarray, *, substeps
     return out
 
 
+class TorchBicycle:
+    """:func:`simulate` in torch for one parameter vector ``x`` (n_params,), in the dtype of the inputs:
+    the same substeps, clipping and formulae, line for line (tests/test_bicycle.py holds the two equal).
+
+    The parameters and the constants derived from them are Python floats (float64, as in
+    :func:`simulate`), so a traced graph holds them as constants. A rollout is :meth:`start` (the
+    internal state from ``state0`` and the first action) and one :meth:`step` per action; the
+    exported graph (:class:`BicycleGraph`) scans :meth:`step` over the actions. :func:`simulate` stays
+    the fit's path (every perturbed parameter vector at once).
+    """
+
+    def __init__(self, x, *, substeps: int = 5, dt: float = DT) -> None:
+        xs = np.asarray(x, dtype=np.float64)
+        if xs.shape != (len(PARAM_NAMES),):
+            raise ValueError(f"the parameter vector must have {len(PARAM_NAMES)} entries, got shape {xs.shape}")
+        if substeps < 1:
+            raise ValueError(f"substeps must be >= 1, got {substeps}")
+        self.p = p = {k: float(xs[i]) for k, i in _IDX.items()}
+        self.substeps = substeps
+        self.h = h = dt / substeps
+        wheelbase = p["lf"] + p["lr"]
+        self.d_front = p["mu"] * GRAVITY * p["lr"] / wheelbase  # peak force / mass of each axle
+        self.d_rear = p["mu"] * GRAVITY * p["lf"] / wheelbase
+        # largest lateral force per mass that stops an axle's sliding within one substep, per unit slip velocity
+        self.stop_front = 1.0 / (h * (1.0 + p["lf"] ** 2 / p["iz"]))
+        self.stop_rear = 1.0 / (h * (1.0 + p["lr"] ** 2 / p["iz"]))
+        self.steer_blend = 1.0 - math.exp(-h / p["steer_tau"])
+        self.roll_blend = 1.0 - math.exp(-h / p["roll_tau"])
+        self.pitch_blend = 1.0 - math.exp(-h / p["pitch_tau"])
+
+    def start(self, state0: Tensor, actions: Tensor) -> tuple[Tensor, ...]:
+        """The internal state ``(δ, vx, vy, r, φ, θ)``, each (W,), at the start of a window."""
+        roll, pitch, r, vx = state0[:, 0], state0[:, 1], state0[:, 2], state0[:, 3]
+        vy = state0[:, 4] if state0.shape[1] == 5 else self.p["vy_per_yaw_rate"] * r
+        delta = self.p["steer_gain"] * actions[:, 0, 0]
+        return delta, vx, vy, r, roll, pitch
+
+    def step(self, carry: tuple[Tensor, ...], action: Tensor) -> tuple[tuple[Tensor, ...], Tensor]:
+        """One 50 ms step under ``action`` (W, 2): ``(internal state after it, target (W, 6))``."""
+        p, h = self.p, self.h
+        delta, vx, vy, r, roll, pitch = carry
+        steer_target = p["steer_gain"] * action[:, 0]
+        speed_cmd = action[:, 1]
+        px = torch.zeros_like(vx)
+        py = torch.zeros_like(vx)
+        yaw = torch.zeros_like(vx)
+        for _ in range(self.substeps):
+            delta = delta + self.steer_blend * (steer_target - delta)
+            cd, sd = torch.cos(delta), torch.sin(delta)
+            demand = torch.clamp((speed_cmd - vx) / p["speed_tau"], -p["brake_max"], p["accel_max"])
+            fx = 0.5 * demand  # per axle
+            # front axle: velocity in the wheel frame
+            vfy = vy + p["lf"] * r
+            f_long, f_lat = cd * vx + sd * vfy, -sd * vx + cd * vfy
+            alpha = torch.atan2(f_lat, torch.clamp(torch.abs(f_long), min=V_EPS))
+            fyf = -self.d_front * torch.sin(p["c_shape"] * torch.atan(p["b_front"] * alpha))
+            fyf = torch.clamp(fyf, -torch.abs(f_lat) * self.stop_front, torch.abs(f_lat) * self.stop_front)
+            # np.hypot as sqrt(x² + y²) (no ONNX kernel for hypot; equal to an ulp at these magnitudes)
+            scale = torch.clamp(self.d_front / torch.clamp(torch.sqrt(fx * fx + fyf * fyf), min=1e-9), max=1.0)
+            fxf, fyf = fx * scale, fyf * scale
+            # rear axle
+            vry = vy - p["lr"] * r
+            alpha = torch.atan2(vry, torch.clamp(torch.abs(vx), min=V_EPS))
+            fyr = -self.d_rear * torch.sin(p["c_shape"] * torch.atan(p["b_rear"] * alpha))
+            fyr = torch.clamp(fyr, -torch.abs(vry) * self.stop_rear, torch.abs(vry) * self.stop_rear)
+            scale = torch.clamp(self.d_rear / torch.clamp(torch.sqrt(fx * fx + fyr * fyr), min=1e-9), max=1.0)
+            fxr, fyr = fx * scale, fyr * scale
+            # body-frame accelerations (per mass)
+            fy_front = fxf * sd + fyf * cd
+            ax = fxf * cd - fyf * sd + fxr - p["drag"] * vx
+            ay = fy_front + fyr
+            r_dot = (p["lf"] * fy_front - p["lr"] * fyr) / p["iz"]
+            vx = vx + h * (ax + vy * r)
+            vy = vy + h * (ay - vx * r)
+            r = r + h * r_dot
+            roll = roll + self.roll_blend * (p["roll0"] + p["roll_gain"] * ay - roll)
+            pitch = pitch + self.pitch_blend * (p["pitch0"] + p["pitch_gain"] * ax - pitch)
+            # pose in the yaw frame at the step's start (midpoint heading)
+            mid = yaw + 0.5 * h * r
+            cm, sm = torch.cos(mid), torch.sin(mid)
+            px = px + h * (cm * vx - sm * vy)
+            py = py + h * (sm * vx + cm * vy)
+            yaw = yaw + h * r
+        target = torch.stack([px, py, torch.zeros_like(px), roll, pitch, yaw], dim=-1)
+        return (delta, vx, vy, r, roll, pitch), target
+
+    def rollout(self, state0: Tensor, actions: Tensor) -> Tensor:
+        """Targets (W, H, 6) from ``state0`` (W, S) under ``actions`` (W, H, 2)."""
+        _check_inputs(state0, actions)
+        carry, out = self.start(state0, actions), []
+        for t in range(actions.shape[1]):
+            carry, target = self.step(carry, actions[:, t])
+            out.append(target)
+        return torch.stack(out, dim=1)
+
+
+def simulate_torch(x, state0: Tensor, actions: Tensor, *, substeps: int = 5, dt: float = DT) -> Tensor:
+    """:func:`simulate` for one parameter vector ``x`` (n_params,) in torch (:class:`TorchBicycle`):
+    targets (W, H, 6) from ``state0`` (W, S) under ``actions`` (W, H, 2), in their dtype."""
+    return TorchBicycle(x, substeps=substeps, dt=dt).rollout(state0, actions)
+
+
 @dataclass(frozen=True)
 class BicycleConfig:
     """How a bicycle model runs: integration substeps per 50 ms step, and the state kind it was
@@ -243,6 +350,11 @@ class BicycleModel:
     @property
     def params(self) -> dict[str, float]:
         return {k: float(v) for k, v in zip(PARAM_NAMES, self.x)}
+
+    def predictor(self) -> Predictor:
+        """This model behind the controller's and the export's rollout interface: a whole window per
+        call (the internal velocities and wheel angle carry through it), on the state kind it was fitted on."""
+        return BicyclePredictor(self, extended=self.config.extended)
 
     def predict(self, state0: np.ndarray, actions: np.ndarray) -> np.ndarray:
         """numpy (W, S), (W, H, 2) -> (W, H, 6) predicted targets."""
@@ -292,6 +404,44 @@ class BicycleModel:
     @classmethod
     def load(cls, model_dir: str | Path) -> BicycleModel:
         return load_bicycle(model_dir)[0]
+
+
+# --- behind the predictor interface (kinofleet.models.predictors) ---------------------------------
+class BicycleGraph(nn.Module):
+    """``(state0 (B, S), actions (B, h, 2)) -> targets (B, h, 6)`` of a bicycle model, any h >= 1, for
+    export: traced, :meth:`TorchBicycle.step` scanned over the actions (one step's graph, an ONNX
+    ``Scan``); run eagerly, the same steps in a loop (:meth:`TorchBicycle.rollout`: an eager scan
+    compiles its step first, seconds)."""
+
+    def __init__(self, model: BicycleModel) -> None:
+        super().__init__()
+        self.maths = TorchBicycle(model.x, substeps=model.config.substeps)
+
+    def forward(self, state0: Tensor, actions: Tensor) -> Tensor:
+        if not torch.compiler.is_compiling():
+            return self.maths.rollout(state0, actions)
+        carry = tuple(c.contiguous() for c in self.maths.start(state0, actions))  # as the step's outputs (scan)
+        _, targets = scan(self.maths.step, carry, actions.transpose(0, 1))
+        return targets.transpose(0, 1)  # (h, B, 6) -> (B, h, 6)
+
+
+class BicyclePredictor(Predictor):
+    """The bicycle: its own rollout from the state and every action of the window (no history), any
+    number of steps; in PyTorch the numpy model, exported :class:`BicycleGraph`."""
+
+    kind = WINDOW
+
+    @torch.no_grad()
+    def rollout(self, state0: Tensor, actions: Tensor, history: History | None = None) -> Tensor:
+        return self.model.rollout(state0, actions).float()
+
+    def export_module(self):
+        graph = BicycleGraph(self.model).eval()
+        inputs = [
+            InputSpec("state0", ("batch", self.state_dim), state_names(self.extended)),
+            InputSpec("actions", ("batch", "steps", len(ACTION_NAMES)), ACTION_NAMES),
+        ]
+        return graph, inputs, InputSpec("targets", ("batch", "steps", len(TARGET_NAMES)), TARGET_NAMES)
 
 
 def load_bicycle(model_dir: str | Path) -> tuple[BicycleModel, dict]:

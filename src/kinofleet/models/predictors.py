@@ -8,12 +8,14 @@ Every model :func:`kinofleet.models.folders.load_folder` returns fits one of thr
   and, where the model has one, its faster ``rollout(state0, actions)`` (the paper's
   :class:`~kinofleet.models.kinodynamics.KinodynamicsModel` — From Scratch, neighbour, CAR, MAML —,
   kinofleet's :class:`~kinofleet.models.plain_mlp.PlainMLP`, a history-free
-  :class:`~kinofleet.models.history_mlp.HistoryMLP`, the analytic bicycle);
+  :class:`~kinofleet.models.history_mlp.HistoryMLP`);
 - **history step** (a :class:`~kinofleet.models.history_mlp.HistoryMLP` with K > 0): one step also reads
   the K states and actions before the current ones, and a rollout shifts that history by its own
   predicted states and the given actions (docs/protocol.md §3);
 - **history window** (AnyCar, docs/protocol.md §9): the K transitions before a window (states,
-  actions, targets) and up to H future actions give all the window's targets in one pass.
+  actions, targets) and up to H future actions give all the window's targets in one pass; the
+  analytic bicycle's window (:class:`~kinofleet.models.bicycle.BicyclePredictor`) is its state and
+  actions, its internal velocities and wheel angle carried through.
 
 The :class:`History` a predictor is given holds the real past (rows ``t-K .. t-1``), shared by
 every candidate action sequence (batch 1) or one per sequence; :func:`shift_history` appends one
@@ -177,8 +179,8 @@ class PlainPredictor(Predictor):
     def export_module(self):
         if not isinstance(self.model, nn.Module):
             raise KinofleetError(
-                f"a {type(self.model).__name__} is not a torch module: the bicycle model is analytic "
-                "(numpy integration of fitted parameters, docs/protocol.md §12); there is no graph to export"
+                f"a {type(self.model).__name__} is not a torch module and has no predictor of its own: "
+                "there is no graph to export"
             )
         return _Step(self.model).eval(), step_inputs(self.state_dim, self.extended), TARGET_SPEC
 
