@@ -2,27 +2,32 @@
 
 Given a knowledge base (with its fleet models), the harness measures both rules of
 :mod:`kinofleet.fleet.ood` — the paper's latent rule (conditional and unconditional encoder) and the
-calibrated rule (its prediction test at several margins, its configuration test, and the two
-together, with the configuration known or unknown) — on:
+calibrated rule (its prediction and disagreement tests at several margins, its configuration test,
+and the tests together, with the configuration known or unknown) — on:
 
 - **in distribution**: leave-one-vehicle-out on the training fleet (each training vehicle in turn
-  plays the new vehicle with groups of 3 of its held-out trajectories; the paper rule refits the
-  latent space without it, the calibrated rule recalibrates without it and uses only the other
-  vehicles' models — the encoder itself is not retrained), and ``--in-box`` vehicles drawn
-  uniformly inside the configuration box;
+  plays the new vehicle with groups of 3 of its trajectories — the calibrated rule's own groups,
+  :func:`kinofleet.fleet.ood.lovo_groups`, for the calibrated rule, the last ones of its
+  embeddings for the paper rule; the paper rule refits the latent space without it, the
+  calibrated rule recalibrates without it and uses only the other vehicles' models — the encoder
+  itself is not retrained), ``--in-box`` vehicles drawn uniformly inside the configuration box,
+  and with ``--new`` a dataset's further in-box vehicles (groups of 3 consecutive trajectories);
 - **out of distribution**: ``--far`` vehicles with every parameter far outside the box
   (``alpha_m`` 6–8, ``mu_f`` 0.3–0.45, ``alpha_s`` 2.5–3), one-parameter-out vehicles (each
   parameter far out, the others nominal), and vehicles of another geometry (wheelbase, wheel
   radius, track changed through the MJCF builder's geometry; nominal configuration).
 
-Each probe vehicle drives ``--trajectories`` fresh trajectories (seeded). The prediction
-statistic is reported with the threshold at several margins, so the margin is chosen by the
-measured rates. Writes ``OUT/results.json`` and ``OUT/results.md``.
+Each probe vehicle drives ``--trajectories`` fresh trajectories (seeded). The prediction and
+disagreement statistics are reported with the threshold at several margins, so the margin is
+chosen by the measured rates. Writes ``OUT/NAME.json`` and ``OUT/NAME.md`` (``--name``, default
+``results``). Copy the knowledge base first if it must stay unchanged: the calibration cache
+``ood.json`` is written beside it.
 
-Usage (the table in docs/decisions.md)::
+Usage (the tables in docs/decisions.md and docs/results/ood-study/)::
 
     kinofleet reproduce --profile quick --out r
-    OMP_NUM_THREADS=1 python -m benchmarks.ood_study r/stages/kb --out ood-study --seed 0
+    cp -r r/stages/kb /tmp/ood-kb
+    OMP_NUM_THREADS=1 python -m benchmarks.ood_study /tmp/ood-kb --out ood-study --new r/stages/new --seed 0
 """
 
 from __future__ import annotations
@@ -40,7 +45,6 @@ from kinofleet.data.vehicle import CONFIG_RANGES, NOMINAL_CONFIGURATION, Vehicle
 from kinofleet.fleet import ood
 from kinofleet.fleet.knowledge_base import KnowledgeBase
 from kinofleet.fleet.neighbors import LatentSpace, identify
-from kinofleet.models.kinodynamics import load_model
 from kinofleet.sim.mjcf import DEFAULT_GEOMETRY
 from kinofleet.sim.simulator import SimulationError, VehicleSimulator, simulate_trajectory
 
@@ -84,15 +88,12 @@ def drive(p: dict, n: int, seed: int, duration: float) -> list[np.ndarray] | str
 
 
 def calibrated_lovo(kb, fleet: FleetDataset, group: int) -> list[dict]:
-    """Per training vehicle j and group: both tests' statistics with the calibration made without j."""
+    """Per training vehicle j and group: every test's statistic with the calibration made without j."""
     rows = []
     for j in kb.fleet_vehicles:
         cal = ood.calibrate(kb, exclude=[j])
-        _, meta = load_model(kb.model_dir(j))
-        val = ood.held_out(meta, kb.model_dir(j))
         config = kb.vehicle_configuration(j)
-        for g in range(max(1, min(ood.MAX_GROUPS, len(val) // group))):
-            idx = val[g * group : (g + 1) * group]
+        for g, idx in enumerate(ood.lovo_groups(fleet.vehicle(j).trajectories, group)):
             v = ood.calibrated_verdict(kb, lambda e, idx=idx, j=j: fleet.transitions(j, idx, extended=e), config,
                                        cal=cal)  # fmt: skip
             rows.append(_tests(v) | {"vehicle": j, "group": g})
@@ -100,11 +101,28 @@ def calibrated_lovo(kb, fleet: FleetDataset, group: int) -> list[dict]:
 
 
 def _tests(v) -> dict:
-    """The statistics of a calibrated verdict, flattened for the report."""
-    p, c = v.evidence["prediction"], v.evidence["configuration"]
+    """The statistics of a calibrated verdict, flattened for the report (``*_worst``: the largest
+    leave-one-out value of the calibration, the threshold at margin 1)."""
+    p, d, c = v.evidence["prediction"], v.evidence.get("disagreement"), v.evidence["configuration"]
+    per = None if d is None else [d["per_dimension"][k] for k in ood.DISAGREEMENT_DIMS]
     return {"statistic": p["statistic"], "worst": p["calibration_worst"], "best_model": p["best_model"],
+            "disagreement": None if per is None else [x["statistic"] for x in per],
+            "disagreement_worst": None if per is None else [x["threshold"] / v.evidence["margin"] for x in per],
             "config_excess": None if c is None else c["statistic"], "config_threshold": None if c is None else c["threshold"],
-            "config_parameter": None if c is None else c["parameter"]}  # fmt: skip
+            "config_parameter": None if c is None else c["parameter"], "fired": v.evidence["fired"]}  # fmt: skip
+
+
+def _pred(x: dict, m: float) -> bool:
+    return x["statistic"] > m * x["worst"]
+
+
+def _dis(x: dict, m: float) -> bool:
+    d = x.get("disagreement")  # absent from results made before the test (issue 22)
+    return d is not None and any(s > m * w for s, w in zip(d, x["disagreement_worst"]))
+
+
+def _cfg(x: dict) -> bool:
+    return x["config_excess"] is not None and x["config_excess"] > x["config_threshold"]
 
 
 def paper_lovo(kb, group: int) -> list[dict]:
@@ -130,7 +148,8 @@ def paper_lovo(kb, group: int) -> list[dict]:
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("kb", help="knowledge base folder (with its models)")
-    ap.add_argument("--out", required=True, help="folder for results.json and results.md")
+    ap.add_argument("--out", required=True, help="folder for NAME.json and NAME.md")
+    ap.add_argument("--name", default="results", help="file name of the results, without extension")
     ap.add_argument("--seed", type=int, default=0, help="seed of the probe draws and their trajectories")
     ap.add_argument("--in-box", type=int, default=10)
     ap.add_argument("--far", type=int, default=6)
@@ -177,9 +196,9 @@ def main() -> None:
         results["probes"].append(rec)
     out = Path(a.out)
     out.mkdir(parents=True, exist_ok=True)
-    (out / "results.json").write_text(json.dumps(results, indent=2) + "\n")
+    (out / f"{a.name}.json").write_text(json.dumps(results, indent=2) + "\n")
     md = report(results)
-    (out / "results.md").write_text(md)
+    (out / f"{a.name}.md").write_text(md)
     print(md)
 
 
@@ -210,46 +229,62 @@ def report(r: dict) -> str:
         cells = [_rate([p[f"paper_{mode}"]["ood"] for p in probes_ok if p["kind"] == k and f"paper_{mode}" in p])
                  for k in kinds]  # fmt: skip
         lines.append(f"| paper ({mode}) | {_rate(lovo)} | " + " | ".join(cells) + " |")
-    worst = r["calibration"]["worst"]
     lovo = r["lovo_calibrated"]
+
+    def cells(flag) -> str:
+        return " | ".join([_rate([flag(x) for x in lovo])] + [
+            _rate([flag(p["calibrated"]) for p in probes_ok if p["kind"] == k]) for k in kinds
+        ])  # fmt: skip
+
+    worst = r["calibration"]["worst"]
     for m in r["margins"]:
-        cells = [_rate([p["calibrated"]["statistic"] > m * worst for p in probes_ok if p["kind"] == k]) for k in kinds]
-        flags = [x["statistic"] > m * x["worst"] for x in lovo]
         lines.append(
-            f"| prediction test, margin {m:g} (threshold {m * worst:.2f}x) | {_rate(flags)} | "
-            + " | ".join(cells)
+            f"| prediction test, margin {m:g} (threshold {m * worst:.2f}x) | "
+            + cells(lambda x, m=m: _pred(x, m))
             + " |"
         )
-    cfg = lambda x: x["config_excess"] is not None and x["config_excess"] > x["config_threshold"]  # noqa: E731
-    cells = [_rate([cfg(p["calibrated"]) for p in probes_ok if p["kind"] == k]) for k in kinds]
-    lines.append(
-        f"| configuration test, margin {ood.MARGIN:g} | {_rate([cfg(x) for x in lovo])} | " + " | ".join(cells) + " |"
-    )
-    both = lambda x, w: x["statistic"] > ood.MARGIN * w or cfg(x)  # noqa: E731
-    cells = [_rate([both(p["calibrated"], worst) for p in probes_ok if p["kind"] == k]) for k in kinds]
-    lines.append(f"| **calibrated** (both tests, configuration known) | {_rate([both(x, x['worst']) for x in lovo])} | "
-                 + " | ".join(cells) + " |")  # fmt: skip
-    cells = [
-        _rate([p["calibrated"]["statistic"] > ood.MARGIN * worst for p in probes_ok if p["kind"] == k]) for k in kinds
-    ]
-    lines.append(f"| **calibrated**, configuration unknown (prediction test only) | "
-                 f"{_rate([x['statistic'] > ood.MARGIN * x['worst'] for x in lovo])} | " + " | ".join(cells) + " |")  # fmt: skip
-    lines += ["", "| probe | kind | configuration | prediction ratio (best model) | configuration excess | paper cond. distance / eps | paper uncond. |",
-              "| --- | --- | --- | --- | --- | --- | --- |"]  # fmt: skip
+    dis = r["calibration"].get("disagreement_threshold")
+    if dis is not None:
+        dims = r["calibration"]["disagreement_dims"]
+        base = [t / r["calibration"]["margin"] for t in dis]
+        for m in r["margins"]:
+            thr = ", ".join(f"{d} {100 * m * b:.0f} %" for d, b in zip(dims, base))
+            lines.append(f"| disagreement test, margin {m:g} ({thr}) | " + cells(lambda x, m=m: _dis(x, m)) + " |")
+    lines.append(f"| configuration test, margin {ood.MARGIN:g} | " + cells(_cfg) + " |")
+    m = ood.MARGIN
+    lines.append("| **calibrated**, configuration unknown (prediction + disagreement) | "
+                 + cells(lambda x: _pred(x, m) or _dis(x, m)) + " |")  # fmt: skip
+    lines.append("| **calibrated**, configuration known (prediction + disagreement + configuration) | "
+                 + cells(lambda x: _pred(x, m) or _dis(x, m) or _cfg(x)) + " |")  # fmt: skip
+    lines.append("| issue 14's tests, configuration unknown (prediction only) | " + cells(lambda x: _pred(x, m)) + " |")
+    lines.append("| issue 14's tests, configuration known (prediction + configuration) | "
+                 + cells(lambda x: _pred(x, m) or _cfg(x)) + " |")  # fmt: skip
+
+    def dis_cell(c: dict) -> str:
+        if c.get("disagreement") is None:
+            return "-"
+        ratios = [s / (m * w) for s, w in zip(c["disagreement"], c["disagreement_worst"])]
+        k = max(range(len(ratios)), key=ratios.__getitem__)
+        return f"{ratios[k]:.2f} ({ood.DISAGREEMENT_DIMS[k]})"
+
+    lines += ["", "Per probe: the prediction ratio (best model); the disagreement test's largest statistic/threshold "
+              "(its dimension); the configuration excess; the paper rule's distance to the nearest centroid / eps.", "",
+              "| probe | kind | configuration | prediction ratio (best model) | disagreement / threshold | configuration excess | paper cond. distance / eps | paper uncond. |",
+              "| --- | --- | --- | --- | --- | --- | --- | --- |"]  # fmt: skip
     for p in r["probes"]:
         config = ", ".join(f"{x:g}" for x in p["configuration"])
         if "error" in p:
-            lines.append(f"| {p['name']} | {p['kind']} | {config} | could not drive: {p['error'][:60]} | | | |")
+            lines.append(f"| {p['name']} | {p['kind']} | {config} | could not drive: {p['error'][:60]} | | | | |")
             continue
         pc, pu = p.get("paper_conditional"), p.get("paper_unconditional")
         fmt = lambda x: "-" if x is None else f"{x['statistic']:.4f} / {x['threshold']:.3f} ({x['nearest']})"  # noqa: E731
         c = p["calibrated"]
-        lines.append(f"| {p['name']} | {p['kind']} | {config} | {c['statistic']:.2f} ({c['best_model']}) | "
+        lines.append(f"| {p['name']} | {p['kind']} | {config} | {c['statistic']:.2f} ({c['best_model']}) | {dis_cell(c)} | "
                      f"{100 * c['config_excess']:.0f} % ({c['config_parameter']}) | {fmt(pc)} | {fmt(pu)} |")  # fmt: skip
     lines += ["", "Leave-one-vehicle-out (calibrated, made without the vehicle): prediction ratio (best model), "
-              "worst of the others; configuration excess / threshold:", ""]  # fmt: skip
+              "worst of the others; disagreement / threshold; configuration excess / threshold:", ""]  # fmt: skip
     lines += [f"- {x['vehicle']} g{x['group']}: {x['statistic']:.2f} ({x['best_model']}), worst {x['worst']:.2f}; "
-              f"{100 * x['config_excess']:.0f} % / {100 * x['config_threshold']:.0f} %" for x in lovo]  # fmt: skip
+              f"{dis_cell(x)}; {100 * x['config_excess']:.0f} % / {100 * x['config_threshold']:.0f} %" for x in lovo]  # fmt: skip
     return "\n".join(lines) + "\n"
 
 

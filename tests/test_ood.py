@@ -52,6 +52,34 @@ def test_leave_one_out_never_scores_a_vehicle_with_its_own_model_and_takes_the_w
     assert small.config_threshold == ood.MIN_CONFIG_EXCESS  # never below the floor
 
 
+def test_lovo_groups_are_consecutive_runs_of_a_vehicles_trajectories():
+    assert ood.lovo_groups(10) == [[0, 1, 2], [3, 4, 5], [6, 7, 8]]  # at most MAX_GROUPS
+    assert ood.lovo_groups(6) == [[0, 1, 2], [3, 4, 5]]
+    assert ood.lovo_groups(2) == [[0, 1]]  # fewer than a group: one group of all
+
+
+def test_disagreement_is_the_models_spread_over_the_variance_of_the_motion_in_dy_and_dyaw():
+    import numpy as np
+
+    rng = np.random.default_rng(0)
+    true = rng.normal(0.0, 2.0, size=(40, 16, 6))
+    var = true.var(axis=(0, 1))
+    off = np.zeros(6)
+    off[[0, 2, 3, 4]] = 5.0  # dx, dz, roll, pitch: the test does not look at them
+    off[1], off[5] = 0.5, 1.0  # dy, dyaw
+    # two models, one above and one below the truth: unbiased variance across them 2 a^2
+    got = ood.disagreement([true + off, true - off], true)
+    assert ood.DISAGREEMENT_DIMS == ("dy", "dyaw")
+    assert got == pytest.approx([2 * 0.25 / var[1], 2 * 1.0 / var[5]])
+    assert ood.disagreement([true, true, true], true) == pytest.approx([0.0, 0.0])  # agreeing models
+    with pytest.raises(ValueError, match="at least two"):
+        ood.disagreement([true], true)
+    cal = ood.Calibration(["a", "b", "c"], {}, {}, {}, {}, {}, 1.5, 3, None,
+                          lovo_disagreement={"a": [0.1, 0.4], "b": [0.3, 0.2], "c": [0.2, 0.1]})  # fmt: skip
+    assert cal.disagreement_threshold == pytest.approx([0.45, 0.6])  # per dimension: margin x the worst vehicle
+    assert ood.Calibration([], {}, {}, {}, {}, {}, 1.5, 3, None).disagreement_threshold is None  # not calibrated
+
+
 def test_paper_verdict_reads_the_identification():
     res = NeighborResult([], 0.3, 3, True, {"t1": 0.9, "t2": 0.4}, mode="conditional")
     v = ood.paper_verdict(res)
@@ -115,8 +143,14 @@ def test_calibrated_verdict_of_a_training_vehicle_uses_every_model_and_its_confi
     assert p["statistic"] == pytest.approx(min(p["ratios"].values()))
     assert p["new_loss"] / p["own_loss"] == pytest.approx(p["statistic"])
     assert c["statistic"] == 0.0  # mid's configuration lies inside the fleet's range
-    assert v.statistic == pytest.approx(max(p["statistic"] / p["threshold"], 0.0)) and v.threshold == 1.0
-    assert v.out_of_distribution == (v.statistic > 1.0)
+    d = v.evidence["disagreement"]  # three fleet models: the disagreement test runs
+    assert d["models"] == 3 and set(d["per_dimension"]) == set(ood.DISAGREEMENT_DIMS)
+    assert d["statistic"] / d["threshold"] == pytest.approx(
+        max(x["statistic"] / x["threshold"] for x in d["per_dimension"].values())
+    )
+    ratios = [t["statistic"] / t["threshold"] for t in (p, d, c)]
+    assert v.statistic == pytest.approx(max(ratios)) and v.threshold == 1.0
+    assert v.out_of_distribution == (v.statistic > 1.0) == bool(v.evidence["fired"])
     # an unknown configuration: only the prediction test
     v = ood.calibrated_verdict(kb, lambda e: fleet.transitions("mid", [0, 1, 2], extended=e), None)
     assert v.evidence["configuration"] is None and "configuration unknown: not checked" in v.describe()
@@ -201,3 +235,30 @@ def test_rollout_loss_is_the_fraction_of_variance_unexplained_without_dz():
     off = mean + std
     off[2] += 1e3  # dz is left out: any error there does not count
     assert ood.rollout_loss(Constant(off), trajs) == pytest.approx(2.0, rel=1e-5)  # one std off: 1 + 1
+
+
+# --- end to end, at the shipped margin ----------------------------------------------------------
+@pytest.mark.parametrize("unconditional", [False, True], ids=["configuration-known", "configuration-unknown"])
+def test_a_vehicle_far_outside_the_fleet_is_flagged_and_one_inside_it_is_not(kb_dirs, tmp_path, unconditional):
+    """`neighbors --json` with the rule as shipped (MARGIN, thresholds from the tiny fleet's own
+    leave-one-out): a heavy, low-grip, stiff vehicle far outside the fleet's box is flagged, one
+    inside it is not, with its configuration and without it (only the trajectories' tests). The
+    far one lies 1.5-3x over its threshold: a tenfold threshold would pass it (and fail this test)."""
+    probes = {
+        "faraway": ([7.5, 0.35, 2.8], True),  # fleet: alpha_m 0.8-3.5, mu_f 0.65-0.85, alpha_s 1.0-1.5
+        "inside": ([2.5, 0.72, 1.35], False),
+    }
+    for name, (config, expected) in probes.items():
+        write_synthetic_fleet(tmp_path / name, (VehicleSpec.create(name, config),), 3, seed=2)
+        r = _run("neighbors", kb_dirs["kb"], tmp_path / name, "--json", *(["--unconditional"] if unconditional else []))
+        assert r.exit_code == 0, r.output
+        v = json.loads(r.stdout)["verdict"]
+        e = v["evidence"]
+        assert v["rule"] == "calibrated" and e["margin"] == ood.MARGIN
+        assert (e["configuration"] is None) == unconditional and e["disagreement"]["models"] == 3
+        assert v["out_of_distribution"] is expected, (name, e["fired"], v["statistic"])
+        if expected:  # the evidence names what fired: here the lateral motion the fleet's models disagree on
+            assert any(f.startswith("disagreement (") for f in e["fired"]), e["fired"]
+            assert ("configuration (alpha_m)" in e["fired"]) != unconditional
+        else:
+            assert e["fired"] == []
