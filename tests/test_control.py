@@ -48,10 +48,11 @@ class KinematicCar:
         return torch.stack([v * DT * torch.cos(dyaw / 2), v * DT * torch.sin(dyaw / 2), z, z, z, dyaw], dim=1)
 
 
-def _track(path, pose, steps: int, samples: int = 256, seed: int = 0):
+def _track(path, pose, steps: int, samples: int = 256, seed: int = 0, risk: float = 0.0, spread=None):
     """Close the loop on the kinematic car itself; |cross-track| per step and the commands."""
     car = KinematicCar()
-    ctrl = MPPIController(PlainPredictor(car, extended=False), path, MPPIConfig(samples=samples, seed=seed), speed=5.0)
+    config = MPPIConfig(samples=samples, seed=seed, risk=risk)
+    ctrl = MPPIController(PlainPredictor(car, extended=False), path, config, speed=5.0, spread=spread)
     state, pose = torch.tensor([0.0, 0.0, 0.0, 5.0]), np.asarray(pose, dtype=np.float64)
     errs, cmds = [], []
     for _ in range(steps):
@@ -94,6 +95,29 @@ def test_controller_is_seeded_and_leaves_the_global_rng_alone():
     b = _track(path, [0.0, 0.0, 0.0], 5, samples=64, seed=3)[1]
     c = _track(path, [0.0, 0.0, 0.0], 5, samples=64, seed=4)[1]
     assert np.array_equal(a, b) and not np.array_equal(a, c)
+
+
+def test_risk_penalises_predicted_spread_and_a_constant_spread_changes_nothing():
+    line = polyline("line", np.stack([np.linspace(0, 80, 801), np.zeros(801)], 1), False, 0.25)
+
+    def steering_spread(state0, actions):  # a model unsure of itself when it steers: 0.3 m per unit of steer
+        std = 0.3 * torch.cumsum(actions[..., :1].abs(), dim=1)  # (N, T, 1)
+        return std.expand(-1, -1, 3)
+
+    def constant_spread(state0, actions):
+        return torch.full((*actions.shape[:2], 3), 0.2)
+
+    errs, cmds = _track(line, [0.0, 0.5, 0.0], 30)
+    _, same = _track(line, [0.0, 0.5, 0.0], 30, risk=1.0, spread=constant_spread)
+    # the same cost added to every sample: the same choice (up to float rounding, which the loop amplifies later)
+    np.testing.assert_allclose(same[:5], cmds[:5], atol=1e-4)
+    risky_errs, risky = _track(line, [0.0, 0.5, 0.0], 30, risk=5.0, spread=steering_spread)
+    assert np.abs(risky[:15, 0]).mean() < 0.7 * np.abs(cmds[:15, 0]).mean()  # it steers less ...
+    assert risky_errs[:5].mean() > errs[:5].mean() and risky_errs.max() < 0.6  # slower back, never running away
+    with pytest.raises(KinofleetError, match="risk > 0 needs the model's predictive spread"):
+        MPPIController(PlainPredictor(KinematicCar(), extended=False), line, MPPIConfig(risk=1.0), speed=5.0)
+    with pytest.raises(KinofleetError, match="MPPI risk must be a number >= 0"):
+        MPPIConfig(risk=-1.0)
 
 
 def test_tracking_cost_by_hand():
@@ -179,6 +203,8 @@ def test_drive_cli_rejects_bad_input_in_one_line(tmp_path):
         (["--vehicle", "v=1,0.75,1", "--path", "spiral"], "--path 'spiral': expected one of figure8, oval, slalom"),
         (["--vehicle", "v=1,0.75,1", "--speed", "40"], "--speed 40"),
         (["--vehicle", "v=1,0.75,1", "--samples", "0"], "MPPI samples must be a positive integer"),
+        (["--vehicle", "v=1,0.75,1", "--risk", "1"], "has no predictive spread"),
+        (["--vehicle", "v=1,0.75,1", "--risk", "-1"], "--risk -1: expected a weight >= 0"),
     ):
         res = runner.invoke(app, ["drive", str(tmp_path / "m"), *args])
         assert res.exit_code == 2 and fragment in res.output, res.output

@@ -84,7 +84,8 @@ def test_a_changed_kinofleet_recipe_re_runs_only_kinofleets_cells(monkeypatch):
     # and the cell adapts with the recipe of its key
     cell = next(c for c in cells.plan_cells(profile, [0], ident, keys)[1] if c.id == "kinofleet-3@new1#s0")
     _, settings = kf.cell("new1", cell.params, CellInputs(None, None, Path("kb-simple"), Path("models")))
-    assert settings.config == MethodConfig(steps=7, average=0.9) and settings.force
+    assert settings.config == MethodConfig(steps=7, average=0.9)
+    assert not settings.force and not settings.strict  # out of distribution it chooses its model, as `adapt` does
 
 
 def test_the_demos_restriction_plans_only_its_vehicles_cells_and_reuses_a_full_runs():
@@ -323,7 +324,7 @@ baselines: {maml: quick, anycar: quick}
 evaluation: {horizon: 16, stride: 8, min_start: 60}
 tables: {I: [new1, new2, new3], II: [new2], III: [new2], IV: [new2], beyond: [new1, new2, new3]}
 closed_loop: {vehicles: [new2], paths: [figure8], speed: 5.0, size: 6.0, samples: 64, horizon: 16, seed: 0,
-              max_time_s: 4.0}
+              max_time_s: 4.0, risk: 1.0}
 """
 
 
@@ -365,6 +366,11 @@ def test_quick_profile_end_to_end_then_the_demo(tmp_path, scaled_quick):
         assert rows[0] == "car" and rows[-1] == "scratch" and any(m.startswith("neighbor-") for m in rows)
     assert all(np.isfinite(x) and x >= 0 for x in _numbers(results))
     assert results["claims"] and all(c["verdict"] for c in results["claims"])
+    # kinofleet's models carry a predictive spread, scored on the test trajectories, and drive with risk too
+    assert {r["vehicle"] for r in results["spread"]} == {"new1", "new2", "new3"}
+    assert all(0 <= r["coverage_90"] <= 1 and r["members"] == 3 for r in results["spread"])
+    drives = {r["method"] for r in results["closed_loop"]["rows"]}
+    assert {"kinofleet-3", "kinofleet-3+risk"} <= drives
     md = (out / "results.md").read_text()
     for title in (
         "Table I",
@@ -374,6 +380,8 @@ def test_quick_profile_end_to_end_then_the_demo(tmp_path, scaled_quick):
         "Beyond the paper",
         "Targets of kinofleet",
         "Where the time went",
+        "Predictive spread",
+        "Estimated vs measured",
     ):
         assert title in md
     figures = [out / f for f in results["figures"]]

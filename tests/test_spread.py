@@ -89,3 +89,18 @@ def test_tables_from_fold_models_match_a_hand_computation():
 def test_folder_without_a_spread_has_none(tmp_path):
     (tmp_path / "config.json").write_text("{}")
     assert spread.load_spread(tmp_path) is None
+
+
+def test_the_controllers_torch_spread_equals_the_numpy_one():
+    rng = np.random.default_rng(2)
+    h = 5
+    members = [Fixed(rng.normal(0, 0.1, 6) + [0.25, 0, 0, 0, 0, 0.05]) for _ in range(3)]
+    tables = spread.SpreadTables(rng.uniform(0.05, 0.2, (h, 3)), rng.uniform(0.001, 0.02, (h, 3)), members=3)
+    sm = spread.SpreadModel(members[0], members, tables)
+    s0, acts = np.zeros((4, 5)), np.zeros((4, h, 2))
+    _, std = spread.predict(members[0], members, tables, s0, acts)
+    torch_std = sm.pose_std(torch.zeros(4, 5), torch.zeros(4, h, 2))
+    np.testing.assert_allclose(torch_std.numpy(), std, rtol=1e-5)
+    np.testing.assert_allclose(sm.pose_std(torch.zeros(4, 5), torch.zeros(4, 3, 2)).numpy(), std[:, :3], rtol=1e-5)
+    with pytest.raises(KinofleetError, match="covers 5 steps"):
+        sm.pose_std(torch.zeros(4, 5), torch.zeros(4, 6, 2))

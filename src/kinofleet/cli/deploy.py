@@ -56,6 +56,13 @@ def drive_cmd(
     samples: Annotated[int, typer.Option(help="MPPI samples per step.")] = 1024,
     horizon: Annotated[int, typer.Option(help="MPPI horizon, steps.")] = 16,
     seed: Annotated[int, typer.Option(help="Seed of the controller's sampling.", min=0)] = 0,
+    risk: Annotated[
+        float,
+        typer.Option(
+            help="Penalise the model's predicted spread: weight of the position variance in units of the cross-track "
+            "cost (1: its expected cost; 0: off). Needs a model folder with a spread (kinofleet adapt)."
+        ),
+    ] = 0.0,
     out: Annotated[Path | None, typer.Option("--out", help="Folder for tracking.csv, summary.json, path.png.")] = None,
 ) -> None:
     """Drive a simulated vehicle along a path in closed loop with MPPI over the model (docs/deployment.md)."""
@@ -65,10 +72,21 @@ def drive_cmd(
     from kinofleet.control.paths import make_path
     from kinofleet.models.folders import load_folder
     from kinofleet.models.predictors import model_rate_hz, predictor_for
+    from kinofleet.models.spread import load_spread
 
     with user_errors():
         spec = parse_vehicle_arg(vehicle)
         ref = make_path(path, size=size)
+        spread = None
+        if risk < 0:
+            raise KinofleetError(f"--risk {risk:g}: expected a weight >= 0")
+        if risk > 0:
+            sm = None if model.suffix == ".onnx" else load_spread(model)
+            if sm is None:
+                raise KinofleetError(
+                    f"--risk: {model} has no predictive spread (a model folder from kinofleet adapt with its estimate has one)"
+                )
+            spread = sm.pose_std
         if model.suffix == ".onnx":
             pred = OnnxPredictor.open(model)
             rate, source = pred.sidecar.rate_hz, pred.sidecar.source
@@ -78,11 +96,12 @@ def drive_cmd(
             rate, source = model_rate_hz(meta, str(model / "config.json")), {"model_dir": str(model.resolve())}
         if out is not None and out.exists() and not out.is_dir():
             raise KinofleetError(f"--out {out}: is a file; give a folder")
-        config = DriveConfig(speed=speed, mppi=MPPIConfig(samples=samples, horizon=horizon, seed=seed))
+        config = DriveConfig(speed=speed, mppi=MPPIConfig(samples=samples, horizon=horizon, seed=seed, risk=risk))
         with step_progress(f"driving {spec.name} on {path}", None) as on_steps:
-            result = drive(pred, spec, ref, config, dt=1.0 / rate, progress=on_steps)
+            result = drive(pred, spec, ref, config, dt=1.0 / rate, progress=on_steps, spread=spread)
         s = result.summary
-        table = Table(title=f"{spec.name} on {path} at {speed:g} m/s with MPPI over {model}")
+        risky = f", risk {risk:g}" if risk else ""
+        table = Table(title=f"{spec.name} on {path} at {speed:g} m/s with MPPI over {model}{risky}")
         for col in ("mean |cross-track|", "RMS", "max", "lap time", "failure", "mean speed", "control step"):
             table.add_column(col)
         f = lambda v, unit, d=3: "-" if v is None else f"{v:.{d}f} {unit}"  # noqa: E731

@@ -113,13 +113,15 @@ def drive(
     *,
     dt: float = DT,
     progress: Callable[[int], None] | None = None,
+    spread: Callable | None = None,
 ) -> DriveResult:
-    """Drive ``spec`` in the MuJoCo simulator along ``path`` with MPPI over ``predictor`` (see the module docstring)."""
+    """Drive ``spec`` in the MuJoCo simulator along ``path`` with MPPI over ``predictor`` (see the module
+    docstring); ``spread``, the model's predictive spread, for a controller with ``config.mppi.risk > 0``."""
     if abs(dt - DT) > 1e-12:
         raise KinofleetError(
             f"the model steps at {1 / dt:g} Hz; the simulator logs (and is commanded) at {1 / DT:g} Hz"
         )
-    ctrl = MPPIController(predictor, path, config.mppi, speed=config.speed, dt=dt)
+    ctrl = MPPIController(predictor, path, config.mppi, speed=config.speed, dt=dt, spread=spread)
     sim = VehicleSimulator(spec)
     k_hist, extended = predictor.history, predictor.extended
     runup = k_hist + 1

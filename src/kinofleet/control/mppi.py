@@ -25,6 +25,7 @@ generator state, seeded by ``MPPIConfig.seed``, and leaves the caller's untouche
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 from dataclasses import asdict, dataclass
 
 import numpy as np
@@ -54,6 +55,9 @@ class MPPIConfig:
     w_heading: float = 10.0  # cost per unit of 1 - cos(heading error), per step
     w_speed: float = 1.0  # cost per (m/s)² of speed error, per step
     w_steer_rate: float = 2.0  # cost per unit² of steer_cmd change between steps
+    # risk: weight of the predicted position variance (the model's spread, kinofleet.models.spread), per step,
+    # in units of the cross-track cost: 1 adds the expected cross-track cost of the spread, 0 (default) is off
+    risk: float = 0.0
     seed: int = 0
 
     def __post_init__(self) -> None:
@@ -65,6 +69,8 @@ class MPPIConfig:
             v = getattr(self, name)
             if not (isinstance(v, int | float) and math.isfinite(v) and v > 0):
                 raise KinofleetError(f"MPPI {name} must be a positive number, got {v!r}")
+        if not (isinstance(self.risk, int | float) and math.isfinite(self.risk) and self.risk >= 0):
+            raise KinofleetError(f"MPPI risk must be a number >= 0, got {self.risk!r}")
         if not 0 <= self.speed_min < self.speed_max:
             raise KinofleetError(
                 f"MPPI speed bounds must satisfy 0 <= min < max, got {self.speed_min}, {self.speed_max}"
@@ -114,8 +120,12 @@ class MPPIController:
 
     def __init__(
         self, predictor: Predictor, path: ReferencePath, config: MPPIConfig = MPPIConfig(), *,  # noqa: B008
-        speed: float, dt: float = DT,
+        speed: float, dt: float = DT, spread: Callable[[Tensor, Tensor], Tensor] | None = None,
     ) -> None:  # fmt: skip
+        """``spread(state0 (N, S), actions (N, T, A)) -> pose std (N, T, 3)``: the model's predictive
+        spread (:meth:`kinofleet.models.spread.SpreadModel.pose_std`), needed when ``config.risk > 0``."""
+        if config.risk > 0 and spread is None:
+            raise KinofleetError("MPPI risk > 0 needs the model's predictive spread (a model folder that records one)")
         if not (math.isfinite(speed) and config.speed_min <= speed <= config.speed_max):
             raise KinofleetError(f"--speed {speed}: expected {config.speed_min:g} to {config.speed_max:g} m/s")
         if predictor.max_steps is not None and config.horizon > predictor.max_steps:
@@ -123,6 +133,7 @@ class MPPIController:
                 f"MPPI horizon {config.horizon}: this model predicts at most {predictor.max_steps} steps"
             )
         self.predictor, self.path, self.config, self.speed, self.dt = predictor, path, config, float(speed), dt
+        self.spread = spread
         c = config
         self.cost = TrackingCost(path, float(speed), c.w_cross_track, c.w_heading, c.w_speed, c.w_steer_rate, dt)
         # path points a sequence can reach: the horizon at the top speed, and 3 m of slack
@@ -160,7 +171,12 @@ class MPPIController:
         acts = actions[0] + self.offset  # (N, T, A): the commands
         targets = self.predictor.rollout(state.expand(len(acts), -1), acts, history)  # (N, T, 6)
         poses = lift_to_world(targets, pose)  # (N, T, 3)
-        return self.cost(poses, targets, acts, self.progress, self.window, self._last_steer)
+        cost = self.cost(poses, targets, acts, self.progress, self.window, self._last_steer)
+        if self.config.risk > 0:  # E[(e + n)^2] = e^2 + var(n): the expected cross-track cost of the spread
+            std = self.spread(state.expand(len(acts), -1), acts)  # (N, T, 3)
+            variance = 0.5 * (std[..., 0] ** 2 + std[..., 1] ** 2)  # (N, T): per direction, on average
+            cost = cost + self.config.risk * self.config.w_cross_track * variance.sum(dim=1)
+        return cost
 
     def predict(self, pose, state, history: History | None = None, actions: Tensor | None = None) -> Tensor:
         """World poses (T, 3) the model predicts for ``actions`` (T, A) (default: the nominal sequence)."""

@@ -4,7 +4,8 @@ paths with the same controller (docs/deployment.md, docs/reproduce.md).
 For each new vehicle of the profile's ``closed_loop`` section, the models the run made for it —
 CAR, kinofleet's method and AnyCar from the few trajectories, its best neighbour (lowest rollout
 MSE, untouched) and From Scratch, seed 0, each where the run has it — drive the simulated vehicle
-along every path of the section with MPPI (:func:`kinofleet.control.drive.drive`, the same settings
+along every path of the section with MPPI (kinofleet's model also with the section's ``risk`` weight
+on its predicted spread, :mod:`kinofleet.models.spread`) (:func:`kinofleet.control.drive.drive`, the same settings
 for all). :func:`run_closed_loop` writes one row per drive (mean and max |cross-track|, lap time,
 failure) and each drive's per-step log; :func:`write_closed_loop_figures` draws the driven paths.
 
@@ -15,6 +16,7 @@ from __future__ import annotations
 
 import io
 from collections.abc import Callable
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -27,6 +29,7 @@ from kinofleet.data.files import atomic_write_bytes, atomic_write_json
 from kinofleet.experiments.profiles import ClosedLoopSettings
 from kinofleet.models.folders import load_folder
 from kinofleet.models.predictors import model_rate_hz, predictor_for
+from kinofleet.models.spread import load_spread
 
 # (cell prefix, label) of the models that drive, in table order
 CLOSED_LOOP_METHODS = (
@@ -56,6 +59,16 @@ def closed_loop_models(cells: dict, vehicle: str) -> list[tuple[str, str, Path]]
     return out
 
 
+def _drivers(models: list, risk: float) -> list[tuple[str, str, Path, float]]:
+    """Each model without risk, and kinofleet's again with ``risk`` when it is > 0 and the folder has a spread."""
+    out = []
+    for method, label, model_dir in models:
+        out.append((method, label, model_dir, 0.0))
+        if risk > 0 and method == "kinofleet-3" and (model_dir / "members").is_dir():
+            out.append((f"{method}+risk", f"{label}, risk {risk:g}", model_dir, risk))
+    return out
+
+
 def run_closed_loop(
     settings: ClosedLoopSettings, root: Path, cells: dict, progress: Callable[[str], None] | None = None
 ) -> dict:
@@ -68,13 +81,15 @@ def run_closed_loop(
     logs = st / "closed-loop"
     for v in settings.vehicles:
         spec = new.vehicle(v).spec
-        for method, label, model_dir in closed_loop_models(cells, v):
+        for method, label, model_dir, risk in _drivers(closed_loop_models(cells, v), settings.risk):
             model, meta, history = load_folder(model_dir)
             pred = predictor_for(model, history, meta)
             dt = 1.0 / model_rate_hz(meta, str(model_dir / "config.json"))
+            spread = load_spread(model_dir) if risk else None
+            cfg = replace(config, mppi=replace(mppi, risk=risk))
             for path_name in settings.paths:
                 path = make_path(path_name, size=settings.size)
-                result = drive(pred, spec, path, config, dt=dt)
+                result = drive(pred, spec, path, cfg, dt=dt, spread=None if spread is None else spread.pose_std)
                 log_file = logs / v / f"{method}-{path_name}.csv"
                 lines = [",".join(LOG_COLUMNS)] + [",".join(f"{x:.6g}" for x in r) for r in result.log]
                 atomic_write_bytes(log_file, ("\n".join(lines) + "\n").encode())

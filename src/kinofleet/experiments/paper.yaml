@@ -47,3 +47,4 @@ closed_loop:                   # the new vehicles' models driving with MPPI (doc
   samples: 1024                # MPPI samples per step
   horizon: 16                  # MPPI horizon, steps
   seed: 0                      # controller seed
+  risk: 1.0                    # kinofleet's model also drives penalising its predicted spread (MPPI risk)

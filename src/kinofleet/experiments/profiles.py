@@ -61,6 +61,7 @@ class ClosedLoopSettings:
     horizon: int  # MPPI horizon, steps
     seed: int  # controller seed
     max_time_s: float | None = None  # cap on each drive (small test profiles)
+    risk: float = 0.0  # > 0: kinofleet's model also drives with this risk weight on its predicted spread
 
 
 @dataclass(frozen=True)
@@ -152,7 +153,7 @@ FIELDS: dict[str, tuple[str, ...] | None] = {
     "knowledge_base": ("encoder", "encoder_max_iters", "model_steps", "seed"),
     "scratch": ("steps",), "adaptation": ("steps", "batch"), "baselines": ("maml", "anycar"),
     "evaluation": ("horizon", "stride", "min_start"),
-    "closed_loop": ("vehicles", "paths", "speed", "size", "samples", "horizon", "seed", "max_time_s"),
+    "closed_loop": ("vehicles", "paths", "speed", "size", "samples", "horizon", "seed", "max_time_s", "risk"),
 }  # fmt: skip
 
 
@@ -241,6 +242,7 @@ def load_profile(name_or_path: str | Path) -> Profile:
             size=get("closed_loop", "size", float, minimum=1.0), samples=get("closed_loop", "samples", int, minimum=1),
             horizon=get("closed_loop", "horizon", int, minimum=1), seed=get("closed_loop", "seed", int, minimum=0),
             max_time_s=get("closed_loop", "max_time_s", float, minimum=0.1) if "max_time_s" in cl else None,
+            risk=get("closed_loop", "risk", float, minimum=0.0) if "risk" in cl else 0.0,
         )  # fmt: skip
     return Profile(
         name=get("name", None, str),

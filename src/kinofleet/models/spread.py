@@ -145,12 +145,37 @@ def save_members(model_dir: str | Path, members: Sequence, held_out: Sequence[in
         m.save(Path(model_dir) / MEMBERS / str(i), record={"member": i, "held_out_trajectory": int(h)})
 
 
+def poses_torch(targets: torch.Tensor) -> torch.Tensor:
+    """:func:`poses` in torch: (N, H, 6) -> (N, H, 3)."""
+    dyaw = targets[..., 5]
+    yaw = torch.cumsum(dyaw, dim=1)
+    c, s = torch.cos(yaw - dyaw), torch.sin(yaw - dyaw)
+    x = torch.cumsum(c * targets[..., 0] - s * targets[..., 1], dim=1)
+    y = torch.cumsum(s * targets[..., 0] + c * targets[..., 1], dim=1)
+    return torch.stack([x, y, yaw], dim=-1)
+
+
 class SpreadModel:
     """A model folder's model with its members and tables: ``rollout`` as the model,
-    ``rollout_spread`` also the pose std (torch in, torch out)."""
+    ``rollout_spread`` also the pose std (torch in, torch out), ``pose_std`` the std alone in torch
+    (what the controller's risk term calls, :mod:`kinofleet.control.mppi`)."""
 
     def __init__(self, model, members: Sequence, tables: SpreadTables) -> None:
         self.model, self.members, self.tables = model, list(members), tables
+        self._res = torch.as_tensor(tables.residual_std, dtype=torch.float32)  # (H, 3)
+        self._ref = torch.as_tensor(np.maximum(tables.reference_spread, TINY), dtype=torch.float32)
+
+    def pose_std(self, state0: torch.Tensor, actions: torch.Tensor) -> torch.Tensor:
+        """Predictive pose std (N, T, 3) from ``state0`` (N, S) under ``actions`` (N, T, A), T <= H, in torch."""
+        t = actions.shape[1]
+        if t > len(self._res):
+            raise KinofleetError(f"the spread covers {len(self._res)} steps, asked for {t}")
+        with torch.no_grad():
+            p = torch.stack([poses_torch(torch.as_tensor(m.rollout(state0, actions)).float()) for m in self.members])
+        disagreement = p.std(dim=0, unbiased=False)  # (N, T, 3)
+        if self.tables.rule == "constant":
+            return self._res[:t].expand_as(disagreement)
+        return self._res[:t] * torch.clamp(disagreement / self._ref[:t], min=1.0)
 
     def rollout(self, state0, actions):
         return self.model.rollout(state0, actions)
