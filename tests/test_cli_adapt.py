@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import math
 import shutil
@@ -267,12 +268,34 @@ def test_adapt_out_of_distribution_writes_the_best_candidate_with_a_warning(tiny
     load_folder(out)  # the written folder loads by its format and scores
     r = _run("evaluate", out, new_dirs["test"], "--json")
     assert r.exit_code == 0 and json.loads(r.stdout)["estimate"] == cands[best], r.output
+    assert meta["out_of_distribution"]["forced"] is False  # nothing was forced: the candidates were weighed
+    # a candidate made without the fleet writes its own format, with its own fold models as members
+    real = kinofleet_method.fleet_free_candidates
+
+    def bicycle_wins(*args, **kwargs):
+        out = real(*args, **kwargs)
+        m, rec, est, folds = out["bicycle"]
+        return {**out, "bicycle": (m, rec, dataclasses.replace(est, rollout_mse=0.0), folds)}
+
+    monkeypatch.setattr(kinofleet_method, "fleet_free_candidates", bicycle_wins)
+    r = _run("adapt", kb, new_dirs["new"], "--out", tmp_path / "b", "--steps", 12, "--batch", 16, "--ood-rule", "paper")
+    assert r.exit_code == 0 and "wrote the bicycle model fitted without the fleet" in r.stderr, r.output
+    meta = json.loads((tmp_path / "b" / "config.json").read_text())
+    assert meta["format"] == "kinofleet-bicycle-model" and meta["choice"]["chosen"] == "bicycle"
+    assert meta["method"] == "kinofleet" and meta["spread"]["members"] == 3
+    assert json.loads((tmp_path / "b" / "members" / "2" / "config.json").read_text())["format"] == meta["format"]
+    sm = spread.load_spread(tmp_path / "b")
+    std = sm.pose_std(torch.zeros(4, 5), torch.zeros(4, 16, 2))
+    assert std.shape == (4, 16, 3) and torch.isfinite(std).all()
+    r = _run("evaluate", tmp_path / "b", new_dirs["test"], "--json")
+    assert r.exit_code == 0 and json.loads(r.stdout)["spread"]["members"] == 3, r.output
     # --force: the fine-tuned fleet model regardless, no candidates; --strict with --force is a contradiction
     r = _run("adapt", kb, new_dirs["new"], "--out", tmp_path / "f", "--steps", 12, "--batch", 16, "--ood-rule",
              "paper", "--force", "--no-estimate")  # fmt: skip
     assert r.exit_code == 0 and "fine-tuned from the fleet anyway (--force)" in r.stderr, r.output
     meta = json.loads((tmp_path / "f" / "config.json").read_text())
     assert meta["choice"] == {"chosen": "fleet", "candidates": None, "reason": "--force"} and "estimate" not in meta
+    assert meta["out_of_distribution"]["forced"] is True
     assert_user_error(
         _run("adapt", kb, new_dirs["new"], "--out", tmp_path / "x", "--force", "--strict"), "contradict each other"
     )

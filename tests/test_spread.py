@@ -104,3 +104,21 @@ def test_the_controllers_torch_spread_equals_the_numpy_one():
     np.testing.assert_allclose(sm.pose_std(torch.zeros(4, 5), torch.zeros(4, 3, 2)).numpy(), std[:, :3], rtol=1e-5)
     with pytest.raises(KinofleetError, match="covers 5 steps"):
         sm.pose_std(torch.zeros(4, 5), torch.zeros(4, 6, 2))
+
+
+def test_bicycle_members_run_as_one_simulation_with_the_same_numbers():
+    from kinofleet.models.bicycle import NOMINAL, PARAM_NAMES, BicycleModel
+    from kinofleet.models.scoring import rollout_predictions
+
+    rng = np.random.default_rng(3)
+    members = [BicycleModel(dict(zip(PARAM_NAMES, np.asarray(NOMINAL) * rng.uniform(0.9, 1.1, len(NOMINAL)))),
+                            state_kind="extended") for _ in range(3)]  # fmt: skip
+    s0 = np.column_stack([np.zeros((6, 2)), rng.normal(0, 0.3, 6), rng.uniform(2, 6, 6), rng.normal(0, 0.1, 6)])
+    acts = np.stack([rng.uniform(-0.5, 0.5, (6, 16)), rng.uniform(2, 6, (6, 16))], axis=-1)
+    one_by_one = np.stack([rollout_predictions(m, s0, acts) for m in members])
+    # rollout_predictions hands a model float32 inputs; the one simulation takes them in float64
+    np.testing.assert_allclose(spread.member_targets(members, s0, acts), one_by_one, atol=1e-6)
+    tables = spread.SpreadTables(np.full((16, 3), 0.1), np.full((16, 3), 0.01), members=3)
+    sm = spread.SpreadModel(members[0], members, tables)
+    _, std = spread.predict(members[0], members, tables, s0, acts)
+    np.testing.assert_allclose(sm.pose_std(torch.as_tensor(s0), torch.as_tensor(acts)).numpy(), std, rtol=1e-5)

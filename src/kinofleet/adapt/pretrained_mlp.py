@@ -436,7 +436,7 @@ def train_from_scratch(
         torch.manual_seed(torch_seed(seed, 14))
         start = PlainMLP(PlainMLPConfig(state_dim=new_trajectories[0].states.shape[1], width=width),
                          Normalization.fit(new_trajectories))  # fmt: skip
-    recipe = replace(config, start="fleet-null", new_share=1.0, rehearsal=False, condition="latent")
+    recipe = replace(config, start="fleet-null", new_share=1.0, rehearsal=False, condition="latent", finetune="all")
     model, record = adapt(new_trajectories, [], start, seed=seed, config=recipe, threads=threads)
     record["adaptation"]["method"] = "plain MLP from scratch on the new trajectories alone (no fleet)"
     return model, record

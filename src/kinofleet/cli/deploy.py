@@ -77,16 +77,8 @@ def drive_cmd(
     with user_errors():
         spec = parse_vehicle_arg(vehicle)
         ref = make_path(path, size=size)
-        spread = None
         if risk < 0:
             raise KinofleetError(f"--risk {risk:g}: expected a weight >= 0")
-        if risk > 0:
-            sm = None if model.suffix == ".onnx" else load_spread(model)
-            if sm is None:
-                raise KinofleetError(
-                    f"--risk: {model} has no predictive spread (a model folder from kinofleet adapt with its estimate has one)"
-                )
-            spread = sm.pose_std
         if model.suffix == ".onnx":
             pred = OnnxPredictor.open(model)
             rate, source = pred.sidecar.rate_hz, pred.sidecar.source
@@ -94,6 +86,16 @@ def drive_cmd(
             m, meta, history = load_folder(model)
             pred = predictor_for(m, history, meta)
             rate, source = model_rate_hz(meta, str(model / "config.json")), {"model_dir": str(model.resolve())}
+        spread = None
+        if risk > 0:
+            sm = None if model.suffix == ".onnx" else load_spread(model)
+            if sm is None:
+                raise KinofleetError(
+                    f"--risk: {model} has no predictive spread (a model folder from kinofleet adapt with its estimate has one)"
+                )
+            if horizon > sm.horizon:
+                raise KinofleetError(f"--risk with --horizon {horizon}: {model}'s spread covers {sm.horizon} steps")
+            spread = sm.pose_std
         if out is not None and out.exists() and not out.is_dir():
             raise KinofleetError(f"--out {out}: is a file; give a folder")
         config = DriveConfig(speed=speed, mppi=MPPIConfig(samples=samples, horizon=horizon, seed=seed, risk=risk))

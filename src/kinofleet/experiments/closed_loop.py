@@ -26,6 +26,7 @@ from kinofleet.control.mppi import MPPIConfig
 from kinofleet.control.paths import make_path
 from kinofleet.data.dataset import FleetDataset
 from kinofleet.data.files import atomic_write_bytes, atomic_write_json
+from kinofleet.errors import KinofleetError
 from kinofleet.experiments.profiles import ClosedLoopSettings
 from kinofleet.models.folders import load_folder
 from kinofleet.models.predictors import model_rate_hz, predictor_for
@@ -64,7 +65,7 @@ def _drivers(models: list, risk: float) -> list[tuple[str, str, Path, float]]:
     out = []
     for method, label, model_dir in models:
         out.append((method, label, model_dir, 0.0))
-        if risk > 0 and method == "kinofleet-3" and (model_dir / "members").is_dir():
+        if risk > 0 and method == "kinofleet-3" and load_spread(model_dir) is not None:
             out.append((f"{method}+risk", f"{label}, risk {risk:g}", model_dir, risk))
     return out
 
@@ -86,6 +87,10 @@ def run_closed_loop(
             pred = predictor_for(model, history, meta)
             dt = 1.0 / model_rate_hz(meta, str(model_dir / "config.json"))
             spread = load_spread(model_dir) if risk else None
+            if spread is not None and settings.horizon > spread.horizon:
+                raise KinofleetError(
+                    f"closed_loop.horizon {settings.horizon}: {model_dir}'s spread covers {spread.horizon} steps"
+                )
             cfg = replace(config, mppi=replace(mppi, risk=risk))
             for path_name in settings.paths:
                 path = make_path(path_name, size=settings.size)

@@ -133,9 +133,10 @@ def evaluate_folder(
 
 def spread_calibration(model_dir: Path, trajectories, *, horizon: int = 16, stride: int = 1, min_start: int = 0):
     """The calibration (:func:`kinofleet.models.spread.calibration`) of a folder's predictive spread on
-    the windows of ``trajectories`` (its model's state kind), or None when the folder records none."""
+    the windows of ``trajectories`` (its model's state kind), or None when the folder records none
+    (or one shorter than ``horizon``)."""
     sm = spread.load_spread(model_dir)
-    if sm is None:
+    if sm is None or horizon > sm.horizon:  # no spread, or none that far ahead
         return None
     w = make_windows(list(trajectories), horizon, stride, min_start)
     mean, std = spread.predict(sm.model, sm.members, sm.tables, w.state0, w.actions)

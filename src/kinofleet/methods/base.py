@@ -128,21 +128,32 @@ def write_with_estimate(
     estimate; the folder (written into a hidden temporary sibling of ``out_dir``, its ``config.json``
     then given the ``estimate``) appears at ``out_dir`` (absent or empty) complete, or not at all: a
     kill during the estimate's fits leaves no model without its estimate. Returns the record with it."""
-    out_dir = Path(out_dir)
-    check_model_out(out_dir)
-    tmp = temp_dir_for(out_dir)
-    try:
+
+    def write_estimated(tmp: Path) -> dict:
         record = write(tmp)
         est = estimate(tmp).to_json()
         meta = json.loads((tmp / CONFIG_FILE).read_text())
         atomic_write_json(tmp / CONFIG_FILE, {**meta, "estimate": est})
+        return {**record, "estimate": est}
+
+    return write_folder(out_dir, write_estimated)
+
+
+def write_folder(out_dir: Path, write: Callable[[Path], Any]) -> Any:
+    """``write(folder)`` into a hidden temporary sibling of ``out_dir`` (absent or empty), then renamed
+    into place: the folder appears complete or not at all. Returns what ``write`` returns."""
+    out_dir = Path(out_dir)
+    check_model_out(out_dir)
+    tmp = temp_dir_for(out_dir)
+    try:
+        result = write(tmp)
         umask = os.umask(0)
         os.umask(umask)
         os.chmod(tmp, 0o777 & ~umask)  # mkdtemp creates 0700; give the folder normal permissions
         os.replace(tmp, out_dir)
     finally:
         shutil.rmtree(tmp, ignore_errors=True)  # gone after the rename
-    return {**record, "estimate": est}
+    return result
 
 
 def pretraining_envelope(pretrained: Path) -> Envelope | None:

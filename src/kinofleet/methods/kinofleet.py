@@ -32,12 +32,13 @@ from kinofleet.fleet import ood
 from kinofleet.fleet.envelope import fleet_envelope
 from kinofleet.fleet.estimate import ErrorEstimate, leave_one_out
 from kinofleet.fleet.knowledge_base import KnowledgeBase
-from kinofleet.methods.base import Adapted, CellInputs, NewVehicle, Pretraining
+from kinofleet.methods.base import Adapted, CellInputs, NewVehicle, Pretraining, write_folder
 from kinofleet.models import spread
+from kinofleet.models.bicycle import FORMAT as BICYCLE_FORMAT
 from kinofleet.models.plain_mlp import FORMAT
 
 name = "kinofleet"
-formats = (FORMAT,)
+formats = (FORMAT, BICYCLE_FORMAT)  # a bicycle folder when it wins out of distribution
 PRETRAINED = "kinofleet"  # the pretraining folder inside a knowledge base (made on first use)
 QUICK_STEPS = 1200  # the quick profile's adaptation steps (its fleet has 10 trajectories a vehicle)
 
@@ -139,13 +140,18 @@ def adapt(
     )  # fmt: skip
     record["method"] = name
     verdict = record["out_of_distribution"]
+    verdict["forced"] = bool(verdict["out_of_distribution"] and s.force)  # kept the fleet model regardless
     if verdict["out_of_distribution"]:
         model, record, members = _out_of_distribution(new, model, record, members, seed=seed, settings=s, warn=warn)
-    if "estimate" in record:  # its fold models give the model's predictive spread
+    if "estimate" in record and len(members) >= 2:  # its fold models give the model's predictive spread
         record["spread"] = spread.from_folds(members, new.transitions(extended=True), record["estimate"]).to_json()
-    model.save(out_dir, record=record)
-    if "spread" in record:
-        spread.save_members(out_dir, members, [f["held_out"] for f in record["estimate"]["folds"]])
+
+    def write(folder: Path) -> None:  # the model with its members, complete or not at all
+        model.save(folder, record=record)
+        if "spread" in record:
+            spread.save_members(folder, members, [f["held_out"] for f in record["estimate"]["folds"]])
+
+    write_folder(out_dir, write)
     if progress is not None:
         progress(s.config.steps)
     a = record.get("adaptation", {})

@@ -36,7 +36,10 @@ import torch
 from kinofleet.data.files import CONFIG_FILE, read_json_or_empty
 from kinofleet.data.transitions import Windows, make_windows
 from kinofleet.errors import KinofleetError
+from kinofleet.models.bicycle import BicycleModel
+from kinofleet.models.bicycle import simulate as bicycle_simulate
 from kinofleet.models.folders import load_folder
+from kinofleet.models.predictors import lift_to_world
 from kinofleet.models.scoring import rollout_predictions
 
 MEMBERS = "members"  # sub-folder of a model folder with its fold models
@@ -61,9 +64,21 @@ def poses(targets: np.ndarray) -> np.ndarray:
     return np.stack([x, y, np.cumsum(dyaw, axis=1)], axis=-1)
 
 
+def member_targets(members: Sequence, state0: np.ndarray, actions: np.ndarray) -> np.ndarray:
+    """(K, W, H, 6) targets predicted by each member from ``state0`` (W, S) under ``actions`` (W, H, A);
+    bicycle members (one parameter vector each) run as one simulation of all their parameters."""
+    if len(members) > 1 and all(isinstance(m, BicycleModel) for m in members):
+        substeps = {m.config.substeps for m in members}
+        if len(substeps) == 1:
+            return bicycle_simulate(np.stack([m.x for m in members]), state0, actions, substeps=substeps.pop())
+    return np.stack([rollout_predictions(m, state0, actions) for m in members])
+
+
 def member_poses(members: Sequence, state0: np.ndarray, actions: np.ndarray) -> np.ndarray:
     """(K, W, H, 3) poses predicted by each member from ``state0`` (W, S) under ``actions`` (W, H, A)."""
-    return np.stack([poses(rollout_predictions(m, state0, actions)) for m in members])
+    y = member_targets(members, np.asarray(state0), np.asarray(actions))  # (K, W, H, 6)
+    k, w, h, _ = y.shape
+    return poses(y.reshape(k * w, h, 6)).reshape(k, w, h, 3)
 
 
 @dataclass(frozen=True)
@@ -79,12 +94,19 @@ class SpreadTables:
         if self.rule not in RULES:
             raise KinofleetError(f"spread rule {self.rule!r}: expected one of {', '.join(RULES)}")
 
+    @property
+    def horizon(self) -> int:
+        return len(self.residual_std)
+
     def std(self, disagreement: np.ndarray) -> np.ndarray:
-        """Predictive std (..., H, 3) from the members' disagreement (..., H, 3)."""
+        """Predictive std (..., T, 3) from the members' disagreement (..., T, 3), T <= :attr:`horizon`."""
+        t = disagreement.shape[-2]
+        if t > self.horizon:
+            raise KinofleetError(f"the spread covers {self.horizon} steps, asked for {t}")
+        res, ref = self.residual_std[:t], self.reference_spread[:t]
         if self.rule == "constant":
-            return np.broadcast_to(self.residual_std, disagreement.shape).copy()
-        ratio = disagreement / np.maximum(self.reference_spread, TINY)
-        return self.residual_std * np.maximum(1.0, ratio)
+            return np.broadcast_to(res, disagreement.shape).copy()
+        return res * np.maximum(1.0, disagreement / np.maximum(ref, TINY))
 
     def to_json(self) -> dict:
         return {"method": "calibrated jackknife (leave-one-trajectory-out folds)", "rule": self.rule,
@@ -145,16 +167,6 @@ def save_members(model_dir: str | Path, members: Sequence, held_out: Sequence[in
         m.save(Path(model_dir) / MEMBERS / str(i), record={"member": i, "held_out_trajectory": int(h)})
 
 
-def poses_torch(targets: torch.Tensor) -> torch.Tensor:
-    """:func:`poses` in torch: (N, H, 6) -> (N, H, 3)."""
-    dyaw = targets[..., 5]
-    yaw = torch.cumsum(dyaw, dim=1)
-    c, s = torch.cos(yaw - dyaw), torch.sin(yaw - dyaw)
-    x = torch.cumsum(c * targets[..., 0] - s * targets[..., 1], dim=1)
-    y = torch.cumsum(s * targets[..., 0] + c * targets[..., 1], dim=1)
-    return torch.stack([x, y, yaw], dim=-1)
-
-
 class SpreadModel:
     """A model folder's model with its members and tables: ``rollout`` as the model,
     ``rollout_spread`` also the pose std (torch in, torch out), ``pose_std`` the std alone in torch
@@ -164,14 +176,26 @@ class SpreadModel:
         self.model, self.members, self.tables = model, list(members), tables
         self._res = torch.as_tensor(tables.residual_std, dtype=torch.float32)  # (H, 3)
         self._ref = torch.as_tensor(np.maximum(tables.reference_spread, TINY), dtype=torch.float32)
+        self._torch = all(isinstance(m, torch.nn.Module) for m in self.members)  # else: numpy (the bicycle)
+
+    @property
+    def horizon(self) -> int:
+        """The longest horizon the spread covers (the error estimate's)."""
+        return self.tables.horizon
 
     def pose_std(self, state0: torch.Tensor, actions: torch.Tensor) -> torch.Tensor:
         """Predictive pose std (N, T, 3) from ``state0`` (N, S) under ``actions`` (N, T, A), T <= H, in torch."""
         t = actions.shape[1]
-        if t > len(self._res):
-            raise KinofleetError(f"the spread covers {len(self._res)} steps, asked for {t}")
+        if t > self.horizon:
+            raise KinofleetError(f"the spread covers {self.horizon} steps, asked for {t}")
         with torch.no_grad():
-            p = torch.stack([poses_torch(torch.as_tensor(m.rollout(state0, actions)).float()) for m in self.members])
+            if self._torch:
+                targets = torch.stack([m.rollout(state0, actions).float() for m in self.members])  # (K, N, T, 6)
+            else:
+                s0, acts = state0.detach().double().cpu().numpy(), actions.detach().double().cpu().numpy()
+                targets = torch.from_numpy(member_targets(self.members, s0, acts)).float()
+            zero = targets.new_zeros(3)
+            p = torch.stack([lift_to_world(y, zero) for y in targets])  # (K, N, T, 3)
         disagreement = p.std(dim=0, unbiased=False)  # (N, T, 3)
         if self.tables.rule == "constant":
             return self._res[:t].expand_as(disagreement)
