@@ -45,6 +45,7 @@ from kinofleet.models.scoring import evaluate_model
 
 NEW = 3
 HORIZON, STRIDE, MIN_START = 16, 4, 100
+SCALES = (0.5, 0.6, 0.7, 0.8, 0.9, 1.0, 1.2)  # factors on the predictive std: the calibration's sensitivity
 
 
 def held_out_vehicle(kb, fleet, held: str, work: Path, *, seed: int, recipe: MethodConfig) -> dict:
@@ -79,13 +80,14 @@ def held_out_vehicle(kb, fleet, held: str, work: Path, *, seed: int, recipe: Met
     est = leave_one_out(fold, new_ext, kb.metric_scales)
     w = make_windows(test, HORIZON, STRIDE, MIN_START)
     score = evaluate_model(model, test, kb.metric_scales, horizon=HORIZON, stride=STRIDE, min_start=MIN_START)
-    rules = {}
+    rules, scaled = {}, {}
     for rule in spread.RULES:
-        tables = spread.from_folds(members, new_ext, est.to_json(), rule=rule)
+        tables = spread.from_folds(members, new_ext, est.to_json(), rule=rule, scale=1.0)  # the factors below
         mean, std = spread.predict(model, members, tables, w.state0, w.actions)
         rules[rule] = spread.calibration(mean, std, w.targets)
+        scaled[rule] = {f"{k:g}": spread.calibration(mean, k * std, w.targets) for k in SCALES}
     return {"held_out": held, "neighbours": chosen, "ood": ood, "seed": seed, "test_mse": score.rollout_mse,
-            "estimated_mse": est.rollout_mse, "rules": rules, "wall_s": time.perf_counter() - t0}  # fmt: skip
+            "estimated_mse": est.rollout_mse, "rules": rules, "scaled": scaled, "wall_s": time.perf_counter() - t0}  # fmt: skip
 
 
 def report(rows: list[dict], command: str) -> str:
@@ -111,6 +113,16 @@ def report(rows: list[dict], command: str) -> str:
         for k in spread.RULES
     )
     lines.append(f"| **mean** | {np.mean([r['test_mse'] / r['estimated_mse'] for r in rows]):.2f} | {means} |")
+    if all("scaled" in r for r in rows):
+        lines += ["", "The predictive std times a factor (mean over the held-out vehicles; coverage range in brackets):", "",
+                  "| rule | " + " | ".join(f"x{k:g}" for k in SCALES) + " |", "| --- |" + " --- |" * len(SCALES)]  # fmt: skip
+        for rule in spread.RULES:
+            cells = []
+            for k in SCALES:
+                cov = [r["scaled"][rule][f"{k:g}"]["coverage_90"] for r in rows]
+                nll = np.mean([r["scaled"][rule][f"{k:g}"]["nll"] for r in rows])
+                cells.append(f"{100 * np.mean(cov):.0f} % ({100 * min(cov):.0f}-{100 * max(cov):.0f}), NLL {nll:.2f}")
+            lines.append(f"| {rule} | " + " | ".join(cells) + " |")
     return "\n".join(lines) + "\n"
 
 

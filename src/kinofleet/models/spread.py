@@ -12,9 +12,11 @@ two tables in ``config.json`` ``spread``, both over the pose along the horizon â
   the windows the model was fitted on.
 
 From a state and actions, with ``s`` (H, 3) the folds' disagreement there, the predictive standard
-deviation is ``residual_std * max(1, s / reference_spread)`` per step and pose component (rule
-``widened``): where the folds disagree more than on the driving they were fitted on, the model is
-extrapolating and the spread widens in proportion; rule ``constant`` keeps ``residual_std``. The
+deviation is ``scale * residual_std * max(1, s / reference_spread)`` per step and pose component
+(rule ``widened``): where the folds disagree more than on the driving they were fitted on, the
+model is extrapolating and the spread widens in proportion; rule ``constant`` keeps
+``scale * residual_std``. ``scale`` (:data:`SCALE`) corrects the folds' residuals, which come from
+models fitted on one trajectory fewer than the model itself. The
 mean is the model's own prediction, so its accuracy is unchanged. The nominal 90 % region of the
 position after H steps is the ellipse ``(dx / sx)^2 + (dy / sy)^2 <= -2 ln 0.1`` (a 2-D Gaussian).
 Which rule, and how well it covers: docs/decisions.md, "Predictive spread (issue 22)".
@@ -47,6 +49,7 @@ RULES = ("widened", "constant")
 POSE_NAMES = ("x", "y", "yaw")
 CHI2_2D_90 = -2.0 * math.log(0.1)  # 90 % quantile of a chi-square with 2 degrees of freedom
 TINY = 1e-9
+SCALE = 0.8  # factor on the predictive std: the lowest mean NLL by leave-one-vehicle-out (docs/decisions.md)
 
 
 def poses(targets: np.ndarray) -> np.ndarray:
@@ -89,6 +92,7 @@ class SpreadTables:
     reference_spread: np.ndarray
     members: int
     rule: str = "widened"
+    scale: float = 1.0  # factor on the predictive std (SCALE: chosen by leave-one-vehicle-out)
 
     def __post_init__(self) -> None:
         if self.rule not in RULES:
@@ -103,14 +107,14 @@ class SpreadTables:
         t = disagreement.shape[-2]
         if t > self.horizon:
             raise KinofleetError(f"the spread covers {self.horizon} steps, asked for {t}")
-        res, ref = self.residual_std[:t], self.reference_spread[:t]
+        res, ref = self.scale * self.residual_std[:t], self.reference_spread[:t]
         if self.rule == "constant":
             return np.broadcast_to(res, disagreement.shape).copy()
         return res * np.maximum(1.0, disagreement / np.maximum(ref, TINY))
 
     def to_json(self) -> dict:
         return {"method": "calibrated jackknife (leave-one-trajectory-out folds)", "rule": self.rule,
-                "members": self.members, "pose": list(POSE_NAMES),
+                "scale": self.scale, "members": self.members, "pose": list(POSE_NAMES),
                 "residual_std": self.residual_std.tolist(), "reference_spread": self.reference_spread.tolist()}  # fmt: skip
 
     @classmethod
@@ -120,17 +124,18 @@ class SpreadTables:
                 np.asarray(d["residual_std"], dtype=np.float64),
                 np.asarray(d["reference_spread"], dtype=np.float64),
             )
-            members, rule = int(d["members"]), str(d.get("rule", "widened"))
+            members, rule, scale = int(d["members"]), str(d.get("rule", "widened")), float(d.get("scale", 1.0))
         except (KeyError, TypeError, ValueError) as e:
             raise KinofleetError(f"{where}: field 'spread' is malformed ({e})") from None
         if res.ndim != 2 or res.shape[1] != 3 or res.shape != ref.shape:
             raise KinofleetError(f"{where}: field 'spread' needs two (H, 3) tables, got {res.shape} and {ref.shape}")
-        return cls(res, ref, members, rule)
+        return cls(res, ref, members, rule, scale)
 
 
 def fit_tables(
-    folds: Sequence[tuple[object, Windows]], members: Sequence, fitted: Windows, *, rule: str = "widened"
-) -> SpreadTables:
+    folds: Sequence[tuple[object, Windows]], members: Sequence, fitted: Windows, *, rule: str = "widened",
+    scale: float | None = None,
+) -> SpreadTables:  # fmt: skip
     """The tables from ``folds`` (each fold model with the windows of the trajectory it did not see)
     and the ``members`` (the same fold models) on the ``fitted`` windows of every trajectory."""
     if len(members) < 2:
@@ -140,7 +145,7 @@ def fit_tables(
     err[..., 2] = np.angle(np.exp(1j * err[..., 2]))  # heading error wrapped to (-pi, pi]
     residual = np.sqrt((err**2).mean(axis=0))  # (H, 3)
     reference = member_poses(members, fitted.state0, fitted.actions).std(axis=0).mean(axis=0)  # (H, 3)
-    return SpreadTables(residual, reference, len(members), rule)
+    return SpreadTables(residual, reference, len(members), rule, SCALE if scale is None else scale)
 
 
 def predict(model, members: Sequence, tables: SpreadTables, state0: np.ndarray, actions: np.ndarray):
@@ -223,7 +228,9 @@ def load_spread(model_dir: str | Path) -> SpreadModel | None:
     return SpreadModel(load_folder(model_dir).model, members, tables)
 
 
-def from_folds(members: Sequence, trajectories: Sequence, estimate: dict, *, rule: str = "widened") -> SpreadTables:
+def from_folds(
+    members: Sequence, trajectories: Sequence, estimate: dict, *, rule: str = "widened", scale: float | None = None
+) -> SpreadTables:
     """The tables of the fold models ``members`` of an error estimate (its ``to_json()``: each fold's
     held-out trajectory and first window) on the (model-state) ``trajectories`` they were fitted from."""
     folds = estimate["folds"]
@@ -231,4 +238,4 @@ def from_folds(members: Sequence, trajectories: Sequence, estimate: dict, *, rul
         raise KinofleetError(f"a spread needs one model per fold: {len(members)} models, {len(folds)} folds")
     h, stride = estimate["horizon"], estimate["stride"]
     held = [(m, make_windows([trajectories[f["held_out"]]], h, stride, f["min_start"])) for m, f in zip(members, folds)]
-    return fit_tables(held, members, make_windows(trajectories, h, stride, 0), rule=rule)
+    return fit_tables(held, members, make_windows(trajectories, h, stride, 0), rule=rule, scale=scale)
