@@ -15,7 +15,6 @@ from types import SimpleNamespace
 
 import numpy as np
 import pytest
-import torch
 from typer.testing import CliRunner
 
 from conftest import SMALL_FLEET, shared_dir, small_baseline_budgets, write_synthetic_fleet
@@ -29,6 +28,7 @@ from kinofleet.fleet.estimate import ErrorEstimate, group_method, k_fold, leave_
 from kinofleet.methods.base import pretraining_envelope
 from kinofleet.models.folders import load_folder
 from kinofleet.models.scoring import evaluate_model
+from test_estimate import _Scaled, _traj  # the synthetic trajectories and fold models of the estimate's own tests
 
 TINY_TRAIN = ["--steps", "20", "--batch", "16"]
 NEWBIE = VehicleSpec.create("newbie", [2.0, 0.75, 1.2])
@@ -75,27 +75,6 @@ def _steady(doc):
 
 
 # --- the grouping and the shared loop (no fits) ------------------------------------------------
-def _traj(n: int, seed: int) -> Transitions:
-    rng = np.random.default_rng(seed)
-    states = np.column_stack([rng.normal(0, 0.02, n), rng.normal(0, 0.02, n), rng.normal(0, 0.3, n),
-                              5.0 + rng.normal(0, 1.0, n), rng.normal(0, 0.2, n)])  # fmt: skip
-    targets = rng.normal(0, 0.1, (n, 6))
-    targets[:, 0] = states[:, 3] * 0.05
-    return Transitions(states=states, actions=rng.normal(0, 1, (n, 2)), targets=targets)
-
-
-class _Scaled:
-    """``target = k * (v * 0.05, 0, ...)``: a model whose error depends on the fold it was 'fitted' on."""
-
-    def __init__(self, k: float) -> None:
-        self.k = k
-
-    def __call__(self, state: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
-        out = torch.zeros(state.shape[0], 6, dtype=state.dtype)
-        out[:, 0] = self.k * state[:, 3] * 0.05
-        return out
-
-
 def test_trajectory_groups_are_at_most_three_contiguous_ones():
     assert trajectory_groups(2) == [[0], [1]] and trajectory_groups(3) == [[0], [1], [2]]
     assert trajectory_groups(4) == [[0, 1], [2], [3]]
