@@ -349,7 +349,8 @@ def test_adapt_default_is_kinofleets_method(tiny_kb, new_dirs, tmp_path, monkeyp
     w = make_windows(FleetDataset.open(new_dirs["test"]).transitions("newbie", extended=True), 16, 8)
     mean, std = sm.rollout_spread(torch.as_tensor(w.state0), torch.as_tensor(w.actions))
     assert mean.shape == (len(w.state0), 16, 6) and std.shape == (len(w.state0), 16, 3)
-    assert (std.numpy() >= np.asarray(meta["spread"]["residual_std"]) - 1e-12).all()  # widened, never narrowed
+    floor = meta["spread"]["scale"] * np.asarray(meta["spread"]["residual_std"])  # widened, never narrowed
+    assert meta["spread"]["scale"] == spread.SCALE and (std.numpy() >= floor - 1e-12).all()
     r = _run("evaluate", out, new_dirs["test"])
     assert r.exit_code == 0 and "estimated when made" in r.stdout, r.output
     ratio = score["rollout_mse"] / est["rollout_mse"]
