@@ -254,6 +254,7 @@ def test_adapt_out_of_distribution_writes_the_best_candidate_with_a_warning(tiny
     warning = [line for line in r.stderr.splitlines() if line.startswith("warning: newbie is out of distribution")]
     assert len(warning) == 1 and "paper rule: nearest training centroid" in warning[0]
     assert "--strict refuses such a vehicle" in warning[0]
+    assert "newbie is out of distribution: also fitting a bicycle model and a plain MLP" in r.stderr  # while it works
     meta = json.loads((out / "config.json").read_text())
     choice = meta["choice"]
     cands = {c["name"]: c["estimate"] for c in choice["candidates"]}

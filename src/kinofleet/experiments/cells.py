@@ -133,7 +133,7 @@ def run_cell(task: dict) -> dict:
             extended = bool(getattr(getattr(model, "config", None), "extended", False))  # the model's state kind
             test = test_trajectories(new, cell.vehicle, p["new"], extended)
             score = _score(model, test, kb.metric_scales, p["evaluation"])
-            if tmp is not None and (cal := spread_calibration(tmp, test, **p["evaluation"])) is not None:
+            if tmp is not None and (cal := spread_calibration(tmp, test, **p["evaluation"], model=model)) is not None:
                 score["spread"] = cal  # the predictive spread's coverage of the test positions
         if tmp is not None:
             replace_dir(tmp, model_dir)

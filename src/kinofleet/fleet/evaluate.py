@@ -127,15 +127,17 @@ def evaluate_folder(
         raise KinofleetError(f"{test_dir}: vehicle {name!r}: {e}") from None
     return FolderScore(
         score, name, len(trajs), model.config.extended, meta.get("method", "kinodynamics"), min_start,
-        metric_scales, source, meta.get("estimate"), spread_calibration(model_dir, trajs, min_start=min_start),
+        metric_scales, source, meta.get("estimate"), spread_calibration(model_dir, trajs, min_start=min_start, model=model),
     )  # fmt: skip
 
 
-def spread_calibration(model_dir: Path, trajectories, *, horizon: int = 16, stride: int = 1, min_start: int = 0):
+def spread_calibration(
+    model_dir: Path, trajectories, *, horizon: int = 16, stride: int = 1, min_start: int = 0, model=None
+):  # fmt: skip
     """The calibration (:func:`kinofleet.models.spread.calibration`) of a folder's predictive spread on
     the windows of ``trajectories`` (its model's state kind), or None when the folder records none
-    (or one shorter than ``horizon``)."""
-    sm = spread.load_spread(model_dir)
+    (or one shorter than ``horizon``); ``model``: the folder's model, if already loaded."""
+    sm = spread.load_spread(model_dir, model)
     if sm is None or horizon > sm.horizon:  # no spread, or none that far ahead
         return None
     w = make_windows(list(trajectories), horizon, stride, min_start)

@@ -220,6 +220,10 @@ def _out_of_distribution(new: NewVehicle, model, record: dict, members: list, *,
             warn(f"{head}; fine-tuned from the fleet anyway ({why})")
         return model, record, members
     kb = new.kb
+    if warn is not None:  # a progress note before the candidates' fits (bicycle fits take tens of seconds each)
+        fits_left = 2 * (len(record["estimate"]["folds"]) + 1)
+        warn(f"{new.vehicle} is out of distribution: also fitting a bicycle model and a plain MLP without the "
+             f"fleet, each with its held-out estimate ({fits_left} more fits)")  # fmt: skip
     env = fleet_envelope(FleetDataset.open(kb.fleet_path))
     fits = fleet_free_candidates(new.transitions(extended=True), kb.metric_scales, seed=seed, config=settings.config,
                                  envelope=env)  # fmt: skip

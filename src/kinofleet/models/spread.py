@@ -217,15 +217,16 @@ class SpreadModel:
         return torch.from_numpy(mean), torch.from_numpy(std)
 
 
-def load_spread(model_dir: str | Path) -> SpreadModel | None:
-    """The :class:`SpreadModel` of a model folder, or None when it records no spread."""
+def load_spread(model_dir: str | Path, model=None) -> SpreadModel | None:
+    """The :class:`SpreadModel` of a model folder (``model``: the folder's model, if already loaded),
+    or None when it records no spread."""
     model_dir = Path(model_dir)
     meta = read_json_or_empty(model_dir / CONFIG_FILE)
     if "spread" not in meta:
         return None
     tables = SpreadTables.from_json(meta["spread"], str(model_dir / CONFIG_FILE))
     members = [load_folder(model_dir / MEMBERS / str(i)).model for i in range(tables.members)]
-    return SpreadModel(load_folder(model_dir).model, members, tables)
+    return SpreadModel(load_folder(model_dir).model if model is None else model, members, tables)
 
 
 def from_folds(
