@@ -37,13 +37,13 @@ import torch
 
 from kinofleet.adapt.car_adaptation import AdaptationConfig, NeighborData
 from kinofleet.adapt.car_adaptation import adapt as car_adapt
+from kinofleet.adapt.new_vehicle import adapt_new_vehicle
 from kinofleet.adapt.pretrained_mlp import (
     VEHICLE_MODELS,
     MethodConfig,
     Neighbour,
     PretrainConfig,
     adapt,
-    adapt_new_vehicle,
     configuration_rows,
     fleet_model_folder,
     kb_embeddings,

@@ -28,7 +28,7 @@ from pathlib import Path
 import numpy as np
 
 from benchmarks.ood_study import drive, probes
-from kinofleet.adapt.pretrained_mlp import adapt_new_vehicle
+from kinofleet.adapt.new_vehicle import adapt_new_vehicle
 from kinofleet.data.dataset import FleetDataset, NewVehicle, add_vehicles, simulation_source
 from kinofleet.data.transitions import trajectory_transitions
 from kinofleet.data.vehicle import VehicleSpec

@@ -233,7 +233,8 @@ def test_configuration_conditioned_fleet_model(fleet_setup):
 def test_pretrain_and_adapt_new_vehicle_end_to_end(small_fleet_dir, tmp_path):
     """The folder API the CLI calls: a tiny knowledge base, both fleet models, auto conditioning."""
     from conftest import write_fleet
-    from kinofleet.adapt.pretrained_mlp import adapt_new_vehicle, pretrain
+    from kinofleet.adapt.new_vehicle import adapt_new_vehicle
+    from kinofleet.adapt.pretrained_mlp import pretrain
     from kinofleet.data.vehicle import VehicleSpec
     from kinofleet.fleet.knowledge_base import KnowledgeBase, build_knowledge_base
 

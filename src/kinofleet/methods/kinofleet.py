@@ -17,10 +17,10 @@ from pathlib import Path
 
 import numpy as np
 
+from kinofleet.adapt.new_vehicle import adapt_new_vehicle
 from kinofleet.adapt.pretrained_mlp import (
     MethodConfig,
     PretrainConfig,
-    adapt_new_vehicle,
     pretrain,
     train_from_scratch,
 )
