@@ -114,6 +114,27 @@ def train_model(
     return TrainResult(model, record)
 
 
+def train_on(
+    trajectories: Sequence[Transitions],
+    name: str,
+    *,
+    seed: int,
+    config: TrainConfig = TrainConfig(),  # noqa: B008
+    extended: bool = False,
+    progress: Callable[[int], None] | None = None,
+):
+    """Vehicle ``name``'s seeded validation split of ``trajectories`` and the model trained on the rest
+    (what :func:`train_vehicle` saves; an error estimate's fold without a folder):
+    ``(training result, train indices, validation indices, vehicle seed)``."""
+    vseed = vehicle_seed(seed, name)
+    tr_idx, val_idx = split_trajectories(len(trajectories), config.val_fraction, np.random.default_rng(vseed))
+    result = train_model(
+        [trajectories[i] for i in tr_idx], [trajectories[i] for i in val_idx], seed=vseed, config=config,
+        model_config=KinodynamicsConfig.for_state(extended), progress=progress,
+    )  # fmt: skip
+    return result, tr_idx, val_idx, vseed
+
+
 def train_vehicle(
     fleet_root: str | Path,
     name: str,
@@ -139,13 +160,9 @@ def train_vehicle(
             f"--trajectories asks for {n}"
         )
     trajs = fleet.transitions(name, list(range(n)), extended=extended)
-    vseed = vehicle_seed(seed, name)
-    tr_idx, val_idx = split_trajectories(n, config.val_fraction, np.random.default_rng(vseed))
     try:
-        result = train_model(
-            [trajs[i] for i in tr_idx], [trajs[i] for i in val_idx], seed=vseed, config=config,
-            model_config=KinodynamicsConfig.for_state(extended), progress=progress,
-        )  # fmt: skip
+        result, tr_idx, val_idx, vseed = train_on(trajs, name, seed=seed, config=config, extended=extended,
+                                                  progress=progress)  # fmt: skip
     except KinofleetError as e:  # e.g. trajectories too short for one window: say whose
         raise KinofleetError(f"{Path(fleet_root)}: vehicle {name!r}: {e}") from None
     rec = result.record

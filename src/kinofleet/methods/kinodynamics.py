@@ -10,16 +10,12 @@ from collections.abc import Callable, Mapping
 from dataclasses import dataclass
 from pathlib import Path
 
-import numpy as np
-
 from kinofleet.data.transitions import Transitions
-from kinofleet.data.windows import split_trajectories
 from kinofleet.fleet.envelope import fleet_envelope
 from kinofleet.fleet.estimate import ErrorEstimate, k_fold
-from kinofleet.fleet.vehicle_models import TrainConfig, train_model, train_vehicle
+from kinofleet.fleet.vehicle_models import TrainConfig, train_on, train_vehicle
 from kinofleet.methods.base import Adapted, CellInputs, NewVehicle, without_curve, write_with_estimate
-from kinofleet.models.kinodynamics import FORMAT, KinodynamicsConfig, KinodynamicsModel, load_model
-from kinofleet.training import vehicle_seed
+from kinofleet.models.kinodynamics import FORMAT, KinodynamicsModel, load_model
 
 name = "kinodynamics"
 formats = (FORMAT,)
@@ -69,15 +65,8 @@ def adapt(
 
 
 def fit_on(trajectories: list[Transitions], vehicle: str, *, seed: int, settings: Settings) -> KinodynamicsModel:
-    """The model :func:`adapt` trains on ``trajectories`` of ``vehicle`` (what
-    :func:`kinofleet.fleet.vehicle_models.train_vehicle` does with its first ones, without a folder:
-    the same seeded validation split and training); an estimate's fold."""
-    vseed = vehicle_seed(seed, vehicle)
-    tr, va = split_trajectories(len(trajectories), settings.config.val_fraction, np.random.default_rng(vseed))
-    return train_model(
-        [trajectories[i] for i in tr], [trajectories[i] for i in va], seed=vseed, config=settings.config,
-        model_config=KinodynamicsConfig.for_state(settings.extended),
-    ).model  # fmt: skip
+    """The model :func:`adapt` trains on ``trajectories`` of ``vehicle``, without a folder (an estimate's fold)."""
+    return train_on(trajectories, vehicle, seed=seed, config=settings.config, extended=settings.extended)[0].model
 
 
 def cell(vehicle: str, params: Mapping, inputs: CellInputs) -> tuple[NewVehicle, Settings]:
