@@ -298,6 +298,13 @@ def test_reproduce_refuses_a_folder_that_is_not_a_run(tmp_path):
     assert (out / "precious.txt").read_text() == "keep" and len(list(out.iterdir())) == 1
     r = _run("reproduce", "--profile", _tiny_profile(tmp_path), "--out", tmp_path / "r2", "--tables", "II,VI")
     assert r.exit_code == 2 and "unknown table 'VI'" in r.output
+    # --methods restricts the beyond table's few-shot methods: named ones only, and only with a beyond table
+    r = _run("reproduce", "--profile", _tiny_profile(tmp_path), "--out", tmp_path / "r3", "--tables", "I",
+             "--methods", "kinofleet")  # fmt: skip
+    assert r.exit_code == 2 and "no beyond table" in r.output
+    r = _run("reproduce", "--profile", "quick", "--out", tmp_path / "r4", "--methods", "kinofleet,nope")
+    assert r.exit_code == 2 and "'nope' is not one of" in r.output
+    assert not (tmp_path / "r3").exists() and not (tmp_path / "r4").exists()
 
 
 def _is_png(path: Path) -> bool:

@@ -59,6 +59,13 @@ def reproduce(
     profile: Annotated[str, typer.Option(help="quick, paper, physical, or a profile YAML file.")] = "quick",
     seeds: Annotated[int | None, typer.Option(help="Seeds per cell (default: the profile's).")] = None,
     tables: Annotated[str | None, typer.Option(help="Comma-separated subset of I,II,III,IV,V,beyond.")] = None,
+    methods: Annotated[
+        str | None,
+        typer.Option(
+            help="Comma-separated few-shot methods of the beyond table (default: all of "
+            "kinofleet,car,anycar,maml,bicycle)."
+        ),
+    ] = None,
     workers: Annotated[int | None, typer.Option(help="Worker processes (default: all cores).")] = None,
     backend: Annotated[str, typer.Option(help="local (process pool) or ray.")] = "local",
     address: Annotated[str | None, typer.Option(help="Ray cluster address (with --backend ray).")] = None,
@@ -71,8 +78,17 @@ def reproduce(
     with user_errors():
         prof = load_profile(profile)
         wanted = None if tables is None else [t.strip() for t in tables.split(",") if t.strip()]
+        few = None if methods is None else [m.strip() for m in methods.split(",") if m.strip()]
         run = _run_reproduce(
-            prof, out, seeds=seeds, tables=wanted, workers=workers, backend=backend, address=address, fresh=fresh
+            prof,
+            out,
+            seeds=seeds,
+            tables=wanted,
+            methods=few,
+            workers=workers,
+            backend=backend,
+            address=address,
+            fresh=fresh,
         )
         console.print(_timing_table(run))
         res = run.results

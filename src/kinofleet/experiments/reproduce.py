@@ -58,7 +58,7 @@ from kinofleet.experiments.cells import (
 )
 from kinofleet.experiments.closed_loop import RESULTS_FILE as CLOSED_LOOP_FILE
 from kinofleet.experiments.closed_loop import run_closed_loop
-from kinofleet.experiments.profiles import TABLES, Profile
+from kinofleet.experiments.profiles import FEW_SHOT_METHODS, TABLES, Profile
 from kinofleet.experiments.report import write_report
 from kinofleet.fleet.knowledge_base import KnowledgeBase, build_knowledge_base
 from kinofleet.fleet.neighbors import identify
@@ -141,6 +141,7 @@ def reproduce(
     *,
     seeds: int | None = None,
     tables: Sequence[str] | None = None,
+    methods: Sequence[str] | None = None,
     workers: int | None = None,
     backend: str = "local",
     address: str | None = None,
@@ -150,7 +151,9 @@ def reproduce(
 ) -> ReproduceRun:
     """Run (or resume) the profile's experiments into ``out``; see the module docstring.
 
-    ``tables`` restricts the run to some of I-IV; ``seeds`` overrides the profile's seed count;
+    ``tables`` restricts the run to some of I-IV; ``methods`` the beyond table's few-shot methods to
+    some of :data:`FEW_SHOT_METHODS` (its references, From Scratch and the best neighbour, always
+    run); ``seeds`` overrides the profile's seed count;
     ``stop_after`` ends the run after that stage (resumable); ``on_event(kind, data)`` receives
     ``stage-start``/``stage-done`` and ``cell-done`` events for progress display.
     """
@@ -172,6 +175,12 @@ def reproduce(
         profile = profile.restricted({t: profile.tables[t] for t in TABLES if t in tables and t in profile.tables})
         if not profile.tables:
             raise KinofleetError(f"--tables {','.join(tables)}: the profile covers none of them")
+    if methods is not None:
+        if "beyond" not in profile.tables:
+            raise KinofleetError(f"--methods {','.join(methods)}: the run has no beyond table; add beyond to --tables")
+        if not methods:
+            raise KinofleetError(f"--methods: expected some of {','.join(FEW_SHOT_METHODS)}, got none")
+        profile = profile.restricted(profile.tables, beyond_methods=tuple(methods))
     if seeds is not None:
         if seeds < 1:
             raise KinofleetError(f"--seeds: expected a positive count, got {seeds}")
