@@ -157,8 +157,8 @@ def _exit_with_driver(driver_alive) -> None:
     os._exit(PARENT_GONE_EXIT_CODE)  # a unit may be running: no clean-up, the driver is gone
 
 
-def _init_worker(driver_alive) -> None:
-    """Pool worker set-up: one torch thread, and exit as soon as the driver is gone (issue 14).
+def init_worker(driver_alive) -> None:
+    """Pool worker set-up (also of :mod:`kinofleet.control.online`'s learner): one torch thread, and exit as soon as the driver is gone (issue 14).
 
     Without the watchdog a worker outlives a killed driver: it waits for its next unit on a queue
     whose writing end every worker holds too, so it never sees end-of-file; and while it lives the
@@ -285,7 +285,7 @@ class ProcessPoolBackend:
             # them, and it is not inheritable by exec'd children): its close is the driver's death
             self._alive_pipe = self._ctx.Pipe(duplex=False)
             self._pool = ProcessPoolExecutor(
-                self.workers, mp_context=self._ctx, initializer=_init_worker, initargs=(self._alive_pipe[0],)
+                self.workers, mp_context=self._ctx, initializer=init_worker, initargs=(self._alive_pipe[0],)
             )
         return self._pool
 

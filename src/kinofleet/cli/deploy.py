@@ -63,13 +63,42 @@ def drive_cmd(
             "cost (1: its expected cost; 0: off). Needs a model folder with a spread (kinofleet adapt)."
         ),
     ] = 0.0,
+    laps: Annotated[int, typer.Option(help="Laps of a closed path to drive.", min=1)] = 1,
+    scenario: Annotated[
+        str, typer.Option(help="What changes mid-drive: none, payload (loaded at --change-at) or low-grip (a stretch).")
+    ] = "none",
+    change_at: Annotated[float, typer.Option(help="payload: when it is loaded, s of drive time.")] = 10.0,
+    payload_kg: Annotated[float, typer.Option(help="payload: its mass, kg.")] = 3.5,
+    grip: Annotated[float, typer.Option(help="low-grip: the tires' friction there, a multiple of theirs.")] = 0.5,
+    online: Annotated[
+        bool,
+        typer.Option(
+            "--online",
+            help="Adapt while driving: fine-tune a copy of the model on the recent driving every --online-period s in "
+            "a background process, with the fleet rehearsal of --kb, and swap it in between control steps.",
+        ),
+    ] = False,
+    kb: Annotated[
+        Path | None,
+        typer.Option(help="Knowledge base whose fleet --online rehearses (the one the model was adapted with)."),
+    ] = None,
+    online_period: Annotated[float, typer.Option(help="--online: seconds between updates.")] = 4.0,
     out: Annotated[Path | None, typer.Option("--out", help="Folder for tracking.csv, summary.json, path.png.")] = None,
 ) -> None:
-    """Drive a simulated vehicle along a path in closed loop with MPPI over the model (docs/deployment.md)."""
+    """Drive a simulated vehicle along a path in closed loop with MPPI over the model (docs/deployment.md).
+
+    MODEL may also be a knowledge base folder: the fleet prior alone (kinofleet's fleet model at the
+    fleet's mean condition), for a vehicle with no data yet — with --online, it learns as it drives."""
+    from contextlib import nullcontext
+
     from kinofleet.control.drive import DriveConfig, drive, write_drive
     from kinofleet.control.mppi import MPPIConfig
+    from kinofleet.control.online import BackgroundUpdates, OnlineConfig
     from kinofleet.control.onnx_export import OnnxPredictor
     from kinofleet.control.paths import make_path
+    from kinofleet.control.scenarios import make_scenario
+    from kinofleet.data.schema import RATE_HZ
+    from kinofleet.fleet.knowledge_base import MANIFEST
     from kinofleet.models.folders import load_folder
     from kinofleet.models.predictors import model_rate_hz, predictor_for
     from kinofleet.models.spread import load_spread
@@ -79,7 +108,20 @@ def drive_cmd(
         ref = make_path(path, size=size)
         if risk < 0:
             raise KinofleetError(f"--risk {risk:g}: expected a weight >= 0")
-        if model.suffix == ".onnx":
+        change = make_scenario(scenario, ref, at_s=change_at, mass_kg=payload_kg, factor=grip)
+        prior = model.is_dir() and (model / MANIFEST).is_file()  # a knowledge base: the fleet prior alone
+        learner = None
+        if online or prior:
+            learner = _online_learner(model, kb, prior=prior, seed=seed)
+        if kb is not None and not online:
+            raise KinofleetError("--kb: the knowledge base --online rehearses; add --online")
+        if online and not (online_period > 0):
+            raise KinofleetError(f"--online-period {online_period:g}: expected a positive number of seconds")
+        if prior:
+            if risk > 0:
+                raise KinofleetError("--risk: the fleet prior has no predictive spread; give an adapted model folder")
+            pred, rate, source = learner.initial_predictor(), RATE_HZ, {"fleet_prior": learner.describe()}
+        elif model.suffix == ".onnx":
             pred = OnnxPredictor.open(model)
             rate, source = pred.sidecar.rate_hz, pred.sidecar.source
         else:
@@ -98,9 +140,15 @@ def drive_cmd(
             spread = sm.pose_std
         if out is not None and out.exists() and not out.is_dir():
             raise KinofleetError(f"--out {out}: is a file; give a folder")
-        config = DriveConfig(speed=speed, mppi=MPPIConfig(samples=samples, horizon=horizon, seed=seed, risk=risk))
-        with step_progress(f"driving {spec.name} on {path}", None) as on_steps:
-            result = drive(pred, spec, ref, config, dt=1.0 / rate, progress=on_steps, spread=spread)
+        if online and model.suffix == ".onnx":
+            raise KinofleetError("--online: learns on a model folder (kinofleet adapt), not an exported graph")
+        config = DriveConfig(speed=speed, laps=laps,
+                             mppi=MPPIConfig(samples=samples, horizon=horizon, seed=seed, risk=risk))  # fmt: skip
+        updates = (BackgroundUpdates(learner, OnlineConfig(period_s=online_period), extended=pred.extended)
+                   if online else nullcontext())  # fmt: skip
+        with updates as up, step_progress(f"driving {spec.name} on {path}", None) as on_steps:
+            result = drive(pred, spec, ref, config, dt=1.0 / rate, progress=on_steps, spread=spread, scenario=change,
+                           online=up)  # fmt: skip
         s = result.summary
         risky = f", risk {risk:g}" if risk else ""
         table = Table(title=f"{spec.name} on {path} at {speed:g} m/s with MPPI over {model}{risky}")
@@ -113,7 +161,49 @@ def drive_cmd(
             f(s["mean_control_ms"], "ms", 1),
         )  # fmt: skip
         console.print(table)
+        _print_laps(s)
+        if online:
+            o = s["online"]
+            wall = "-" if o["learner_wall_s_max"] is None else f"{o['learner_wall_s_max']:.2f} s"
+            console.print(
+                f"online: {o['updates_swapped']} of {o['updates_started']} updates swapped in, every {online_period:g} s; "
+                f"the slowest took {wall} ({o['late']} over the period); worst control step {s['max_control_ms']:.1f} ms"
+            )
         if out is not None:
             extra = {"model": source, "vehicle": spec.to_json(), "title": spec.name}
             files = write_drive(result, out, extra)
             console.print(f"wrote {', '.join(str(f) for f in files.values())}")
+
+
+def _online_learner(model: Path, kb_dir: Path | None, *, prior: bool, seed: int):
+    """The learner of ``drive --online`` (or the fleet prior's model): from a kinofleet model folder and
+    the knowledge base it rehearses, or from a knowledge base alone (its pretrained fleet models)."""
+    from kinofleet.adapt.online import learner_from_fleet, learner_from_model
+    from kinofleet.fleet.knowledge_base import KnowledgeBase
+    from kinofleet.methods.kinofleet import ensure_pretrained
+
+    if prior:
+        kb = KnowledgeBase.open(model)
+        announce = lambda m: console.print(m)  # noqa: E731
+        return learner_from_fleet(kb, ensure_pretrained(kb, announce=announce), seed=seed)
+    if kb_dir is None:
+        raise KinofleetError(
+            f"--online: give --kb, the knowledge base {model} was adapted with (its fleet is rehearsed)"
+        )
+    return learner_from_model(model, KnowledgeBase.open(kb_dir), seed=seed)
+
+
+def _print_laps(s: dict) -> None:
+    """Cross-track error per lap (and per lap after the vehicle changed), when there is more than one."""
+    rows = [("lap", lap) for lap in s.get("laps", [])] + [
+        ("after change", lap) for lap in s.get("laps_after_change", [])
+    ]
+    if len(s.get("laps", [])) < 2 and not s.get("laps_after_change"):
+        return
+    table = Table(title="cross-track error per lap")
+    for col in ("", "lap", "mean |cross-track|", "RMS", "steps", "complete"):
+        table.add_column(col)
+    for kind, lap in rows:
+        table.add_row(kind, str(lap["lap"]), f"{lap['mean_abs_cross_track_m']:.3f} m", f"{lap['rms_cross_track_m']:.3f} m",
+                      str(lap["steps"]), "yes" if lap["complete"] else "no")  # fmt: skip
+    console.print(table)

@@ -33,6 +33,7 @@ import numpy as np
 import torch
 
 from kinofleet.control.mppi import MPPIConfig, MPPIController
+from kinofleet.control.online import OnlineUpdates
 from kinofleet.control.paths import ReferencePath
 from kinofleet.data.files import atomic_write_bytes, atomic_write_json
 from kinofleet.data.frames import wrap_angle
@@ -42,6 +43,7 @@ from kinofleet.data.vehicle import VehicleSpec
 from kinofleet.errors import KinofleetError
 from kinofleet.models.predictors import History, Predictor
 from kinofleet.sim.mjcf import DEFAULT_GEOMETRY
+from kinofleet.sim.scenarios import Scenario
 from kinofleet.sim.simulator import MAX_HEIGHT, MAX_TILT_COS, VehicleSimulator
 
 LOG_COLUMNS = ("t", "x", "y", "yaw", "speed", "steer_cmd", "speed_cmd", "cross_track", "heading_error",
@@ -54,19 +56,22 @@ class DriveConfig:
 
     speed: float = 5.0  # m/s
     course_half_width: float = 2.0  # m: farther from the path is "left the course"
-    time_factor: float = 2.5  # the drive stops after time_factor × (path length / speed) + run-up
+    time_factor: float = 2.5  # the drive stops after time_factor × (laps × path length / speed) + run-up
     max_time_s: float | None = None  # or after this many seconds, if sooner
     mppi: MPPIConfig = field(default_factory=MPPIConfig)
+    laps: int = 1  # a closed path: the drive completes after this many laps
 
     def __post_init__(self) -> None:
         if not (math.isfinite(self.speed) and self.speed > 0):
             raise KinofleetError(f"--speed {self.speed}: expected a positive speed in m/s")
         if not self.course_half_width > 0 or not self.time_factor > 1:
             raise KinofleetError("course_half_width must be > 0 m and time_factor > 1")
+        if not (isinstance(self.laps, int) and self.laps >= 1):
+            raise KinofleetError(f"--laps {self.laps!r}: expected a whole number of laps >= 1")
 
     def to_json(self) -> dict:
         return {"speed": self.speed, "course_half_width": self.course_half_width, "time_factor": self.time_factor,
-                "max_time_s": self.max_time_s, "mppi": self.mppi.to_json()}  # fmt: skip
+                "max_time_s": self.max_time_s, "mppi": self.mppi.to_json(), "laps": self.laps}  # fmt: skip
 
 
 @dataclass(frozen=True)
@@ -114,9 +119,16 @@ def drive(
     dt: float = DT,
     progress: Callable[[int], None] | None = None,
     spread: Callable | None = None,
+    scenario: Scenario | None = None,
+    online: OnlineUpdates | None = None,
 ) -> DriveResult:
     """Drive ``spec`` in the MuJoCo simulator along ``path`` with MPPI over ``predictor`` (see the module
-    docstring); ``spread``, the model's predictive spread, for a controller with ``config.mppi.risk > 0``."""
+    docstring); ``spread``, the model's predictive spread, for a controller with ``config.mppi.risk > 0``;
+    ``scenario``, what changes about the vehicle during the drive (:mod:`kinofleet.sim.scenarios`);
+    ``online``, a learner that sees every transition and may hand the controller a new model between
+    two control steps (:class:`kinofleet.control.online.OnlineUpdates`)."""
+    if config.laps > 1 and not path.closed:
+        raise KinofleetError(f"--laps {config.laps}: path {path.name!r} is open (one pass); laps need a closed path")
     if abs(dt - DT) > 1e-12:
         raise KinofleetError(
             f"the model steps at {1 / dt:g} Hz; the simulator logs (and is commanded) at {1 / DT:g} Hz"
@@ -125,7 +137,7 @@ def drive(
     sim = VehicleSimulator(spec)
     k_hist, extended = predictor.history, predictor.extended
     runup = k_hist + 1
-    max_steps = runup + int(math.ceil(config.time_factor * path.length / config.speed / dt))
+    max_steps = runup + int(math.ceil(config.time_factor * config.laps * path.length / config.speed / dt))
     if config.max_time_s is not None:
         max_steps = min(max_steps, int(round(config.max_time_s / dt)))
     poses = [sim.start(0.0)]
@@ -133,10 +145,16 @@ def drive(
     rows, failure, lap_time = [], None, None
     lap_progress = 0.0
     last_index = 0
+    swaps: list[int] = []
     for step in range(max_steps):
         pose = poses[-1]
         running_up = step < runup
+        if online is not None:
+            online.observe(pose, actions[-1] if actions else None)
         t0 = time.perf_counter()
+        if online is not None and (new_model := online.poll(step)) is not None:
+            ctrl.predictor = new_model  # between two control steps: this one plans with it
+            swaps.append(step)
         if running_up:
             ctrl.update_progress(pose[:2])
             u = np.array([pure_pursuit(pose, path, ctrl.progress), config.speed])
@@ -157,9 +175,11 @@ def drive(
         if not running_up and abs(float(cross[0])) > config.course_half_width:
             failure = "left the course"
             break
-        if lap_progress >= path.length - path.spacing:
+        if lap_progress >= config.laps * path.length - path.spacing:
             lap_time = step * dt
             break
+        if scenario is not None:
+            scenario.apply(sim, step * dt)
         steer = float(np.clip(u[0], -1.0, 1.0))
         new = sim.step(steer, float(u[1]))
         actions.append(np.array([steer, float(u[1])]))
@@ -173,7 +193,41 @@ def drive(
             failure = "rollover"
             break
     log = np.asarray(rows, dtype=np.float64)
-    return DriveResult(log, _summary(log, path, config, failure, lap_time, runup), path)
+    summary = _summary(log, path, config, failure, lap_time, runup)
+    if scenario is not None:
+        summary["scenario"] = scenario.to_json()
+        change = scenario.change_time()
+        if change is not None:
+            summary["laps_after_change"] = lap_stats(log, path.length, since_s=change, tolerance=path.spacing)
+    if online is not None:
+        summary["online"] = {**online.report(), "swap_steps": swaps}
+    return DriveResult(log, summary, path)
+
+
+def lap_stats(log: np.ndarray, lap_length: float, since_s: float = 0.0, tolerance: float = 0.0) -> list[dict]:
+    """Tracking per lap of a drive's ``log`` (:data:`LOG_COLUMNS`): lap ``j`` (from 1) holds the
+    tracked steps (after the run-up) whose progress lies in ``[p0 + (j-1)·L, p0 + j·L)``, where
+    ``p0`` is the progress at time ``since_s`` (the start, or a change of the vehicle) and ``L`` the
+    lap length; each lap's mean and RMS |cross-track| (m), its steps and whether it was driven to
+    its end (within ``tolerance`` m: the drive ends one path point before a full lap)."""
+    col = LOG_COLUMNS.index
+    t, prog, cross = log[:, col("t")], log[:, col("progress_m")], log[:, col("cross_track")]
+    tracked = log[:, col("runup")] == 0
+    after = t >= since_s - 1e-9
+    if not after.any():
+        return []
+    p0 = float(prog[after][0])
+    lap = np.floor((prog - p0) / lap_length).astype(int) + 1  # (T,)
+    out = []
+    for j in range(1, int(lap[after].max()) + 1):
+        sel = after & tracked & (lap == j)
+        if not sel.any():
+            continue
+        e = np.abs(cross[sel])
+        out.append({"lap": j, "steps": int(sel.sum()), "mean_abs_cross_track_m": float(e.mean()),
+                    "rms_cross_track_m": float(np.sqrt((e**2).mean())),
+                    "complete": bool(prog[-1] >= p0 + j * lap_length - tolerance - 1e-9)})  # fmt: skip
+    return out
 
 
 def _summary(log: np.ndarray, path: ReferencePath, config: DriveConfig, failure, lap_time, runup: int) -> dict:
@@ -198,6 +252,8 @@ def _summary(log: np.ndarray, path: ReferencePath, config: DriveConfig, failure,
         "mean_speed_mps": stat("speed", np.mean),
         "progress_m": float(log[-1, LOG_COLUMNS.index("progress_m")]) if len(log) else 0.0,
         "mean_control_ms": stat("control_ms", np.mean),
+        "max_control_ms": stat("control_ms", np.max),
+        "laps": lap_stats(log, path.length, tolerance=path.spacing) if path.closed else [],
         "config": config.to_json(),
     }
 

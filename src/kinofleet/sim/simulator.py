@@ -100,6 +100,14 @@ class VehicleSimulator:
         self.settle_steps = round(SETTLE_S / dt)
         self.controller = SpeedController(free_speed=geometry.motor_free_speed, dt=self.ctrl_period * dt)
         self._schedule = self._make_schedule()
+        # what a scenario may change mid-drive (kinofleet.sim.scenarios), and its values as built
+        self._chassis = name2id(m, obj.mjOBJ_BODY, "chassis")
+        geoms = [mujoco.mj_id2name(m, obj.mjOBJ_GEOM, g) or "" for g in range(m.ngeom)]
+        self._tires = np.array([g for g, n in enumerate(geoms) if n.startswith("tire_")], dtype=int)
+        c = self._chassis
+        self._built = (float(m.body_mass[c]), m.body_ipos[c].copy(), m.body_inertia[c].copy(),
+                       m.body_iquat[c].copy(), m.geom_friction[self._tires, 0].copy())  # fmt: skip
+        self.payload_loaded = False
 
     def _make_schedule(self) -> list[list[tuple[bool, int]]]:
         """Sub-step chunks per log step: (update the controller first?, number of mj_steps).
@@ -119,6 +127,7 @@ class VehicleSimulator:
     def reset(self, yaw0: float = 0.0) -> None:
         """Put the vehicle at rest at the origin, heading ``yaw0``, springs at static compression."""
         mj, m, d = self._mj, self.model, self.data
+        self._restore()
         mj.mj_resetData(m, d)
         d.qpos[3:7] = yaw_quaternion(yaw0)
         for adr in self._susp_qpos:
@@ -185,10 +194,52 @@ class VehicleSimulator:
         for update, n in self._schedule[self._k % len(self._schedule)]:
             if update:
                 self._throttle = self.controller(speed, d.sensordata[self._v_adr])
-                d.ctrl[self._drive] = self._throttle
+                d.ctrl[self._drive] = (
+                    self._throttle if self._skid is None else self._skid(self._throttle, steer, d.qvel)
+                )
             self._mj.mj_step(self.model, d, n)
         self._k += 1
         return self.pose()
+
+    # --- a vehicle that changes while it drives (kinofleet.sim.scenarios) ---
+    def add_payload(self, mass_kg: float, offset_m: Sequence[float]) -> None:
+        """Fix a point mass ``mass_kg`` to the chassis at ``offset_m`` (3,) in the chassis frame, now:
+        the chassis becomes the combined rigid body (:func:`kinofleet.sim.scenarios.combined_inertia`)
+        and the model's derived constants are recomputed; the state (poses, velocities) is kept.
+        Undone by :meth:`reset` (and :meth:`start`)."""
+        from kinofleet.sim.scenarios import combined_inertia
+
+        m, c = self.model, self._chassis
+        mass, com, inertia, quat = combined_inertia(float(m.body_mass[c]), m.body_ipos[c], m.body_inertia[c],
+                                                    m.body_iquat[c], float(mass_kg), np.asarray(offset_m, float))  # fmt: skip
+        m.body_mass[c], m.body_ipos[c], m.body_inertia[c], m.body_iquat[c] = mass, com, inertia, quat
+        self._set_const()
+        self.payload_loaded = True
+
+    def tire_positions(self) -> np.ndarray:
+        """World positions (W, 3) of the tire geoms' centres now (W = 0 for a vehicle without tires)."""
+        return self.data.geom_xpos[self._tires].copy()
+
+    def set_tire_grip(self, factor: np.ndarray) -> None:
+        """Each tire's sliding friction = ``factor`` (W,) × the vehicle's own (tires have contact
+        priority, so their friction is the contact's)."""
+        self.model.geom_friction[self._tires, 0] = self._built[4] * np.asarray(factor, dtype=float)
+
+    def _set_const(self) -> None:
+        """Recompute the model's constants derived from masses (subtree masses, inverse weights the
+        contact solver uses) on a scratch ``MjData``, so the running state is untouched."""
+        self._mj.mj_setConst(self.model, self._mj.MjData(self.model))
+
+    def _restore(self) -> None:
+        """The vehicle as built: no payload, its own tire friction."""
+        if not self.payload_loaded and np.array_equal(self.model.geom_friction[self._tires, 0], self._built[4]):
+            return
+        m, c = self.model, self._chassis
+        m.body_mass[c], m.body_ipos[c], m.body_inertia[c], m.body_iquat[c] = self._built[:4]
+        m.geom_friction[self._tires, 0] = self._built[4]
+        if self.payload_loaded:
+            self._set_const()
+        self.payload_loaded = False
 
     def pose(self) -> np.ndarray:
         """The chassis pose now (6,): position and roll, pitch, yaw (docs/protocol.md §3 convention)."""
