@@ -205,6 +205,11 @@ def test_drive_cli_rejects_bad_input_in_one_line(tmp_path):
         (["--vehicle", "v=1,0.75,1", "--samples", "0"], "MPPI samples must be a positive integer"),
         (["--vehicle", "v=1,0.75,1", "--risk", "1"], "has no predictive spread"),
         (["--vehicle", "v=1,0.75,1", "--risk", "-1"], "--risk -1: expected a weight >= 0"),
+        (["--vehicle", "v=1,0.75,1", "--scenario", "wet"], "--scenario 'wet': expected one of none, payload, low-grip"),
+        (["--vehicle", "v=1,0.75,1", "--path", "slalom", "--laps", "2"], "laps need a closed path"),
+        (["--vehicle", "v=1,0.75,1", "--kb", str(tmp_path)], "--kb: the knowledge base --online rehearses"),
+        (["--vehicle", "v=1,0.75,1", "--online"], "--online: give --kb"),
+        (["--vehicle", "v=1,0.75,1", "--scenario", "payload", "--payload-kg", "0"], "payload mass 0.0 kg"),
     ):
         res = runner.invoke(app, ["drive", str(tmp_path / "m"), *args])
         assert res.exit_code == 2 and fragment in res.output, res.output

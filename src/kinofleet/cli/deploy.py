@@ -68,7 +68,9 @@ def drive_cmd(
         str, typer.Option(help="What changes mid-drive: none, payload (loaded at --change-at) or low-grip (a stretch).")
     ] = "none",
     change_at: Annotated[float, typer.Option(help="payload: when it is loaded, s of drive time.")] = 10.0,
-    payload_kg: Annotated[float, typer.Option(help="payload: its mass, kg.")] = 3.5,
+    payload_kg: Annotated[
+        float | None, typer.Option(help="payload: its mass, kg (default: the vehicle's sprung mass; it doubles).")
+    ] = None,
     grip: Annotated[float, typer.Option(help="low-grip: the tires' friction there, a multiple of theirs.")] = 0.5,
     online: Annotated[
         bool,
@@ -102,12 +104,15 @@ def drive_cmd(
     from kinofleet.models.folders import load_folder
     from kinofleet.models.predictors import model_rate_hz, predictor_for
     from kinofleet.models.spread import load_spread
+    from kinofleet.sim.mjcf import DEFAULT_GEOMETRY
 
     with user_errors():
         spec = parse_vehicle_arg(vehicle)
         ref = make_path(path, size=size)
         if risk < 0:
             raise KinofleetError(f"--risk {risk:g}: expected a weight >= 0")
+        if payload_kg is None:  # the sprung mass (kinofleet.sim.mjcf: alpha_m scales the chassis)
+            payload_kg = DEFAULT_GEOMETRY.chassis_mass * (spec.configuration[0] if spec.configuration else 1.0)
         change = make_scenario(scenario, ref, at_s=change_at, mass_kg=payload_kg, factor=grip)
         prior = model.is_dir() and (model / MANIFEST).is_file()  # a knowledge base: the fleet prior alone
         learner = None

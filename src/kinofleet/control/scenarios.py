@@ -1,7 +1,7 @@
 """The preset scenarios of ``kinofleet drive --scenario`` on a course (issue 24; :mod:`kinofleet.sim.scenarios`).
 
-- ``payload``: at ``at_s`` a payload of ``mass_kg`` (default 3.5 kg, the nominal sprung mass: the
-  vehicle's weight doubles for a nominal one) is fixed on the deck behind the centre
+- ``payload``: at ``at_s`` a payload of ``mass_kg`` (``kinofleet drive``'s default: the vehicle's
+  sprung mass, so that it doubles) is fixed on the deck behind the centre
   (``PAYLOAD_OFFSET``: 10 cm behind, 6 cm above the chassis origin), so the centre of mass moves
   back and up with it;
 - ``low-grip``: a stretch of the course — arc length ``from_frac`` to ``to_frac`` of a lap

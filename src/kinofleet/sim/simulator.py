@@ -68,7 +68,12 @@ class VehicleSimulator:
     (40, 15)
     """
 
-    def __init__(self, spec: VehicleSpec, geometry: VehicleGeometry = DEFAULT_GEOMETRY) -> None:
+    def __init__(
+        self, spec: VehicleSpec, geometry: VehicleGeometry = DEFAULT_GEOMETRY, *,
+        payload: tuple[float, Sequence[float]] | None = None,
+    ) -> None:  # fmt: skip
+        """``payload`` ``(mass kg, offset (3,) m)``: the vehicle as built carries it from the start
+        (:meth:`add_payload`; the data of a vehicle after a scenario's payload step, kinofleet.sim.scenarios)."""
         import mujoco
 
         self._mj = mujoco
@@ -105,6 +110,8 @@ class VehicleSimulator:
         geoms = [mujoco.mj_id2name(m, obj.mjOBJ_GEOM, g) or "" for g in range(m.ngeom)]
         self._tires = np.array([g for g, n in enumerate(geoms) if n.startswith("tire_")], dtype=int)
         c = self._chassis
+        if payload is not None:
+            self.add_payload(*payload)
         self._built = (float(m.body_mass[c]), m.body_ipos[c].copy(), m.body_inertia[c].copy(),
                        m.body_iquat[c].copy(), m.geom_friction[self._tires, 0].copy())  # fmt: skip
         self.payload_loaded = False
