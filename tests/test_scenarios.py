@@ -83,6 +83,7 @@ def test_a_payload_and_a_grip_patch_change_the_physics_and_reset_undoes_them():
     wet = Scenario("wet", patches=(GripPatch(((0.0, 0.0),), 50.0, 0.25),))
     slid = _drive(sim, 60, wet)
     assert np.isclose(sim.model.geom_friction[sim._tires, 0], 0.25 * 0.75).all()
+
     def side_slip(p: np.ndarray) -> float:  # mean |sideways displacement| per step in the body frame, m
         d, yaw = np.diff(p[:, :2], axis=0), p[:-1, 5]
         return float(np.abs(-np.sin(yaw) * d[:, 0] + np.cos(yaw) * d[:, 1]).mean())

@@ -34,6 +34,7 @@ A knowledge base and a new vehicle's dataset in, a model out: :mod:`kinofleet.ad
 from __future__ import annotations
 
 import copy
+import math
 import time
 from collections.abc import Callable, Sequence
 from dataclasses import asdict, dataclass, replace
@@ -353,6 +354,9 @@ def adapt(
     checkpoints: Sequence[int] = (),
     on_checkpoint: Callable[[int, PlainMLP], dict | None] | None = None,
     threads: int | None = 1,
+    condition: np.ndarray | None = None,
+    old_trajectories: Sequence[Transitions] = (),
+    old_weight: float = 0.0,
 ) -> tuple[PlainMLP, dict]:
     """Fine-tune a copy of ``start_model`` to the vehicle of ``new_trajectories`` (see the module doc).
 
@@ -361,6 +365,11 @@ def adapt(
     are then conditioned on their own ``embeddings``. ``checkpoints``/``on_checkpoint`` record a
     held-out curve (leave-one-vehicle-out). Deterministic for a ``seed`` and thread count; the
     caller's torch RNG is untouched. Returns ``(adapted model, record)``.
+
+    An update of an adapted model (``kinofleet adapt --from``, :mod:`kinofleet.adapt.update`) gives
+    its ``condition`` (C,) as is (instead of ``new_embeddings``) and the vehicle's earlier
+    ``old_trajectories``: the vehicle's share of each batch (``config.new_share``) is then split
+    new : old = 1 : ``old_weight`` (0: the new trajectories alone).
     """
     t0 = time.perf_counter()
     new_trajectories, neighbours = list(new_trajectories), list(neighbours)
@@ -370,11 +379,20 @@ def adapt(
         raise KinofleetError("rehearsal needs at least one mobility neighbour")
     c_dim = start_model.config.cond_dim
     conditioned = c_dim > 0 and config.start != "fleet-null"
-    if conditioned and (latent is None or new_embeddings is None):
+    if conditioned and (latent is None or (new_embeddings is None and condition is None)):
         raise KinofleetError("a conditioned start model needs the latent standardisation and the new embeddings")
+    if not (math.isfinite(old_weight) and old_weight >= 0.0):
+        raise KinofleetError(f"the old data's weight must be non-negative, got {old_weight}")
     null = np.zeros((1, c_dim), dtype=np.float32)
-    cond_new = latent.vector(new_embeddings)[None] if conditioned else null
-    groups = [Group("new", new_trajectories, cond_new, config.new_share)]
+    if condition is not None:  # (1, C): the condition of the model being updated
+        cond_new = np.asarray(condition, dtype=np.float32).reshape(1, -1)
+    else:
+        cond_new = latent.vector(new_embeddings)[None] if conditioned else null
+    old_trajectories = list(old_trajectories) if old_weight > 0 else []
+    new_part = config.new_share / (1.0 + old_weight) if old_trajectories else config.new_share
+    groups = [Group("new", new_trajectories, cond_new, new_part)]
+    if old_trajectories:  # the same vehicle's earlier data, under the same condition
+        groups.append(Group("old", old_trajectories, cond_new, config.new_share - new_part))
     weights = np.array([n.weight for n in neighbours], dtype=np.float64)
     if config.rehearsal and config.new_share < 1.0:
         if not (np.isfinite(weights).all() and (weights > 0).all()):

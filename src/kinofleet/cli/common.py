@@ -108,3 +108,11 @@ def parse_state(state: str, allow_auto: bool = False) -> bool | None:
 def positive(value: int, option: str) -> None:
     if value < 1:
         raise KinofleetError(f"{option}: expected a positive count, got {value}")
+
+
+def print_estimate(out, record: dict) -> None:
+    """``OUT: estimated rollout MSE ...``: a model's recorded error estimate, if it has one."""
+    if (est := record.get("estimate")) is not None:
+        from kinofleet.fleet.estimate import ErrorEstimate
+
+        console.print(f"{out}: {ErrorEstimate.from_json(est).line()}", highlight=False)

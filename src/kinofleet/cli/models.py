@@ -24,6 +24,7 @@ from kinofleet.cli.common import (
     err_console,
     parse_state,
     positive,
+    print_estimate,
     progress_bar,
     step_progress,
     user_errors,
@@ -98,7 +99,7 @@ def train(
         )  # fmt: skip
         table.caption = "validation loss: rollout MSE over 16 steps in the model's own normalised units"
         console.print(table)
-        _print_estimate(out, adapted.record)
+        print_estimate(out, adapted.record)
 
 
 @app.command()
@@ -172,7 +173,10 @@ def adapt(
     new_dir: Annotated[Path, typer.Argument(help="Fleet dataset holding the new vehicle's few trajectories.")],
     out: Annotated[Path, typer.Option("--out", help="Model folder to create (new or empty).")],
     vehicle: Annotated[str | None, typer.Option(help="The new vehicle (default: the dataset's only one).")] = None,
-    trajectories: Annotated[int, typer.Option(help="How many of its first trajectories to use.")] = 3,
+    trajectories: Annotated[
+        int | None,
+        typer.Option(help="How many of its first trajectories to use (default 3; with --from, all of them)."),
+    ] = None,
     steps: Annotated[int | None, typer.Option(help="Gradient steps (default: the decided default).")] = None,
     batch: Annotated[int | None, typer.Option(help="Windows per step over all neighbours (default: decided).")] = None,
     no_mn: Annotated[bool, typer.Option("--no-mn", help="Ablation: every fleet vehicle, uniform weights.")] = False,
@@ -213,7 +217,10 @@ def adapt(
     ] = "kinofleet",
     pretrained: Annotated[
         Path | None,
-        typer.Option(help="kinofleet's pretrained fleet models (default: KB_DIR/kinofleet, trained on first use)."),
+        typer.Option(
+            help="kinofleet's pretrained fleet models (default: KB_DIR/kinofleet, trained on first use; "
+            "with --from, the ones MODEL was adapted from)."
+        ),
     ] = None,
     no_estimate: Annotated[
         bool,
@@ -222,6 +229,18 @@ def adapt(
             help="Skip the model's error estimate (leave one trajectory out: one more adaptation per trajectory).",
         ),
     ] = False,
+    from_model: Annotated[
+        Path | None,
+        typer.Option(
+            "--from",
+            help="kinofleet: update this model of the same vehicle with NEW_DIR's newly imported logs, also "
+            "training on its old data (weighted below the new); it is only written if --out names it.",
+        ),
+    ] = None,
+    old_weight: Annotated[
+        float | None,
+        typer.Option("--old-weight", help="With --from: old : new windows per batch (default: the decided default)."),
+    ] = None,
 ) -> None:
     """Adapt a model to a new vehicle from its few trajectories: kinofleet's method, or the paper's CAR (§III-D)."""
     from kinofleet import methods
@@ -234,6 +253,22 @@ def adapt(
             raise KinofleetError(f"--method {method!r}: expected kinofleet or paper")
         if ood_rule not in RULES:
             raise KinofleetError(f"--ood-rule {ood_rule!r}: expected one of {', '.join(RULES)}")
+        if old_weight is not None and from_model is None:
+            raise KinofleetError("--old-weight: weighs a model's old data in an update; add --from MODEL")
+        if from_model is not None and method != "kinofleet":
+            raise KinofleetError("--from: updates a model of kinofleet's method; drop --method paper")
+        if from_model is not None:
+            from kinofleet.cli.update import update_kinofleet
+
+            update_kinofleet(kb_dir, new_dir, out, from_model, vehicle=vehicle, trajectories=trajectories,
+                             steps=steps, batch=batch, strict=strict, ood_rule=ood_rule, pretrained=pretrained,
+                             seed=seed, estimate=not no_estimate, old_weight=old_weight,
+                             paper_only={"--no-mn": no_mn, "--no-wd": no_wd, "--no-wl": no_wl, "--no-gr": no_gr,
+                                         "--cold-start": cold_start, "--unconditional": unconditional,
+                                         "--new-weight": new_weight != 0.0, "--state": state != "auto"},
+                             force=force)  # fmt: skip
+            return
+        trajectories = 3 if trajectories is None else trajectories
         if method == "kinofleet":
             _adapt_kinofleet(kb_dir, new_dir, out, vehicle=vehicle, trajectories=trajectories, steps=steps,
                              batch=batch, force=force, strict=strict, ood_rule=ood_rule, pretrained=pretrained,
@@ -300,7 +335,7 @@ def adapt(
         ]
         table.caption = "; ".join(parts)
         console.print(table)
-        _print_estimate(out, rec)
+        print_estimate(out, rec)
 
 
 def _adapt_kinofleet(
@@ -341,7 +376,7 @@ def _adapt_kinofleet(
     choice = adapted.record.get("choice") or {}
     if choice.get("chosen", "fleet") != "fleet":  # out of distribution: a fleet-free model was more accurate
         console.print(f"{out}: {kinofleet.CANDIDATES[choice['chosen']]} of {entry.name} on {trajectories} trajectories")
-        _print_estimate(out, adapted.record)
+        print_estimate(out, adapted.record)
         return
     a = adapted.record["adaptation"]
     table = Table(title=f"{out}: {entry.name} adapted by kinofleet's method from {len(a['neighbors'])} neighbour(s)")
@@ -355,15 +390,7 @@ def _adapt_kinofleet(
         f"half of each batch from the {trajectories} new trajectories, half rehearsing the neighbours"
     )
     console.print(table)
-    _print_estimate(out, adapted.record)
-
-
-def _print_estimate(out: Path, record: dict) -> None:
-    """``OUT: estimated rollout MSE ...``: the model's recorded error estimate, if it has one."""
-    if (est := record.get("estimate")) is not None:
-        from kinofleet.fleet.estimate import ErrorEstimate
-
-        console.print(f"{out}: {ErrorEstimate.from_json(est).line()}", highlight=False)
+    print_estimate(out, adapted.record)
 
 
 @app.command()
@@ -441,7 +468,7 @@ def finetune(
             f"({ft.get('steps_run', '?')} steps, best at {ft.get('best_step', '?')}, {ft.get('wall_s', float('nan')):.1f} s). "
             f"Score it: kinofleet evaluate {out} TEST_DIR --min-start 100"
         )
-        _print_estimate(out, rec)
+        print_estimate(out, rec)
 
 
 @app.command()
@@ -501,4 +528,4 @@ def fit(
             f"{f['windows']} windows, {f['nfev']} evaluations, {f['wall_s']:.1f} s; fit 5-D MSE {f['fit_mse_5d']:.4f}). "
             f"Score it: kinofleet evaluate {out} TEST_DIR"
         )
-        _print_estimate(out, adapted.record)
+        print_estimate(out, adapted.record)

@@ -77,6 +77,48 @@ def temp_dir_for(path: Path) -> Path:
     return Path(tempfile.mkdtemp(prefix=f".{path.name}.{os.getpid()}-", suffix=".tmp", dir=path.parent))
 
 
+RENAME_EXCHANGE = 2  # renameat2 flag (Linux >= 3.15): swap two paths in one step
+AT_FDCWD = -100
+
+
+def _exchange(a: Path, b: Path) -> bool:
+    """Swap the paths ``a`` and ``b`` atomically (Linux ``renameat2``); False where the OS or file system cannot."""
+    import ctypes
+    import errno
+
+    renameat2 = getattr(ctypes.CDLL(None, use_errno=True), "renameat2", None)
+    if renameat2 is None:
+        return False
+    if renameat2(AT_FDCWD, os.fsencode(a), AT_FDCWD, os.fsencode(b), RENAME_EXCHANGE) == 0:
+        return True
+    err = ctypes.get_errno()
+    if err in (errno.EINVAL, errno.ENOSYS, errno.ENOTSUP, errno.EOPNOTSUPP):
+        return False
+    raise OSError(err, os.strerror(err), str(b))
+
+
+def replace_dir(new: Path, path: Path) -> None:
+    """Put the folder ``new`` (a sibling of ``path``) in place of the folder ``path``, whose old
+    contents are then removed; ``new`` is gone afterwards.
+
+    Atomic where the OS swaps two paths (Linux): ``path`` holds the old folder or the new one,
+    never neither. Elsewhere, two renames: the old folder goes aside to ``.NAME.replaced-PID`` (a
+    name no sweep removes: a kill between the renames leaves it there to recover) and comes back
+    if the second rename fails. A failure before either leaves ``path`` as it was.
+    """
+    if _exchange(new, path):
+        shutil.rmtree(new, ignore_errors=True)  # now the old folder
+        return
+    aside = path.parent / f".{path.name}.replaced-{os.getpid()}"
+    os.rename(path, aside)
+    try:
+        os.rename(new, path)
+    except BaseException:
+        os.rename(aside, path)
+        raise
+    shutil.rmtree(aside, ignore_errors=True)
+
+
 def atomic_write_bytes(path: Path, data: bytes) -> None:
     """Write ``data`` to ``path`` through a temporary file in the same folder and a rename."""
     path.parent.mkdir(parents=True, exist_ok=True)

@@ -11,7 +11,7 @@ from pathlib import Path
 from typing import Any, Protocol
 
 from kinofleet.data.dataset import FleetDataset
-from kinofleet.data.files import CONFIG_FILE, atomic_write_json, read_json_or_empty, temp_dir_for
+from kinofleet.data.files import CONFIG_FILE, atomic_write_json, read_json_or_empty, replace_dir, temp_dir_for
 from kinofleet.data.transitions import Transitions, read_metric_scales
 from kinofleet.errors import KinofleetError
 from kinofleet.fleet.envelope import Envelope, envelope
@@ -139,18 +139,27 @@ def write_with_estimate(
     return write_folder(out_dir, write_estimated)
 
 
-def write_folder(out_dir: Path, write: Callable[[Path], Any]) -> Any:
+def write_folder(out_dir: Path, write: Callable[[Path], Any], *, replace: bool = False) -> Any:
     """``write(folder)`` into a hidden temporary sibling of ``out_dir`` (absent or empty), then renamed
-    into place: the folder appears complete or not at all. Returns what ``write`` returns."""
+    into place: the folder appears complete or not at all. Returns what ``write`` returns.
+
+    ``replace``: ``out_dir`` may hold a folder (the model ``adapt --from`` updates), replaced by the
+    new one in one step (:func:`kinofleet.data.files.replace_dir`) once it is complete; any failure
+    before leaves the old folder as it was."""
     out_dir = Path(out_dir)
-    check_model_out(out_dir)
+    swap = replace and out_dir.is_dir() and any(out_dir.iterdir())
+    if not swap:
+        check_model_out(out_dir)
     tmp = temp_dir_for(out_dir)
     try:
         result = write(tmp)
         umask = os.umask(0)
         os.umask(umask)
         os.chmod(tmp, 0o777 & ~umask)  # mkdtemp creates 0700; give the folder normal permissions
-        os.replace(tmp, out_dir)
+        if swap:
+            replace_dir(tmp, out_dir)
+        else:
+            os.replace(tmp, out_dir)
     finally:
         shutil.rmtree(tmp, ignore_errors=True)  # gone after the rename
     return result

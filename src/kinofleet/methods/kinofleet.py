@@ -10,6 +10,8 @@ training fleet (docs/results/lovo-method/results.md); why: docs/decisions.md, "k
 
 from __future__ import annotations
 
+import hashlib
+import math
 import shutil
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass
@@ -24,18 +26,19 @@ from kinofleet.adapt.pretrained_mlp import (
     pretrain,
     train_from_scratch,
 )
+from kinofleet.adapt.update import DEFAULT_OLD_WEIGHT, recorded_recipe, update_model
 from kinofleet.baselines.bicycle_fit import fit_bicycle
 from kinofleet.data.dataset import FleetDataset
-from kinofleet.data.files import temp_dir_for
+from kinofleet.data.files import CONFIG_FILE, read_json_or_empty, temp_dir_for
 from kinofleet.errors import KinofleetError
 from kinofleet.fleet import ood
 from kinofleet.fleet.envelope import fleet_envelope
 from kinofleet.fleet.estimate import ErrorEstimate, leave_one_out
 from kinofleet.fleet.knowledge_base import KnowledgeBase
-from kinofleet.methods.base import Adapted, CellInputs, NewVehicle, Pretraining, write_folder
+from kinofleet.methods.base import Adapted, CellInputs, NewVehicle, Pretraining, check_model_out, write_folder
 from kinofleet.models import spread
 from kinofleet.models.bicycle import FORMAT as BICYCLE_FORMAT
-from kinofleet.models.plain_mlp import FORMAT
+from kinofleet.models.plain_mlp import FORMAT, PlainMLP, load_plain_mlp
 
 name = "kinofleet"
 formats = (FORMAT, BICYCLE_FORMAT)  # a bicycle folder when it wins out of distribution
@@ -249,6 +252,112 @@ def _out_of_distribution(new: NewVehicle, model, record: dict, members: list, *,
             f"against {others}); --strict refuses such a vehicle"
         )
     return models[chosen], record, folds[chosen]
+
+
+# --- updating a model with new logs (`kinofleet adapt --from`) ------------------------------------
+@dataclass(frozen=True)
+class UpdateSettings:
+    """Settings of :func:`update` (``kinofleet adapt --from``); the rest is the model's recorded recipe."""
+
+    steps: int | None = None  # None: the model's recorded recipe's
+    batch_size: int | None = None  # None: the model's recorded recipe's
+    old_weight: float = DEFAULT_OLD_WEIGHT  # old : new windows of the vehicle's share of every batch
+    strict: bool = False  # new trajectories out of distribution: refuse (exit 2); else a warning
+    ood_rule: str = ood.DEFAULT_RULE
+    estimate: bool = True  # leave one new trajectory out (the old data in every fold)
+
+    def __post_init__(self) -> None:
+        if not (math.isfinite(self.old_weight) and self.old_weight >= 0.0):
+            raise KinofleetError(f"--old-weight: expected a non-negative weight, got {self.old_weight}")
+
+
+def updatable(model_dir: Path) -> tuple[PlainMLP, dict]:
+    """``(model, config)`` of a fleet model fine-tuned by this method, the kind ``adapt --from``
+    updates; any other folder is a one-line :class:`KinofleetError` saying what it is."""
+    model_dir = Path(model_dir)
+    path = model_dir / CONFIG_FILE
+    if not path.is_file():
+        why = "no config.json" if model_dir.is_dir() else "it does not exist"
+        raise KinofleetError(f"{model_dir}: not a model folder ({why}); --from takes a folder kinofleet adapt wrote")
+    meta = read_json_or_empty(path)
+    fmt, method, chosen = meta.get("format"), meta.get("method"), (meta.get("choice") or {}).get("chosen", "fleet")
+    if method == name and chosen != "fleet" and chosen in CANDIDATES:
+        raise KinofleetError(
+            f"{model_dir}: a {CANDIDATES[chosen]} (format {fmt!r}; kinofleet's choice for an out-of-distribution "
+            f"vehicle); --from updates only a {CANDIDATES['fleet']} ({FORMAT!r}): adapt without --from on all "
+            "the trajectories to weigh the candidates again"
+        )
+    if fmt != FORMAT or method != name or "adaptation" not in meta:
+        what = f"format {fmt!r}" + (f", method {method!r}" if method else "")
+        raise KinofleetError(
+            f"{model_dir}: {what}; --from updates a {FORMAT!r} folder of kinofleet's method (from kinofleet adapt)"
+        )
+    return load_plain_mlp(model_dir)
+
+
+def update(
+    new: NewVehicle,
+    from_dir: Path,
+    out_dir: Path,
+    *,
+    seed: int,
+    settings: UpdateSettings | None = None,
+    progress: Callable[[int], None] | None = None,
+    warn: Callable[[str], None] | None = None,
+) -> Adapted:
+    """Update the model at ``from_dir`` (:func:`updatable`) with ``new``'s trajectories into ``out_dir``
+    (:func:`kinofleet.adapt.update.update_model`; ``new.kb`` the knowledge base, ``new.pretrained``
+    the fleet models, default: the ones it recorded). ``from_dir`` is never written unless
+    ``out_dir`` is that folder; it is then replaced in one step once the update is complete.
+    The record's ``update`` says what it was updated from, with which old data and weights.
+    """
+    s = settings or UpdateSettings()
+    if new.kb is None:
+        raise KinofleetError("kinofleet's method adapts from a knowledge base (make one with kinofleet build-kb)")
+    from_dir, out_dir = Path(from_dir), Path(out_dir)
+    start, meta = updatable(from_dir)
+    in_place = out_dir.resolve() == from_dir.resolve()
+    if from_dir.resolve() in out_dir.resolve().parents:
+        raise KinofleetError(f"{out_dir}: inside {from_dir}, which an update never writes into; give another folder")
+    if not in_place:
+        check_model_out(out_dir)
+    recipe = recorded_recipe(meta, str(from_dir / CONFIG_FILE), steps=s.steps, batch_size=s.batch_size)
+    pretrained = Path(new.pretrained if new.pretrained is not None else str(meta.get("pretrained")))
+    if not pretrained.is_dir():
+        raise KinofleetError(
+            f"{from_dir}: its pretrained fleet models ({pretrained}) are not there; pass --pretrained with the folder"
+        )
+    origin = {"from": str(from_dir.resolve()),
+              "from_config_sha256": hashlib.sha256((from_dir / CONFIG_FILE).read_bytes()).hexdigest(),
+              "from_weights_sha256": (meta.get("weights") or {}).get("sha256"), "in_place": in_place}  # fmt: skip
+    members: list = []
+    model, record = update_model(
+        new.kb, pretrained, start, meta, new.dataset, new.vehicle, trajectories=new.trajectories, seed=seed,
+        config=recipe, old_weight=s.old_weight, ood_rule=s.ood_rule, strict=s.strict,
+        estimate=s.estimate, fold_models=members, warn=warn, origin=origin,
+    )  # fmt: skip
+    record["method"] = name
+    if "estimate" in record and len(members) >= 2:
+        record["spread"] = spread.from_folds(members, new.transitions(extended=True), record["estimate"]).to_json()
+
+    def write(folder: Path) -> None:  # the model with its members, complete or not at all
+        model.save(folder, record=record)
+        if "spread" in record:
+            spread.save_members(folder, members, [f["held_out"] for f in record["estimate"]["folds"]])
+
+    write_folder(out_dir, write, replace=in_place)
+    if progress is not None:
+        progress(recipe.steps)
+    a = record["adaptation"]
+    summary = {
+        "neighbors": [
+            {"name": n["name"], "distance": n.get("distance"), "weight": n["weight"]} for n in a["neighbors"]
+        ],
+        "adaptation": {k: v for k, v in a.items() if k not in ("curve", "neighbors")},
+        "estimate": record.get("estimate"),
+        "update": record["update"],
+    }
+    return Adapted(model, record, summary)
 
 
 def cell(vehicle: str, params: Mapping, inputs: CellInputs) -> tuple[NewVehicle, Settings]:
