@@ -108,6 +108,10 @@ def test_the_demos_restriction_plans_only_its_vehicles_cells_and_reuses_a_full_r
         profile.restricted(profile.tables, beyond_methods=("nope",))
 
 
+ONLINE = ("online: {{vehicle: newa, scenarios: {scenarios}, path: oval, speed: 4.0, size: 3.0, laps: 2, samples: 8, "
+          "horizon: 4, seed: 0, change_at: 1.0, period: 2.0}}\n")
+
+
 @pytest.mark.parametrize(
     ("edit", "fragment"),
     [
@@ -136,6 +140,10 @@ def test_the_demos_restriction_plans_only_its_vehicles_cells_and_reuses_a_full_r
         ),
         (lambda t: t.replace("maml: quick", "maml: fast"), "'baselines.maml' must be one of"),
         (lambda t: t.replace("anycar: quick", "anycar: fast"), "'baselines.anycar' must be one of"),
+        # the online section: its vehicle needs kinofleet's beyond cell; scenarios by name
+        (lambda t: t + ONLINE.format(scenarios="[payload]"), "online.vehicle 'newa' is not in the beyond table"),
+        (lambda t: t + ONLINE.format(scenarios="[flood]"), "online.scenarios must be a non-empty list of payload"),
+        (lambda t: t + ONLINE.format(scenarios="[prior]").replace("oval", "slalom"), "'online.path' must be one of"),
     ],
 )
 def test_bad_profiles_name_the_file_and_field(tmp_path, edit, fragment):
@@ -332,6 +340,8 @@ evaluation: {horizon: 16, stride: 8, min_start: 60}
 tables: {I: [new1, new2, new3], II: [new2], III: [new2], IV: [new2], beyond: [new1, new2, new3]}
 closed_loop: {vehicles: [new2], paths: [figure8], speed: 5.0, size: 6.0, samples: 64, horizon: 16, seed: 0,
               max_time_s: 4.0, risk: 1.0}
+online: {vehicle: new3, scenarios: [payload, prior], path: oval, speed: 4.0, size: 3.0, laps: 2, samples: 32,
+         horizon: 8, seed: 0, change_at: 1.0, period: 3.0}
 """
 
 
@@ -378,6 +388,14 @@ def test_quick_profile_end_to_end_then_the_demo(tmp_path, scaled_quick):
     assert all(0 <= r["coverage_90"] <= 1 and r["members"] == 3 for r in results["spread"])
     drives = {r["method"] for r in results["closed_loop"]["rows"]}
     assert {"kinofleet-3", "kinofleet-3+risk"} <= drives
+    # the online section: each scenario's static, online and reference drives, and the issue's targets
+    on = results["online"]
+    assert [(r["scenario"], r["row"]) for r in on["rows"]] == [
+        (s, r) for s in ("payload", "prior") for r in ("static", "online", "reference")
+    ]
+    assert all(r["updates"] >= 1 for r in on["rows"] if r["row"] == "online")
+    assert (out / "stages" / "online" / "reference-payload" / "config.json").is_file()
+    assert len(on["targets"]) == 5 and all("holds" in t for t in on["targets"])
     md = (out / "results.md").read_text()
     for title in (
         "Table I",
@@ -389,6 +407,7 @@ def test_quick_profile_end_to_end_then_the_demo(tmp_path, scaled_quick):
         "Where the time went",
         "Predictive spread",
         "Estimated vs measured",
+        "Online adaptation",
     ):
         assert title in md
     figures = [out / f for f in results["figures"]]

@@ -172,7 +172,8 @@ def drive_cmd(
             wall = "-" if o["learner_wall_s_max"] is None else f"{o['learner_wall_s_max']:.2f} s"
             console.print(
                 f"online: {o['updates_swapped']} of {o['updates_started']} updates swapped in, every {online_period:g} s; "
-                f"the slowest took {wall} ({o['late']} over the period); worst control step {s['max_control_ms']:.1f} ms"
+                f"the slowest took {wall} ({o['late']} over the period); worst control step {s['max_control_ms']:.1f} ms "
+                f"(+ {o['swap_ms_max'] or 0:.1f} ms for a weight swap between two steps)"
             )
         if out is not None:
             extra = {"model": source, "vehicle": spec.to_json(), "title": spec.name}

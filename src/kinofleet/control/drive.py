@@ -149,12 +149,12 @@ def drive(
     for step in range(max_steps):
         pose = poses[-1]
         running_up = step < runup
-        if online is not None:
+        if online is not None:  # between two control steps (its own cost and any wait are in its report)
             online.observe(pose, actions[-1] if actions else None)
+            if (new_model := online.poll(step)) is not None:
+                ctrl.predictor = new_model  # this step plans with it
+                swaps.append(step)
         t0 = time.perf_counter()
-        if online is not None and (new_model := online.poll(step)) is not None:
-            ctrl.predictor = new_model  # between two control steps: this one plans with it
-            swaps.append(step)
         if running_up:
             ctrl.update_progress(pose[:2])
             u = np.array([pure_pursuit(pose, path, ctrl.progress), config.speed])

@@ -64,6 +64,28 @@ class ClosedLoopSettings:
     risk: float = 0.0  # > 0: kinofleet's model also drives with this risk weight on its predicted spread
 
 
+ONLINE_SCENARIOS = ("payload", "low-grip", "prior")  # kinofleet.experiments.online
+
+
+@dataclass(frozen=True)
+class OnlineSettings:
+    """The online-adaptation section (issue 24, docs/deployment.md): one new vehicle's kinofleet model
+    (seed 0, the beyond table's) driving laps of a course on which the vehicle changes."""
+
+    vehicle: str  # a new vehicle of the beyond table
+    scenarios: tuple[str, ...]  # of ONLINE_SCENARIOS
+    path: str  # a closed path of kinofleet.control.paths.PATHS
+    speed: float  # m/s
+    size: float  # m
+    laps: int
+    samples: int  # MPPI samples per step
+    horizon: int  # MPPI horizon, steps
+    seed: int  # controller seed
+    change_at: float  # s of drive time: the payload's loading
+    period: float  # s between online updates
+    grip: float = 0.5  # low-grip: the tires' friction there, a multiple of theirs
+
+
 @dataclass(frozen=True)
 class Profile:
     """One reproduce configuration (see the YAML files for each field's meaning)."""
@@ -87,6 +109,7 @@ class Profile:
     min_start: int  # windows need this many transitions before them (AnyCar's history)
     tables: dict[str, tuple[str, ...]]  # table -> new vehicles it covers
     closed_loop: ClosedLoopSettings | None = None  # the closed-loop section, if the profile has one
+    online: OnlineSettings | None = None  # the online-adaptation section, if the profile has one
     # the few-shot methods the beyond table runs (of FEW_SHOT_METHODS; None: all); From Scratch and the
     # best neighbour, its references, always run. Set by restricted() (the demo: kinofleet's only)
     beyond_methods: tuple[str, ...] | None = None
@@ -98,6 +121,10 @@ class Profile:
             del d["beyond_methods"]  # a full profile's results.json: unchanged
         else:
             d["beyond_methods"] = list(self.beyond_methods)
+        if self.online is None:
+            del d["online"]
+        else:
+            d["online"] = {**d["online"], "scenarios": list(self.online.scenarios)}
         if self.closed_loop is None:
             del d["closed_loop"]
         else:
@@ -122,9 +149,15 @@ class Profile:
             if bad := [m for m in beyond_methods if m not in FEW_SHOT_METHODS]:
                 raise KinofleetError(f"beyond methods: {bad[0]!r} is not one of {', '.join(FEW_SHOT_METHODS)}")
             beyond_methods = tuple(beyond_methods)
+        few = self.beyond_methods if beyond_methods is None else beyond_methods
+        on = self.online  # needs kinofleet's beyond cell of its vehicle
+        if on is not None and (
+            on.vehicle not in tables.get("beyond", ()) or (few is not None and "kinofleet" not in few)
+        ):
+            on = None
         return replace(
             self, tables=dict(tables), seeds=self.seeds if seeds is None else seeds, closed_loop=cl,
-            beyond_methods=self.beyond_methods if beyond_methods is None else beyond_methods,
+            beyond_methods=few, online=on,
         )  # fmt: skip
 
     @property
@@ -154,6 +187,8 @@ FIELDS: dict[str, tuple[str, ...] | None] = {
     "scratch": ("steps",), "adaptation": ("steps", "batch"), "baselines": ("maml", "anycar"),
     "evaluation": ("horizon", "stride", "min_start"),
     "closed_loop": ("vehicles", "paths", "speed", "size", "samples", "horizon", "seed", "max_time_s", "risk"),
+    "online": ("vehicle", "scenarios", "path", "speed", "size", "laps", "samples", "horizon", "seed", "change_at",
+               "period", "grip"),
 }  # fmt: skip
 
 
@@ -244,6 +279,26 @@ def load_profile(name_or_path: str | Path) -> Profile:
             max_time_s=get("closed_loop", "max_time_s", float, minimum=0.1) if "max_time_s" in cl else None,
             risk=get("closed_loop", "risk", float, minimum=0.0) if "risk" in cl else 0.0,
         )  # fmt: skip
+    online = None
+    if "online" in d:
+        on = d["online"] if isinstance(d["online"], dict) else {}
+        scen = on.get("scenarios")
+        if not isinstance(scen, list) or not scen or (bad := [x for x in scen if x not in ONLINE_SCENARIOS]):
+            raise KinofleetError(f"{path}: online.scenarios must be a non-empty list of {', '.join(ONLINE_SCENARIOS)}")
+        path_name = choice("online", "path", ("figure8", "oval"))  # laps: a closed path
+        vehicle = get("online", "vehicle", str)
+        if vehicle not in tables.get("beyond", ()):
+            raise KinofleetError(
+                f"{path}: online.vehicle {vehicle!r} is not in the beyond table; its kinofleet model is not made"
+            )
+        online = OnlineSettings(
+            vehicle=vehicle, scenarios=tuple(scen), path=path_name, speed=get("online", "speed", float, minimum=0.1),
+            size=get("online", "size", float, minimum=1.0), laps=get("online", "laps", int, minimum=2),
+            samples=get("online", "samples", int, minimum=1), horizon=get("online", "horizon", int, minimum=1),
+            seed=get("online", "seed", int, minimum=0), change_at=get("online", "change_at", float, minimum=0.0),
+            period=get("online", "period", float, minimum=0.1),
+            grip=get("online", "grip", float, minimum=0.01) if "grip" in on else 0.5,
+        )  # fmt: skip
     return Profile(
         name=get("name", None, str),
         description=str(d.get("description", "")),
@@ -273,6 +328,7 @@ def load_profile(name_or_path: str | Path) -> Profile:
         min_start=get("evaluation", "min_start", int, minimum=0),
         tables=tables,
         closed_loop=closed_loop,
+        online=online,
     )
 
 

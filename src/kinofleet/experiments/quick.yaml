@@ -48,3 +48,16 @@ closed_loop:                   # the new vehicles' models driving with MPPI (doc
   horizon: 16                  # MPPI horizon, steps
   seed: 0                      # controller seed
   risk: 1.0                    # kinofleet's model also drives penalising its predicted spread (MPPI risk)
+online:                        # issue 24: new3 changes while it drives: its model static, online, and a reference
+  vehicle: new3                # adapted offline on 3 trajectories of the changed vehicle (docs/deployment.md)
+  scenarios: [payload, low-grip, prior]
+  path: oval                   # a closed path (laps)
+  speed: 6.0                   # m/s: where the payload matters (docs/decisions.md "Online adaptation")
+  size: 6.0                    # m
+  laps: 4
+  samples: 256                 # MPPI samples per step
+  horizon: 16                  # MPPI horizon, steps
+  seed: 0                      # controller seed
+  change_at: 5.0               # s: the payload is loaded during the first lap
+  period: 4.0                  # s between online updates
+  grip: 0.7                    # low-grip: the tires' friction on 25-60 % of each lap, a multiple of theirs

@@ -30,6 +30,7 @@ from kinofleet._version import __version__
 from kinofleet.data.files import atomic_write_bytes, atomic_write_json
 from kinofleet.experiments.closed_loop import render_closed_loop, write_closed_loop_figures
 from kinofleet.experiments.figures import write_figures
+from kinofleet.experiments.online import render_online
 from kinofleet.experiments.profiles import HERE, Profile, paper_results
 from kinofleet.experiments.trust import estimate_rows, render_estimates, render_spread, spread_rows
 
@@ -406,6 +407,8 @@ def render_markdown(results: dict) -> str:
     lines += render_spread(results.get("spread", []))
     if results.get("closed_loop"):
         lines += render_closed_loop(results["closed_loop"])
+    if results.get("online"):
+        lines += render_online(results["online"])
     lines += [
         "## Where the time went",
         "",
@@ -476,10 +479,10 @@ def _non_finite(x, where: str):
 
 def write_report(
     root: Path, profile: Profile, seeds, cells: dict, identification: dict, timing, stages, *,
-    closed_loop: dict | None = None,
+    closed_loop: dict | None = None, online: dict | None = None,
 ) -> dict:  # fmt: skip
     """Write ``results.json``, ``results.md`` and ``figures/`` into ``root``; returns the results
-    (``closed_loop``: the closed-loop stage's document, when the run has one)."""
+    (``closed_loop``, ``online``: those stages' documents, when the run has them)."""
 
     tables = build_tables(profile, cells, identification)
     figures = write_figures(root, profile, cells, identification, tables)
@@ -500,6 +503,7 @@ def write_report(
         "cells": cells,
         "figures": [str(Path(f).relative_to(root)) for f in figures],
         **({"closed_loop": closed_loop} if closed_loop is not None else {}),
+        **({"online": online} if online is not None else {}),
     }
     if rows := estimate_rows(cells):
         results["estimates"] = rows

@@ -15,6 +15,9 @@ from everything it depends on (its settings and the keys of the stages before it
                neighbour models, MAML and AnyCar fine-tuning on 3 and on many trajectories
 ``closed-loop`` the new vehicles' models driving paths with MPPI (only when the profile has a
                ``closed_loop`` section; :mod:`kinofleet.experiments.closed_loop`)
+``online``     a new vehicle that changes while it drives: its kinofleet model static, learning
+               online, and a reference adapted on the changed vehicle (only with an ``online``
+               section; :mod:`kinofleet.experiments.online`)
 ``report``     ``results.md``, ``results.json`` and ``figures/`` (always re-rendered: cheap)
 =============  ==========================================================================
 
@@ -65,7 +68,7 @@ from kinofleet.fleet.neighbors import identify
 from kinofleet.fleet.vehicle_models import train_fleet_models
 from kinofleet.sim.simulator import simulate_fleet
 
-STAGES = ("fleet", "new", "kb", "kb-simple", "identify", "train", "adapt", "closed-loop", "report")
+STAGES = ("fleet", "new", "kb", "kb-simple", "identify", "train", "adapt", "closed-loop", "online", "report")
 
 
 # --- stages -------------------------------------------------------------------------------------
@@ -340,13 +343,32 @@ def reproduce(
         if r := stopped("closed-loop"):
             return r
 
+    online = None
+    if profile.online is not None:
+        from kinofleet.experiments.online import RESULTS_FILE as ONLINE_FILE
+        from kinofleet.experiments.online import run_online
+        from kinofleet.methods.kinofleet import ADAPTATION
+
+        budget = profile.name if profile.name in ADAPTATION else "quick"  # as the kinofleet cells' recipe
+        recipe = ADAPTATION[budget].to_json()
+        on_inputs = {"adapt": keys["adapt"], "settings": profile.to_json()["online"], "recipe": recipe}
+
+        def drive_online() -> str:
+            doc = run_online(profile.online, root, cells, recipe, duration=profile.new.duration_s)
+            return f"{len(doc['rows'])} drives"
+
+        stage("online", on_inputs, st / ONLINE_FILE, drive_online)
+        online = json.loads((st / ONLINE_FILE).read_text())
+        if r := stopped("online"):
+            return r
+
     emit("stage-start", {"stage": "report"})
     t0 = time.perf_counter()
     total_ran = sum(t["ran_wall_s"] for t in log.timing)
     log.timing.append({"stage": "total", "status": "", "wall_s": time.perf_counter() - t_run, "detail": "this run",
                        "ran_wall_s": total_ran, "ran_at": ""})  # fmt: skip
     results = write_report(root, profile, seed_list, cells, identification, log.timing, log.data,
-                           closed_loop=closed_loop)  # fmt: skip
+                           closed_loop=closed_loop, online=online)  # fmt: skip
     log.timing.pop()
     log.record("report", key_of(sorted(cells)), time.perf_counter() - t0, ran=True)
     emit("stage-done", {"stage": "report", "status": "ran"})

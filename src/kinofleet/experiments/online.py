@@ -1,0 +1,213 @@
+"""The online-adaptation section of ``kinofleet reproduce`` (issue 24, docs/deployment.md): a vehicle that
+changes while it drives, tracked by its static model, by the same model learning online, and by a
+model adapted offline on 3 trajectories of the changed vehicle (the reference).
+
+For the section's vehicle (its kinofleet model of the beyond table, seed 0) on ``laps`` laps of one
+closed path, each scenario drives three rows with the same controller:
+
+- ``payload``: the vehicle's sprung mass is added on the deck at ``change_at`` s
+  (:mod:`kinofleet.control.scenarios`); laps are counted from the loading. The reference is
+  kinofleet's method (``kinofleet adapt``, the profile's recipe, configuration unknown) on 3
+  trajectories of the loaded vehicle, driven through the same course and change;
+- ``low-grip``: a stretch of every lap (25-60 %) with ``grip`` × the tires' friction; the
+  reference is adapted on 3 trajectories of the vehicle with that grip everywhere;
+- ``prior``: no change, but no data either: the fleet prior alone (kinofleet's fleet model at the
+  fleet's mean condition) static and online; the reference is the vehicle's own adapted model.
+
+Each row records the cross-track error per lap, the failure, the worst control step (planning, plus
+the weight swap that may land between two steps; the wait for a learner that a faster-than-real-time
+simulation outruns is not a control step) and, online, the updates (how many, their wall time
+against the period: on a robot, an update slower than the period is late). The changed vehicles' trajectories
+and reference models are kept under ``stages/online/``.
+
+    >>> doc = run_online(profile.online, root, cells, recipe)                    # doctest: +SKIP
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from pathlib import Path
+
+import numpy as np
+
+from kinofleet.adapt.online import learner_from_fleet, learner_from_model
+from kinofleet.control.drive import DriveConfig, drive
+from kinofleet.control.mppi import MPPIConfig
+from kinofleet.control.online import BackgroundUpdates, OnlineConfig
+from kinofleet.control.paths import make_path
+from kinofleet.control.scenarios import PAYLOAD_OFFSET, make_scenario
+from kinofleet.data.dataset import FleetDataset, NewVehicle, add_vehicles, simulation_source
+from kinofleet.data.files import atomic_write_json
+from kinofleet.data.vehicle import VehicleSpec
+from kinofleet.experiments.profiles import OnlineSettings
+from kinofleet.fleet.knowledge_base import KnowledgeBase
+from kinofleet.methods import get as get_method
+from kinofleet.methods.base import NewVehicle as MethodInput
+from kinofleet.models.folders import load_folder
+from kinofleet.models.predictors import predictor_for
+from kinofleet.sim.mjcf import DEFAULT_GEOMETRY
+from kinofleet.sim.simulator import VehicleSimulator, simulate_trajectory
+
+RESULTS_FILE = "online.json"
+REFERENCE_TRAJECTORIES = 3
+DATA_SEED = 1000  # the changed vehicles' trajectories: seeds apart from every dataset of the profile
+ROWS = ("static", "online", "reference")
+
+
+def _changed_data(spec: VehicleSpec, scenario: str, grip: float, duration: float) -> list[np.ndarray]:
+    """3 trajectories of the vehicle after the change (the payload carried; the grip everywhere)."""
+    if scenario == "payload":
+        sim = VehicleSimulator(spec, payload=(_sprung_mass(spec), PAYLOAD_OFFSET))
+    else:
+        a_m, mu_f, a_s = spec.configuration
+        sim = VehicleSimulator(VehicleSpec.create(spec.name, [a_m, mu_f * grip, a_s], spec.embodiment))
+    return [simulate_trajectory(sim, i, seed=DATA_SEED, duration=duration).rows for i in range(REFERENCE_TRAJECTORIES)]
+
+
+def _sprung_mass(spec: VehicleSpec) -> float:
+    return DEFAULT_GEOMETRY.chassis_mass * (spec.configuration[0] if spec.configuration else 1.0)
+
+
+def _reference(root: Path, kb: KnowledgeBase, spec: VehicleSpec, scenario: str, settings: OnlineSettings,
+               recipe: dict, duration: float) -> Path:  # fmt: skip
+    """``stages/online/reference-SCENARIO``: kinofleet's method on 3 trajectories of the changed vehicle."""
+    from kinofleet.adapt.pretrained_mlp import MethodConfig
+    from kinofleet.methods.kinofleet import Settings
+
+    folder = root / "stages" / "online" / f"reference-{scenario}"
+    if (folder / "config.json").is_file():
+        return folder
+    rows = _changed_data(spec, scenario, settings.grip, duration)
+    name = f"{spec.name}_{scenario.replace('-', '_')}"
+    data = root / "stages" / "online" / f"data-{scenario}"
+    if not (data / "fleet.json").is_file():  # configuration unknown: what changed is not measured
+        add_vehicles(data, [NewVehicle(VehicleSpec.create(name, None), np.concatenate(rows), tuple(len(r) for r in rows),
+                                       simulation_source(DATA_SEED, duration))])  # fmt: skip
+    new = MethodInput(FleetDataset.open(data), name, REFERENCE_TRAJECTORIES, kb=kb,
+                      pretrained=root / "models" / "kinofleet-pretrain")  # fmt: skip
+    get_method("kinofleet").adapt(new, folder, seed=0, settings=Settings(config=MethodConfig(**recipe), estimate=False))
+    return folder
+
+
+def _predictor(model_dir: Path):
+    model, meta, history = load_folder(model_dir)
+    return predictor_for(model, history, meta)
+
+
+def run_online(settings: OnlineSettings, root: Path, cells: dict, recipe: dict, *, duration: float,
+               progress: Callable[[str], None] | None = None) -> dict:  # fmt: skip
+    """Drive every scenario's three rows; write and return ``stages/online.json``. ``recipe``: kinofleet's
+    adaptation recipe of the profile (the references'); ``duration``: the new vehicles' trajectory length."""
+    st = root / "stages"
+    kb = KnowledgeBase.open(st / "kb")
+    spec = FleetDataset.open(st / "new").vehicle(settings.vehicle).spec
+    own = Path(cells[f"kinofleet-3@{settings.vehicle}#s0"]["model"])
+    pretrained = root / "models" / "kinofleet-pretrain"
+    path = make_path(settings.path, size=settings.size)
+    config = DriveConfig(speed=settings.speed, laps=settings.laps,
+                         mppi=MPPIConfig(samples=settings.samples, horizon=settings.horizon, seed=settings.seed))  # fmt: skip
+    online = OnlineConfig(period_s=settings.period)
+    rows = []
+    for scenario in settings.scenarios:
+        change = None
+        if scenario != "prior":
+            change = make_scenario(scenario, path, at_s=settings.change_at, mass_kg=_sprung_mass(spec),
+                                   factor=settings.grip)  # fmt: skip
+        for row in ROWS:
+            if row == "reference":
+                ref = own if scenario == "prior" else _reference(root, kb, spec, scenario, settings, recipe, duration)
+                result, model = drive(_predictor(ref), spec, path, config, scenario=change), str(ref)
+            else:
+                learner = (learner_from_fleet(kb, pretrained, seed=settings.seed) if scenario == "prior"
+                           else learner_from_model(own, kb, seed=settings.seed))  # fmt: skip
+                start = learner.initial_predictor() if scenario == "prior" else _predictor(own)
+                model = "fleet prior" if scenario == "prior" else str(own)
+                if row == "static":
+                    result = drive(start, spec, path, config, scenario=change)
+                else:
+                    with BackgroundUpdates(learner, online, extended=start.extended) as up:
+                        result = drive(start, spec, path, config, scenario=change, online=up)
+            s = result.summary
+            laps = s["laps_after_change"] if scenario == "payload" else s["laps"]
+            o = s.get("online") or {}
+            rows.append({
+                "scenario": scenario, "row": row, "model": model, "failure": s["failure"],
+                "laps": [lap["mean_abs_cross_track_m"] for lap in laps if lap["complete"]],
+                "mean_abs_cross_track_m": s["mean_abs_cross_track_m"], "max_control_ms": s["max_control_ms"],
+                "mean_control_ms": s["mean_control_ms"],
+                # the worst step of a real-time loop: planning, plus a weight swap landing on it
+                "max_step_ms": s["max_control_ms"] + (o.get("swap_ms_max") or 0.0),
+                **({"updates": o["updates_swapped"], "learner_wall_s_max": o["learner_wall_s_max"], "late": o["late"],
+                    "swap_ms_max": o["swap_ms_max"]} if o else {}),
+            })  # fmt: skip
+            if progress is not None:
+                progress(f"{scenario} {row}")
+    doc = {"settings": {**settings.__dict__, "scenarios": list(settings.scenarios)}, "controller": config.to_json(),
+           "online": online.to_json(), "rows": rows, "targets": targets(rows)}  # fmt: skip
+    atomic_write_json(st / RESULTS_FILE, doc)
+    return doc
+
+
+def _lap(rows: list[dict], scenario: str, row: str, lap: int) -> float | None:
+    r = next((x for x in rows if x["scenario"] == scenario and x["row"] == row), None)
+    return None if r is None or r["failure"] not in (None, "timeout") or len(r["laps"]) < lap else r["laps"][lap - 1]
+
+
+def targets(rows: list[dict]) -> list[dict]:
+    """The issue's targets, each with its measured ratio and whether it holds (None: not measured)."""
+    out = []
+
+    def ratio(a, b):
+        return None if a is None or b is None or b <= 0 else a / b
+
+    on2, ref2, st2 = (_lap(rows, "payload", r, 2) for r in ("online", "reference", "static"))
+    out.append(
+        {"target": "payload: online / reference, 2nd lap after the change", "limit": 1.2, "ratio": ratio(on2, ref2)}
+    )
+    out.append({"target": "payload: online / static, 2nd lap after the change", "limit": 0.7, "ratio": ratio(on2, st2)})
+    out.append({"target": "payload: static / reference, 2nd lap after the change (the change matters)", "limit": None,
+                "at_least": 1.5, "ratio": ratio(st2, ref2)})  # fmt: skip
+    out.append({"target": "prior: online / reference, 3rd lap", "limit": 1.5,
+                "ratio": ratio(_lap(rows, "prior", "online", 3), _lap(rows, "prior", "reference", 3))})  # fmt: skip
+    worst = max((r["max_step_ms"] for r in rows if r.get("max_step_ms") is not None), default=None)
+    out.append(
+        {"target": "worst control step (ms, planning + weight swap), every drive", "limit": 50.0, "ratio": worst}
+    )
+    for t in out:
+        v = t["ratio"]
+        t["holds"] = None if v is None else (v >= t["at_least"] if t.get("limit") is None else v <= t["limit"])
+    return out
+
+
+def render_online(doc: dict) -> list[str]:
+    """The report's "Online adaptation" section (markdown lines)."""
+    s = doc["settings"]
+    lines = [
+        "## Online adaptation: a vehicle that changes while it drives",
+        "",
+        f"{s['vehicle']}'s kinofleet model (3 trajectories, seed 0) driving {s['laps']} laps of the {s['path']} "
+        f"(size {s['size']:g} m) at {s['speed']:g} m/s, MPPI {s['samples']} samples x {s['horizon']} steps, controller "
+        f"seed {s['seed']}: static, learning online (an update every {s['period']:g} s: docs/deployment.md), and a "
+        "reference adapted offline on 3 trajectories of the changed vehicle. payload: the sprung mass added at "
+        f"{s['change_at']:g} s, laps counted from then; low-grip: {s['grip']:g} x the tires' friction on 25-60 % of "
+        "each lap; prior: no data, the fleet prior alone (the reference: the vehicle's own adapted model). "
+        "Mean |cross-track| per complete lap (m).",
+        "",
+        "| scenario | model | lap 1 | lap 2 | lap 3 | later laps | failure | worst control step (+ swap) "
+        "| updates (slowest, late) |",
+        "|---|---|---|---|---|---|---|---|---|",
+    ]
+    for r in doc["rows"]:
+        laps = [f"{x:.3f}" for x in r["laps"]] + ["–"] * 3
+        later = " ".join(laps[3 : len(r["laps"])]) if len(r["laps"]) > 3 else "–"
+        up = "–" if "updates" not in r else (f"{r['updates']} ({r['learner_wall_s_max']:.1f} s, {r['late']} late)"
+                                             if r["learner_wall_s_max"] is not None else "0")  # fmt: skip
+        lines.append(f"| {r['scenario']} | {r['row']} | {laps[0]} | {laps[1]} | {laps[2]} | {later} | "
+                     f"{r['failure'] or 'none'} | {r['max_step_ms']:.1f} ms | {up} |")  # fmt: skip
+    lines += ["", "Targets (issue 24):", ""]
+    for t in doc["targets"]:
+        v = "not measured" if t["ratio"] is None else f"{t['ratio']:.2f}"
+        bound = f"<= {t['limit']:g}" if t.get("limit") is not None else f">= {t['at_least']:g}"
+        verdict = {None: "–", True: "holds", False: "does not hold"}[t["holds"]]
+        lines.append(f"- {t['target']}: {v} (target {bound}): {verdict}")
+    return lines + [""]
