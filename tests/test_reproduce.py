@@ -108,8 +108,10 @@ def test_the_demos_restriction_plans_only_its_vehicles_cells_and_reuses_a_full_r
         profile.restricted(profile.tables, beyond_methods=("nope",))
 
 
-ONLINE = ("online: {{vehicle: newa, scenarios: {scenarios}, path: oval, speed: 4.0, size: 3.0, laps: 2, samples: 8, "
-          "horizon: 4, seed: 0, change_at: 1.0, period: 2.0}}\n")
+ONLINE = (
+    "online: {{vehicle: newa, scenarios: {scenarios}, path: oval, speed: 4.0, size: 3.0, laps: 2, samples: 8, "
+    "horizon: 4, seed: 0, change_at: 1.0, period: 2.0}}\n"
+)
 
 
 @pytest.mark.parametrize(
