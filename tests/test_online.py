@@ -137,3 +137,53 @@ def test_a_drive_that_learns_is_reproducible_and_swaps_on_schedule():
     np.testing.assert_array_equal(loaded.log[:21, keep], base.log[:21, keep])  # the same until it is loaded at step 20
     assert np.abs(loaded.log[-1, 1:3] - base.log[-1, 1:3]).max() > 1e-3
     assert loaded.summary["scenario"]["payload"]["mass_kg"] == 3.5 and loaded.summary["laps_after_change"]
+
+
+@pytest.mark.slow
+def test_learners_continue_an_adapted_model_or_start_from_the_fleet_prior(small_fleet_dir, tmp_path):
+    """From a model folder: its weights, recorded condition and neighbours (rehearsed); from a knowledge
+    base: the fleet model at the fleet's mean condition (or a known configuration), every vehicle alike."""
+    from conftest import write_synthetic_fleet
+    from kinofleet.adapt.online import learner_from_fleet, learner_from_model
+    from kinofleet.adapt.pretrained_mlp import PretrainConfig, pretrain
+    from kinofleet.data.dataset import FleetDataset
+    from kinofleet.data.vehicle import VehicleSpec
+    from kinofleet.fleet import knowledge_base as kbm
+    from kinofleet.fleet.vehicle_models import TrainConfig, train_fleet_models
+    from kinofleet.methods import NewVehicle
+    from kinofleet.methods import kinofleet as method
+    from kinofleet.models.plain_mlp import load_plain_mlp
+
+    cfg = TrainConfig(steps=20, batch_size=16, eval_every=10)
+    kb = kbm.build_knowledge_base(
+        small_fleet_dir, tmp_path / "kb", profile="quick", max_iters=20, seed=0,
+        extra_stage=lambda ds, tmp: train_fleet_models(ds, tmp / "models", seed=0, config=cfg, workers=1),
+    )  # fmt: skip
+    pre = pretrain(FleetDataset.open(small_fleet_dir), kb, tmp_path / "pre", seed=0,
+                   config=PretrainConfig(width=16, steps=20, batch_size=16))  # fmt: skip
+    write_synthetic_fleet(tmp_path / "new", (VehicleSpec.create("newbie", [2.0, 0.75, 1.2]),), 3, seed=1)
+    new = NewVehicle(FleetDataset.open(tmp_path / "new"), "newbie", 3, kb=kb, pretrained=pre)
+    settings = method.Settings(config=method.MethodConfig(steps=8, batch_size=16), force=True, estimate=False)
+    method.adapt(new, tmp_path / "model", seed=0, settings=settings)
+    model, meta = load_plain_mlp(tmp_path / "model")
+    a = meta["adaptation"]
+    learner = learner_from_model(tmp_path / "model", kb, recipe=TINY)
+    np.testing.assert_allclose(learner.condition, a["condition"], atol=1e-6)
+    assert [g.name for g in learner.rehearsal] == [n["name"] for n in a["neighbors"]]
+    s0, acts = torch.zeros(2, 5) + 1.0, torch.zeros(2, 4, 2) + 0.5
+    model.set_condition(np.asarray(a["condition"], np.float32))
+    assert torch.allclose(learner.initial_predictor().rollout(s0, acts), model.rollout(s0, acts), atol=1e-6)
+    tr = FleetDataset.open(tmp_path / "new").transitions("newbie", extended=True)[0]
+    updated = learner.predictor(learner.update(tr.states, tr.actions, tr.targets))
+    assert not torch.allclose(updated.rollout(s0, acts), model.rollout(s0, acts))
+    prior = learner_from_fleet(kb, pre, recipe=TINY)
+    assert sorted(g.name for g in prior.rehearsal) == sorted(kb.fleet_vehicles)
+    assert np.allclose([g.share for g in prior.rehearsal], 1 / len(kb.fleet_vehicles))
+    assert not prior.condition.any()  # the standardised latent's mean: the average vehicle
+    # a known configuration: the configuration-conditioned fleet model (the synthetic fleet's vehicles have one)
+    from kinofleet.adapt.pretrained_mlp import load_pretrained
+
+    _, latent = load_pretrained(pre, "configuration")
+    known = learner_from_fleet(kb, pre, configuration=[2.0, 0.75, 1.2], recipe=TINY)
+    np.testing.assert_allclose(known.condition, latent.vector(np.array([[2.0, 0.75, 1.2]])), atol=1e-6)
+    assert "fleet-configuration" in known.start

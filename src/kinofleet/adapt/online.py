@@ -146,6 +146,8 @@ def learner_from_fleet(kb, pretrained: str | Path, *, configuration=None, recipe
     a kinofleet pretrain folder (``KB_DIR/kinofleet``), ``configuration`` the vehicle's if known."""
     names = list(kb.fleet_vehicles)
     use_config = configuration is not None and (Path(pretrained) / fleet_model_folder("configuration")).is_dir()
+    if configuration is not None and not use_config:
+        raise KinofleetError(f"{pretrained}: no configuration-conditioned fleet model to condition the prior on")
     kind = "configuration" if use_config else "latent"
     model, latent = load_pretrained(pretrained, kind)
     if use_config:

@@ -85,6 +85,13 @@ def drive_cmd(
         typer.Option(help="Knowledge base whose fleet --online rehearses (the one the model was adapted with)."),
     ] = None,
     online_period: Annotated[float, typer.Option(help="--online: seconds between updates.")] = 4.0,
+    configuration_known: Annotated[
+        bool,
+        typer.Option(
+            "--configuration-known",
+            help="MODEL a knowledge base: condition the fleet prior on --vehicle's configuration (else the fleet mean).",
+        ),
+    ] = False,
     out: Annotated[Path | None, typer.Option("--out", help="Folder for tracking.csv, summary.json, path.png.")] = None,
 ) -> None:
     """Drive a simulated vehicle along a path in closed loop with MPPI over the model (docs/deployment.md).
@@ -116,8 +123,11 @@ def drive_cmd(
         change = make_scenario(scenario, ref, at_s=change_at, mass_kg=payload_kg, factor=grip)
         prior = model.is_dir() and (model / MANIFEST).is_file()  # a knowledge base: the fleet prior alone
         learner = None
+        if configuration_known and not prior:
+            raise KinofleetError("--configuration-known: conditions the fleet prior; give a knowledge base as MODEL")
         if online or prior:
-            learner = _online_learner(model, kb, prior=prior, seed=seed)
+            known = spec.configuration if configuration_known else None
+            learner = _online_learner(model, kb, prior=prior, seed=seed, configuration=known)
         if kb is not None and not online:
             raise KinofleetError("--kb: the knowledge base --online rehearses; add --online")
         if online and not (online_period > 0):
@@ -181,7 +191,7 @@ def drive_cmd(
             console.print(f"wrote {', '.join(str(f) for f in files.values())}")
 
 
-def _online_learner(model: Path, kb_dir: Path | None, *, prior: bool, seed: int):
+def _online_learner(model: Path, kb_dir: Path | None, *, prior: bool, seed: int, configuration=None):
     """The learner of ``drive --online`` (or the fleet prior's model): from a kinofleet model folder and
     the knowledge base it rehearses, or from a knowledge base alone (its pretrained fleet models)."""
     from kinofleet.adapt.online import learner_from_fleet, learner_from_model
@@ -191,7 +201,7 @@ def _online_learner(model: Path, kb_dir: Path | None, *, prior: bool, seed: int)
     if prior:
         kb = KnowledgeBase.open(model)
         announce = lambda m: console.print(m)  # noqa: E731
-        return learner_from_fleet(kb, ensure_pretrained(kb, announce=announce), seed=seed)
+        return learner_from_fleet(kb, ensure_pretrained(kb, announce=announce), seed=seed, configuration=configuration)
     if kb_dir is None:
         raise KinofleetError(
             f"--online: give --kb, the knowledge base {model} was adapted with (its fleet is rehearsed)"
