@@ -258,6 +258,23 @@ def small_fleet_dir(tmp_path_factory) -> Path:
     return shared_dir(tmp_path_factory, "fleet", lambda d: write_synthetic_fleet(d / "fleet", SMALL_FLEET, 3)) / "fleet"
 
 
+def tiny_kb_and_pretrained(fleet_dir: Path, root: Path):
+    """A tiny knowledge base of ``fleet_dir`` (``root/kb``) and kinofleet's pretrained fleet models
+    of it (``root/pre``), about 8 s: ``(KnowledgeBase, pretrain folder)``."""
+    from kinofleet.adapt.pretrained_mlp import PretrainConfig, pretrain
+    from kinofleet.fleet import knowledge_base as kbm
+    from kinofleet.fleet.vehicle_models import TrainConfig, train_fleet_models
+
+    cfg = TrainConfig(steps=20, batch_size=16, eval_every=10)
+    kb = kbm.build_knowledge_base(
+        fleet_dir, root / "kb", profile="quick", max_iters=20, seed=0,
+        extra_stage=lambda ds, tmp: train_fleet_models(ds, tmp / "models", seed=0, config=cfg, workers=1),
+    )  # fmt: skip
+    pre = pretrain(FleetDataset.open(fleet_dir), kb, root / "pre", seed=0,
+                   config=PretrainConfig(width=16, steps=20, batch_size=16))  # fmt: skip
+    return kb, pre
+
+
 @pytest.fixture
 def fleet_copy(small_fleet_dir, tmp_path) -> Path:
     dst = tmp_path / "fleet"

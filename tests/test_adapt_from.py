@@ -15,7 +15,7 @@ import pytest
 import torch
 from typer.testing import CliRunner
 
-from conftest import assert_user_error, snapshot, write_synthetic_fleet
+from conftest import assert_user_error, snapshot, tiny_kb_and_pretrained, write_synthetic_fleet
 from kinofleet.cli import app
 from kinofleet.data import files
 from kinofleet.data.dataset import FleetDataset
@@ -39,17 +39,8 @@ def setup(small_fleet_dir, tmp_path_factory) -> dict[str, Path]:
     """A tiny knowledge base and its pretrained fleet models; a kinofleet model of ``newbie`` adapted on
     3 trajectories (``old``, seed 1), 3 newly imported ones in a dataset of their own (``logs``, seed 3)
     and 2 test trajectories (seed 2). Read-only: copy what a test changes."""
-    from kinofleet.adapt.pretrained_mlp import PretrainConfig, pretrain
-    from kinofleet.fleet.vehicle_models import TrainConfig, train_fleet_models
-
     root = tmp_path_factory.mktemp("from")
-    cfg = TrainConfig(steps=20, batch_size=16, eval_every=10)
-    kb = kbm.build_knowledge_base(
-        small_fleet_dir, root / "kb", profile="quick", max_iters=20, seed=0,
-        extra_stage=lambda ds, tmp: train_fleet_models(ds, tmp / "models", seed=0, config=cfg, workers=1),
-    )  # fmt: skip
-    pre = pretrain(FleetDataset.open(small_fleet_dir), kb, root / "pre", seed=0,
-                   config=PretrainConfig(width=16, steps=20, batch_size=16))  # fmt: skip
+    _, pre = tiny_kb_and_pretrained(small_fleet_dir, root)
     write_synthetic_fleet(root / "new", SPEC, 3, seed=1)
     write_synthetic_fleet(root / "logs", SPEC, 3, seed=3)
     write_synthetic_fleet(root / "test", SPEC, 2, seed=2)

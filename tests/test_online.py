@@ -143,24 +143,15 @@ def test_a_drive_that_learns_is_reproducible_and_swaps_on_schedule():
 def test_learners_continue_an_adapted_model_or_start_from_the_fleet_prior(small_fleet_dir, tmp_path):
     """From a model folder: its weights, recorded condition and neighbours (rehearsed); from a knowledge
     base: the fleet model at the fleet's mean condition (or a known configuration), every vehicle alike."""
-    from conftest import write_synthetic_fleet
+    from conftest import tiny_kb_and_pretrained, write_synthetic_fleet
     from kinofleet.adapt.online import learner_from_fleet, learner_from_model
-    from kinofleet.adapt.pretrained_mlp import PretrainConfig, pretrain
     from kinofleet.data.dataset import FleetDataset
     from kinofleet.data.vehicle import VehicleSpec
-    from kinofleet.fleet import knowledge_base as kbm
-    from kinofleet.fleet.vehicle_models import TrainConfig, train_fleet_models
     from kinofleet.methods import NewVehicle
     from kinofleet.methods import kinofleet as method
     from kinofleet.models.plain_mlp import load_plain_mlp
 
-    cfg = TrainConfig(steps=20, batch_size=16, eval_every=10)
-    kb = kbm.build_knowledge_base(
-        small_fleet_dir, tmp_path / "kb", profile="quick", max_iters=20, seed=0,
-        extra_stage=lambda ds, tmp: train_fleet_models(ds, tmp / "models", seed=0, config=cfg, workers=1),
-    )  # fmt: skip
-    pre = pretrain(FleetDataset.open(small_fleet_dir), kb, tmp_path / "pre", seed=0,
-                   config=PretrainConfig(width=16, steps=20, batch_size=16))  # fmt: skip
+    kb, pre = tiny_kb_and_pretrained(small_fleet_dir, tmp_path)
     write_synthetic_fleet(tmp_path / "new", (VehicleSpec.create("newbie", [2.0, 0.75, 1.2]),), 3, seed=1)
     new = NewVehicle(FleetDataset.open(tmp_path / "new"), "newbie", 3, kb=kb, pretrained=pre)
     settings = method.Settings(config=method.MethodConfig(steps=8, batch_size=16), force=True, estimate=False)
