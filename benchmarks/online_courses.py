@@ -26,7 +26,7 @@ from kinofleet.control.mppi import MPPIConfig
 from kinofleet.control.paths import make_path
 from kinofleet.control.scenarios import PAYLOAD_OFFSET
 from kinofleet.data.dataset import FleetDataset
-from kinofleet.experiments.online import _changed_data, _predictor, _sprung_mass
+from kinofleet.experiments.online import changed_vehicle_data, model_predictor, sprung_mass
 from kinofleet.fleet.knowledge_base import KnowledgeBase
 from kinofleet.sim.scenarios import GripPatch, Payload, Scenario
 
@@ -40,7 +40,7 @@ def reference(q: Path, kb, spec, kind: str, grip: float, work: Path) -> Path:
     from kinofleet.methods.base import NewVehicle as MethodInput
     from kinofleet.methods.kinofleet import ADAPTATION, Settings
 
-    rows = _changed_data(spec, kind, grip, 20.0)
+    rows = changed_vehicle_data(spec, kind, grip, 20.0)
     name = f"{spec.name}_{kind.replace('-', '_')}"
     add_vehicles(work / f"data-{kind}", [NewVehicle(VehicleSpec.create(name, None), np.concatenate(rows),
                                                      tuple(len(r) for r in rows), simulation_source(1000, 20.0))])  # fmt: skip
@@ -67,10 +67,10 @@ def main() -> None:
     q = a.reproduce
     kb = KnowledgeBase.open(q / "stages/kb")
     spec = FleetDataset.open(q / "stages/new").vehicle(a.vehicle).spec
-    static = _predictor(q / "models" / f"kinofleet-3_at_{a.vehicle}_s0")
+    static = model_predictor(q / "models" / f"kinofleet-3_at_{a.vehicle}_s0")
     kinds = a.kinds.split(",")
     with tempfile.TemporaryDirectory() as tmp:
-        refs = {k: _predictor(reference(q, kb, spec, k, a.grip, Path(tmp))) for k in kinds}
+        refs = {k: model_predictor(reference(q, kb, spec, k, a.grip, Path(tmp))) for k in kinds}
         print("| course | change | static, laps (m) | reference, laps (m) | static / reference, last lap |")
         print("| --- | --- | --- | --- | --- |")
         for course in a.courses.split(","):
@@ -80,7 +80,7 @@ def main() -> None:
                 speed=float(speed), laps=a.laps, mppi=MPPIConfig(samples=a.samples, horizon=16, seed=a.seed)
             )
             for k in kinds:
-                scen = (Scenario(k, payload=Payload(0.0, _sprung_mass(spec), PAYLOAD_OFFSET)) if k == "payload"
+                scen = (Scenario(k, payload=Payload(0.0, sprung_mass(spec), PAYLOAD_OFFSET)) if k == "payload"
                         else Scenario(k, patches=(GripPatch(((0.0, 0.0),), 1000.0, a.grip),)))  # fmt: skip
                 laps = {}
                 for who, pred in (("static", static), ("reference", refs[k])):

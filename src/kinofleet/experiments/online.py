@@ -54,17 +54,18 @@ DATA_SEED = 1000  # the changed vehicles' trajectories: seeds apart from every d
 ROWS = ("static", "online", "reference")
 
 
-def _changed_data(spec: VehicleSpec, scenario: str, grip: float, duration: float) -> list[np.ndarray]:
+def changed_vehicle_data(spec: VehicleSpec, scenario: str, grip: float, duration: float) -> list[np.ndarray]:
     """3 trajectories of the vehicle after the change (the payload carried; the grip everywhere)."""
     if scenario == "payload":
-        sim = VehicleSimulator(spec, payload=(_sprung_mass(spec), PAYLOAD_OFFSET))
+        sim = VehicleSimulator(spec, payload=(sprung_mass(spec), PAYLOAD_OFFSET))
     else:
         a_m, mu_f, a_s = spec.configuration
         sim = VehicleSimulator(VehicleSpec.create(spec.name, [a_m, mu_f * grip, a_s], spec.embodiment))
     return [simulate_trajectory(sim, i, seed=DATA_SEED, duration=duration).rows for i in range(REFERENCE_TRAJECTORIES)]
 
 
-def _sprung_mass(spec: VehicleSpec) -> float:
+def sprung_mass(spec: VehicleSpec) -> float:
+    """The vehicle's chassis mass (kg): the payload scenario's mass, so that it doubles."""
     return DEFAULT_GEOMETRY.chassis_mass * (spec.configuration[0] if spec.configuration else 1.0)
 
 
@@ -77,7 +78,7 @@ def _reference(root: Path, kb: KnowledgeBase, spec: VehicleSpec, scenario: str, 
     folder = root / "stages" / "online" / f"reference-{scenario}"
     if (folder / "config.json").is_file():
         return folder
-    rows = _changed_data(spec, scenario, settings.grip, duration)
+    rows = changed_vehicle_data(spec, scenario, settings.grip, duration)
     name = f"{spec.name}_{scenario.replace('-', '_')}"
     data = root / "stages" / "online" / f"data-{scenario}"
     if not (data / "fleet.json").is_file():  # configuration unknown: what changed is not measured
@@ -89,7 +90,8 @@ def _reference(root: Path, kb: KnowledgeBase, spec: VehicleSpec, scenario: str, 
     return folder
 
 
-def _predictor(model_dir: Path):
+def model_predictor(model_dir: Path):
+    """The predictor of any model folder."""
     model, meta, history = load_folder(model_dir)
     return predictor_for(model, history, meta)
 
@@ -111,16 +113,19 @@ def run_online(settings: OnlineSettings, root: Path, cells: dict, recipe: dict, 
     for scenario in settings.scenarios:
         change = None
         if scenario != "prior":
-            change = make_scenario(scenario, path, at_s=settings.change_at, mass_kg=_sprung_mass(spec),
+            change = make_scenario(scenario, path, at_s=settings.change_at, mass_kg=sprung_mass(spec),
                                    factor=settings.grip)  # fmt: skip
         for row in ROWS:
             if row == "reference":
                 ref = own if scenario == "prior" else _reference(root, kb, spec, scenario, settings, recipe, duration)
-                result, model = drive(_predictor(ref), spec, path, config, scenario=change), str(ref)
+                result, model = drive(model_predictor(ref), spec, path, config, scenario=change), str(ref)
             else:
-                learner = (learner_from_fleet(kb, pretrained, seed=settings.seed) if scenario == "prior"
-                           else learner_from_model(own, kb, seed=settings.seed))  # fmt: skip
-                start = learner.initial_predictor() if scenario == "prior" else _predictor(own)
+                learner = None  # only what the row needs: a learner loads its rehearsal data
+                if scenario == "prior":
+                    learner = learner_from_fleet(kb, pretrained, seed=settings.seed)
+                elif row == "online":
+                    learner = learner_from_model(own, kb, seed=settings.seed)
+                start = learner.initial_predictor() if scenario == "prior" else model_predictor(own)
                 model = "fleet prior" if scenario == "prior" else str(own)
                 if row == "static":
                     result = drive(start, spec, path, config, scenario=change)
