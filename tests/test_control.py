@@ -210,6 +210,7 @@ def test_drive_cli_rejects_bad_input_in_one_line(tmp_path):
         (["--vehicle", "v=1,0.75,1", "--kb", str(tmp_path)], "--kb: the knowledge base --online rehearses"),
         (["--vehicle", "v=1,0.75,1", "--online"], "--online: give --kb"),
         (["--vehicle", "v=1,0.75,1", "--configuration-known"], "--configuration-known: conditions the fleet prior"),
+        (["--vehicle", "v=1,0.75,1", "--pretrained", str(tmp_path)], "--pretrained: the fleet prior's models"),
         (["--vehicle", "v=1,0.75,1", "--scenario", "payload", "--payload-kg", "0"], "payload mass 0.0 kg"),
     ):
         res = runner.invoke(app, ["drive", str(tmp_path / "m"), *args])

@@ -85,6 +85,10 @@ def drive_cmd(
         typer.Option(help="Knowledge base whose fleet --online rehearses (the one the model was adapted with)."),
     ] = None,
     online_period: Annotated[float, typer.Option(help="--online: seconds between updates.")] = 4.0,
+    pretrained: Annotated[
+        Path | None,
+        typer.Option(help="MODEL a knowledge base: kinofleet's pretrained fleet models (default: KB_DIR/kinofleet)."),
+    ] = None,
     configuration_known: Annotated[
         bool,
         typer.Option(
@@ -123,11 +127,13 @@ def drive_cmd(
         change = make_scenario(scenario, ref, at_s=change_at, mass_kg=payload_kg, factor=grip)
         prior = model.is_dir() and (model / MANIFEST).is_file()  # a knowledge base: the fleet prior alone
         learner = None
+        if pretrained is not None and not prior:
+            raise KinofleetError("--pretrained: the fleet prior's models; give a knowledge base as MODEL")
         if configuration_known and not prior:
             raise KinofleetError("--configuration-known: conditions the fleet prior; give a knowledge base as MODEL")
         if online or prior:
             known = spec.configuration if configuration_known else None
-            learner = _online_learner(model, kb, prior=prior, seed=seed, configuration=known)
+            learner = _online_learner(model, kb, prior=prior, seed=seed, configuration=known, pretrained=pretrained)
         if kb is not None and not online:
             raise KinofleetError("--kb: the knowledge base --online rehearses; add --online")
         if online and not (online_period > 0):
@@ -191,7 +197,8 @@ def drive_cmd(
             console.print(f"wrote {', '.join(str(f) for f in files.values())}")
 
 
-def _online_learner(model: Path, kb_dir: Path | None, *, prior: bool, seed: int, configuration=None):
+def _online_learner(model: Path, kb_dir: Path | None, *, prior: bool, seed: int, configuration=None,
+                    pretrained: Path | None = None):  # fmt: skip
     """The learner of ``drive --online`` (or the fleet prior's model): from a kinofleet model folder and
     the knowledge base it rehearses, or from a knowledge base alone (its pretrained fleet models)."""
     from kinofleet.adapt.online import learner_from_fleet, learner_from_model
@@ -201,7 +208,8 @@ def _online_learner(model: Path, kb_dir: Path | None, *, prior: bool, seed: int,
     if prior:
         kb = KnowledgeBase.open(model)
         announce = lambda m: console.print(m)  # noqa: E731
-        return learner_from_fleet(kb, ensure_pretrained(kb, announce=announce), seed=seed, configuration=configuration)
+        pre = pretrained if pretrained is not None else ensure_pretrained(kb, announce=announce)
+        return learner_from_fleet(kb, pre, seed=seed, configuration=configuration)
     if kb_dir is None:
         raise KinofleetError(
             f"--online: give --kb, the knowledge base {model} was adapted with (its fleet is rehearsed)"
