@@ -34,6 +34,7 @@ from kinofleet.adapt.pretrained_mlp import (
     load_pretrained,
     train_groups,
 )
+from kinofleet.adapt.update import condition_rows
 from kinofleet.data.dataset import FleetDataset
 from kinofleet.data.transitions import Transitions
 from kinofleet.errors import KinofleetError
@@ -131,8 +132,7 @@ def learner_from_model(model_dir: str | Path, kb, *, recipe: OnlineRecipe = Onli
             raise KinofleetError(
                 f"{model_dir}: its pretrained fleet models {pre!r} are gone; they condition the rehearsal"
             )
-        _, latent = load_pretrained(pre, kind)
-        rows = configuration_rows(kb, [n for n, _ in nbrs]) if kind == "configuration" else kb_embeddings(kb)
+        latent, rows = condition_rows(kb, Path(pre), kind, model.config.cond_dim, [n for n, _ in nbrs])
         conditions = {n: latent.vector(rows[n]) for n, _ in nbrs}
     else:
         conditions = {n: np.zeros(model.config.cond_dim, np.float32) for n, _ in nbrs}

@@ -121,7 +121,7 @@ def check_new_data(new: dict, sources: Sequence[dict], from_dir: str | Path) -> 
             )
 
 
-def _condition_rows(kb, pretrained: Path, kind: str, cond_dim: int, names: Sequence[str]) -> tuple:
+def condition_rows(kb, pretrained: Path, kind: str, cond_dim: int, names: Sequence[str]) -> tuple:
     """``(latent standardisation, condition rows of the fleet vehicles)`` of the fleet model conditioned on
     ``kind`` (the configuration of each of ``names``, or every vehicle's trajectory embeddings)."""
     folder = Path(pretrained) / fleet_model_folder(kind)
@@ -202,7 +202,7 @@ def update_model(
     conditioned = start.config.cond_dim > 0 and config.start != "fleet-null"
     names = [n.name for n in chosen]
     latent, rows = (
-        _condition_rows(kb, pretrained, config.condition, start.config.cond_dim, names) if conditioned else (None, {})
+        condition_rows(kb, pretrained, config.condition, start.config.cond_dim, names) if conditioned else (None, {})
     )
     fleet = FleetDataset.open(kb.fleet_path)
     neighbours = [Neighbour(n.name, n.weight, fleet.transitions(n.name, extended=True), rows.get(n.name), n.distance)
