@@ -40,16 +40,23 @@ from kinofleet.data.dataset import FleetDataset
 from kinofleet.data.transitions import make_windows
 from kinofleet.fleet.estimate import leave_one_out
 from kinofleet.fleet.knowledge_base import KnowledgeBase
+from kinofleet.methods.kinofleet import fleet_free_candidates
 from kinofleet.models import spread
-from kinofleet.models.scoring import evaluate_model
+from kinofleet.models.scoring import evaluate_model, rollout_predictions
 
 NEW = 3
 HORIZON, STRIDE, MIN_START = 16, 4, 100
 SCALES = (0.5, 0.6, 0.7, 0.8, 0.9, 1.0, 1.2)  # factors on the predictive std: the calibration's sensitivity
 
 
-def held_out_vehicle(kb, fleet, held: str, work: Path, *, seed: int, recipe: MethodConfig) -> dict:
-    """Adapt to training vehicle ``held`` as if new; the spread's calibration under every rule."""
+def held_out_vehicle(
+    kb, fleet, held: str, work: Path, *, seed: int, recipe: MethodConfig, dump: Path | None = None,
+    candidates: bool = False,
+) -> dict:  # fmt: skip
+    """Adapt to training vehicle ``held`` as if new; the spread's calibration under every rule.
+    ``dump``: also write ``dump/NAME.npz``, the poses every rule is computed from (``benchmarks.spread_rules``);
+    ``candidates``: also fit the fleet-free candidates of an out-of-distribution vehicle (the bicycle and
+    the plain MLP from scratch, with their fold models) and dump them as ``NAME-bicycle.npz``, ``NAME-scratch.npz``."""
     folder = work / "pretrain" / f"lovo-{held}"
     emb = kb_embeddings(kb)
     if not (folder / fleet_model_folder("latent") / "config.json").is_file():
@@ -80,14 +87,39 @@ def held_out_vehicle(kb, fleet, held: str, work: Path, *, seed: int, recipe: Met
     est = leave_one_out(fold, new_ext, kb.metric_scales)
     w = make_windows(test, HORIZON, STRIDE, MIN_START)
     score = evaluate_model(model, test, kb.metric_scales, horizon=HORIZON, stride=STRIDE, min_start=MIN_START)
+    if dump is not None:
+        dump_poses(dump / f"{held}.npz", model, members, est.to_json(), new_ext, w)
+        if candidates:
+            for name, (m, _, e, folds) in fleet_free_candidates(new_ext, kb.metric_scales, seed=seed,
+                                                                config=recipe).items():  # fmt: skip
+                dump_poses(dump / f"{held}-{name}.npz", m, folds, e.to_json(), new_ext, w)
     rules, scaled = {}, {}
     for rule in spread.RULES:
-        tables = spread.from_folds(members, new_ext, est.to_json(), rule=rule, scale=1.0)  # the factors below
+        tables = spread.from_folds(members, new_ext, est.to_json(), model=model, rule=rule, scale=1.0)  # factors below
         mean, std = spread.predict(model, members, tables, w.state0, w.actions)
         rules[rule] = spread.calibration(mean, std, w.targets)
         scaled[rule] = {f"{k:g}": spread.calibration(mean, k * std, w.targets) for k in SCALES}
     return {"held_out": held, "neighbours": chosen, "ood": ood, "seed": seed, "test_mse": score.rollout_mse,
             "estimated_mse": est.rollout_mse, "rules": rules, "scaled": scaled, "wall_s": time.perf_counter() - t0}  # fmt: skip
+
+
+def dump_poses(path: Path, model, members: list, estimate: dict, fitted: list, test) -> None:
+    """The raw poses (x, y, yaw after 1..H steps) of the model, its fold members and the truth on the
+    test windows, the fitted windows (every trajectory from its start; ``inner``: from ``MIN_START``) and
+    each fold's held-out windows."""
+    arrays = {}
+    named = (("test", test), ("fitted", make_windows(fitted, HORIZON, STRIDE, 0)),
+             ("inner", make_windows(fitted, HORIZON, STRIDE, MIN_START)))  # fmt: skip
+    for name, w in named:
+        arrays[f"{name}_model"] = spread.poses(rollout_predictions(model, w.state0, w.actions))  # (W, H, 3)
+        arrays[f"{name}_members"] = spread.member_poses(members, w.state0, w.actions)  # (K, W, H, 3)
+        arrays[f"{name}_true"] = spread.poses(w.targets)
+    for k, (m, f) in enumerate(zip(members, estimate["folds"])):
+        w = make_windows([fitted[f["held_out"]]], HORIZON, STRIDE, f["min_start"])
+        arrays[f"fold{k}_member"] = spread.poses(rollout_predictions(m, w.state0, w.actions))
+        arrays[f"fold{k}_true"] = spread.poses(w.targets)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    np.savez_compressed(path, **arrays)
 
 
 def report(rows: list[dict], command: str) -> str:
@@ -97,7 +129,8 @@ def report(rows: list[dict], command: str) -> str:
         f"Command: `{command}`. Each training vehicle adapted from its first 3 trajectories (quick recipe, "
         "fleet model pretrained without it, latent-conditioned), scored on its other trajectories (windows "
         "every 4 steps from transition 100): coverage of the nominal 90 % region of the position after 16 "
-        "steps, and the mean NLL of that position (nats).",
+        "steps, and the mean NLL of that position (nats); base std blended with the model's own error at "
+        f"`spread.BLEND` = {spread.BLEND} (other blends and scales: `python -m benchmarks.spread_rules DUMP`).",
         "",
         "| held out | measured / estimated MSE | " + " | ".join(f"{r} coverage | {r} NLL" for r in spread.RULES) + " |",
         "| --- | --- | " + " | ".join("--- | ---" for _ in spread.RULES) + " |",
@@ -133,6 +166,8 @@ def main() -> None:
     ap.add_argument("--out", required=True, help="folder for results.json and results.md")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--held-out", nargs="*", help="training vehicles to hold out (default: all)")
+    ap.add_argument("--dump", help="folder for each held-out vehicle's raw poses (benchmarks.spread_rules reads it)")
+    ap.add_argument("--candidates", action="store_true", help="also dump the fleet-free candidates (with --dump)")
     a = ap.parse_args()
     run = Path(a.run)
     kb = KnowledgeBase.open(run / "stages" / "kb")
@@ -142,7 +177,8 @@ def main() -> None:
     rows = []
     command = f"python -m benchmarks.lovo_spread --run RUN --work WORK --out OUT --seed {a.seed}"
     for held in a.held_out or fleet.names:
-        rows.append(held_out_vehicle(kb, fleet, held, Path(a.work), seed=a.seed, recipe=MethodConfig(steps=1200)))
+        rows.append(held_out_vehicle(kb, fleet, held, Path(a.work), seed=a.seed, recipe=MethodConfig(steps=1200),
+                                     dump=Path(a.dump) if a.dump else None, candidates=a.candidates))  # fmt: skip
         (out / "results.json").write_text(json.dumps(rows, indent=2) + "\n")
         (out / "results.md").write_text(report(rows, command))
     print(report(rows, command))

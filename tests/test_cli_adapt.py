@@ -266,6 +266,9 @@ def test_adapt_out_of_distribution_writes_the_best_candidate_with_a_warning(tiny
     assert f"estimated rollout MSE {cands[best]['rollout_mse']:.3f}" in warning[0]
     assert meta["format"] == ("kinofleet-bicycle-model" if best == "bicycle" else "kinofleet-plain-mlp-model")
     assert meta["out_of_distribution"]["out_of_distribution"] is True and meta["data"]["trajectories"] == [0, 1, 2]
+    # the spread's rule is the one chosen for that kind of model by leave-one-vehicle-out
+    assert (meta["spread"]["blend"], meta["spread"]["scale"]) == kinofleet_method.SPREAD_RULES[best]
+    assert len(meta["spread"]["inner_std"]) == 16
     load_folder(out)  # the written folder loads by its format and scores
     r = _run("evaluate", out, new_dirs["test"], "--json")
     assert r.exit_code == 0 and json.loads(r.stdout)["estimate"] == cands[best], r.output
@@ -283,6 +286,7 @@ def test_adapt_out_of_distribution_writes_the_best_candidate_with_a_warning(tiny
     assert r.exit_code == 0 and "wrote the bicycle model fitted without the fleet" in r.stderr, r.output
     meta = json.loads((tmp_path / "b" / "config.json").read_text())
     assert meta["format"] == "kinofleet-bicycle-model" and meta["choice"]["chosen"] == "bicycle"
+    assert (meta["spread"]["blend"], meta["spread"]["scale"]) == kinofleet_method.SPREAD_RULES["bicycle"]
     assert meta["method"] == "kinofleet" and meta["spread"]["members"] == 3
     assert json.loads((tmp_path / "b" / "members" / "2" / "config.json").read_text())["format"] == meta["format"]
     sm = spread.load_spread(tmp_path / "b")
@@ -350,8 +354,12 @@ def test_adapt_default_is_kinofleets_method(tiny_kb, new_dirs, tmp_path, monkeyp
     w = make_windows(FleetDataset.open(new_dirs["test"]).transitions("newbie", extended=True), 16, 8)
     mean, std = sm.rollout_spread(torch.as_tensor(w.state0), torch.as_tensor(w.actions))
     assert mean.shape == (len(w.state0), 16, 6) and std.shape == (len(w.state0), 16, 3)
-    floor = meta["spread"]["scale"] * np.asarray(meta["spread"]["residual_std"])  # widened, never narrowed
-    assert meta["spread"]["scale"] == spread.SCALE and (std.numpy() >= floor - 1e-12).all()
+    sp_meta = meta["spread"]
+    base = np.sqrt(spread.BLEND * np.asarray(sp_meta["inner_std"]) ** 2
+                   + (1 - spread.BLEND) * np.asarray(sp_meta["residual_std"]) ** 2)  # fmt: skip
+    floor = sp_meta["scale"] * base  # the blended base, widened, never narrowed
+    assert (sp_meta["scale"], sp_meta["blend"]) == (spread.SCALE, spread.BLEND)
+    assert (std.numpy() >= floor - 1e-6).all()
     r = _run("evaluate", out, new_dirs["test"])
     assert r.exit_code == 0 and "estimated when made" in r.stdout, r.output
     ratio = score["rollout_mse"] / est["rollout_mse"]

@@ -84,6 +84,18 @@ def test_tables_from_fold_models_match_a_hand_computation():
     np.testing.assert_allclose(tables.reference_spread[:, 0], k * np.std([0.1, -0.1, 0.3]))
     with pytest.raises(KinofleetError, match="at least 2 fold models"):
         spread.fit_tables(folds[:1], members[:1], _windows(6, h, target))
+    # the model itself 0.05 m a step off on its own windows: inner_std 0.05k, base blends the squares
+    blended = spread.fit_tables(folds, members, _windows(6, h, target), inner=(Fixed(target, 0.05), _windows(6, h, target)),
+                                blend=0.8)  # fmt: skip
+    np.testing.assert_allclose(blended.inner_std[:, 0], 0.05 * k)
+    np.testing.assert_allclose(blended.base()[:, 0], k * np.sqrt(0.8 * 0.05**2 + 0.2 * 0.11 / 3))
+    np.testing.assert_allclose(blended.std(np.zeros((h, 3)))[:, 0], blended.scale * blended.base()[:, 0])
+    assert tables.inner_std is None and tables.blend == 0.0  # without the model: the folds' residual alone
+    np.testing.assert_array_equal(tables.base(), tables.residual_std)
+    back = spread.SpreadTables.from_json(blended.to_json())
+    np.testing.assert_array_equal(back.base(), blended.base())
+    with pytest.raises(KinofleetError, match="blend 1.5"):
+        spread.SpreadTables(tables.residual_std, tables.reference_spread, members=3, blend=1.5)
 
 
 def test_folder_without_a_spread_has_none(tmp_path):
@@ -95,7 +107,8 @@ def test_the_controllers_torch_spread_equals_the_numpy_one():
     rng = np.random.default_rng(2)
     h = 5
     members = [Fixed(rng.normal(0, 0.1, 6) + [0.25, 0, 0, 0, 0, 0.05]) for _ in range(3)]
-    tables = spread.SpreadTables(rng.uniform(0.05, 0.2, (h, 3)), rng.uniform(0.001, 0.02, (h, 3)), members=3)
+    tables = spread.SpreadTables(rng.uniform(0.05, 0.2, (h, 3)), rng.uniform(0.001, 0.02, (h, 3)), members=3,
+                                 scale=0.8, inner_std=rng.uniform(0.01, 0.1, (h, 3)), blend=0.8)  # fmt: skip
     sm = spread.SpreadModel(members[0], members, tables)
     s0, acts = np.zeros((4, 5)), np.zeros((4, h, 2))
     _, std = spread.predict(members[0], members, tables, s0, acts)

@@ -44,6 +44,20 @@ name = "kinofleet"
 formats = (FORMAT, BICYCLE_FORMAT)  # a bicycle folder when it wins out of distribution
 PRETRAINED = "kinofleet"  # the pretraining folder inside a knowledge base (made on first use)
 QUICK_STEPS = 1200  # the quick profile's adaptation steps (its fleet has 10 trajectories a vehicle)
+# the predictive spread's (blend, scale) for each kind of written model, each chosen by leave-one-vehicle-out
+# on the training fleet (python -m benchmarks.spread_rules; docs/decisions.md, "Predictive spread")
+SPREAD_RULES = {"fleet": (spread.BLEND, spread.SCALE), "scratch": (1.0, 2.0), "bicycle": (0.8, 1.0)}
+
+
+def _record_spread(record: dict, members: list, new: NewVehicle, model) -> None:
+    """The predictive spread of ``model`` from its estimate's fold models (``members``), into ``record``,
+    with the rule of the kind of model it is (:data:`SPREAD_RULES`)."""
+    if "estimate" in record and len(members) >= 2:
+        blend, scale = SPREAD_RULES[(record.get("choice") or {}).get("chosen", "fleet")]
+        tables = spread.from_folds(
+            members, new.transitions(extended=True), record["estimate"], model=model, blend=blend, scale=scale
+        )
+        record["spread"] = tables.to_json()
 
 
 def _pretrain_kb(kb_dir: Path, out_dir: Path, *, profile: str, seed: int, progress=None) -> dict:
@@ -146,8 +160,7 @@ def adapt(
     verdict["forced"] = bool(verdict["out_of_distribution"] and s.force)  # kept the fleet model regardless
     if verdict["out_of_distribution"]:
         model, record, members = _out_of_distribution(new, model, record, members, seed=seed, settings=s, warn=warn)
-    if "estimate" in record and len(members) >= 2:  # its fold models give the model's predictive spread
-        record["spread"] = spread.from_folds(members, new.transitions(extended=True), record["estimate"]).to_json()
+    _record_spread(record, members, new, model)
 
     def write(folder: Path) -> None:  # the model with its members, complete or not at all
         model.save(folder, record=record)
@@ -337,8 +350,7 @@ def update(
         estimate=s.estimate, fold_models=members, warn=warn, origin=origin,
     )  # fmt: skip
     record["method"] = name
-    if "estimate" in record and len(members) >= 2:
-        record["spread"] = spread.from_folds(members, new.transitions(extended=True), record["estimate"]).to_json()
+    _record_spread(record, members, new, model)
 
     def write(folder: Path) -> None:  # the model with its members, complete or not at all
         model.save(folder, record=record)

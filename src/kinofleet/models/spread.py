@@ -1,25 +1,18 @@
 """Predictive spread of a model fitted on a few trajectories: a calibrated jackknife (issue 22, part 2).
 
-The error estimate leaves each of the new vehicle's K trajectories out once
-(:mod:`kinofleet.fleet.estimate`): its K fold models, each fitted on all but one trajectory, are
-kept in the model folder (``members/0`` .. ``members/K-1``, each a model folder of its own) with
-two tables in ``config.json`` ``spread``, both over the pose along the horizon — position ``x``,
-``y`` (m, in the yaw frame of the window's start) and heading ``yaw`` (rad) after 1 .. H steps:
-
-- ``residual_std`` (H, 3): the RMS error of each fold on the trajectory it did not see, pooled —
-  the predictive standard deviation where the model's data reaches;
-- ``reference_spread`` (H, 3): the folds' mean disagreement (standard deviation over members) on
-  the windows the model was fitted on.
-
-From a state and actions, with ``s`` (H, 3) the folds' disagreement there, the predictive standard
-deviation is ``scale * residual_std * max(1, s / reference_spread)`` per step and pose component
-(rule ``widened``): where the folds disagree more than on the driving they were fitted on, the
-model is extrapolating and the spread widens in proportion; rule ``constant`` keeps
-``scale * residual_std``. ``scale`` (:data:`SCALE`) corrects the folds' residuals, which come from
-models fitted on one trajectory fewer than the model itself. The
-mean is the model's own prediction, so its accuracy is unchanged. The nominal 90 % region of the
-position after H steps is the ellipse ``(dx / sx)^2 + (dy / sy)^2 <= -2 ln 0.1`` (a 2-D Gaussian).
-Which rule, and how well it covers: docs/decisions.md, "Predictive spread (issue 22)".
+The error estimate's K fold models (each fitted on all but one trajectory) are kept in the model
+folder (``members/0`` .. ``members/K-1``) with three (H, 3) tables in ``config.json`` ``spread``,
+over the pose ``x``, ``y`` (m, yaw frame of the window's start), ``yaw`` (rad) after 1 .. H steps:
+``residual_std`` (the folds' RMS error on the trajectory each did not see), ``inner_std`` (the
+model's own RMS error on its fitted windows) and ``reference_spread`` (the folds' mean disagreement
+on the fitted windows). With ``s`` the folds' disagreement on a rollout, the predictive std is
+``scale * base * max(1, s / reference_spread)`` (rule ``widened``; ``constant``: ``scale * base``),
+``base = sqrt(blend * inner_std**2 + (1 - blend) * residual_std**2)``: the folds over-state the
+model's error (one trajectory fewer), its in-sample error under-states it, and the spread widens
+where the folds disagree more than on their own driving. The mean is the model's own prediction.
+The nominal 90 % region of the position after H steps is the ellipse ``(dx/sx)^2 + (dy/sy)^2 <=
+-2 ln 0.1``. ``blend`` and ``scale`` are chosen by leave-one-vehicle-out: docs/decisions.md,
+"Predictive spread (issue 22, part 2)".
 
     >>> sm = load_spread("mycar-model")                      # doctest: +SKIP
     >>> mean, std = sm.rollout_spread(state0, actions)       # (B, H, 6) targets, (B, H, 3) pose std
@@ -49,7 +42,9 @@ RULES = ("widened", "constant")
 POSE_NAMES = ("x", "y", "yaw")
 CHI2_2D_90 = -2.0 * math.log(0.1)  # 90 % quantile of a chi-square with 2 degrees of freedom
 TINY = 1e-9
-SCALE = 0.8  # factor on the predictive std: the lowest mean NLL by leave-one-vehicle-out (docs/decisions.md)
+# chosen by leave-one-vehicle-out on the training fleet (docs/decisions.md, "Predictive spread"):
+BLEND = 0.9  # weight of the model's in-sample error in the base std (0: the folds' alone)
+SCALE = 1.1  # factor on the predictive std
 
 
 def poses(targets: np.ndarray) -> np.ndarray:
@@ -86,17 +81,28 @@ def member_poses(members: Sequence, state0: np.ndarray, actions: np.ndarray) -> 
 
 @dataclass(frozen=True)
 class SpreadTables:
-    """The two (H, 3) tables of the module doc and the rule that combines them."""
+    """The (H, 3) tables of the module doc and the rule that combines them (no ``inner_std``: the
+    folds' residual alone, as in models written before the blend)."""
 
     residual_std: np.ndarray
     reference_spread: np.ndarray
     members: int
     rule: str = "widened"
     scale: float = 1.0  # factor on the predictive std (SCALE: chosen by leave-one-vehicle-out)
+    inner_std: np.ndarray | None = None
+    blend: float = 0.0  # weight of inner_std in the base std (BLEND: chosen by leave-one-vehicle-out)
 
     def __post_init__(self) -> None:
         if self.rule not in RULES:
             raise KinofleetError(f"spread rule {self.rule!r}: expected one of {', '.join(RULES)}")
+        if not 0.0 <= self.blend <= 1.0:
+            raise KinofleetError(f"spread blend {self.blend}: expected a weight in [0, 1]")
+
+    def base(self) -> np.ndarray:
+        """(H, 3) base std: ``sqrt(blend * inner_std**2 + (1 - blend) * residual_std**2)``."""
+        if self.inner_std is None:
+            return self.residual_std
+        return np.sqrt(self.blend * self.inner_std**2 + (1.0 - self.blend) * self.residual_std**2)
 
     @property
     def horizon(self) -> int:
@@ -107,15 +113,18 @@ class SpreadTables:
         t = disagreement.shape[-2]
         if t > self.horizon:
             raise KinofleetError(f"the spread covers {self.horizon} steps, asked for {t}")
-        res, ref = self.scale * self.residual_std[:t], self.reference_spread[:t]
+        res, ref = self.scale * self.base()[:t], self.reference_spread[:t]
         if self.rule == "constant":
             return np.broadcast_to(res, disagreement.shape).copy()
         return res * np.maximum(1.0, disagreement / np.maximum(ref, TINY))
 
     def to_json(self) -> dict:
-        return {"method": "calibrated jackknife (leave-one-trajectory-out folds)", "rule": self.rule,
-                "scale": self.scale, "members": self.members, "pose": list(POSE_NAMES),
-                "residual_std": self.residual_std.tolist(), "reference_spread": self.reference_spread.tolist()}  # fmt: skip
+        d = {"method": "calibrated jackknife (leave-one-trajectory-out folds)", "rule": self.rule,
+             "scale": self.scale, "members": self.members, "pose": list(POSE_NAMES),
+             "residual_std": self.residual_std.tolist(), "reference_spread": self.reference_spread.tolist()}  # fmt: skip
+        if self.inner_std is not None:
+            d.update(inner_std=self.inner_std.tolist(), blend=self.blend)
+        return d
 
     @classmethod
     def from_json(cls, d: dict, where: str = "spread") -> SpreadTables:
@@ -125,27 +134,38 @@ class SpreadTables:
                 np.asarray(d["reference_spread"], dtype=np.float64),
             )
             members, rule, scale = int(d["members"]), str(d.get("rule", "widened")), float(d.get("scale", 1.0))
+            inner = None if d.get("inner_std") is None else np.asarray(d["inner_std"], dtype=np.float64)
+            blend = float(d.get("blend", 0.0))
         except (KeyError, TypeError, ValueError) as e:
             raise KinofleetError(f"{where}: field 'spread' is malformed ({e})") from None
         if res.ndim != 2 or res.shape[1] != 3 or res.shape != ref.shape:
             raise KinofleetError(f"{where}: field 'spread' needs two (H, 3) tables, got {res.shape} and {ref.shape}")
-        return cls(res, ref, members, rule, scale)
+        if inner is not None and inner.shape != res.shape:
+            raise KinofleetError(f"{where}: field 'spread' inner_std is {inner.shape}, expected {res.shape}")
+        return cls(res, ref, members, rule, scale, inner, blend)
+
+
+def pose_rms(pairs: Sequence[tuple[object, Windows]]) -> np.ndarray:
+    """(H, 3) RMS pose error of each model on its windows, pooled over all the windows (heading wrapped)."""
+    err = np.concatenate([poses(rollout_predictions(m, w.state0, w.actions)) - poses(w.targets) for m, w in pairs])
+    err[..., 2] = np.angle(np.exp(1j * err[..., 2]))  # heading error wrapped to (-pi, pi]
+    return np.sqrt((err**2).mean(axis=0))  # (H, 3)
 
 
 def fit_tables(
     folds: Sequence[tuple[object, Windows]], members: Sequence, fitted: Windows, *, rule: str = "widened",
-    scale: float | None = None,
+    scale: float | None = None, inner: tuple[object, Windows] | None = None, blend: float | None = None,
 ) -> SpreadTables:  # fmt: skip
     """The tables from ``folds`` (each fold model with the windows of the trajectory it did not see)
-    and the ``members`` (the same fold models) on the ``fitted`` windows of every trajectory."""
+    and the ``members`` (the same fold models) on the ``fitted`` windows of every trajectory;
+    ``inner``: the model with the windows it was fitted on (its in-sample error, ``inner_std``)."""
     if len(members) < 2:
         raise KinofleetError(f"a spread needs at least 2 fold models, got {len(members)}")
-    errors = [poses(rollout_predictions(m, w.state0, w.actions)) - poses(w.targets) for m, w in folds]
-    err = np.concatenate(errors)  # (sum W, H, 3)
-    err[..., 2] = np.angle(np.exp(1j * err[..., 2]))  # heading error wrapped to (-pi, pi]
-    residual = np.sqrt((err**2).mean(axis=0))  # (H, 3)
+    residual = pose_rms(folds)
     reference = member_poses(members, fitted.state0, fitted.actions).std(axis=0).mean(axis=0)  # (H, 3)
-    return SpreadTables(residual, reference, len(members), rule, SCALE if scale is None else scale)
+    inner_std = None if inner is None else pose_rms([inner])
+    return SpreadTables(residual, reference, len(members), rule, SCALE if scale is None else scale, inner_std,
+                        (BLEND if blend is None else blend) if inner is not None else 0.0)  # fmt: skip
 
 
 def predict(model, members: Sequence, tables: SpreadTables, state0: np.ndarray, actions: np.ndarray):
@@ -179,7 +199,7 @@ class SpreadModel:
 
     def __init__(self, model, members: Sequence, tables: SpreadTables) -> None:
         self.model, self.members, self.tables = model, list(members), tables
-        self._res = torch.as_tensor(tables.residual_std, dtype=torch.float32)  # (H, 3)
+        self._res = torch.as_tensor(tables.scale * tables.base(), dtype=torch.float32)  # (H, 3)
         self._ref = torch.as_tensor(np.maximum(tables.reference_spread, TINY), dtype=torch.float32)
         self._torch = all(isinstance(m, torch.nn.Module) for m in self.members)  # else: numpy (the bicycle)
 
@@ -230,13 +250,20 @@ def load_spread(model_dir: str | Path, model=None) -> SpreadModel | None:
 
 
 def from_folds(
-    members: Sequence, trajectories: Sequence, estimate: dict, *, rule: str = "widened", scale: float | None = None
-) -> SpreadTables:
+    members: Sequence, trajectories: Sequence, estimate: dict, *, model=None, rule: str = "widened",
+    scale: float | None = None, blend: float | None = None,
+) -> SpreadTables:  # fmt: skip
     """The tables of the fold models ``members`` of an error estimate (its ``to_json()``: each fold's
-    held-out trajectory and first window) on the (model-state) ``trajectories`` they were fitted from."""
+    held-out trajectory and first window) on the (model-state) ``trajectories`` they were fitted from;
+    ``model`` (fitted on all of them) gives ``inner_std``, on its windows from the estimate's first."""
     folds = estimate["folds"]
     if len(members) != len(folds):
         raise KinofleetError(f"a spread needs one model per fold: {len(members)} models, {len(folds)} folds")
     h, stride = estimate["horizon"], estimate["stride"]
     held = [(m, make_windows([trajectories[f["held_out"]]], h, stride, f["min_start"])) for m, f in zip(members, folds)]
-    return fit_tables(held, members, make_windows(trajectories, h, stride, 0), rule=rule, scale=scale)
+    inner = None
+    if model is not None:
+        w = make_windows(trajectories, h, stride, estimate["min_start"])
+        inner = (model, w if len(w.state0) else make_windows(trajectories, h, stride, 0))
+    return fit_tables(held, members, make_windows(trajectories, h, stride, 0), rule=rule, scale=scale, inner=inner,
+                      blend=blend)  # fmt: skip
