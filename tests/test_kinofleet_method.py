@@ -54,6 +54,16 @@ def test_rollout_equals_a_step_by_step_reference(small_fleet):
         s = next_state(y, extended=True)
     torch.testing.assert_close(got, torch.stack(ys, 1), rtol=1e-4, atol=1e-5)
     torch.testing.assert_close(model(s0, acts[:, 0]), ys[0], rtol=1e-4, atol=1e-5)
+    # without autograd (scoring, control) the inference layout: the same numbers, contiguous
+    with torch.no_grad():
+        fast = model.rollout(s0, acts)
+    assert fast.is_contiguous() and not fast.requires_grad and got.requires_grad
+    torch.testing.assert_close(fast, got.detach(), rtol=1e-5, atol=1e-6)
+    plain = _model(trajs, cond_dim=0).eval()  # no condition: layer 1's own bias
+    with torch.no_grad():
+        torch.testing.assert_close(plain.rollout(s0, acts), plain.rollout_normalized(
+            (s0 - plain.state_mean) / plain.state_std, (acts - plain.action_mean) / plain.action_std
+        ) * plain.target_std + plain.target_mean, rtol=1e-5, atol=1e-6)  # fmt: skip
 
 
 def test_checkpoint_round_trip_keeps_weights_and_condition(small_fleet, tmp_path):

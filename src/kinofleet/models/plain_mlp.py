@@ -135,10 +135,33 @@ class PlainMLP(nn.Module):
         return torch.stack(out, dim=1)  # (B, H, 6)
 
     def rollout(self, state0: Tensor, actions: Tensor) -> Tensor:
-        """Physical units: (B, S), (B, H, A) -> (B, H, 6), with the stored condition."""
+        """Physical units: (B, S), (B, H, A) -> (B, H, 6), with the stored condition. Without autograd
+        (scoring, control) :meth:`rollout_inference`, equal to the training path within float rounding."""
         s_n = (state0 - self.state_mean) / self.state_std
         a_n = (actions - self.action_mean) / self.action_std
+        if not torch.is_grad_enabled():
+            return self.rollout_inference(s_n, a_n) * self.target_std + self.target_mean
         return self.rollout_normalized(s_n, a_n) * self.target_std + self.target_mean
+
+    def rollout_inference(self, s0: Tensor, actions: Tensor) -> Tensor:
+        """:meth:`rollout_normalized` with the stored condition, laid out for speed (no autograd): the
+        action part of layer 1 and its bias in one matmul for all steps, step-major so that each step
+        reads contiguous rows, every product with its bias fused, outputs written in place."""
+        b, h, _ = actions.shape
+        sd, cd = self.config.state_dim, self.config.cond_dim
+        w1 = self.fc1.weight
+        bias = F.linear(self.condition, w1[:, sd + self.config.action_dim :], self.fc1.bias) if cd else self.fc1.bias
+        a = actions.transpose(0, 1).reshape(h * b, -1)  # (H·B, A), step-major
+        act = torch.addmm(bias, a, w1[:, sd : sd + self.config.action_dim].t()).view(h, b, -1)  # (H, B, W)
+        w_s, w2, w3 = w1[:, :sd].t(), self.fc2.weight.t(), self.out.weight.t()
+        out = torch.empty(h, b, len(TARGET_NAMES), dtype=s0.dtype)  # (H, B, 6)
+        s = s0
+        for k in range(h):
+            x = F.gelu(torch.addmm(act[k], s, w_s))  # (B, W)
+            x = F.gelu(torch.addmm(self.fc2.bias, x, w2))  # (B, W)
+            y = torch.addmm(self.out.bias, x, w3, out=out[k])  # (B, 6)
+            s = torch.addmm(self.next_state_bias, y, self.next_state_weight)  # (B, S)
+        return out.transpose(0, 1).contiguous()  # (B, H, 6)
 
     def forward(self, state: Tensor, action: Tensor) -> Tensor:
         return self.rollout(state, action[:, None])[:, 0]
