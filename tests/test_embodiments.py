@@ -11,7 +11,7 @@ import yaml
 from typer.testing import CliRunner
 
 from benchmarks.embodiment_response import drive, heading_change, launch, wheel_lateral_slip
-from conftest import assert_user_error, drive_exploration_cleanly, small_kinofleet_budget
+from conftest import assert_user_error, drive_exploration_cleanly, small_baseline_budgets, small_kinofleet_budget
 from kinofleet.cli import app
 from kinofleet.data.dataset import FleetDataset
 from kinofleet.data.schema import COL, DT
@@ -268,6 +268,7 @@ def test_physical_profile_is_the_protocols():
 @pytest.mark.slow
 def test_physical_profile_end_to_end_reduced(tmp_path, monkeypatch):
     small_kinofleet_budget(monkeypatch)  # kinofleet's pretraining, like every budget here, reduced
+    small_baseline_budgets(monkeypatch)  # MAML's and AnyCar's (Table V's few-shot rows)
     p = load_profile("physical")
     small = replace(
         p,
@@ -282,7 +283,11 @@ def test_physical_profile_end_to_end_reduced(tmp_path, monkeypatch):
     assert res["identification"]["heavy-payload"]["conditional"]["mode"] == "unconditional"
     methods = [r["method"] for r in res["tables"]["V"]]
     neighbours = [m for m in methods if m.startswith("neighbor-")]
-    assert methods == ["kinofleet-3", "car", *neighbours, "scratch"] and neighbours
+    few = ["kinofleet-3", "anycar-3", "maml-3", "bicycle-3"]  # kinofleet and the few-shot baselines, then the paper's
+    assert methods == [*few, "car", *neighbours, "scratch", "oracle"] and neighbours
+    rows = {r["method"]: r for r in res["tables"]["V"]}
+    oracle = res["cells"]["oracle@heavy-payload#s0"]
+    assert oracle["params"]["trajectories"] == small.new.scratch_trajectories and rows["oracle"]["mse"] > 0
     assert {m.removeprefix("neighbor-") for m in neighbours} <= {"four-wheeled", "wheel-removed", "tracked"}
     assert all(r["paper_mse"] is not None for r in res["tables"]["V"] if r["method"] in ("car", "scratch"))
     claims = [c["claim"] for c in res["claims"] if c["table"] == "V"]

@@ -31,12 +31,12 @@ def _config(tmp_path, name: str, **meta):
 
 
 def test_registry_names_and_order():
-    assert list(methods.METHODS) == ["kinodynamics", "car", "maml", "anycar", "bicycle", "kinofleet", "mlp"]
+    assert list(methods.METHODS) == ["kinodynamics", "car", "maml", "anycar", "bicycle", "kinofleet", "mlp", "oracle"]
     assert methods.pretrained_methods() == ("maml", "anycar")
     assert methods.get("scratch") is kinodynamics and methods.get("anycar") is anycar
     with pytest.raises(
         KinofleetError,
-        match="method 'reptile': expected one of kinodynamics, car, maml, anycar, bicycle, kinofleet, mlp",
+        match="method 'reptile': expected one of kinodynamics, car, maml, anycar, bicycle, kinofleet, mlp, oracle",
     ):
         methods.get("reptile")
 

@@ -80,7 +80,7 @@ def test_a_changed_kinofleet_recipe_re_runs_only_kinofleets_cells(monkeypatch):
     after = plan()
     changed = {i for i in before if before[i] != after[i]}
     assert before.keys() == after.keys() and "kinofleet-3@new1#s0" in changed
-    assert all(i.startswith("kinofleet-3@") for i in changed)
+    assert all(i.startswith(("kinofleet-3@", "oracle@")) for i in changed)  # the oracle trains with the recipe too
     # and the cell adapts with the recipe of its key
     cell = next(c for c in cells.plan_cells(profile, [0], ident, keys)[1] if c.id == "kinofleet-3@new1#s0")
     _, settings = kf.cell("new1", cell.params, CellInputs(None, None, Path("kb-simple"), Path("models")))
@@ -374,8 +374,11 @@ def test_quick_profile_end_to_end_then_the_demo(tmp_path, scaled_quick):
     assert set(methods) == {"I", "II", "III", "IV", "beyond"}
     for v in ("new1", "new2", "new3"):  # beyond the paper: every few-shot method, best neighbour, From Scratch
         rows = [row["method"] for row in t["beyond"] if row["vehicle"] == v]
-        assert rows[:5] == ["kinofleet-3", "car", "anycar-3", "maml-3", "bicycle-3"] and rows[-1] == "scratch"
-        assert len(rows) == 7 and rows[5].startswith("neighbor-")
+        assert rows[:5] == ["kinofleet-3", "car", "anycar-3", "maml-3", "bicycle-3"] and rows[-2:] == [
+            "scratch",
+            "oracle",
+        ]
+        assert len(rows) == 8 and rows[5].startswith("neighbor-")
     assert methods["II"] == ["car", "maml-3", "maml-400", "anycar-3", "anycar-400"]
     assert methods["III"] == ["car", "car-wo-MN", "car-wo-WD", "car-wo-WL", "car-wo-GR"]
     assert methods["IV"] == ["car", "car-unconditional", "car-simple"]
@@ -412,6 +415,7 @@ def test_quick_profile_end_to_end_then_the_demo(tmp_path, scaled_quick):
         "Online adaptation",
     ):
         assert title in md
+    assert all(f"{v}: kinofleet / the oracle = " in md for v in ("new1", "new2", "new3"))  # read against the limit
     figures = [out / f for f in results["figures"]]
     assert {f.name for f in figures} >= {"latent-new1.png", "rollouts-new1.png", "table3-ablations.png"}
     assert all(_is_png(f) for f in figures)

@@ -62,8 +62,8 @@ def reproduce(
     methods: Annotated[
         str | None,
         typer.Option(
-            help="Comma-separated few-shot methods of the beyond table (default: all of "
-            "kinofleet,car,anycar,maml,bicycle)."
+            help="Comma-separated methods of the beyond table (default: all of "
+            "kinofleet,car,anycar,maml,bicycle,oracle; oracle: kinofleet's model on all of the vehicle's data)."
         ),
     ] = None,
     workers: Annotated[int | None, typer.Option(help="Worker processes (default: all cores).")] = None,

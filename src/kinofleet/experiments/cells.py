@@ -179,7 +179,7 @@ def plan_cells(profile: Profile, seeds: Sequence[int], identification: dict, key
     few = set(profile.beyond_methods or FEW_SHOT_METHODS) if beyond else set()
     physical = tables.get("V", ())  # the physical experiment: CAR, its neighbours, From Scratch, kinofleet
     for method, prof in (("anycar", profile.anycar), ("maml", profile.maml)):
-        if "II" in tables or method in few:
+        if "II" in tables or method in few or physical:
             c = Cell(f"{method}-pretrain", f"{method}-pretrain", None, profile.kb_seed,
                      {"profile": prof, "upstream": {"fleet": keys["fleet"]}})  # fmt: skip
             train[c.id] = c
@@ -196,6 +196,11 @@ def plan_cells(profile: Profile, seeds: Sequence[int], identification: dict, key
 
     def add(cells: dict, c: Cell) -> None:
         cells.setdefault(c.id, c)
+
+    def oracle(v: str, s: int) -> Cell:  # kinofleet's model class on all of the vehicle's From Scratch data
+        steps = methods.get("kinofleet").pretraining.steps(budget)  # the budget of its fleet model
+        params = {**common, "trajectories": profile.new.scratch_trajectories, "steps": steps, "recipe": recipe}
+        return Cell(f"oracle@{v}#s{s}", "oracle", v, s, params)
 
     car = {"steps": profile.adaptation_steps, "batch": profile.adaptation_batch}
     for s in seeds:
@@ -222,12 +227,21 @@ def plan_cells(profile: Profile, seeds: Sequence[int], identification: dict, key
             if "kinofleet" in few:
                 params = {**common, "trajectories": n3, "pretrain": pre["kinofleet"], "recipe": recipe}
                 add(adapt, Cell(f"kinofleet-3@{v}#s{s}", "kinofleet", v, s, params))
-        for v in physical:
+            if "oracle" in few:
+                add(train, oracle(v, s))
+        for v in physical:  # Table I's rows with kinofleet's, every few-shot baseline's and the oracle's
             add(train, Cell(f"scratch@{v}#s{s}", "scratch", v, s, {**common, "steps": profile.scratch_steps}))
             add(adapt, Cell(f"car@{v}#s{s}", "car", v, s, {**common, **car}))
-            params = {**common, "trajectories": profile.new.adapt_trajectories, "pretrain": pre["kinofleet"],
-                      "recipe": recipe}  # fmt: skip
+            n3 = profile.new.adapt_trajectories
+            params = {**common, "trajectories": n3, "pretrain": pre["kinofleet"], "recipe": recipe}
             add(adapt, Cell(f"kinofleet-3@{v}#s{s}", "kinofleet", v, s, params))
+            for method in ("maml", "anycar"):
+                add(
+                    adapt,
+                    Cell(f"{method}-3@{v}#s{s}", method, v, s, {**common, "trajectories": n3, "pretrain": pre[method]}),
+                )
+            add(adapt, Cell(f"bicycle-3@{v}#s{s}", "bicycle", v, s, {**common, "trajectories": n3}))
+            add(train, oracle(v, s))
         for v in tables.get("III", ()):
             add(adapt, Cell(f"car@{v}#s{s}", "car", v, s, {**common, **car}))
             for w in ABLATIONS:

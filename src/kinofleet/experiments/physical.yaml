@@ -27,7 +27,7 @@ scratch:
 adaptation:
   steps: 2000                  # the paper's
   batch: 256
-baselines:                     # not used by Table V
+baselines:                     # Table V's MAML (3) and AnyCar (3) rows
   maml: quick
   anycar: quick
 evaluation:

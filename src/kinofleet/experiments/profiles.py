@@ -27,8 +27,9 @@ HERE = Path(__file__).parent
 PROFILE_NAMES = ("quick", "paper", "physical")
 # beyond: the few-shot comparison beyond the paper; V: the physical experiment (docs/protocol.md §11)
 TABLES = ("I", "II", "III", "IV", "V", "beyond")
-# the few-shot methods of the beyond table, best tool first (each from the new vehicle's few trajectories)
-FEW_SHOT_METHODS = ("kinofleet", "car", "anycar", "maml", "bicycle")
+# the methods of the beyond table, best tool first: the few-shot ones (each from the new vehicle's few
+# trajectories), then the oracle (kinofleet's model class on all of its data), the limit they are read against
+FEW_SHOT_METHODS = ("kinofleet", "car", "anycar", "maml", "bicycle", "oracle")
 
 
 @dataclass(frozen=True)

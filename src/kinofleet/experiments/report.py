@@ -80,10 +80,11 @@ def build_tables(profile: Profile, cells: dict, identification: dict) -> dict[st
         rows = []
         for v in profile.tables.get(t, ()):
             pv = paper.get(t, {}).get(v, {})
-            if t == "V" and (recs := _group(cells, "kinofleet-3", v)):
-                rows.append(
-                    _row(t, v, "kinofleet-3", f"kinofleet ({profile.new.adapt_trajectories} traj.)", recs, None)
-                )
+            if t == "V":  # kinofleet and the few-shot baselines beyond the paper's rows, where they ran
+                n3 = profile.new.adapt_trajectories
+                for prefix, label in BEYOND_METHODS:
+                    if prefix != "car" and (recs := _group(cells, prefix, v)):
+                        rows.append(_row(t, v, prefix, label.format(n3=n3), recs, None))
             rows.append(_row(t, v, "car", "CAR (proposed)", _group(cells, "car", v), pv.get("car")))
             pnb = pv.get("neighbors", [])
             for k, n in enumerate(identification[v]["conditional"]["neighbors"]):
@@ -94,6 +95,8 @@ def build_tables(profile: Profile, cells: dict, identification: dict) -> dict[st
             rows.append(
                 _row(t, v, "scratch", f"From Scratch ({n_many} traj.)", _group(cells, "scratch", v), pv.get("scratch"))
             )
+            if t == "V" and (recs := _group(cells, "oracle", v)):
+                rows.append(_row(t, v, "oracle", ORACLE_LABEL.format(n=n_many), recs, None))
         if t in profile.tables:
             tables[t] = rows
     if "II" in profile.tables:
@@ -139,6 +142,7 @@ def build_tables(profile: Profile, cells: dict, identification: dict) -> dict[st
     return tables
 
 
+ORACLE_LABEL = "Oracle: kinofleet's model, all {n} traj."  # the limit every few-shot figure is read against
 BEYOND_METHODS = (  # (cell prefix, label): the few-shot comparison beyond the paper, best tool first
     ("kinofleet-3", "kinofleet ({n3} traj.)"),
     ("car", "CAR, the paper's method ({n3} traj.)"),
@@ -149,7 +153,8 @@ BEYOND_METHODS = (  # (cell prefix, label): the few-shot comparison beyond the p
 
 
 def _beyond_rows(profile: Profile, cells: dict, identification: dict) -> list[dict]:
-    """Every few-shot method on each vehicle, its best neighbour (lowest MSE, untouched) and From Scratch."""
+    """Every few-shot method on each vehicle, its best neighbour (lowest MSE, untouched), From Scratch
+    and the oracle (where it ran)."""
     n3, n_many = profile.new.adapt_trajectories, profile.new.scratch_trajectories
     rows = []
     for v in profile.tables["beyond"]:
@@ -168,14 +173,17 @@ def _beyond_rows(profile: Profile, cells: dict, identification: dict) -> list[di
         rows.append(
             _row("beyond", v, "scratch", f"From Scratch, paper MLP ({n_many} traj.)", _group(cells, "scratch", v), None)
         )
+        if recs := _group(cells, "oracle", v):
+            rows.append(_row("beyond", v, "oracle", ORACLE_LABEL.format(n=n_many), recs, None))
     return rows
 
 
-# kinofleet's targets on each vehicle (issue: "the most accurate model from one minute of driving")
+# kinofleet's targets on each vehicle (issue 23: clearly the most accurate, read against what the data allows)
 BEYOND_TARGETS = (
-    ("anycar-3", "AnyCar (3)", 1.0),
+    ("anycar-3", "AnyCar (3)", 0.8),
     ("neighbor-", "its best neighbour", 0.6),
-    ("scratch", "From Scratch (many)", 1.5),
+    ("scratch", "From Scratch (many)", 1.3),
+    ("oracle", "the oracle", 1.5),
 )
 
 

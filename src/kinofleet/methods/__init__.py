@@ -22,7 +22,7 @@ one new module plus one line in the tuple below, e.g. a fitted bicycle model::
 from __future__ import annotations
 
 from kinofleet.errors import KinofleetError
-from kinofleet.methods import anycar, bicycle, car, kinodynamics, kinofleet, maml, mlp
+from kinofleet.methods import anycar, bicycle, car, kinodynamics, kinofleet, maml, mlp, oracle
 from kinofleet.methods.base import (
     Adapted,
     CellInputs,
@@ -32,7 +32,7 @@ from kinofleet.methods.base import (
     check_model_out,
 )
 
-METHODS: dict[str, Method] = {m.name: m for m in (kinodynamics, car, maml, anycar, bicycle, kinofleet, mlp)}
+METHODS: dict[str, Method] = {m.name: m for m in (kinodynamics, car, maml, anycar, bicycle, kinofleet, mlp, oracle)}
 ALIASES = {"scratch": "kinodynamics"}  # the paper's name of the method (reproduce's cell kind)
 
 __all__ = [
