@@ -163,8 +163,10 @@ def exported_bicycles(tmp_path_factory):
     """A paper-state and an extended-state bicycle folder, each exported once: kind -> (model, onnx path, sidecar)."""
     root = tmp_path_factory.mktemp("bike")
     out = {}
-    for kind, params in (("paper", dict(zip(PARAM_NAMES, NOMINAL))), ("extended", BIKE_TRUE)):
-        model = BicycleModel(params, state_kind=kind, metric_scales=BIKE_SCALES)
+    # the paper-state one with one integration substep: the same export, a graph a fifth the size
+    # (export 4 s instead of 17 s); the extended one keeps the default 5 (it also drives, below)
+    for kind, params, sub in (("paper", dict(zip(PARAM_NAMES, NOMINAL)), 1), ("extended", BIKE_TRUE, 5)):
+        model = BicycleModel(params, substeps=sub, state_kind=kind, metric_scales=BIKE_SCALES)
         model.save(root / kind, record={"fit_mse_5d": 0.5, "nfev": 0})
         out[kind] = (model, root / f"{kind}.onnx", export_onnx(root / kind, root / f"{kind}.onnx"))
     return out
