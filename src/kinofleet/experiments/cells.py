@@ -159,6 +159,11 @@ def run_cell(task: dict) -> dict:
 
 
 # --- the grid -----------------------------------------------------------------------------------
+# the oracle's steps, in units of kinofleet's fleet-model pretraining budget (1000 quick, 5000 paper): at 1x
+# it was not converged on the quick training fleet, at 4x it was (docs/decisions.md, "The oracle")
+ORACLE_BUDGET = 4
+
+
 def plan_cells(profile: Profile, seeds: Sequence[int], identification: dict, keys: dict) -> tuple[list, list]:
     """The ``(train, adapt)`` cells the profile's tables need (``identification`` from the identify stage)."""
     common = {
@@ -198,7 +203,7 @@ def plan_cells(profile: Profile, seeds: Sequence[int], identification: dict, key
         cells.setdefault(c.id, c)
 
     def oracle(v: str, s: int) -> Cell:  # kinofleet's model class on all of the vehicle's From Scratch data
-        steps = methods.get("kinofleet").pretraining.steps(budget)  # the budget of its fleet model
+        steps = ORACLE_BUDGET * methods.get("kinofleet").pretraining.steps(budget)  # a limit: trained to convergence
         params = {**common, "trajectories": profile.new.scratch_trajectories, "steps": steps, "recipe": recipe}
         return Cell(f"oracle@{v}#s{s}", "oracle", v, s, params)
 

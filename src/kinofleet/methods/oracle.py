@@ -3,9 +3,9 @@
 The limit a few-shot figure is read against: the same plain MLP that ``kinofleet adapt`` writes,
 unconditioned and from scratch (no fleet), trained on the many trajectories From Scratch gets
 (the profile's ``scratch_trajectories``: 400 at the paper's size) with kinofleet's adaptation
-recipe at the budget kinofleet's fleet model is pretrained with on a fleet's data
-(:data:`kinofleet.methods.kinofleet.PROFILES`). Unlike the paper's From Scratch (its capped MLP),
-its error is what this model class can reach with ample data of the vehicle.
+recipe for 4x the steps its fleet model is pretrained with (reproduce's cell sets them:
+:data:`kinofleet.experiments.cells.ORACLE_BUDGET`). Unlike the paper's From Scratch (its capped
+MLP), its error is what this model class can reach with ample data of the vehicle.
 """
 
 from __future__ import annotations
