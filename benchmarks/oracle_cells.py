@@ -19,25 +19,8 @@ import argparse
 import json
 from pathlib import Path
 
-from kinofleet import methods
-from kinofleet.experiments.cells import ORACLE_BUDGET, Cell, run_cell
+from kinofleet.experiments.cells import common_params, oracle_cell, run_cell
 from kinofleet.experiments.profiles import load_profile
-
-
-def oracle_cell(profile_name: str, vehicle: str, seed: int) -> Cell:
-    p = load_profile(profile_name)
-    budget = p.name if p.name in ("quick", "paper") else "quick"
-    kf = methods.get("kinofleet")
-    params = {
-        "new": {"adapt_trajectories": p.new.adapt_trajectories, "scratch_trajectories": p.new.scratch_trajectories,
-                "test_trajectories": p.new.test_trajectories},
-        "evaluation": {"horizon": p.horizon, "stride": p.stride, "min_start": p.min_start},
-        "upstream": {},
-        "trajectories": p.new.scratch_trajectories,
-        "steps": ORACLE_BUDGET * kf.pretraining.steps(budget),
-        "recipe": kf.ADAPTATION[budget].to_json(),
-    }  # fmt: skip
-    return Cell(f"oracle@{vehicle}#s{seed}", "oracle", vehicle, seed, params)
 
 
 def main() -> None:
@@ -47,7 +30,8 @@ def main() -> None:
     ap.add_argument("--vehicle", required=True)
     ap.add_argument("--seed", type=int, default=0)
     a = ap.parse_args()
-    cell = oracle_cell(a.profile, a.vehicle, a.seed)
+    profile = load_profile(a.profile)
+    cell = oracle_cell(profile, a.vehicle, a.seed, common_params(profile, {}))
     rec = run_cell({"root": a.run, "cell": cell.to_json()})
     mine = Path(a.run) / "cells" / f"kinofleet-3_at_{a.vehicle}_s{a.seed}.json"
     k = json.loads(mine.read_text())["score"] if mine.is_file() else None

@@ -164,17 +164,36 @@ def run_cell(task: dict) -> dict:
 ORACLE_BUDGET = 4
 
 
-def plan_cells(profile: Profile, seeds: Sequence[int], identification: dict, keys: dict) -> tuple[list, list]:
-    """The ``(train, adapt)`` cells the profile's tables need (``identification`` from the identify stage)."""
-    common = {
+def common_params(profile: Profile, upstream: dict) -> dict:
+    """The parameters every cell of ``profile`` carries: its new-vehicle split, its evaluation, ``upstream`` keys."""
+    return {
         "new": {
             "adapt_trajectories": profile.new.adapt_trajectories,
             "scratch_trajectories": profile.new.scratch_trajectories,
             "test_trajectories": profile.new.test_trajectories,
         },
         "evaluation": {"horizon": profile.horizon, "stride": profile.stride, "min_start": profile.min_start},
-        "upstream": {k: keys[k] for k in ("new", "kb")},
+        "upstream": upstream,
     }
+
+
+def kinofleet_budget(profile: Profile) -> str:
+    """The budget kinofleet's cells of ``profile`` run at: its own for quick and paper, else quick's."""
+    return profile.name if profile.name in ("quick", "paper") else "quick"
+
+
+def oracle_cell(profile: Profile, vehicle: str, seed: int, common: dict) -> Cell:
+    """The oracle's cell: kinofleet's model class on all of the vehicle's From Scratch trajectories,
+    kinofleet's recipe for :data:`ORACLE_BUDGET` × its fleet pretraining steps (a limit: trained to convergence)."""
+    kf, budget = methods.get("kinofleet"), kinofleet_budget(profile)
+    params = {**common, "trajectories": profile.new.scratch_trajectories,
+              "steps": ORACLE_BUDGET * kf.pretraining.steps(budget), "recipe": kf.ADAPTATION[budget].to_json()}  # fmt: skip
+    return Cell(f"oracle@{vehicle}#s{seed}", "oracle", vehicle, seed, params)
+
+
+def plan_cells(profile: Profile, seeds: Sequence[int], identification: dict, keys: dict) -> tuple[list, list]:
+    """The ``(train, adapt)`` cells the profile's tables need (``identification`` from the identify stage)."""
+    common = common_params(profile, {k: keys[k] for k in ("new", "kb")})
     train: dict[str, Cell] = {}
     adapt: dict[str, Cell] = {}
     tables = profile.tables
@@ -189,7 +208,7 @@ def plan_cells(profile: Profile, seeds: Sequence[int], identification: dict, key
                      {"profile": prof, "upstream": {"fleet": keys["fleet"]}})  # fmt: skip
             train[c.id] = c
             pre[method] = c.key
-    budget = profile.name if profile.name in ("quick", "paper") else "quick"  # kinofleet's: other profiles use quick's
+    budget = kinofleet_budget(profile)
     if "kinofleet" in few or physical:  # kinofleet's fleet models, from the knowledge base (its fleet and embeddings)
         steps = methods.get("kinofleet").pretraining.steps(budget)  # in the key: a changed budget re-runs the cell
         c = Cell("kinofleet-pretrain", "kinofleet-pretrain", None, profile.kb_seed,
@@ -202,10 +221,8 @@ def plan_cells(profile: Profile, seeds: Sequence[int], identification: dict, key
     def add(cells: dict, c: Cell) -> None:
         cells.setdefault(c.id, c)
 
-    def oracle(v: str, s: int) -> Cell:  # kinofleet's model class on all of the vehicle's From Scratch data
-        steps = ORACLE_BUDGET * methods.get("kinofleet").pretraining.steps(budget)  # a limit: trained to convergence
-        params = {**common, "trajectories": profile.new.scratch_trajectories, "steps": steps, "recipe": recipe}
-        return Cell(f"oracle@{v}#s{s}", "oracle", v, s, params)
+    def oracle(v: str, s: int) -> Cell:
+        return oracle_cell(profile, v, s, common)
 
     car = {"steps": profile.adaptation_steps, "batch": profile.adaptation_batch}
     for s in seeds:
