@@ -221,9 +221,6 @@ def plan_cells(profile: Profile, seeds: Sequence[int], identification: dict, key
     def add(cells: dict, c: Cell) -> None:
         cells.setdefault(c.id, c)
 
-    def oracle(v: str, s: int) -> Cell:
-        return oracle_cell(profile, v, s, common)
-
     car = {"steps": profile.adaptation_steps, "batch": profile.adaptation_batch}
     for s in seeds:
         for v in tables.get("I", ()):
@@ -235,35 +232,24 @@ def plan_cells(profile: Profile, seeds: Sequence[int], identification: dict, key
                 for label, n in (("3", profile.new.adapt_trajectories), ("400", profile.new.scratch_trajectories)):
                     params = {**common, "trajectories": n, "pretrain": pre[method]}
                     add(adapt, Cell(f"{method}-{label}@{v}#s{s}", method, v, s, params))
-        for v in beyond:  # its references (From Scratch; the neighbours below) and the methods in `few`
+        # beyond: its references (From Scratch; the neighbours below) and the methods in `few`; Table V: the
+        # same rows with every method (Table I's rows with kinofleet's, every few-shot baseline's, the oracle's)
+        for v, which in [*((v, few) for v in beyond), *((v, set(FEW_SHOT_METHODS)) for v in physical)]:
             add(train, Cell(f"scratch@{v}#s{s}", "scratch", v, s, {**common, "steps": profile.scratch_steps}))
-            if "car" in few:
+            if "car" in which:
                 add(adapt, Cell(f"car@{v}#s{s}", "car", v, s, {**common, **car}))
             n3 = profile.new.adapt_trajectories
             for method in ("maml", "anycar"):
-                if method in few:
+                if method in which:
                     params = {**common, "trajectories": n3, "pretrain": pre[method]}
                     add(adapt, Cell(f"{method}-3@{v}#s{s}", method, v, s, params))
-            if "bicycle" in few:
+            if "bicycle" in which:
                 add(adapt, Cell(f"bicycle-3@{v}#s{s}", "bicycle", v, s, {**common, "trajectories": n3}))
-            if "kinofleet" in few:
+            if "kinofleet" in which:
                 params = {**common, "trajectories": n3, "pretrain": pre["kinofleet"], "recipe": recipe}
                 add(adapt, Cell(f"kinofleet-3@{v}#s{s}", "kinofleet", v, s, params))
-            if "oracle" in few:
-                add(train, oracle(v, s))
-        for v in physical:  # Table I's rows with kinofleet's, every few-shot baseline's and the oracle's
-            add(train, Cell(f"scratch@{v}#s{s}", "scratch", v, s, {**common, "steps": profile.scratch_steps}))
-            add(adapt, Cell(f"car@{v}#s{s}", "car", v, s, {**common, **car}))
-            n3 = profile.new.adapt_trajectories
-            params = {**common, "trajectories": n3, "pretrain": pre["kinofleet"], "recipe": recipe}
-            add(adapt, Cell(f"kinofleet-3@{v}#s{s}", "kinofleet", v, s, params))
-            for method in ("maml", "anycar"):
-                add(
-                    adapt,
-                    Cell(f"{method}-3@{v}#s{s}", method, v, s, {**common, "trajectories": n3, "pretrain": pre[method]}),
-                )
-            add(adapt, Cell(f"bicycle-3@{v}#s{s}", "bicycle", v, s, {**common, "trajectories": n3}))
-            add(train, oracle(v, s))
+            if "oracle" in which:
+                add(train, oracle_cell(profile, v, s, common))
         for v in tables.get("III", ()):
             add(adapt, Cell(f"car@{v}#s{s}", "car", v, s, {**common, **car}))
             for w in ABLATIONS:
