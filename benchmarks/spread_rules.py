@@ -27,23 +27,16 @@ from pathlib import Path
 
 import numpy as np
 
-from kinofleet.models.spread import CHI2_2D_90, TINY
+from kinofleet.models.spread import TINY, error_rms, position_calibration
 
 BAND = (0.80, 0.95)
-
-
-def rms(err: np.ndarray) -> np.ndarray:
-    """(W, H, 3) pose errors -> (H, 3) RMS, heading wrapped."""
-    err = err.copy()
-    err[..., 2] = np.angle(np.exp(1j * err[..., 2]))
-    return np.sqrt((err**2).mean(axis=0))
 
 
 def load(path: Path) -> dict:
     d = dict(np.load(path))
     folds = sorted(k for k in d if k.startswith("fold") and k.endswith("_member"))
-    d["res"] = rms(np.concatenate([d[k] - d[k.replace("_member", "_true")] for k in folds]))
-    d["inn"] = rms(d["inner_model"] - d["inner_true"])
+    d["res"] = error_rms(np.concatenate([d[k] - d[k.replace("_member", "_true")] for k in folds]))
+    d["inn"] = error_rms(d["inner_model"] - d["inner_true"])
     d["ref"] = d["fitted_members"].std(axis=0).mean(axis=0)
     d["s"] = d["test_members"].std(axis=0)  # (W, H, 3)
     return d
@@ -61,11 +54,8 @@ def pose_std(d: dict, rule: str, k: float, p: float = 1.0, a: float = 0.0, c: fl
 
 def calibration(d: dict, std: np.ndarray) -> tuple[float, float]:
     """Coverage of the 90 % ellipse and mean NLL of the position after the last step."""
-    err = (d["test_true"] - d["test_model"])[:, -1, :2]  # (W, 2)
-    sd = np.maximum(std[:, -1, :2], TINY)
-    m2 = ((err / sd) ** 2).sum(axis=1)
-    nll = 0.5 * m2 + np.log(2 * np.pi * sd[:, 0] * sd[:, 1])
-    return float((m2 <= CHI2_2D_90).mean()), float(nll.mean())
+    cal = position_calibration((d["test_true"] - d["test_model"])[:, -1, :2], std[:, -1, :2])
+    return cal["coverage_90"], cal["nll"]
 
 
 def grid() -> list[tuple[str, dict]]:

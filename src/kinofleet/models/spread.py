@@ -145,11 +145,18 @@ class SpreadTables:
         return cls(res, ref, members, rule, scale, inner, blend)
 
 
+def error_rms(err: np.ndarray) -> np.ndarray:
+    """(W, H, 3) pose errors -> (H, 3) RMS over the windows, the heading error wrapped to (-pi, pi]."""
+    err = np.array(err, dtype=np.float64)
+    err[..., 2] = np.angle(np.exp(1j * err[..., 2]))
+    return np.sqrt((err**2).mean(axis=0))
+
+
 def pose_rms(pairs: Sequence[tuple[object, Windows]]) -> np.ndarray:
     """(H, 3) RMS pose error of each model on its windows, pooled over all the windows (heading wrapped)."""
-    err = np.concatenate([poses(rollout_predictions(m, w.state0, w.actions)) - poses(w.targets) for m, w in pairs])
-    err[..., 2] = np.angle(np.exp(1j * err[..., 2]))  # heading error wrapped to (-pi, pi]
-    return np.sqrt((err**2).mean(axis=0))  # (H, 3)
+    return error_rms(
+        np.concatenate([poses(rollout_predictions(m, w.state0, w.actions)) - poses(w.targets) for m, w in pairs])
+    )
 
 
 def fit_tables(
@@ -178,9 +185,15 @@ def calibration(mean_targets: np.ndarray, std: np.ndarray, true_targets: np.ndar
     """How well the spread describes the true positions after H steps: the share of windows inside
     the nominal 90 % ellipse (``coverage_90``), the mean Gaussian negative log-likelihood of the 2-D
     position (nats) and the mean ellipse radii (m)."""
-    p_hat, p = poses(mean_targets)[:, -1, :2], poses(true_targets)[:, -1, :2]  # (W, 2)
-    sd = np.maximum(np.asarray(std)[:, -1, :2], TINY)  # (W, 2)
-    m2 = (((p - p_hat) / sd) ** 2).sum(axis=1)  # squared Mahalanobis distance (W,)
+    return position_calibration(
+        poses(true_targets)[:, -1, :2] - poses(mean_targets)[:, -1, :2], np.asarray(std)[:, -1, :2]
+    )
+
+
+def position_calibration(err: np.ndarray, std: np.ndarray) -> dict:
+    """:func:`calibration` from the position errors (W, 2) and their predicted std (W, 2)."""
+    sd = np.maximum(np.asarray(std), TINY)  # (W, 2)
+    m2 = ((np.asarray(err) / sd) ** 2).sum(axis=1)  # squared Mahalanobis distance (W,)
     nll = 0.5 * m2 + np.log(2.0 * math.pi * sd[:, 0] * sd[:, 1])
     return {"windows": len(m2), "coverage_90": float((m2 <= CHI2_2D_90).mean()), "nll": float(nll.mean()),
             "radius_90_m": [float(r) for r in (math.sqrt(CHI2_2D_90) * sd).mean(axis=0)]}  # fmt: skip
