@@ -276,11 +276,12 @@ class HistoryMLP(nn.Module):
         pre = F.linear(u_win, w_u, first.bias)  # (B, H, h1)
         if condition is not None:
             pre = pre + F.linear(condition, first.weight[:, (k + 1) * (s_dim + a_dim) :])[:, None]  # (B, 1, h1)
+        pre = pre.unbind(1)  # H x (B, h1): unbound, so the backward stacks once (no zero-fill per step)
         hist = list(states.unbind(1))  # K+1 tensors (B, S)
         out = []
         for step in range(h):
             s_win = torch.cat(hist[-(k + 1) :], dim=1) if k else hist[-1]  # (B, (K+1)S)
-            y = self.net.tail(torch.addmm(pre[:, step], s_win, w_s.T))  # (B, 6)
+            y = self.net.tail(torch.addmm(pre[step], s_win, w_s.T))  # (B, 6)
             out.append(y)
             hist.append(torch.addmm(self.next_state_bias, y, self.next_state_weight))  # (B, S): next state
         return torch.stack(out, dim=1)  # (B, H, 6)

@@ -263,13 +263,14 @@ class KinodynamicsModel(nn.Module):
         """
         net = self.net
         b, h, a = actions.shape
-        act = net.action_branch(actions.reshape(b * h, a)).reshape(b, h, -1)  # (B, H, D/2): all steps at once
+        # all steps at once, unbound (not indexed per step: the backward stacks once, no zero-fill per step)
+        act = net.action_branch(actions.reshape(b * h, a)).reshape(b, h, -1).unbind(1)  # H x (B, D/2)
         fused = net.heads.fused()
         w, bias = self.next_state_weight, self.next_state_bias
         s = s0
         out = []
         for k in range(h):
-            y = net.heads.step(torch.cat([net.state_branch(s), act[:, k]], dim=1), fused)  # (B, 6)
+            y = net.heads.step(torch.cat([net.state_branch(s), act[k]], dim=1), fused)  # (B, 6)
             out.append(y)
             s = torch.addmm(bias, y, w)  # (B, S): next state from the predicted target
         return torch.stack(out, dim=1)  # (B, H, 6)

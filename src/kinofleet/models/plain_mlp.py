@@ -124,11 +124,13 @@ class PlainMLP(nn.Module):
         else:
             w_sa, bias = self.fc1.weight, self.fc1.bias.expand(b, -1)
         sd = self.config.state_dim
-        act = F.linear(actions, w_sa[:, sd:])  # (B, H, W): the action part of layer 1, all steps at once
+        # the action part of layer 1, all steps at once; unbound (not indexed per step), so the backward
+        # stacks the steps' gradients once instead of filling a zero (B, H, W) tensor per step
+        act = F.linear(actions, w_sa[:, sd:]).unbind(1)  # H x (B, W)
         w_s = w_sa[:, :sd]
         s, out = s0, []
         for k in range(h):
-            x = F.gelu(torch.addmm(bias + act[:, k], s, w_s.t()))  # (B, W)
+            x = F.gelu(torch.addmm(bias + act[k], s, w_s.t()))  # (B, W)
             y = self.out(F.gelu(self.fc2(x)))  # (B, 6)
             out.append(y)
             s = torch.addmm(self.next_state_bias, y, self.next_state_weight)  # (B, S)
