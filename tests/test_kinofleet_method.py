@@ -15,6 +15,7 @@ from kinofleet.adapt.pretrained_mlp import (
     Neighbour,
     PretrainConfig,
     adapt,
+    adapt_together,
     pretrain_fleet_model,
     pretrain_vehicle_model,
     subset_conditions,
@@ -173,6 +174,26 @@ def test_same_seed_same_model_other_seed_other_model(fleet_setup):
         assert torch.equal(x, y), k
     assert any(not torch.equal(x, z) for x, z in zip(a.parameters(), c.parameters()))
     assert not any(torch.equal(x, y) for x, y in zip(a.parameters(), fleet_setup["model"].parameters()))
+
+
+@pytest.mark.parametrize("kw", [{}, {"finetune": "head", "average": 0.9}])
+def test_adaptations_trained_together_equal_each_trained_alone(fleet_setup, kw):
+    """The estimate's folds and the full fit in one stacked run: each member's weights, condition and
+    record exactly those of :func:`adapt` alone (same seed, so the same batches), though the members
+    train on different trajectories under different conditions."""
+    s = fleet_setup
+    cfg = MethodConfig(steps=30, batch_size=64, **kw)
+    sets = [(s["new"], s["z_new"]), ([s["new"][0], s["new"][2]], s["z_new"][[0, 2]]), (s["new"][1:], s["z_new"][1:])]
+    together = adapt_together(sets, s["neighbours"], s["model"], seed=3, config=cfg, latent=s["latent"])
+    for (trajs, z), (m, rec) in zip(sets, together):
+        alone, rec_alone = adapt(trajs, s["neighbours"], s["model"], seed=3, config=cfg, latent=s["latent"],
+                                 new_embeddings=z)  # fmt: skip
+        for (k, x), y in zip(alone.state_dict().items(), m.state_dict().values()):
+            assert torch.equal(x, y), k
+        a, b = rec_alone["adaptation"], rec["adaptation"]
+        assert a["condition"] == b["condition"] and a["groups"] == b["groups"] and a["curve"] == b["curve"]
+    conditions = [tuple(r["adaptation"]["condition"]) for _, r in together]
+    assert len(set(conditions)) == 3  # each member under its own condition
 
 
 def test_weight_average_is_the_exponential_moving_average_of_the_iterates(fleet_setup):

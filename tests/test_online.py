@@ -8,8 +8,8 @@ import numpy as np
 import pytest
 import torch
 
+from kinofleet.adapt.group_training import Group
 from kinofleet.adapt.online import OnlineFineTune, OnlineRecipe
-from kinofleet.adapt.pretrained_mlp import Group
 from kinofleet.control.online import BackgroundUpdates, OnlineConfig, TransitionBuffer
 from kinofleet.data.schema import FLOAT_COLUMNS
 from kinofleet.data.transitions import Normalization, trajectory_transitions

@@ -19,6 +19,7 @@ from kinofleet.adapt.pretrained_mlp import (
     MethodConfig,
     Neighbour,
     adapt,
+    adapt_together,
     configuration_rows,
     fleet_model_folder,
     kb_embeddings,
@@ -29,7 +30,7 @@ from kinofleet.data.transitions import TARGET_NAMES
 from kinofleet.errors import KinofleetError
 from kinofleet.fleet import ood
 from kinofleet.fleet.envelope import fleet_envelope
-from kinofleet.fleet.estimate import leave_one_out
+from kinofleet.fleet.estimate import fitted_beforehand, leave_one_out, leave_one_out_sets
 from kinofleet.models.plain_mlp import PlainMLP, load_plain_mlp
 
 
@@ -98,22 +99,27 @@ def adapt_new_vehicle(
             z_new = np.asarray(entry.spec.configuration, dtype=np.float64)[None]
         else:
             z_new = kb.embedder.embed(new_paper, unconditional=True, where=f"new vehicle {entry.name!r}, trajectory")
-    model, record = adapt(new_ext, neighbours, start, seed=seed, config=config, latent=latent,
-                          new_embeddings=z_new, threads=threads)  # fmt: skip
-    if estimate or (estimate_if_out and verdict is not None and verdict.out_of_distribution):
 
-        def fit_on(indices: Sequence[int]) -> PlainMLP:
-            z = z_new
-            if latent is not None and config.condition != "configuration":  # the subset's own latent
-                z = kb.embedder.embed([new_paper[i] for i in indices], unconditional=True,
-                                      where=f"new vehicle {entry.name!r}, trajectory")  # fmt: skip
-            fold, _ = adapt([new_ext[i] for i in indices], neighbours, start, seed=seed, config=config,
-                            latent=latent, new_embeddings=z, threads=threads)  # fmt: skip
-            if fold_models is not None:
-                fold_models.append(fold)
-            return fold
+    def embeddings_of(indices: Sequence[int]):  # a subset's own latent (a fold's condition)
+        if latent is None or config.condition == "configuration":
+            return z_new
+        return kb.embedder.embed([new_paper[i] for i in indices], unconditional=True,
+                                 where=f"new vehicle {entry.name!r}, trajectory")  # fmt: skip
 
-        est = leave_one_out(fit_on, new_ext, kb.metric_scales, fleet_envelope=fleet_envelope(fleet))
+    estimating = estimate or (estimate_if_out and verdict is not None and verdict.out_of_distribution)
+    folds: dict[tuple[int, ...], PlainMLP] = {}
+    if not estimating or len(new_ext) < 2:  # (one trajectory: the estimate refuses, below)
+        model, record = adapt(new_ext, neighbours, start, seed=seed, config=config, latent=latent,
+                              new_embeddings=z_new, threads=threads)  # fmt: skip
+    else:  # the model and every leave-one-out fold, trained together (each as it would be alone)
+        rests = leave_one_out_sets(len(new_ext))
+        sets = [(new_ext, z_new)] + [([new_ext[j] for j in r], embeddings_of(r)) for r in rests]
+        (model, record), *fits = adapt_together(sets, neighbours, start, seed=seed, config=config, latent=latent,
+                                                threads=threads)  # fmt: skip
+        folds = {r: m for r, (m, _) in zip(rests, fits)}
+    if estimating:
+        est = leave_one_out(fitted_beforehand(folds, fold_models), new_ext, kb.metric_scales,
+                            fleet_envelope=fleet_envelope(fleet))  # fmt: skip
         record["estimate"] = est.to_json()
     record["identification"] = None if result is None else result.to_json()
     record["out_of_distribution"] = {**verdict.to_json(), "forced": verdict.out_of_distribution}

@@ -2,7 +2,7 @@
 
 :class:`OnlineFineTune` is the :class:`kinofleet.control.online.Learner` of ``kinofleet drive
 --online``: each update trains its model — kept between updates, so learning accumulates — for
-``steps`` more steps of :func:`kinofleet.adapt.pretrained_mlp.train_groups` on the buffer (half of
+``steps`` more steps of :func:`kinofleet.adapt.group_training.train_groups` on the buffer (half of
 every batch, ``new_share``) and on the fleet vehicles it rehearses (the rest, in proportion to
 their weights), exactly the offline recipe's mixture, with the model's condition held fixed.
 
@@ -26,14 +26,8 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from kinofleet.adapt.pretrained_mlp import (
-    Group,
-    configuration_rows,
-    fleet_model_folder,
-    kb_embeddings,
-    load_pretrained,
-    train_groups,
-)
+from kinofleet.adapt.group_training import Group, train_groups
+from kinofleet.adapt.pretrained_mlp import configuration_rows, fleet_model_folder, kb_embeddings, load_pretrained
 from kinofleet.adapt.update import condition_rows
 from kinofleet.data.dataset import FleetDataset
 from kinofleet.data.transitions import Transitions

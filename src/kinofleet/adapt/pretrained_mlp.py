@@ -43,21 +43,12 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from kinofleet.adapt.car_adaptation import largest_remainder
+from kinofleet.adapt.group_training import Group, train_groups, train_together
 from kinofleet.data.transitions import Normalization, Transitions
-from kinofleet.data.windows import HORIZON, WindowStore
+from kinofleet.data.windows import HORIZON
 from kinofleet.errors import KinofleetError
 from kinofleet.models.plain_mlp import PlainMLP, PlainMLPConfig, load_plain_mlp
-from kinofleet.training import (
-    Evaluation,
-    FitSettings,
-    Task,
-    WeightAverage,
-    cosine_schedule,
-    fit,
-    torch_seed,
-    torch_threads,
-)
+from kinofleet.training import torch_seed, torch_threads
 
 FLEET_MODEL = "fleet"  # sub-folder of the pretrained folder holding the fleet-wide model (latent-conditioned)
 CONDITIONS = ("latent", "configuration")  # what a fleet model is conditioned on
@@ -127,16 +118,6 @@ class MethodConfig:
         return asdict(self)
 
 
-@dataclass(frozen=True)
-class Group:
-    """Training data of one vehicle: its trajectories and its conditioning vectors (K, C), one drawn per window."""
-
-    name: str
-    trajectories: Sequence[Transitions]
-    conditions: np.ndarray  # (K, C); (1, 0) for an unconditioned model
-    share: float  # share of every batch
-
-
 # --- conditioning: the mobility latent of a vehicle's trajectories --------------------------
 @dataclass(frozen=True)
 class LatentCondition:
@@ -169,91 +150,6 @@ def subset_conditions(
     n = len(embeddings)
     k = min(subset_size, n)
     return np.stack([latent.vector(embeddings[rng.choice(n, k, replace=False)]) for _ in range(count)])
-
-
-# --- the training loop shared by pretraining and adaptation ---------------------------------
-def train_groups(
-    model: PlainMLP,
-    groups: Sequence[Group],
-    *,
-    steps: int,
-    batch_size: int,
-    lr: float,
-    seed: int,
-    horizon: int = HORIZON,
-    cosine: bool = False,
-    null_prob: float = 0.0,
-    params: Sequence[torch.nn.Parameter] | None = None,
-    average: float = 0.0,
-    checkpoints: Sequence[int] = (),
-    on_checkpoint: Callable[[int, PlainMLP], dict | None] | None = None,
-) -> list[dict]:
-    """Minimise the H-step rollout MSE (normalised targets) on batches mixing ``groups`` by their shares.
-
-    Each batch holds ``largest_remainder(batch_size, shares)`` windows of each group, drawn
-    uniformly from its windows, each with one of the group's conditioning vectors (or the null
-    vector, probability ``null_prob``). Adam on ``params`` (default all), constant or cosine
-    learning rate. ``average`` > 0: an exponential moving average of the weights (decay
-    ``average``, started from the initial weights) is kept after every step; it is what the
-    checkpoints score and what the model holds at the end. ``on_checkpoint(step, model)`` runs at
-    each of ``checkpoints`` (model in eval mode, RNG streams untouched); returns the curve of
-    recorded points. Trains in place.
-    """
-    norm = model.normalization
-    stores = [WindowStore.build(g.trajectories, norm, horizon) for g in groups]
-    counts = largest_remainder(batch_size, [g.share for g in groups], minimum=0)
-    conds = [torch.as_tensor(np.asarray(g.conditions, dtype=np.float32)) for g in groups]
-    c_dim = model.config.cond_dim
-    if any(c.shape[1] != c_dim for c in conds):
-        raise KinofleetError(f"conditioning vectors must have {c_dim} values, the model's cond_dim")
-
-    ema = WeightAverage(model, average) if average > 0 else None
-
-    def build(gen: torch.Generator) -> Task:
-        opt = torch.optim.Adam(list(params) if params is not None else model.parameters(), lr=lr)
-        if ema is not None:
-            opt = ema.wrap(opt)
-
-        def loss() -> torch.Tensor:
-            s0, acts, ys, cs = [], [], [], []
-            for store, cond, n in zip(stores, conds, counts):
-                if n == 0:
-                    continue
-                s, a, y = store.gather(torch.randint(len(store), (int(n),), generator=gen))
-                s0.append(s)
-                acts.append(a)
-                ys.append(y)
-                cs.append(cond[torch.randint(len(cond), (int(n),), generator=gen)])  # (n, C)
-            c = torch.cat(cs)  # (B, C)
-            if null_prob > 0 and c_dim:
-                c = c * (torch.rand(len(c), 1, generator=gen) >= null_prob)
-            pred = model.rollout_normalized(torch.cat(s0), torch.cat(acts), c if c_dim else None)  # (B, H, 6)
-            return (pred - torch.cat(ys)).pow(2).mean()
-
-        def evaluate(step: int, losses: list[float]) -> Evaluation:
-            point: dict = {"step": step}
-            if losses:
-                point["train_loss"] = sum(losses) / len(losses)
-            if on_checkpoint is not None:
-                model.eval()
-                with torch.no_grad(), torch.random.fork_rng(devices=[]):
-                    scored = model if ema is None else ema.averaged(model)  # what the run would return now
-                    point.update(on_checkpoint(step, scored) or {})
-                model.train()
-            return Evaluation(point)
-
-        model.train()
-        return Task(model, opt, evaluate, loss=loss)
-
-    settings = FitSettings(
-        steps=steps, eval_every=max(1, steps), seed=torch_seed(seed, 12), batch_seed=torch_seed(seed, 11),
-        threads=None, schedule=cosine_schedule(lr, steps) if cosine else None, eval_steps=frozenset(checkpoints),
-    )  # fmt: skip
-    curve = fit(build, settings).curve
-    if ema is not None:
-        ema.load_into(model)
-    model.eval()
-    return curve
 
 
 # --- pretraining on the fleet ---------------------------------------------------------------
@@ -372,6 +268,88 @@ def adapt(
     new : old = 1 : ``old_weight`` (0: the new trajectories alone).
     """
     t0 = time.perf_counter()
+    plan = _plan(new_trajectories, neighbours, start_model, config, latent, new_embeddings, condition,
+                 old_trajectories, old_weight)  # fmt: skip
+    with torch.random.fork_rng(devices=[]), torch_threads(threads):
+        model = copy.deepcopy(start_model)
+        model.set_condition(plan.condition[0])
+        params = model.head_parameters() if config.finetune == "head" else None
+        curve = train_groups(model, plan.groups, steps=config.steps, batch_size=config.batch_size, lr=config.lr,
+                             seed=seed, horizon=config.horizon, cosine=config.schedule == "cosine", params=params,
+                             average=config.average, checkpoints=checkpoints, on_checkpoint=on_checkpoint)  # fmt: skip
+    return model, plan.record(seed, config, neighbours, curve, time.perf_counter() - t0)
+
+
+def adapt_together(
+    new_sets: Sequence[tuple[Sequence[Transitions], np.ndarray | None]],
+    neighbours: Sequence[Neighbour],
+    start_model: PlainMLP | Sequence[PlainMLP],
+    *,
+    seed: int,
+    config: MethodConfig = MethodConfig(),  # noqa: B008
+    latent: LatentCondition | None = None,
+    threads: int | None = 1,
+    condition: np.ndarray | None = None,
+    old_trajectories: Sequence[Transitions] = (),
+    old_weight: float = 0.0,
+) -> list[tuple[PlainMLP, dict]]:
+    """:func:`adapt` to each ``(new trajectories, their embeddings)`` of ``new_sets`` (e.g. all trajectories
+    and the leave-one-out folds of an estimate), trained together (:func:`train_together`): each model
+    and record as :func:`adapt` gives them one by one, in one batched run (its wall time in every
+    record). ``start_model``: one for all, or one per set (of one architecture); the other arguments
+    as :func:`adapt`'s, the same for every set."""
+    t0 = time.perf_counter()
+    starts = [start_model] * len(new_sets) if isinstance(start_model, PlainMLP) else list(start_model)
+    if len(starts) != len(new_sets):
+        raise ValueError("adapt_together needs one start model, or one per set")
+    plans = [_plan(t, neighbours, st, config, latent, z, condition, old_trajectories, old_weight)
+             for (t, z), st in zip(new_sets, starts)]  # fmt: skip
+    with torch.random.fork_rng(devices=[]), torch_threads(threads):
+        models = [copy.deepcopy(st) for st in starts]
+        for m, p in zip(models, plans):
+            m.set_condition(p.condition[0])
+        head = [k for k, _ in starts[0].out.named_parameters(prefix="out")] if config.finetune == "head" else None
+        curves = train_together(models, [p.groups for p in plans], steps=config.steps, batch_size=config.batch_size,
+                                lr=config.lr, seeds=[seed] * len(plans), horizon=config.horizon,
+                                cosine=config.schedule == "cosine", trainable=head, average=config.average)  # fmt: skip
+    wall = time.perf_counter() - t0
+    return [(m, p.record(seed, config, neighbours, c, wall)) for m, p, c in zip(models, plans, curves)]
+
+
+@dataclass(frozen=True)
+class _Plan:
+    """What one adaptation trains on: its batch groups, the new vehicle's condition (1, C) and the
+    neighbours' normalised weights."""
+
+    groups: list[Group]
+    condition: np.ndarray
+    conditioned: bool
+    weights: np.ndarray
+    new_count: int
+
+    def record(self, seed: int, config: MethodConfig, neighbours: Sequence[Neighbour], curve: list, wall: float):
+        return {
+            "adaptation": {
+                "method": "kinofleet (fleet-wide plain MLP, fine-tuned with rehearsal)",
+                "seed": seed,
+                "settings": config.to_json(),
+                "conditioned": self.conditioned,
+                "condition": self.condition[0].tolist(),
+                "new_trajectories": self.new_count,
+                "groups": [{"name": g.name, "batch_share": g.share} for g in self.groups],
+                "neighbors": [
+                    {"name": n.name, "weight": float(w), "distance": n.distance}
+                    for n, w in zip(neighbours, self.weights)
+                ],
+                "wall_s": wall,
+                "curve": curve,
+            }
+        }
+
+
+def _plan(new_trajectories, neighbours, start_model, config, latent, new_embeddings, condition, old_trajectories,
+          old_weight) -> _Plan:  # fmt: skip
+    """The batch groups of one :func:`adapt` (arguments as there), checked."""
     new_trajectories, neighbours = list(new_trajectories), list(neighbours)
     if not new_trajectories:
         raise KinofleetError("adaptation needs at least one trajectory of the new vehicle")
@@ -403,30 +381,7 @@ def adapt(
                 raise KinofleetError(f"neighbour {n.name!r} has no embeddings for the conditioned model")
             c = latent.vector(n.embeddings)[None] if conditioned else null
             groups.append(Group(n.name, n.trajectories, c, (1.0 - config.new_share) * float(w)))
-    with torch.random.fork_rng(devices=[]), torch_threads(threads):
-        model = copy.deepcopy(start_model)
-        model.set_condition(cond_new[0])
-        params = model.head_parameters() if config.finetune == "head" else None
-        curve = train_groups(model, groups, steps=config.steps, batch_size=config.batch_size, lr=config.lr,
-                             seed=seed, horizon=config.horizon, cosine=config.schedule == "cosine", params=params,
-                             average=config.average, checkpoints=checkpoints, on_checkpoint=on_checkpoint)  # fmt: skip
-    record = {
-        "adaptation": {
-            "method": "kinofleet (fleet-wide plain MLP, fine-tuned with rehearsal)",
-            "seed": seed,
-            "settings": config.to_json(),
-            "conditioned": conditioned,
-            "condition": cond_new[0].tolist(),
-            "new_trajectories": len(new_trajectories),
-            "groups": [{"name": g.name, "batch_share": g.share} for g in groups],
-            "neighbors": [
-                {"name": n.name, "weight": float(w), "distance": n.distance} for n, w in zip(neighbours, weights)
-            ],  # fmt: skip
-            "wall_s": time.perf_counter() - t0,
-            "curve": curve,
-        }
-    }
-    return model, record
+    return _Plan(groups, cond_new, conditioned, weights, len(new_trajectories))
 
 
 def train_from_scratch(
@@ -443,17 +398,32 @@ def train_from_scratch(
     The fleet-free candidate that ``kinofleet adapt`` weighs against the fine-tuned fleet model for
     an out-of-distribution vehicle (:mod:`kinofleet.methods.kinofleet`). Deterministic for a ``seed``.
     """
-    new_trajectories = list(new_trajectories)
-    if not new_trajectories:
+    return train_from_scratch_together([new_trajectories], seed=seed, config=config, width=width, threads=threads)[0]
+
+
+def train_from_scratch_together(
+    new_sets: Sequence[Sequence[Transitions]],
+    *,
+    seed: int,
+    config: MethodConfig = MethodConfig(),  # noqa: B008
+    width: int = PretrainConfig.width,
+    threads: int | None = 1,
+) -> list[tuple[PlainMLP, dict]]:
+    """:func:`train_from_scratch` on each set of ``new_sets`` (e.g. an estimate's folds), trained together."""
+    new_sets = [list(t) for t in new_sets]
+    if not all(new_sets):
         raise KinofleetError("training from scratch needs at least one trajectory of the new vehicle")
-    with torch.random.fork_rng(devices=[]):
-        torch.manual_seed(torch_seed(seed, 14))
-        start = PlainMLP(PlainMLPConfig(state_dim=new_trajectories[0].states.shape[1], width=width),
-                         Normalization.fit(new_trajectories))  # fmt: skip
+    starts = []
+    for trajs in new_sets:
+        with torch.random.fork_rng(devices=[]):
+            torch.manual_seed(torch_seed(seed, 14))
+            starts.append(PlainMLP(PlainMLPConfig(state_dim=trajs[0].states.shape[1], width=width),
+                                   Normalization.fit(trajs)))  # fmt: skip
     recipe = replace(config, start="fleet-null", new_share=1.0, rehearsal=False, condition="latent", finetune="all")
-    model, record = adapt(new_trajectories, [], start, seed=seed, config=recipe, threads=threads)
-    record["adaptation"]["method"] = "plain MLP from scratch on the new trajectories alone (no fleet)"
-    return model, record
+    out = adapt_together([(t, None) for t in new_sets], [], starts, seed=seed, config=recipe, threads=threads)
+    for _, record in out:
+        record["adaptation"]["method"] = "plain MLP from scratch on the new trajectories alone (no fleet)"
+    return out
 
 
 # --- folders: what the CLI calls ------------------------------------------------------------

@@ -29,7 +29,7 @@ from kinofleet.adapt.car import choose_neighbors
 from kinofleet.adapt.pretrained_mlp import (
     MethodConfig,
     Neighbour,
-    adapt,
+    adapt_together,
     configuration_rows,
     fleet_model_folder,
     kb_embeddings,
@@ -41,7 +41,7 @@ from kinofleet.data.transitions import TARGET_NAMES, Transitions
 from kinofleet.errors import KinofleetError
 from kinofleet.fleet import ood
 from kinofleet.fleet.envelope import fleet_envelope
-from kinofleet.fleet.estimate import leave_one_out
+from kinofleet.fleet.estimate import fitted_beforehand, leave_one_out, leave_one_out_sets
 from kinofleet.models.plain_mlp import PlainMLP
 
 DEFAULT_OLD_WEIGHT = 0.3  # old : new windows per batch (docs/decisions.md, "Updating a model from new logs")
@@ -209,20 +209,15 @@ def update_model(
                   for n in chosen]  # fmt: skip
     condition = start.condition.detach().numpy().copy()  # (C,): the model's own, as it was fine-tuned
 
-    def fit_on(indices: Sequence[int]) -> tuple[PlainMLP, dict]:  # from the model, the old data in every fit
-        return adapt([new_ext[i] for i in indices], neighbours, start, seed=seed, config=config, latent=latent,
-                     condition=condition, old_trajectories=old.trajectories, old_weight=old_weight)  # fmt: skip
-
-    model, record = fit_on(range(len(new_ext)))
-    if estimate and len(new_ext) >= 2:
-
-        def fold(indices: Sequence[int]) -> PlainMLP:
-            m = fit_on(indices)[0]
-            if fold_models is not None:
-                fold_models.append(m)
-            return m
-
-        est = leave_one_out(fold, new_ext, kb.metric_scales, fleet_envelope=fleet_envelope(fleet),
+    # from the model, the old data in every fit; with an estimate, its folds trained together with it
+    rests = leave_one_out_sets(len(new_ext)) if estimate and len(new_ext) >= 2 else []
+    sets = [(new_ext, None)] + [([new_ext[j] for j in r], None) for r in rests]
+    (model, record), *fits = adapt_together(sets, neighbours, start, seed=seed, config=config, latent=latent,
+                                            condition=condition, old_trajectories=old.trajectories,
+                                            old_weight=old_weight)  # fmt: skip
+    if rests:
+        est = leave_one_out(fitted_beforehand({r: m for r, (m, _) in zip(rests, fits)}, fold_models), new_ext,
+                            kb.metric_scales, fleet_envelope=fleet_envelope(fleet),
                             reach=new_ext + old.trajectories)  # fmt: skip
         record["estimate"] = est.to_json()
     shares = {g["name"]: g["batch_share"] for g in record["adaptation"]["groups"]}

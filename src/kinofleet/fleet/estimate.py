@@ -83,6 +83,24 @@ def group_method(groups: Sequence[Sequence[int]]) -> str:
     return METHOD if all(len(g) == 1 for g in groups) else f"{len(groups)}-fold by trajectory"
 
 
+def leave_one_out_sets(n: int) -> list[tuple[int, ...]]:
+    """What each fold of :func:`leave_one_out` fits on, in its order: all of ``0..n-1`` but ``i``."""
+    return [tuple(j for j in range(n) if j != i) for i in range(n)]
+
+
+def fitted_beforehand(models: dict[tuple[int, ...], object], keep: list | None = None) -> Callable:
+    """A ``fit`` for :func:`leave_one_out` that returns models fitted before (e.g. trained together),
+    keyed by the indices they were fitted on; ``keep`` receives each in the order the estimate uses it."""
+
+    def fit(indices: Sequence[int]) -> object:
+        model = models[tuple(indices)]
+        if keep is not None:
+            keep.append(model)
+        return model
+
+    return fit
+
+
 def leave_one_out(
     fit: Callable[[Sequence[int]], object],
     trajectories: Sequence[Transitions],

@@ -24,7 +24,7 @@ from kinofleet.adapt.pretrained_mlp import (
     MethodConfig,
     PretrainConfig,
     pretrain,
-    train_from_scratch,
+    train_from_scratch_together,
 )
 from kinofleet.adapt.update import DEFAULT_OLD_WEIGHT, recorded_recipe, update_model
 from kinofleet.baselines.bicycle_fit import fit_bicycle
@@ -33,7 +33,7 @@ from kinofleet.data.files import CONFIG_FILE, read_json_or_empty, temp_dir_for
 from kinofleet.errors import KinofleetError
 from kinofleet.fleet import ood
 from kinofleet.fleet.envelope import fleet_envelope
-from kinofleet.fleet.estimate import ErrorEstimate, leave_one_out
+from kinofleet.fleet.estimate import ErrorEstimate, fitted_beforehand, leave_one_out, leave_one_out_sets
 from kinofleet.fleet.knowledge_base import KnowledgeBase
 from kinofleet.methods.base import Adapted, CellInputs, NewVehicle, Pretraining, check_model_out, write_folder
 from kinofleet.models import spread
@@ -210,15 +210,23 @@ def fleet_free_candidates(trajectories, scales, *, seed: int, config: MethodConf
         fit.model.metric_scales = np.asarray(scales, dtype=np.float64)
         return fit.model, fit.record
 
-    def scratch(indices):
-        return train_from_scratch([trajs[i] for i in indices], seed=seed, config=config)
-
     out = {}
-    for c, make in (("bicycle", bicycle), ("scratch", scratch)):
-        model, rec = make(list(range(len(trajs))))
-        folds: list = []
-        est = leave_one_out(_keeping(make, folds), trajs, scales, fleet_envelope=envelope)
-        out[c] = (model, rec, est, folds)
+    model, rec = bicycle(list(range(len(trajs))))
+    folds: list = []
+    out["bicycle"] = (
+        model,
+        rec,
+        leave_one_out(_keeping(bicycle, folds), trajs, scales, fleet_envelope=envelope),
+        folds,
+    )
+    # the plain MLP from scratch: on all trajectories and on each fold's, trained together
+    rests = leave_one_out_sets(len(trajs))
+    (model, rec), *fits = train_from_scratch_together([trajs, *([trajs[j] for j in r] for r in rests)], seed=seed,
+                                                      config=config)  # fmt: skip
+    folds = []
+    est = leave_one_out(fitted_beforehand({r: m for r, (m, _) in zip(rests, fits)}, folds), trajs, scales,
+                        fleet_envelope=envelope)  # fmt: skip
+    out["scratch"] = (model, rec, est, folds)
     return out
 
 

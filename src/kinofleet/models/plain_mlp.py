@@ -21,6 +21,7 @@ normalisation, record), written by :func:`kinofleet.data.files.save_model_folder
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from dataclasses import asdict, dataclass
 from pathlib import Path
 
@@ -35,6 +36,8 @@ from kinofleet.data.windows import HORIZON
 from kinofleet.errors import KinofleetError
 
 FORMAT = "kinofleet-plain-mlp-model"
+# the buffers a rollout reads besides the parameters (the normalisation enters through the next-state map)
+STACKED_BUFFERS = ("condition", "next_state_weight", "next_state_bias")
 FORMAT_VERSION = 1
 
 
@@ -113,28 +116,45 @@ class PlainMLP(nn.Module):
         """The output layer's parameters (the part a ``head`` fine-tuning trains)."""
         return list(self.out.parameters())
 
-    def rollout_normalized(self, s0: Tensor, actions: Tensor, cond: Tensor | None = None) -> Tensor:
-        """s0 (B, S), actions (B, H, A), cond (B, C) or None (the stored one) -> targets (B, H, 6), normalised."""
-        b, h, _ = actions.shape
-        if self.config.cond_dim:
-            c = self.condition.expand(b, -1) if cond is None else cond  # (B, C)
-            # the first layer's conditioning part is the same at every step: one matmul per rollout
-            w_sa = self.fc1.weight[:, : -self.config.cond_dim]
-            bias = F.linear(c, self.fc1.weight[:, -self.config.cond_dim :], self.fc1.bias)  # (B, W)
+    def rollout_normalized(
+        self, s0: Tensor, actions: Tensor, cond: Tensor | None = None, weights: dict[str, Tensor] | None = None
+    ) -> Tensor:
+        """s0 (B, S), actions (B, H, A), cond (B, C) or None (the stored one) -> targets (B, H, 6), normalised.
+
+        ``weights``: M models of this class trained together (:class:`PlainMLPStack`), each parameter
+        stacked (M, ...): then s0 (M, B, S), actions (M, B, H, A), cond (M, B, C) -> (M, B, H, 6), each
+        member's rollout equal to its own model's (the same products, batched).
+        """
+        if weights is None:  # one model: a stack of one (what training runs, and as fast)
+            c = None if cond is None else cond[None]
+            return self.rollout_normalized(s0[None], actions[None], c, self.stacked_weights())[0]
+        m, b, h, _ = actions.shape
+        sd, cd = self.config.state_dim, self.config.cond_dim
+        w1 = weights["fc1.weight"]  # (M, W, S + A + C)
+        if cd:
+            c = weights["condition"][:, None].expand(m, b, -1) if cond is None else cond  # (M, B, C)
+            # the first layer's conditioning part is the same at every step: one product per rollout
+            bias = torch.baddbmm(weights["fc1.bias"][:, None], c, w1[:, :, sd + self.config.action_dim :].mT)
         else:
-            w_sa, bias = self.fc1.weight, self.fc1.bias.expand(b, -1)
-        sd = self.config.state_dim
+            bias = weights["fc1.bias"][:, None].expand(m, b, -1)  # (M, B, W)
         # the action part of layer 1, all steps at once; unbound (not indexed per step), so the backward
-        # stacks the steps' gradients once instead of filling a zero (B, H, W) tensor per step
-        act = F.linear(actions, w_sa[:, sd:]).unbind(1)  # H x (B, W)
-        w_s = w_sa[:, :sd]
+        # stacks the steps' gradients once instead of filling a zero (M, B, H, W) tensor per step
+        w_a = w1[:, :, sd : sd + self.config.action_dim].mT  # (M, A, W)
+        act = torch.bmm(actions.reshape(m, b * h, -1), w_a).view(m, b, h, -1).unbind(2)  # H x (M, B, W)
+        w_s, w2, w3 = w1[:, :, :sd].mT, weights["fc2.weight"].mT, weights["out.weight"].mT
+        b2, b3 = weights["fc2.bias"][:, None], weights["out.bias"][:, None]  # (M, 1, W), (M, 1, 6)
+        ns_weight, ns_bias = weights["next_state_weight"], weights["next_state_bias"][:, None]  # (M, 6, S), (M, 1, S)
         s, out = s0, []
         for k in range(h):
-            x = F.gelu(torch.addmm(bias + act[k], s, w_s.t()))  # (B, W)
-            y = self.out(F.gelu(self.fc2(x)))  # (B, 6)
+            x = F.gelu(torch.baddbmm(bias + act[k], s, w_s))  # (M, B, W)
+            y = torch.baddbmm(b3, F.gelu(torch.baddbmm(b2, x, w2)), w3)  # (M, B, 6)
             out.append(y)
-            s = torch.addmm(self.next_state_bias, y, self.next_state_weight)  # (B, S)
-        return torch.stack(out, dim=1)  # (B, H, 6)
+            s = torch.baddbmm(ns_bias, y, ns_weight)  # (M, B, S)
+        return torch.stack(out, dim=2)  # (M, B, H, 6)
+
+    def stacked_weights(self) -> dict[str, Tensor]:
+        """This model as a stack of one: every parameter and the buffers the rollout reads, (1, ...)."""
+        return {k: t[None] for k, t in (*self.named_parameters(), *((n, getattr(self, n)) for n in STACKED_BUFFERS))}
 
     def rollout(self, state0: Tensor, actions: Tensor) -> Tensor:
         """Physical units: (B, S), (B, H, A) -> (B, H, 6), with the stored condition. Without autograd
@@ -176,6 +196,46 @@ class PlainMLP(nn.Module):
     @classmethod
     def load(cls, model_dir: str | Path) -> PlainMLP:
         return load_plain_mlp(model_dir)[0]
+
+
+class PlainMLPStack(nn.Module):
+    """M plain MLPs of one architecture trained together: each parameter stacked (M, ...), one batched
+    rollout for all (:meth:`PlainMLP.rollout_normalized` with ``weights``), each member's numbers those
+    it would have alone. The members may differ in weights, condition and normalisation."""
+
+    def __init__(self, models: Sequence[PlainMLP]) -> None:
+        super().__init__()
+        models = list(models)
+        if not models or any(m.config != models[0].config for m in models):
+            raise ValueError("a stack needs one or more plain MLPs of the same architecture")
+        object.__setattr__(self, "template", models[0])  # its code runs the rollout; not a sub-module
+        self.names = [k for k, _ in models[0].named_parameters()]
+        self.stacked = nn.ParameterList(
+            nn.Parameter(torch.stack([m.get_parameter(k).detach() for m in models])) for k in self.names
+        )
+        for n in STACKED_BUFFERS:
+            self.register_buffer(n, torch.stack([getattr(m, n) for m in models]), persistent=False)
+
+    def __len__(self) -> int:
+        return len(self.stacked[0])
+
+    def weights(self) -> dict[str, Tensor]:
+        return {**dict(zip(self.names, self.stacked)), **{n: getattr(self, n) for n in STACKED_BUFFERS}}
+
+    def parameters_of(self, names: Sequence[str]) -> list[nn.Parameter]:
+        """The stacked parameters of the named ones (e.g. the output layer's)."""
+        return [p for k, p in zip(self.names, self.stacked) if k in names]
+
+    def rollout_normalized(self, s0: Tensor, actions: Tensor, cond: Tensor | None = None) -> Tensor:
+        """(M, B, S), (M, B, H, A), (M, B, C) or None (each member's stored condition) -> (M, B, H, 6)."""
+        return self.template.rollout_normalized(s0, actions, cond, self.weights())
+
+    def load_into(self, models: Sequence[PlainMLP]) -> None:
+        """Copy member i's weights into ``models[i]``."""
+        with torch.no_grad():
+            for i, m in enumerate(models):
+                for k, p in zip(self.names, self.stacked):
+                    m.get_parameter(k).copy_(p[i])
 
 
 def load_plain_mlp(model_dir: str | Path) -> tuple[PlainMLP, dict]:
