@@ -151,3 +151,24 @@ def test_training_is_seeded_and_improves_separation():
     assert np.array_equal(e1.embed(z, (1.0, 0.75, 1.0)), e2.embed(z, (1.0, 0.75, 1.0)))
     assert max(r["separation"] for r in c1) > 0.5
     assert c1[-1]["loss"] < c1[0]["loss"]
+
+
+def test_training_and_embedding_do_not_depend_on_the_callers_thread_count():
+    """A float reduction split over more threads rounds differently, so the encoder pins its own thread
+    count: the same seed gives the same encoder and embeddings whatever ``torch.set_num_threads`` says
+    (``OMP_NUM_THREADS=1 kinofleet reproduce`` and a plain ``make demo`` share the knowledge base)."""
+    vs = [_fake_vehicle(n, lvl, n=3, length=80) for n, lvl in (("a", 0.0), ("b", 1.0), ("c", -1.0))]
+    val = [_fake_vehicle(n + "v", lvl, n=2, length=80) for n, lvl in (("a", 0.0), ("b", 1.0), ("c", -1.0))]
+    cfg = EncoderTrainingConfig(window=32, triplets=64, iterations=6, eval_interval=3, lr=1e-3)
+    before = torch.get_num_threads()
+    out = []
+    try:
+        for n in (1, 2):
+            torch.set_num_threads(n)
+            emb, curve = train_encoder(vs, val, cfg, seed=1)
+            out.append((emb.encoder.state_dict(), emb.embed(vs[0].trajectories, (1.0, 0.75, 1.0)), curve))
+    finally:
+        torch.set_num_threads(before)
+    (w1, z1, c1), (w2, z2, c2) = out
+    assert all(torch.equal(w1[k], w2[k]) for k in w1)
+    assert np.array_equal(z1, z2) and [r["separation"] for r in c1] == [r["separation"] for r in c2]

@@ -39,10 +39,13 @@ from kinofleet.data.vehicle import NOMINAL_CONFIGURATION
 from kinofleet.errors import KinofleetError
 from kinofleet.fleet.neighbors import cosine_distance_matrix
 from kinofleet.models.encoder import MobilityEncoder, MobilityEncoderConfig
-from kinofleet.training import Evaluation, FitSettings, Task, fit
+from kinofleet.training import Evaluation, FitSettings, Task, fit, torch_threads
 
 ENCODER_FORMAT = "kinofleet-encoder"
 ENCODER_FORMAT_VERSION = 1
+# torch threads of the encoder's training and embedding: pinned, because a float reduction's result
+# depends on how many threads share it (docs/decisions.md, "The encoder's thread count")
+THREADS = 1
 
 
 @dataclass(frozen=True)
@@ -140,6 +143,10 @@ class TrajectoryEmbedder:
         where: str = "trajectory",
     ) -> np.ndarray:
         """(N, d) embeddings of N trajectories: the mean over each trajectory's windows."""
+        with torch_threads(THREADS):
+            return self._embed(trajs, configuration, unconditional, batch, where)
+
+    def _embed(self, trajs, configuration, unconditional: bool, batch: int, where: str) -> np.ndarray:
         win, owner = self.windows(trajs, where)
         cond = None
         if self.encoder.config.conditioning and configuration is not None and not unconditional:
@@ -371,7 +378,7 @@ def train_encoder(
         progress(point if point is not None else {"iteration": step, "loss": loss})
 
     settings = FitSettings(
-        steps=cfg.iterations, eval_every=cfg.eval_interval, seed=seed, batch_seed=seed, threads=None,
+        steps=cfg.iterations, eval_every=cfg.eval_interval, seed=seed, batch_seed=seed, threads=THREADS,
         patience=cfg.patience, maximize=True, min_delta=1e-4,
     )  # fmt: skip
     fitted = fit(build, settings, on_step=on_step if progress else None)
