@@ -2,6 +2,7 @@
 
 import json
 import shutil
+import time
 from pathlib import Path
 
 import numpy as np
@@ -260,3 +261,44 @@ def test_build_kb_needs_two_vehicles_and_writes_nothing(small_fleet_dir, tmp_pat
         runner.invoke(app, ["build-kb", str(small_fleet_dir), "--out", str(out), "--max-iters", "4"]), "not empty"
     )
     assert not list(tmp_path.glob(".kb.*"))  # no temporary build folder left behind
+
+
+@pytest.mark.slow
+def test_models_trained_beside_the_encoder_give_the_same_knowledge_base(small_fleet_dir, tmp_path):
+    """``beside``: the fleet models train in worker processes while the encoder trains here; the
+    knowledge base (encoder, embeddings, models) is byte for byte the one built one stage after the
+    other, and the models' stage did start before the encoder finished."""
+    from kinofleet.fleet.vehicle_models import TrainConfig, train_fleet_models
+
+    cfg = TrainConfig(steps=20, batch_size=16, eval_every=10)
+    steps_seen: list[int] = []
+    started: dict[str, int] = {}
+
+    def models(ds, tmp, key):
+        started[key] = len(steps_seen)
+        train_fleet_models(ds, tmp / "models", seed=0, config=cfg, workers=2)
+
+    def progress(_record):
+        steps_seen.append(1)
+        time.sleep(0.005)  # the encoder's steps take a while, as they do at a real size
+
+    out = {}
+    for key, beside in (("after", False), ("beside", True)):
+        steps_seen.clear()
+        build_knowledge_base(small_fleet_dir, tmp_path / key, profile="quick", max_iters=60, seed=0,
+                             progress=progress, extra_stage=lambda ds, tmp, k=key: models(ds, tmp, k),
+                             beside=beside)  # fmt: skip
+        out[key] = {k: v for k, v in snapshot(tmp_path / key).items() if k != "manifest.json"}
+        out[key + "-encoder"] = json.loads((tmp_path / key / "manifest.json").read_text())["encoder_training"]
+    assert started["after"] == 60 and started["beside"] < 60
+    assert out["after"].keys() == out["beside"].keys() and any(k.startswith("models/") for k in out["after"])
+    for k in out["after"]:
+        if k.endswith("curves.json"):  # the curve's points carry their elapsed time
+            a, b = (json.loads(out[x][k])["curves"] for x in ("after", "beside"))
+            assert [{**p, "elapsed_s": 0} for p in a] == [{**p, "elapsed_s": 0} for p in b]
+        elif not k.endswith("config.json"):  # records carry wall times
+            assert out["after"][k] == out["beside"][k], k
+    drop = ("iterations_per_s",)
+    assert {k: v for k, v in out["after-encoder"].items() if k not in drop} == {
+        k: v for k, v in out["beside-encoder"].items() if k not in drop
+    }

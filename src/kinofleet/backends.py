@@ -485,6 +485,11 @@ def check_backend(kind: str, *, workers: int | None = None, address: str | None 
             raise KinofleetError(RAY_MISSING) from None
 
 
+def runs_in_workers(kind: str, workers: int | None) -> bool:
+    """Whether :func:`open_backend` with these arguments runs its units in other processes (not in this one)."""
+    return kind == "ray" or (default_workers() if workers is None else workers) > 1
+
+
 @contextmanager
 def open_backend(
     kind: str = "local",

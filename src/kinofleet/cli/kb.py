@@ -41,7 +41,7 @@ def build_kb(
     address: Annotated[str | None, typer.Option(help="Ray cluster address (with --backend ray).")] = None,
 ) -> None:
     """Train the mobility encoder (and the per-vehicle kinodynamics models) on a fleet into a knowledge base."""
-    from kinofleet.backends import check_backend
+    from kinofleet.backends import check_backend, runs_in_workers
     from kinofleet.fleet.encoder_training import PROFILES
     from kinofleet.fleet.knowledge_base import build_knowledge_base
     from kinofleet.fleet.vehicle_models import train_fleet_models
@@ -79,7 +79,7 @@ def build_kb(
         try:
             kb = build_knowledge_base(
                 fleet_dir, out, profile=profile, seed=seed, max_iters=max_iters, variant=encoder, progress=on_step,
-                extra_stage=train_models if models else None,
+                extra_stage=train_models if models else None, beside=runs_in_workers(backend, workers),
             )  # fmt: skip
             progress.update(task, completed=total)
         finally:

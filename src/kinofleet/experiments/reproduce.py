@@ -44,7 +44,7 @@ from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 
-from kinofleet.backends import check_backend, open_backend
+from kinofleet.backends import check_backend, open_backend, runs_in_workers
 from kinofleet.data.dataset import FleetDataset, add_vehicles, simulated_vehicles
 from kinofleet.data.files import atomic_write_json, read_json_or_empty
 from kinofleet.data.vehicle import fleet_specs
@@ -254,7 +254,7 @@ def reproduce(
         kb = build_knowledge_base(
             st / "fleet", path, profile=profile.encoder, seed=profile.kb_seed, variant=variant,
             max_iters=profile.encoder_max_iters,
-            extra_stage=train_models if models else None,
+            extra_stage=train_models if models else None, beside=runs_in_workers(backend, workers),
         )  # fmt: skip
         tr = kb.manifest["encoder_training"]
         return f"separation {tr['separation']:.3f}, {tr['iterations_run']} iterations"

@@ -16,6 +16,7 @@ import json
 import os
 import shutil
 from collections.abc import Callable
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import replace
 from datetime import UTC, datetime
 from pathlib import Path
@@ -163,11 +164,15 @@ def build_knowledge_base(
     training: EncoderTrainingConfig | None = None,
     progress: Callable[[dict], None] | None = None,
     extra_stage: Callable[[FleetDataset, Path], None] | None = None,
+    beside: bool = False,
 ) -> KnowledgeBase:
     """Train the encoder on a fleet and write a knowledge base to ``out_dir``.
 
     ``extra_stage(fleet, tmp_root)`` runs after the encoder stage and before the manifest (the
-    adaptation issue trains the per-vehicle kinodynamics models there).
+    adaptation issue trains the per-vehicle kinodynamics models there); with ``beside``, during the
+    encoder's training instead, in a thread — for a stage whose work runs in worker processes (it
+    must not run torch in this process, whose thread count the encoder pins), so that the cores the
+    one-thread encoder leaves idle are used.
     """
     fleet_dir, out_dir = Path(fleet_dir), Path(out_dir)
     if profile not in PROFILES:
@@ -210,11 +215,13 @@ def build_knowledge_base(
         everything.append(VehicleTrajectories(name, trajs, config))
 
     architecture = MobilityEncoderConfig(conditioning=variant == "conditional")
-    embedder, curves = train_encoder(train, val, cfg, seed=seed, architecture=architecture, progress=progress)
-    embedder.training["profile"] = profile
-
     tmp = temp_dir_for(out_dir)
     try:
+        with ThreadPoolExecutor(1, thread_name_prefix="kb-extra-stage") as side:  # leaving waits for it
+            extra = side.submit(extra_stage, ds, tmp) if extra_stage is not None and beside else None
+            embedder, curves = train_encoder(train, val, cfg, seed=seed, architecture=architecture,
+                                             progress=progress)  # fmt: skip
+        embedder.training["profile"] = profile
         embedder.save(tmp / "encoder")
         atomic_write_json(tmp / "encoder" / "curves.json", {"curves": curves})
         modes = ("unconditional", "conditional") if variant == "conditional" else ("simple",)
@@ -233,7 +240,9 @@ def build_knowledge_base(
             [np.full(len(v.trajectories), i, dtype=np.int32) for i, v in enumerate(everything)]
         )
         atomic_write_bytes(tmp / "embeddings.safetensors", save(arrays))
-        if extra_stage is not None:
+        if extra is not None:
+            extra.result()  # its error, if it failed
+        elif extra_stage is not None:
             extra_stage(ds, tmp)
         meta = {
             "format": KB_FORMAT,
