@@ -159,30 +159,46 @@ class PlainMLP(nn.Module):
     def rollout(self, state0: Tensor, actions: Tensor) -> Tensor:
         """Physical units: (B, S), (B, H, A) -> (B, H, 6), with the stored condition. Without autograd
         (scoring, control) :meth:`rollout_inference`, equal to the training path within float rounding."""
+        if not torch.is_grad_enabled():
+            return self.rollout_inference(state0, actions)
         s_n = (state0 - self.state_mean) / self.state_std
         a_n = (actions - self.action_mean) / self.action_std
-        if not torch.is_grad_enabled():
-            return self.rollout_inference(s_n, a_n) * self.target_std + self.target_mean
         return self.rollout_normalized(s_n, a_n) * self.target_std + self.target_mean
 
-    def rollout_inference(self, s0: Tensor, actions: Tensor) -> Tensor:
-        """:meth:`rollout_normalized` with the stored condition, laid out for speed (no autograd): the
-        action part of layer 1 and its bias in one matmul for all steps, step-major so that each step
-        reads contiguous rows, every product with its bias fused, outputs written in place."""
+    def rollout_inference(self, state0: Tensor, actions: Tensor) -> Tensor:
+        """:meth:`rollout` without autograd, laid out for speed: physical units in and out, and the
+        normalisations, the condition and the next-state map folded into the layers' weights, so that
+        a step is three products with their biases and two activations, as bare layers would be. Layer 1
+        reads ``[y, u_k]``: the previous step's physical target through ``diag(1/σ_y) W_next W_sᵀ``
+        (the next state it implies, in its place) and the physical action (step 0: ``[s_0, u_0]``);
+        layer 3 writes the physical target in place (docs/decisions.md, "The plain MLP's inference layout")."""
         b, h, _ = actions.shape
-        sd, cd = self.config.state_dim, self.config.cond_dim
+        sd, ad, cd = self.config.state_dim, self.config.action_dim, self.config.cond_dim
         w1 = self.fc1.weight
-        bias = F.linear(self.condition, w1[:, sd + self.config.action_dim :], self.fc1.bias) if cd else self.fc1.bias
-        a = actions.transpose(0, 1).reshape(h * b, -1)  # (H·B, A), step-major
-        act = torch.addmm(bias, a, w1[:, sd : sd + self.config.action_dim].t()).view(h, b, -1)  # (H, B, W)
-        w_s, w2, w3 = w1[:, :sd].t(), self.fc2.weight.t(), self.out.weight.t()
-        out = torch.empty(h, b, len(TARGET_NAMES), dtype=s0.dtype)  # (H, B, 6)
-        s = s0
+        bias = F.linear(self.condition, w1[:, sd + ad :], self.fc1.bias) if cd else self.fc1.bias  # (W,)
+        w_s, w_a = w1[:, :sd].t(), w1[:, sd : sd + ad].t()  # (S, W), (A, W): normalised inputs
+        t_mean, t_std = self.target_mean, self.target_std
+        bias = bias - (self.action_mean / self.action_std) @ w_a  # physical actions in
+        w_a = w_a / self.action_std[:, None]
+        # a step after the first: s_n = ((y - m_y) / σ_y) W_next + b_next, y the previous physical target
+        w_y = (self.next_state_weight / t_std[:, None]) @ w_s  # (6, W)
+        b_y = (self.next_state_bias - (t_mean / t_std) @ self.next_state_weight) @ w_s  # (W,)
+        w_in, b_in = torch.cat([w_y, w_a]), bias + b_y  # (6 + A, W), (W,)
+        w_0 = torch.cat([w_s / self.state_std[:, None], w_a])  # (S + A, W): step 0 reads the given state
+        b_0 = bias - (self.state_mean / self.state_std) @ w_s
+        w2, w3 = self.fc2.weight.t(), self.out.weight.t() * t_std  # (W, W), (W, 6): physical targets out
+        b3 = self.out.bias * t_std + t_mean
+        u = actions.transpose(0, 1)  # (H, B, A)
+        out = torch.empty(h, b, len(TARGET_NAMES), dtype=state0.dtype)  # (H, B, 6)
+        inp = torch.empty(b, len(TARGET_NAMES) + ad, dtype=state0.dtype)  # (B, 6 + A): [y, u_k]
+        x = F.gelu(torch.addmm(b_0, torch.cat([state0, u[0]], dim=1), w_0))  # (B, W)
         for k in range(h):
-            x = F.gelu(torch.addmm(act[k], s, w_s))  # (B, W)
+            if k:
+                inp[:, : len(TARGET_NAMES)] = out[k - 1]
+                inp[:, len(TARGET_NAMES) :] = u[k]
+                x = F.gelu(torch.addmm(b_in, inp, w_in))  # (B, W)
             x = F.gelu(torch.addmm(self.fc2.bias, x, w2))  # (B, W)
-            y = torch.addmm(self.out.bias, x, w3, out=out[k])  # (B, 6)
-            s = torch.addmm(self.next_state_bias, y, self.next_state_weight)  # (B, S)
+            torch.addmm(b3, x, w3, out=out[k])  # (B, 6), physical
         return out.transpose(0, 1).contiguous()  # (B, H, 6)
 
     def forward(self, state: Tensor, action: Tensor) -> Tensor:
