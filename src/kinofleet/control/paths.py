@@ -62,12 +62,13 @@ class ReferencePath:
         idx = torch.as_tensor(win)
         pts = torch.as_tensor(self.points[win], dtype=xy.dtype)  # (W, 2)
         head = torch.as_tensor(self.headings[win], dtype=xy.dtype)  # (W,)
-        # squared distances as |x - c|² - 2 (x - c)·(p - c) + |p - c|², c the window's first point: one
-        # matmul instead of an (..., W, 2) difference tensor (the controller's hot spot)
+        # squared distances less the query's own |x - c|² (the same for every point of its row, so the
+        # nearest is the same): |p - c|² - 2 (x - c)·(p - c), c the window's first point, in one fused
+        # matmul-add instead of an (..., W, 2) difference tensor (the controller's hot spot)
         c = pts[0]
         x, q = xy - c, pts - c  # (..., 2), (W, 2)
-        d2 = (x * x).sum(-1, keepdim=True) - 2.0 * (x @ q.T) + (q * q).sum(-1)  # (..., W)
-        nearest = d2.argmin(-1)  # (...,)
+        d2 = torch.addmm((q * q).sum(-1), x.reshape(-1, 2), q.T, alpha=-2.0)  # (N, W), N = the query count
+        nearest = d2.min(-1).indices.view(xy.shape[:-1])  # (...,): the first of ties, as argmin (twice as fast)
         off = xy - pts[nearest]  # (..., 2)
         h = head[nearest]
         cross = -torch.sin(h) * off[..., 0] + torch.cos(h) * off[..., 1]  # along the left normal
