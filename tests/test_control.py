@@ -147,6 +147,25 @@ def test_paths_start_at_the_origin_along_x_with_the_right_lengths():
         make_path("spiral")
 
 
+def test_nearest_path_point_is_the_brute_force_nearest_of_the_window():
+    """``locate`` (one fused product, the row constant dropped) against the plain distance to every
+    window point, on positions scattered round a closed path's wrap-around and a figure-8's crossing."""
+    gen = torch.Generator().manual_seed(0)
+    for name, start in (("oval", -20), ("figure8", 40)):
+        path = make_path(name)
+        count = 51
+        win = path.window(start, count)
+        near = torch.as_tensor(path.points[win])[torch.randint(count, (300,), generator=gen)]  # (300, 2)
+        xy = near + 0.8 * torch.randn(300, 2, generator=gen, dtype=torch.float64)
+        idx, cross, head = path.locate(xy.view(20, 15, 2), start, count)  # any leading shape
+        pts = torch.as_tensor(path.points[win])
+        brute = ((xy[:, None, :] - pts[None]) ** 2).sum(-1).argmin(-1)  # (300,) into the window
+        assert idx.reshape(-1).tolist() == torch.as_tensor(win)[brute].tolist()
+        off = xy - pts[brute]
+        h = torch.as_tensor(path.headings[win])[brute]
+        torch.testing.assert_close(cross.reshape(-1), -torch.sin(h) * off[:, 0] + torch.cos(h) * off[:, 1])
+
+
 def test_observe_gives_the_states_and_history_the_data_defines():
     rng = np.random.default_rng(0)
     rows = np.zeros((12, 15))
