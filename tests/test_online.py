@@ -178,3 +178,33 @@ def test_learners_continue_an_adapted_model_or_start_from_the_fleet_prior(small_
     known = learner_from_fleet(kb, pre, configuration=[2.0, 0.75, 1.2], recipe=TINY)
     np.testing.assert_allclose(known.condition, latent.vector(np.array([[2.0, 0.75, 1.2]])), atol=1e-6)
     assert "fleet-configuration" in known.start
+
+
+def test_online_targets_over_controller_seeds_are_medians_with_a_count():
+    """Each target measured per controller seed, the figure their median (a failed drive: not measured
+    on that seed), the worst step the maximum over every drive, and how many seeds it holds on."""
+    from kinofleet.experiments.online import targets
+
+    def row(scenario, kind, seed, laps, failure=None, step=10.0):
+        return {"scenario": scenario, "row": kind, "seed": seed, "laps": laps, "failure": failure, "max_step_ms": step}
+
+    rows = []
+    for seed, (online2, static2, ref2) in enumerate(((0.10, 0.20, 0.09), (0.12, 0.15, 0.10), (0.30, 0.40, None))):
+        ref = row("payload", "reference", seed, [0.1, ref2] if ref2 else [0.1], "spun" if ref2 is None else None)
+        rows += [row("payload", "static", seed, [0.2, static2]), row("payload", "online", seed, [0.2, online2]), ref]
+        rows += [row("prior", "static", seed, [0.2] * 3), row("prior", "online", seed, [0.2, 0.1, 0.04 * (seed + 1)]),
+                 row("prior", "reference", seed, [0.1, 0.1, 0.1], step=60.0 if seed == 2 else 5.0)]  # fmt: skip
+    t = {x["target"].split(",")[0]: x for x in targets(rows)}
+    on_ref = t["payload: online / reference"]
+    assert on_ref["per_seed"][:2] == pytest.approx([0.10 / 0.09, 1.2]) and on_ref["per_seed"][2] is None
+    assert on_ref["ratio"] == pytest.approx(np.median([0.10 / 0.09, 1.2])) and on_ref["holding"] == 2
+    on_static = t["payload: online / static"]
+    assert on_static["per_seed"] == pytest.approx([0.5, 0.8, 0.75]) and on_static["ratio"] == pytest.approx(0.75)
+    assert on_static["holds"] is False and on_static["holding"] == 1
+    prior = t["prior: online / reference"]
+    assert prior["per_seed"] == pytest.approx([0.4, 0.8, 1.2]) and prior["holding"] == 3 and prior["holds"] is True
+    worst = t["worst control step (ms"]
+    assert worst["ratio"] == 60.0 and worst["holds"] is False and worst["holding"] == 2
+    # one seed: the figures as before, no per-seed fields
+    single = targets([r for r in rows if r["seed"] == 0])
+    assert all("per_seed" not in x for x in single) and single[1]["ratio"] == pytest.approx(0.5)

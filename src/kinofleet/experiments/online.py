@@ -106,51 +106,64 @@ def run_online(settings: OnlineSettings, root: Path, cells: dict, recipe: dict, 
     own = Path(cells[f"kinofleet-3@{settings.vehicle}#s0"]["model"])
     pretrained = root / "models" / "kinofleet-pretrain"
     path = make_path(settings.path, size=settings.size)
-    config = DriveConfig(speed=settings.speed, laps=settings.laps,
-                         mppi=MPPIConfig(samples=settings.samples, horizon=settings.horizon, seed=settings.seed))  # fmt: skip
     online = OnlineConfig(period_s=settings.period)
     rows = []
-    for scenario in settings.scenarios:
-        change = None
-        if scenario != "prior":
-            change = make_scenario(scenario, path, at_s=settings.change_at, mass_kg=sprung_mass(spec),
-                                   factor=settings.grip)  # fmt: skip
-        for row in ROWS:
-            if row == "reference":
-                ref = own if scenario == "prior" else _reference(root, kb, spec, scenario, settings, recipe, duration)
-                result, model = drive(model_predictor(ref), spec, path, config, scenario=change), str(ref)
-            else:
-                learner = None  # only what the row needs: a learner loads its rehearsal data
-                if scenario == "prior":
-                    learner = learner_from_fleet(kb, pretrained, seed=settings.seed)
-                elif row == "online":
-                    learner = learner_from_model(own, kb, seed=settings.seed)
-                start = learner.initial_predictor() if scenario == "prior" else model_predictor(own)
-                model = "fleet prior" if scenario == "prior" else str(own)
-                if row == "static":
-                    result = drive(start, spec, path, config, scenario=change)
+    refs: dict[str, Path] = {}
+
+    def drive_config(seed: int) -> DriveConfig:
+        return DriveConfig(speed=settings.speed, laps=settings.laps,
+                           mppi=MPPIConfig(samples=settings.samples, horizon=settings.horizon, seed=seed))  # fmt: skip
+
+    for seed in range(settings.seed, settings.seed + settings.controller_seeds):
+        config = drive_config(seed)
+        for scenario in settings.scenarios:
+            change = None
+            if scenario != "prior":
+                change = make_scenario(scenario, path, at_s=settings.change_at, mass_kg=sprung_mass(spec),
+                                       factor=settings.grip)  # fmt: skip
+            for row in ROWS:
+                if row == "reference":  # adapted once, driven with every seed
+                    if scenario not in refs:
+                        refs[scenario] = own if scenario == "prior" else _reference(root, kb, spec, scenario, settings,
+                                                                                    recipe, duration)  # fmt: skip
+                    ref = refs[scenario]
+                    result, model = drive(model_predictor(ref), spec, path, config, scenario=change), str(ref)
                 else:
-                    with BackgroundUpdates(learner, online, extended=start.extended) as up:
-                        result = drive(start, spec, path, config, scenario=change, online=up)
-            s = result.summary
-            laps = s["laps_after_change"] if scenario == "payload" else s["laps"]
-            o = s.get("online") or {}
-            rows.append({
-                "scenario": scenario, "row": row, "model": model, "failure": s["failure"],
-                "laps": [lap["mean_abs_cross_track_m"] for lap in laps if lap["complete"]],
-                "mean_abs_cross_track_m": s["mean_abs_cross_track_m"], "max_control_ms": s["max_control_ms"],
-                "mean_control_ms": s["mean_control_ms"],
-                # the worst step of a real-time loop: planning, plus a weight swap landing on it
-                "max_step_ms": s["max_control_ms"] + (o.get("swap_ms_max") or 0.0),
-                **({"updates": o["updates_swapped"], "learner_wall_s_max": o["learner_wall_s_max"], "late": o["late"],
-                    "swap_ms_max": o["swap_ms_max"]} if o else {}),
-            })  # fmt: skip
-            if progress is not None:
-                progress(f"{scenario} {row}")
-    doc = {"settings": {**settings.__dict__, "scenarios": list(settings.scenarios)}, "controller": config.to_json(),
+                    learner = None  # only what the row needs: a learner loads its rehearsal data
+                    if scenario == "prior":
+                        learner = learner_from_fleet(kb, pretrained, seed=seed)
+                    elif row == "online":
+                        learner = learner_from_model(own, kb, seed=seed)
+                    start = learner.initial_predictor() if scenario == "prior" else model_predictor(own)
+                    model = "fleet prior" if scenario == "prior" else str(own)
+                    if row == "static":
+                        result = drive(start, spec, path, config, scenario=change)
+                    else:
+                        with BackgroundUpdates(learner, online, extended=start.extended) as up:
+                            result = drive(start, spec, path, config, scenario=change, online=up)
+                rows.append(_row(result.summary, scenario, row, model, seed))
+                if progress is not None:
+                    progress(f"{scenario} {row}" + (f" (seed {seed})" if settings.controller_seeds > 1 else ""))
+    doc = {"settings": {**settings.__dict__, "scenarios": list(settings.scenarios)}, "controller": drive_config(settings.seed).to_json(),
            "online": online.to_json(), "rows": rows, "targets": targets(rows)}  # fmt: skip
     atomic_write_json(st / RESULTS_FILE, doc)
     return doc
+
+
+def _row(s: dict, scenario: str, row: str, model: str, seed: int) -> dict:
+    """One drive's line of the section: cross-track per complete lap, failure, control-step times, updates."""
+    laps = s["laps_after_change"] if scenario == "payload" else s["laps"]
+    o = s.get("online") or {}
+    return {
+        "scenario": scenario, "row": row, "model": model, "seed": seed, "failure": s["failure"],
+        "laps": [lap["mean_abs_cross_track_m"] for lap in laps if lap["complete"]],
+        "mean_abs_cross_track_m": s["mean_abs_cross_track_m"], "max_control_ms": s["max_control_ms"],
+        "mean_control_ms": s["mean_control_ms"],
+        # the worst step of a real-time loop: planning, plus a weight swap landing on it
+        "max_step_ms": s["max_control_ms"] + (o.get("swap_ms_max") or 0.0),
+        **({"updates": o["updates_swapped"], "learner_wall_s_max": o["learner_wall_s_max"], "late": o["late"],
+            "swap_ms_max": o["swap_ms_max"]} if o else {}),
+    }  # fmt: skip
 
 
 def _lap(rows: list[dict], scenario: str, row: str, lap: int) -> float | None:
@@ -158,29 +171,52 @@ def _lap(rows: list[dict], scenario: str, row: str, lap: int) -> float | None:
     return None if r is None or r["failure"] not in (None, "timeout") or len(r["laps"]) < lap else r["laps"][lap - 1]
 
 
+def _ratio(a, b):
+    return None if a is None or b is None or b <= 0 else a / b
+
+
+# the issue's targets: (what, at most, at least, the measured figure of one controller seed's rows)
+TARGETS = (
+    ("payload: online / reference, 2nd lap after the change", 1.2, None,
+     lambda rs: _ratio(_lap(rs, "payload", "online", 2), _lap(rs, "payload", "reference", 2))),
+    ("payload: online / static, 2nd lap after the change", 0.7, None,
+     lambda rs: _ratio(_lap(rs, "payload", "online", 2), _lap(rs, "payload", "static", 2))),
+    ("payload: static / reference, 2nd lap after the change (the change matters)", None, 1.5,
+     lambda rs: _ratio(_lap(rs, "payload", "static", 2), _lap(rs, "payload", "reference", 2))),
+    ("prior: online / reference, 3rd lap", 1.5, None,
+     lambda rs: _ratio(_lap(rs, "prior", "online", 3), _lap(rs, "prior", "reference", 3))),
+    ("worst control step (ms, planning + weight swap), every drive", 50.0, None,
+     lambda rs: max((r["max_step_ms"] for r in rs if r.get("max_step_ms") is not None), default=None)),
+)  # fmt: skip
+
+
 def targets(rows: list[dict]) -> list[dict]:
-    """The issue's targets, each with its measured ratio and whether it holds (None: not measured)."""
+    """The issue's targets, each with its measured figure and whether it holds (None: not measured).
+
+    With several controller seeds each figure is measured per seed (``per_seed``; None where a drive
+    failed), the figure is their median (the worst step: their maximum) and ``holding`` counts the
+    seeds on which it holds."""
+    seeds = sorted({r.get("seed", 0) for r in rows})
     out = []
+    for what, limit, at_least, measure in TARGETS:
 
-    def ratio(a, b):
-        return None if a is None or b is None or b <= 0 else a / b
+        def holds(v, limit=limit, at_least=at_least):
+            return None if v is None else (v >= at_least if limit is None else v <= limit)
 
-    on2, ref2, st2 = (_lap(rows, "payload", r, 2) for r in ("online", "reference", "static"))
-    out.append(
-        {"target": "payload: online / reference, 2nd lap after the change", "limit": 1.2, "ratio": ratio(on2, ref2)}
-    )
-    out.append({"target": "payload: online / static, 2nd lap after the change", "limit": 0.7, "ratio": ratio(on2, st2)})
-    out.append({"target": "payload: static / reference, 2nd lap after the change (the change matters)", "limit": None,
-                "at_least": 1.5, "ratio": ratio(st2, ref2)})  # fmt: skip
-    out.append({"target": "prior: online / reference, 3rd lap", "limit": 1.5,
-                "ratio": ratio(_lap(rows, "prior", "online", 3), _lap(rows, "prior", "reference", 3))})  # fmt: skip
-    worst = max((r["max_step_ms"] for r in rows if r.get("max_step_ms") is not None), default=None)
-    out.append(
-        {"target": "worst control step (ms, planning + weight swap), every drive", "limit": 50.0, "ratio": worst}
-    )
-    for t in out:
-        v = t["ratio"]
-        t["holds"] = None if v is None else (v >= t["at_least"] if t.get("limit") is None else v <= t["limit"])
+        per_seed = [measure([r for r in rows if r.get("seed", 0) == s]) for s in seeds]
+        measured = [v for v in per_seed if v is not None]
+        if not measured:
+            value = None
+        elif what.startswith("worst"):
+            value = max(measured)
+        else:
+            value = float(np.median(measured))
+        t = {"target": what, "limit": limit, "ratio": value, "holds": holds(value)}
+        if at_least is not None:
+            t["at_least"] = at_least
+        if len(seeds) > 1:
+            t.update(seeds=seeds, per_seed=per_seed, holding=sum(bool(holds(v)) for v in per_seed))
+        out.append(t)
     return out
 
 
@@ -191,8 +227,8 @@ def render_online(doc: dict) -> list[str]:
         "## Online adaptation: a vehicle that changes while it drives",
         "",
         f"{s['vehicle']}'s kinofleet model (3 trajectories, seed 0) driving {s['laps']} laps of the {s['path']} "
-        f"(size {s['size']:g} m) at {s['speed']:g} m/s, MPPI {s['samples']} samples x {s['horizon']} steps, controller "
-        f"seed {s['seed']}: static, learning online (an update every {s['period']:g} s: docs/deployment.md), and a "
+        f"(size {s['size']:g} m) at {s['speed']:g} m/s, MPPI {s['samples']} samples x {s['horizon']} steps, "
+        f"{_seeds(s)}: static, learning online (an update every {s['period']:g} s: docs/deployment.md), and a "
         "reference adapted offline on 3 trajectories of the changed vehicle. payload: the sprung mass added at "
         f"{s['change_at']:g} s, laps counted from then; low-grip: {s['grip']:g} x the tires' friction on 25-60 % of "
         "each lap; prior: no data, the fleet prior alone (the reference: the vehicle's own adapted model). "
@@ -202,17 +238,31 @@ def render_online(doc: dict) -> list[str]:
         "| updates (slowest, late) |",
         "|---|---|---|---|---|---|---|---|---|",
     ]
+    n_seeds = s.get("controller_seeds", 1)
     for r in doc["rows"]:
         laps = [f"{x:.3f}" for x in r["laps"]] + ["–"] * 3
         later = " ".join(laps[3 : len(r["laps"])]) if len(r["laps"]) > 3 else "–"
         up = "–" if "updates" not in r else (f"{r['updates']} ({r['learner_wall_s_max']:.1f} s, {r['late']} late)"
                                              if r["learner_wall_s_max"] is not None else "0")  # fmt: skip
-        lines.append(f"| {r['scenario']} | {r['row']} | {laps[0]} | {laps[1]} | {laps[2]} | {later} | "
+        row = r["row"] if n_seeds == 1 else f"{r['row']} (seed {r['seed']})"
+        lines.append(f"| {r['scenario']} | {row} | {laps[0]} | {laps[1]} | {laps[2]} | {later} | "
                      f"{r['failure'] or 'none'} | {r['max_step_ms']:.1f} ms | {up} |")  # fmt: skip
     lines += ["", "Targets (issue 24):", ""]
     for t in doc["targets"]:
         v = "not measured" if t["ratio"] is None else f"{t['ratio']:.2f}"
         bound = f"<= {t['limit']:g}" if t.get("limit") is not None else f">= {t['at_least']:g}"
         verdict = {None: "–", True: "holds", False: "does not hold"}[t["holds"]]
-        lines.append(f"- {t['target']}: {v} (target {bound}): {verdict}")
+        each = ""
+        if "per_seed" in t:
+            got = ", ".join("–" if x is None else f"{x:.2f}" for x in t["per_seed"])
+            each = f"; per seed {got}: holds on {t['holding']} of {len(t['seeds'])}"
+        lines.append(f"- {t['target']}: {v} (target {bound}): {verdict}{each}")
     return lines + [""]
+
+
+def _seeds(s: dict) -> str:
+    """``controller seed 0`` or ``controller seeds 0-2 (the targets: medians over them)``."""
+    n = s.get("controller_seeds", 1)
+    if n == 1:
+        return f"controller seed {s['seed']}"
+    return f"controller (and learner) seeds {s['seed']}-{s['seed'] + n - 1} (each target: the median over them)"

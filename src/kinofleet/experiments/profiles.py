@@ -85,6 +85,7 @@ class OnlineSettings:
     change_at: float  # s of drive time: the payload's loading
     period: float  # s between online updates
     grip: float = 0.5  # low-grip: the tires' friction there, a multiple of theirs
+    controller_seeds: int = 1  # every row driven with controller (and learner) seeds seed .. seed + n - 1
 
 
 @dataclass(frozen=True)
@@ -126,6 +127,8 @@ class Profile:
             del d["online"]
         else:
             d["online"] = {**d["online"], "scenarios": list(self.online.scenarios)}
+            if self.online.controller_seeds == 1:  # one drive a row: the stage key of a profile without the field
+                del d["online"]["controller_seeds"]
         if self.closed_loop is None:
             del d["closed_loop"]
         else:
@@ -189,7 +192,7 @@ FIELDS: dict[str, tuple[str, ...] | None] = {
     "evaluation": ("horizon", "stride", "min_start"),
     "closed_loop": ("vehicles", "paths", "speed", "size", "samples", "horizon", "seed", "max_time_s", "risk"),
     "online": ("vehicle", "scenarios", "path", "speed", "size", "laps", "samples", "horizon", "seed", "change_at",
-               "period", "grip"),
+               "period", "grip", "controller_seeds"),
 }  # fmt: skip
 
 
@@ -299,6 +302,7 @@ def load_profile(name_or_path: str | Path) -> Profile:
             seed=get("online", "seed", int, minimum=0), change_at=get("online", "change_at", float, minimum=0.0),
             period=get("online", "period", float, minimum=0.1),
             grip=get("online", "grip", float, minimum=0.01) if "grip" in on else 0.5,
+            controller_seeds=get("online", "controller_seeds", int, minimum=1) if "controller_seeds" in on else 1,
         )  # fmt: skip
     return Profile(
         name=get("name", None, str),
