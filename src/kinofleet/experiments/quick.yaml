@@ -60,4 +60,5 @@ online:                        # issue 24: new3 changes while it drives: its mod
   seed: 0                      # controller seed
   change_at: 5.0               # s: the payload is loaded during the first lap
   period: 4.0                  # s between online updates
+  controller_seeds: 3          # drives per row: controller (and learner) seeds 0-2
   grip: 0.7                    # low-grip: the tires' friction on 25-60 % of each lap, a multiple of theirs
