@@ -308,7 +308,7 @@ def adapt_together(
         models = [copy.deepcopy(st) for st in starts]
         for m, p in zip(models, plans):
             m.set_condition(p.condition[0])
-        head = [k for k, _ in starts[0].out.named_parameters(prefix="out")] if config.finetune == "head" else None
+        head = starts[0].head_parameter_names() if config.finetune == "head" else None
         curves = train_together(models, [p.groups for p in plans], steps=config.steps, batch_size=config.batch_size,
                                 lr=config.lr, seeds=[seed] * len(plans), horizon=config.horizon,
                                 cosine=config.schedule == "cosine", trainable=head, average=config.average)  # fmt: skip

@@ -112,9 +112,13 @@ class PlainMLP(nn.Module):
             raise KinofleetError(f"conditioning vector has {c.numel()} values, the model takes {self.config.cond_dim}")
         self.condition.copy_(c)
 
+    def head_parameter_names(self) -> list[str]:
+        """Names of the output layer's parameters (the part a ``head`` fine-tuning trains)."""
+        return [f"out.{k}" for k, _ in self.out.named_parameters()]
+
     def head_parameters(self) -> list[nn.Parameter]:
         """The output layer's parameters (the part a ``head`` fine-tuning trains)."""
-        return list(self.out.parameters())
+        return [self.get_parameter(k) for k in self.head_parameter_names()]
 
     def rollout_normalized(
         self, s0: Tensor, actions: Tensor, cond: Tensor | None = None, weights: dict[str, Tensor] | None = None
