@@ -9,7 +9,7 @@ import torch
 from kinofleet.data.transitions import Transitions
 from kinofleet.errors import KinofleetError
 from kinofleet.fleet.envelope import Envelope, coverage, envelope
-from kinofleet.fleet.estimate import ErrorEstimate, leave_one_out
+from kinofleet.fleet.estimate import ErrorEstimate, fitted_with_estimate, leave_one_out
 from kinofleet.models.scoring import evaluate_model
 
 SCALES = np.ones(6)
@@ -70,6 +70,26 @@ def test_a_short_trajectory_is_scored_from_its_start_and_one_trajectory_is_refus
     assert calls == [[0, 2], [0, 1]] and [f["held_out"] for f in est.folds] == [1, 2]
     with pytest.raises(KinofleetError, match="needs at least 2"):
         leave_one_out(lambda idx: _Scaled(1.0), trajs[:1], SCALES)
+
+
+def test_fitted_with_estimate_trains_the_model_and_folds_in_one_call_and_scores_as_leave_one_out():
+    trajs = [_traj(160, 0), _traj(200, 1), _traj(130, 2)]
+    calls, kept = [], []
+
+    def train(index_sets):  # one call for the model and its folds, the full set first
+        calls.append([tuple(r) for r in index_sets])
+        return [(_Scaled(1.0 + 0.1 * sum(r)), {"fitted_on": list(r)}) for r in index_sets]
+
+    model, record, est = fitted_with_estimate(train, trajs, SCALES, keep=kept, min_start=100, stride=4)
+    assert calls == [[(0, 1, 2), (1, 2), (0, 2), (0, 1)]]
+    assert model.k == pytest.approx(1.3) and record == {"fitted_on": [0, 1, 2]}
+    assert [m.k for m in kept] == pytest.approx([1.3, 1.2, 1.1])  # the folds, in the estimate's order
+    by_hand = leave_one_out(lambda idx: _Scaled(1.0 + 0.1 * sum(idx)), trajs, SCALES, min_start=100, stride=4)
+    assert est == by_hand
+    trained = []  # one trajectory: refused before anything is trained
+    with pytest.raises(KinofleetError, match="needs at least 2"):
+        fitted_with_estimate(lambda sets: trained.append(sets) or [], trajs[:1], SCALES)
+    assert trained == []
 
 
 def test_envelope_is_the_central_95_percent_and_coverage_the_overlap():

@@ -30,7 +30,7 @@ from kinofleet.data.transitions import TARGET_NAMES
 from kinofleet.errors import KinofleetError
 from kinofleet.fleet import ood
 from kinofleet.fleet.envelope import fleet_envelope
-from kinofleet.fleet.estimate import fitted_beforehand, leave_one_out, leave_one_out_sets
+from kinofleet.fleet.estimate import fitted_with_estimate
 from kinofleet.models.plain_mlp import PlainMLP, load_plain_mlp
 
 
@@ -107,19 +107,17 @@ def adapt_new_vehicle(
                                  where=f"new vehicle {entry.name!r}, trajectory")  # fmt: skip
 
     estimating = estimate or (estimate_if_out and verdict is not None and verdict.out_of_distribution)
-    folds: dict[tuple[int, ...], PlainMLP] = {}
-    if not estimating or len(new_ext) < 2:  # (one trajectory: the estimate refuses, below)
+    if not estimating:
         model, record = adapt(new_ext, neighbours, start, seed=seed, config=config, latent=latent,
                               new_embeddings=z_new, threads=threads)  # fmt: skip
     else:  # the model and every leave-one-out fold, trained together (each as it would be alone)
-        rests = leave_one_out_sets(len(new_ext))
-        sets = [(new_ext, z_new)] + [([new_ext[j] for j in r], embeddings_of(r)) for r in rests]
-        (model, record), *fits = adapt_together(sets, neighbours, start, seed=seed, config=config, latent=latent,
-                                                threads=threads)  # fmt: skip
-        folds = {r: m for r, (m, _) in zip(rests, fits)}
-    if estimating:
-        est = leave_one_out(fitted_beforehand(folds, fold_models), new_ext, kb.metric_scales,
-                            fleet_envelope=fleet_envelope(fleet))  # fmt: skip
+
+        def train(index_sets):  # the first is all the trajectories: their latent is z_new
+            sets = [([new_ext[j] for j in r], z_new if i == 0 else embeddings_of(r)) for i, r in enumerate(index_sets)]
+            return adapt_together(sets, neighbours, start, seed=seed, config=config, latent=latent, threads=threads)
+
+        model, record, est = fitted_with_estimate(train, new_ext, kb.metric_scales, keep=fold_models,
+                                                  fleet_envelope=fleet_envelope(fleet))  # fmt: skip
         record["estimate"] = est.to_json()
     record["identification"] = None if result is None else result.to_json()
     record["out_of_distribution"] = {**verdict.to_json(), "forced": verdict.out_of_distribution}

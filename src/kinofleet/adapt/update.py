@@ -41,7 +41,7 @@ from kinofleet.data.transitions import TARGET_NAMES, Transitions
 from kinofleet.errors import KinofleetError
 from kinofleet.fleet import ood
 from kinofleet.fleet.envelope import fleet_envelope
-from kinofleet.fleet.estimate import fitted_beforehand, leave_one_out, leave_one_out_sets
+from kinofleet.fleet.estimate import fitted_with_estimate
 from kinofleet.models.plain_mlp import PlainMLP
 
 DEFAULT_OLD_WEIGHT = 0.3  # old : new windows per batch (docs/decisions.md, "Updating a model from new logs")
@@ -210,16 +210,19 @@ def update_model(
     condition = start.condition.detach().numpy().copy()  # (C,): the model's own, as it was fine-tuned
 
     # from the model, the old data in every fit; with an estimate, its folds trained together with it
-    rests = leave_one_out_sets(len(new_ext)) if estimate and len(new_ext) >= 2 else []
-    sets = [(new_ext, None)] + [([new_ext[j] for j in r], None) for r in rests]
-    (model, record), *fits = adapt_together(sets, neighbours, start, seed=seed, config=config, latent=latent,
-                                            condition=condition, old_trajectories=old.trajectories,
-                                            old_weight=old_weight)  # fmt: skip
-    if rests:
-        est = leave_one_out(fitted_beforehand({r: m for r, (m, _) in zip(rests, fits)}, fold_models), new_ext,
-                            kb.metric_scales, fleet_envelope=fleet_envelope(fleet),
-                            reach=new_ext + old.trajectories)  # fmt: skip
+
+    def train(index_sets):
+        return adapt_together([([new_ext[j] for j in r], None) for r in index_sets], neighbours, start, seed=seed,
+                              config=config, latent=latent, condition=condition, old_trajectories=old.trajectories,
+                              old_weight=old_weight)  # fmt: skip
+
+    if estimate and len(new_ext) >= 2:
+        model, record, est = fitted_with_estimate(train, new_ext, kb.metric_scales, keep=fold_models,
+                                                  fleet_envelope=fleet_envelope(fleet),
+                                                  reach=new_ext + old.trajectories)  # fmt: skip
         record["estimate"] = est.to_json()
+    else:
+        ((model, record),) = train([tuple(range(len(new_ext)))])
     shares = {g["name"]: g["batch_share"] for g in record["adaptation"]["groups"]}
     a_old = meta.get("adaptation") or {}
     record["update"] = {

@@ -101,6 +101,35 @@ def fitted_beforehand(models: dict[tuple[int, ...], object], keep: list | None =
     return fit
 
 
+def fitted_with_estimate(
+    train: Callable[[list[tuple[int, ...]]], list],
+    trajectories: Sequence[Transitions],
+    scales: Sequence[float],
+    *,
+    keep: list | None = None,
+    **estimate: object,
+) -> tuple[object, dict, ErrorEstimate]:
+    """A model fitted on all of ``trajectories`` and its :func:`leave_one_out` estimate, the folds fitted
+    in the same call: ``train(index_sets)`` fits one ``(model, record)`` per index set (all of
+    ``0..n-1`` first, then :func:`leave_one_out_sets`' folds in order; e.g. trained together) and
+    returns them in that order. ``keep`` receives the fold models in the estimate's order;
+    ``estimate`` goes to :func:`leave_one_out`. Refuses fewer than two trajectories before fitting.
+    Returns ``(model, record, estimate)``.
+    """
+    trajectories = list(trajectories)
+    _enough(trajectories)
+    rests = leave_one_out_sets(len(trajectories))
+    (model, record), *fits = train([tuple(range(len(trajectories))), *rests])
+    est = leave_one_out(fitted_beforehand({r: m for r, (m, _) in zip(rests, fits)}, keep), trajectories, scales,
+                        **estimate)  # fmt: skip
+    return model, record, est
+
+
+def _enough(trajectories: Sequence[Transitions]) -> None:
+    if len(trajectories) < 2:
+        raise KinofleetError(f"an error estimate leaves one trajectory out: needs at least 2, got {len(trajectories)}")
+
+
 def leave_one_out(
     fit: Callable[[Sequence[int]], object],
     trajectories: Sequence[Transitions],
@@ -168,8 +197,7 @@ def _held_out(
     history: int,
 ) -> ErrorEstimate:
     """The loop of both: each group held out once from a fit on the rest, scored, folds window-weighted."""
-    if len(trajectories) < 2:
-        raise KinofleetError(f"an error estimate leaves one trajectory out: needs at least 2, got {len(trajectories)}")
+    _enough(trajectories)
     single = all(len(g) == 1 for g in groups)
 
     def start_of(t: Transitions) -> int | None:  # where its windows start; None: no window at all

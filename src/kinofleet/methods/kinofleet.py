@@ -33,7 +33,7 @@ from kinofleet.data.files import CONFIG_FILE, read_json_or_empty, temp_dir_for
 from kinofleet.errors import KinofleetError
 from kinofleet.fleet import ood
 from kinofleet.fleet.envelope import fleet_envelope
-from kinofleet.fleet.estimate import ErrorEstimate, fitted_beforehand, leave_one_out, leave_one_out_sets
+from kinofleet.fleet.estimate import ErrorEstimate, fitted_with_estimate, leave_one_out
 from kinofleet.fleet.knowledge_base import KnowledgeBase
 from kinofleet.methods.base import Adapted, CellInputs, NewVehicle, Pretraining, check_model_out, write_folder
 from kinofleet.models import spread
@@ -220,12 +220,11 @@ def fleet_free_candidates(trajectories, scales, *, seed: int, config: MethodConf
         folds,
     )
     # the plain MLP from scratch: on all trajectories and on each fold's, trained together
-    rests = leave_one_out_sets(len(trajs))
-    (model, rec), *fits = train_from_scratch_together([trajs, *([trajs[j] for j in r] for r in rests)], seed=seed,
-                                                      config=config)  # fmt: skip
     folds = []
-    est = leave_one_out(fitted_beforehand({r: m for r, (m, _) in zip(rests, fits)}, folds), trajs, scales,
-                        fleet_envelope=envelope)  # fmt: skip
+    model, rec, est = fitted_with_estimate(
+        lambda sets: train_from_scratch_together([[trajs[j] for j in r] for r in sets], seed=seed, config=config),
+        trajs, scales, keep=folds, fleet_envelope=envelope,
+    )  # fmt: skip
     out["scratch"] = (model, rec, est, folds)
     return out
 
