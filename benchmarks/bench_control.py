@@ -6,7 +6,9 @@ plain MLP (width 128, extended state):
   (sampling, the model's rollout of every sample, the lift to world poses, the tracking cost,
   the weighting), with the model in PyTorch and exported to ONNX run by onnxruntime (one thread);
 - each as a ratio to the 20 ms budget of a 50 Hz controller, and to a baseline measured in the
-  same run: the bare PyTorch rollout of the same batch (what the model alone costs).
+  same run: the bare PyTorch rollout of the same batch (what the model alone costs);
+- before: the PyTorch step with ``pytorch_mppi``'s own ``MPPI`` (its per-step rollout loop) instead
+  of :class:`kinofleet.control.mppi.SequenceMPPI` (the same commands, bitwise), over the same bare rollout.
 
 The models are untrained (their cost does not depend on the weights); the path is the oval and
 the vehicle sits on it at the reference speed. One torch thread, one onnxruntime thread.
@@ -24,6 +26,7 @@ from pathlib import Path
 
 import numpy as np
 import torch
+from pytorch_mppi import MPPI
 
 from kinofleet.control.mppi import MPPIConfig, MPPIController
 from kinofleet.control.onnx_export import OnnxPredictor, export_onnx
@@ -44,16 +47,20 @@ def _norm(s: int) -> Normalization:
                          np.array([0.25, 0.0, 0.0, 0.0, 0.0, 0.0]), np.array([0.1, 0.02, 0.002, 0.02, 0.02, 0.05]))  # fmt: skip
 
 
-def _timed(fn, repeats: int) -> tuple[float, float]:
-    """(wall median, thread CPU median) in ms of ``fn()`` over ``repeats`` calls after two warm-ups."""
-    fn(), fn()
-    wall, cpu = [], []
+def _timed(fns: dict, repeats: int) -> dict[str, tuple[float, float]]:
+    """``{name: (wall median, thread CPU median)}`` in ms of each ``fns[name]()`` over ``repeats``
+    calls after two warm-ups, the calls interleaved (one of each per round), so that a change in
+    the machine's speed during the run moves every figure alike and their ratios stay fair."""
+    for fn in fns.values():
+        fn(), fn()
+    wall, cpu = {k: [] for k in fns}, {k: [] for k in fns}
     for _ in range(repeats):
-        t0, c0 = time.perf_counter(), time.thread_time()
-        fn()
-        wall.append(time.perf_counter() - t0)
-        cpu.append(time.thread_time() - c0)
-    return float(np.median(wall) * 1e3), float(np.median(cpu) * 1e3)
+        for k, fn in fns.items():
+            t0, c0 = time.perf_counter(), time.thread_time()
+            fn()
+            wall[k].append(time.perf_counter() - t0)
+            cpu[k].append(time.thread_time() - c0)
+    return {k: (float(np.median(wall[k]) * 1e3), float(np.median(cpu[k]) * 1e3)) for k in fns}
 
 
 def run(quick: bool = False, samples: int = 1024, horizon: int = 16, repeats: int | None = None) -> dict:
@@ -79,14 +86,27 @@ def run(quick: bool = False, samples: int = 1024, horizon: int = 16, repeats: in
             s0 = torch.tensor(state, dtype=torch.float32).expand(samples, -1)
             acts = torch.zeros(samples, horizon, 2)
             acts[..., 1] = 5.0
-            bare_wall, bare_cpu = _timed(lambda p=preds["torch"], s0=s0, a=acts: p.rollout(s0, a), repeats)
+            config = MPPIConfig(samples=samples, horizon=horizon)
+            ctrls = {backend: MPPIController(pred, path, config, speed=5.0) for backend, pred in preds.items()}
+            # before: the same controller on pytorch_mppi's own MPPI (its per-step loop), the same commands
+            ctrls["before"] = MPPIController(preds["torch"], path, config, speed=5.0)
+            ctrls["before"].mppi.__class__ = MPPI
+            fns = {"bare": lambda p=preds["torch"], s0=s0, a=acts: p.rollout(s0, a)}
+            fns.update({k: (lambda c=c, x=state: c.command([0.0, 0.0, 0.0], x)) for k, c in ctrls.items()})
+            times = _timed(fns, repeats)
+            bare_wall, bare_cpu = times["bare"]
             out[f"rollout_{name}_torch_ms"] = {
                 "value": bare_cpu, "unit": "ms", "target": None,
                 "note": f"baseline: the bare PyTorch rollout of {samples}×{horizon} (thread CPU; wall {bare_wall:.2f})",
             }  # fmt: skip
-            for backend, pred in preds.items():
-                ctrl = MPPIController(pred, path, MPPIConfig(samples=samples, horizon=horizon), speed=5.0)
-                wall, cpu = _timed(lambda c=ctrl, x=state: c.command([0.0, 0.0, 0.0], x), repeats)
+            before_cpu = times["before"][1]
+            out[f"mppi_{name}_torch_before_over_rollout"] = {
+                "value": before_cpu / bare_cpu, "unit": "×", "target": None,
+                "note": f"before: pytorch_mppi's MPPI with its per-step loop, {before_cpu:.2f} ms (thread CPU), "
+                "over the bare rollout, same run",
+            }  # fmt: skip
+            for backend in preds:
+                wall, cpu = times[backend]
                 out[f"mppi_{name}_{backend}_ms"] = {
                     "value": cpu, "unit": "ms", "target": f"< {BUDGET_MS:g}",
                     "note": f"one MPPI step, {samples}×{horizon}, thread CPU median (wall {wall:.2f}); "

@@ -14,7 +14,7 @@ from typer.testing import CliRunner
 
 from kinofleet.cli import app
 from kinofleet.control.drive import DriveConfig, drive, observe, pure_pursuit, write_drive
-from kinofleet.control.mppi import MPPIConfig, MPPIController, TrackingCost
+from kinofleet.control.mppi import MPPIConfig, MPPIController, SequenceMPPI, TrackingCost
 from kinofleet.control.onnx_export import OnnxPredictor, export_onnx
 from kinofleet.control.paths import make_path, polyline
 from kinofleet.data.schema import DT
@@ -95,6 +95,32 @@ def test_controller_is_seeded_and_leaves_the_global_rng_alone():
     b = _track(path, [0.0, 0.0, 0.0], 5, samples=64, seed=3)[1]
     c = _track(path, [0.0, 0.0, 0.0], 5, samples=64, seed=4)[1]
     assert np.array_equal(a, b) and not np.array_equal(a, c)
+
+
+def test_sequence_mppi_gives_pytorch_mppis_commands_bitwise():
+    """SequenceMPPI skips pytorch_mppi's per-step loop (held pose, zero running cost): the same
+    commands, bit for bit, as the library's own MPPI over the same terminal cost."""
+    from pytorch_mppi import MPPI
+
+    def drive_with(cls):
+        car = KinematicCar()
+        ctrl = MPPIController(PlainPredictor(car, extended=False), make_path("figure8"), MPPIConfig(samples=128, seed=5),
+                              speed=5.0)  # fmt: skip
+        assert type(ctrl.mppi) is SequenceMPPI
+        ctrl.mppi.__class__ = cls
+        state, pose, cmds = torch.tensor([0.0, 0.0, 0.0, 5.0]), np.array([0.0, 0.1, 0.05]), []
+        for _ in range(25):
+            u = ctrl.command(pose, state.numpy())
+            y = car(state[None], torch.tensor(u, dtype=torch.float32)[None])[0].double().numpy()
+            c, s = math.cos(pose[2]), math.sin(pose[2])
+            pose = pose + np.array([c * y[0] - s * y[1], s * y[0] + c * y[1], y[5]])
+            state = next_state(torch.tensor(y, dtype=torch.float32))
+            cmds.append(u)
+        return np.array(cmds), ctrl.mppi.U.clone()
+
+    (ours, u_ours), (theirs, u_theirs) = drive_with(SequenceMPPI), drive_with(MPPI)
+    assert np.array_equal(ours, theirs) and torch.equal(u_ours, u_theirs)
+    assert np.ptp(ours[:, 0]) > 0.05  # it steered: the comparison is not of constant commands
 
 
 def test_risk_penalises_predicted_spread_and_a_constant_spread_changes_nothing():

@@ -10,9 +10,9 @@ the first action of the cost-weighted mean sequence; the nominal sequence then s
 
 The sampling, the exponential weighting (temperature ``lambda_``), the noise cost and the
 receding horizon are ``pytorch_mppi.MPPI``'s. The whole sampled sequence is predicted at once by
-the model's own rollout (the call the evaluator scores, docs/protocol.md §8): MPPI's per-step
-dynamics holds the pose and the sequence's cost enters as its terminal cost, which it calls with
-every sampled action sequence. Why: docs/decisions.md, 'Closed loop: ONNX export, MPPI, `drive`
+the model's own rollout (the call the evaluator scores, docs/protocol.md §8): the sequence's cost
+enters as MPPI's terminal cost, called with every sampled action sequence, and
+:class:`SequenceMPPI` skips MPPI's per-step loop around it (held pose, zero running cost). Why: docs/decisions.md, 'Closed loop: ONNX export, MPPI, `drive`
 (issue 16)'.
 
 Random draws: MPPI samples with torch's global generator; the controller runs it on its own
@@ -115,6 +115,23 @@ class TrackingCost:
         return per_step.sum(dim=1)
 
 
+class SequenceMPPI(MPPI):
+    """``pytorch_mppi.MPPI`` for a cost of whole action sequences: its per-step rollout loop (held
+    dynamics, zero running cost and a copy of every step's state and action, 16 small steps of
+    Python per command) is skipped and the sampled sequences (K, T, A) go straight to the terminal
+    cost as ``(None, actions[None])`` — the costs that loop gives, bitwise, for a sixth of the MPPI
+    step's overhead over the rollout (docs/decisions.md, 'The MPPI step's overhead'). Sampling,
+    bounds, noise cost, weighting and the receding horizon are MPPI's own. Needs ``M = 1`` (one
+    rollout per sample, deterministic dynamics) and a terminal cost; the ``states`` it keeps are None.
+    """
+
+    def _compute_rollout_costs(self, perturbed_actions: Tensor):
+        if self.M != 1 or self.terminal_state_cost is None:
+            raise KinofleetError("SequenceMPPI scores whole sequences: it needs M = 1 and a terminal cost")
+        actions = self.u_scale * perturbed_actions  # (K, T, A), as MPPI's loop stores them
+        return self._terminal_state_cost_fn(None, actions[None]), None, actions[None]
+
+
 class MPPIController:
     """MPPI over ``predictor`` tracking ``path`` at ``speed`` m/s, one :meth:`command` per model step (``dt``)."""
 
@@ -147,7 +164,7 @@ class MPPIController:
         # zero, which must mean "straight at the reference speed", not "stop"
         self.offset = torch.tensor([0.0, float(speed)])
         with torch.random.fork_rng(devices=[]):
-            self.mppi = MPPI(
+            self.mppi = SequenceMPPI(
                 self._hold, self._no_running_cost, 3,
                 torch.diag(torch.tensor([c.noise_steer**2, c.noise_speed**2])),
                 num_samples=c.samples, horizon=c.horizon, lambda_=c.lambda_,
