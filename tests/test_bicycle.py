@@ -159,6 +159,14 @@ def test_torch_maths_equal_simulate(extended):
         # the export's module runs these steps (eagerly in a loop; traced, scanned: tests/test_export.py)
         model = BicycleModel(dict(zip(PARAM_NAMES, x)), substeps=substeps)
         torch.testing.assert_close(BicycleGraph(model)(s32, a32), y32, rtol=0, atol=0)
+        # simulate in float32 (the controller's rollout, BicyclePredictor): the same float32 bounds
+        n32 = simulate(x, s32.numpy(), a32.numpy(), substeps=substeps, dtype=np.float32)[0]
+        assert n32.dtype == np.float32
+        np.testing.assert_allclose(n32[:, 0], ref[:, 0], rtol=0, atol=TORCH_F32_STEP_ATOL)
+        np.testing.assert_allclose(n32, ref, rtol=0, atol=TORCH_F32_WINDOW_ATOL)
+        assert np.abs(n32 - ref).max() > 0  # it did run in float32
+        y_pred = model.predictor().rollout(s32, a32)
+        assert y_pred.dtype == torch.float32 and np.array_equal(y_pred.numpy(), n32)
     with pytest.raises(ValueError, match="20 entries"):
         simulate_torch(NOMINAL[:-1], s32, a32)
 

@@ -152,8 +152,8 @@ BIKE_TRUE = {
     "brake_max": 8.0, "drag": 0.1, "vy_per_yaw_rate": 0.12, "roll0": 0.005, "roll_gain": 0.006,
     "roll_tau": 0.08, "pitch0": -0.01, "pitch_gain": -0.002, "pitch_tau": 0.06,
 }  # fmt: skip
-# The float32 graph against the float64 numpy model on the same inputs: one step within the export
-# check's TOLERANCE; a 16-step window within 1e-4, what the tyre dynamics grow float32 rounding to
+# The float32 graph (and the controller's float32 numpy rollout) against the float64 numpy model on
+# the same inputs: one step within the export check's TOLERANCE; a 16-step window within 1e-4, what the tyre dynamics grow float32 rounding to
 # (measured: <= 7e-8 after one step, <= 1.1e-5 after 16, on dyaw; tests/test_bicycle.py's float32 bounds)
 BIKE_WINDOW_ATOL = 1e-4
 
@@ -213,7 +213,11 @@ def test_bicycle_onnx_rolls_out_as_the_numpy_model(exported_bicycles, kind):
         assert got.shape == ref.shape == (batch, steps, 6)
         np.testing.assert_allclose(got[:, 0], ref[:, 0], rtol=0, atol=TOLERANCE)
         np.testing.assert_allclose(got, ref, rtol=0, atol=BIKE_WINDOW_ATOL)
-        np.testing.assert_allclose(torch_pred.rollout(torch.from_numpy(s0), torch.from_numpy(acts)), ref, atol=1e-6)
+        # the PyTorch-side predictor (the controller's) runs the numpy model in float32: the graph's bounds
+        mine = torch_pred.rollout(torch.from_numpy(s0), torch.from_numpy(acts))
+        assert mine.dtype == torch.float32
+        np.testing.assert_allclose(mine[:, 0], ref[:, 0], rtol=0, atol=TOLERANCE)
+        np.testing.assert_allclose(mine, ref, rtol=0, atol=BIKE_WINDOW_ATOL)
     # any number of steps (a Scan): a longer window's first 16 steps are the 16-step window's
     long = _driving(512, ort_pred.state_dim, 40, 2)[1]
     long[:, :16] = acts

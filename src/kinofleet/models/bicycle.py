@@ -126,15 +126,19 @@ def _check_inputs(state0: np.ndarray, actions: np.ndarray) -> None:
         raise ValueError(f"actions must be (W, H, 2) with W = {state0.shape[0]}, got shape {actions.shape}")
 
 
-def simulate(x: np.ndarray, state0: np.ndarray, actions: np.ndarray, *, substeps: int = 5, dt: float = DT):
+def simulate(
+    x: np.ndarray, state0: np.ndarray, actions: np.ndarray, *, substeps: int = 5, dt: float = DT, dtype=np.float64
+):
     """Targets (P, W, H, 6) of the bicycle model for P parameter vectors ``x`` (P, n_params) from
     ``state0`` (W, S) under ``actions`` (W, H, 2); every parameter set runs on every window at once.
 
     (P, W) arrays throughout: the fit's finite-difference Jacobian evaluates all its perturbed
-    parameter vectors in one call.
+    parameter vectors in one call. ``dtype``: float64 (the fit, the scores) or float32 (the
+    controller: numpy's float32 sines and arctangents are 3-6 times faster; within 1e-5 of float64
+    after 16 steps, as the exported graph, ``tests/test_bicycle.py``).
     """
-    x = np.atleast_2d(np.asarray(x, dtype=np.float64))
-    state0, actions = np.asarray(state0, dtype=np.float64), np.asarray(actions, dtype=np.float64)
+    x = np.atleast_2d(np.asarray(x, dtype=np.float64)).astype(dtype)
+    state0, actions = np.asarray(state0, dtype=dtype), np.asarray(actions, dtype=dtype)
     _check_inputs(state0, actions)
     if x.shape[1] != len(PARAM_NAMES):
         raise ValueError(f"parameter vectors must have {len(PARAM_NAMES)} entries, got shape {x.shape}")
@@ -153,12 +157,12 @@ def simulate(x: np.ndarray, state0: np.ndarray, actions: np.ndarray, *, substeps
     roll_blend = 1.0 - np.exp(-h / p["roll_tau"])
     pitch_blend = 1.0 - np.exp(-h / p["pitch_tau"])
 
-    ones = np.ones((len(x), n_w))
+    ones = np.ones((len(x), n_w), dtype=dtype)
     roll, pitch = ones * state0[:, 0], ones * state0[:, 1]  # (P, W)
     r, vx = ones * state0[:, 2], ones * state0[:, 3]
     vy = ones * state0[:, 4] if state0.shape[1] == 5 else p["vy_per_yaw_rate"] * r
     delta = p["steer_gain"] * actions[:, 0, 0]
-    out = np.empty((len(x), n_w, horizon, 6))
+    out = np.empty((len(x), n_w, horizon, 6), dtype=dtype)
     for t in range(horizon):
         steer_target = p["steer_gain"] * actions[:, t, 0]  # (P, W)
         speed_cmd = actions[:, t, 1]  # (W,)
@@ -356,14 +360,14 @@ class BicycleModel:
         call (the internal velocities and wheel angle carry through it), on the state kind it was fitted on."""
         return BicyclePredictor(self, extended=self.config.extended)
 
-    def predict(self, state0: np.ndarray, actions: np.ndarray) -> np.ndarray:
-        """numpy (W, S), (W, H, 2) -> (W, H, 6) predicted targets."""
-        return simulate(self.x, state0, actions, substeps=self.config.substeps)[0]
+    def predict(self, state0: np.ndarray, actions: np.ndarray, dtype=np.float64) -> np.ndarray:
+        """numpy (W, S), (W, H, 2) -> (W, H, 6) predicted targets, computed in ``dtype``."""
+        return simulate(self.x, state0, actions, substeps=self.config.substeps, dtype=dtype)[0]
 
-    def rollout(self, state0, actions) -> torch.Tensor:
-        s0 = torch.as_tensor(state0).detach().double().cpu().numpy()
-        acts = torch.as_tensor(actions).detach().double().cpu().numpy()
-        return torch.from_numpy(self.predict(s0, acts))
+    def rollout(self, state0, actions, dtype=np.float64) -> torch.Tensor:
+        s0 = torch.as_tensor(state0).detach().cpu().numpy()
+        acts = torch.as_tensor(actions).detach().cpu().numpy()
+        return torch.from_numpy(self.predict(s0, acts, dtype))
 
     def __call__(self, state, action) -> torch.Tensor:
         a = torch.as_tensor(action)
@@ -427,13 +431,15 @@ class BicycleGraph(nn.Module):
 
 class BicyclePredictor(Predictor):
     """The bicycle: its own rollout from the state and every action of the window (no history), any
-    number of steps; in PyTorch the numpy model, exported :class:`BicycleGraph`."""
+    number of steps; in PyTorch the numpy model in float32 (the controller's rollout: 1.8 times the
+    speed of float64 at 1024 × 16; docs/decisions.md, "The bicycle under MPPI"), exported
+    :class:`BicycleGraph`."""
 
     kind = WINDOW
 
     @torch.no_grad()
     def rollout(self, state0: Tensor, actions: Tensor, history: History | None = None) -> Tensor:
-        return self.model.rollout(state0, actions).float()
+        return self.model.rollout(state0, actions, dtype=np.float32)
 
     def export_module(self):
         graph = BicycleGraph(self.model).eval()
