@@ -123,6 +123,32 @@ def _torch_threads(_):
     return torch.get_num_threads()
 
 
+def imported(names: list[str]) -> list[str]:
+    """Which of ``names`` this (worker) process has imported, without importing them."""
+    return [n for n in names if n in sys.modules]
+
+
+def test_preload_forkserver_reaches_pools_started_after_it():
+    """The forkserver starts once, with the first pool's preload: preload_forkserver's modules go into
+    every pool's list, so a training pool after a simulating one still forks with torch imported."""
+    import subprocess
+
+    code = (
+        f"import sys; sys.path.insert(0, {str(Path(__file__).parent)!r})\n"
+        "from kinofleet.backends import ProcessPoolBackend, preload_forkserver\n"
+        "from test_backends import imported\n"
+        "preload_forkserver(['tabnanny'])\n"
+        "b = ProcessPoolBackend(2, preload=['pyclbr'])\n"
+        "try:\n"
+        "    print(b.map(imported, [['tabnanny', 'pyclbr', 'mailcap']])[0])\n"
+        "finally:\n"
+        "    b.close()\n"
+    )
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=300)
+    assert out.returncode == 0, out.stderr
+    assert out.stdout.strip() == "['tabnanny', 'pyclbr']"  # both preloads; a module nobody named is absent
+
+
 # --- retries and failure messages ---------------------------------------------------------------
 @pytest.mark.slow
 @pytest.mark.parametrize("workers", [1, 2], ids=["serial", "pool"])

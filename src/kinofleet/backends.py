@@ -55,6 +55,27 @@ RAY_MISSING = "--backend ray needs Ray, kinofleet's optional 'ray' extra: pip in
 _REASON_CHARS = 300  # longest failure reason quoted in an error message
 
 
+# What a worker that trains needs imported: torch, and torch._dynamo, which torch.optim imports on an
+# optimizer's first use (1.2-2.6 s a worker otherwise; docs/decisions.md, "Fast start and the test budget")
+TORCH_PRELOAD = ("torch", "torch._dynamo")
+_always_preload: tuple[str, ...] = ()  # preload_forkserver's modules, kept in every pool's own list
+
+
+def preload_forkserver(modules: Sequence[str]) -> None:
+    """Name modules the local forkserver imports when it starts, whatever pool starts it.
+
+    The forkserver starts once per process, with the preload list of the first pool that needs it;
+    a later pool's list is ignored. A run whose pools first simulate and then train (``reproduce``)
+    names what all of them need here, before its first pool, so that every training worker forks
+    with torch already imported.
+    """
+    global _always_preload
+    _always_preload = tuple(dict.fromkeys(modules))
+    import multiprocessing as mp
+
+    mp.get_context("forkserver").set_forkserver_preload(list(_always_preload))
+
+
 class BackendError(KinofleetError):
     """A unit of work failed after its retries (the message names the unit and the last failure)."""
 
@@ -272,8 +293,8 @@ class ProcessPoolBackend:
         self.workers = workers
         self.faults = tuple(faults)
         self._ctx = mp.get_context("forkserver")
-        if preload:  # takes effect when the forkserver starts (once per driver process)
-            self._ctx.set_forkserver_preload(list(preload))
+        if preload or _always_preload:  # takes effect when the forkserver starts (once per driver process)
+            self._ctx.set_forkserver_preload(list(dict.fromkeys([*_always_preload, *preload])))
         self._pool = None
         self._alive_pipe: tuple | None = None  # (read end sent to the workers, write end kept here)
 

@@ -44,7 +44,7 @@ from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 
-from kinofleet.backends import check_backend, open_backend, runs_in_workers
+from kinofleet.backends import TORCH_PRELOAD, check_backend, open_backend, preload_forkserver, runs_in_workers
 from kinofleet.data.dataset import FleetDataset, add_vehicles, simulated_vehicles
 from kinofleet.data.files import atomic_write_json, read_json_or_empty
 from kinofleet.data.vehicle import fleet_specs
@@ -162,6 +162,8 @@ def reproduce(
     """
 
     check_backend(backend, workers=workers, address=address)  # before hours of stages, not at the first cell
+    if backend in (None, "local"):  # the fleet's simulator pool starts the forkserver: with what training needs
+        preload_forkserver(["kinofleet.sim.simulator", *TORCH_PRELOAD, "kinofleet.models.kinodynamics"])
     root = Path(out).resolve()
     if root.exists() and not root.is_dir():
         raise KinofleetError(f"{root}: exists and is not a folder")
@@ -300,7 +302,9 @@ def reproduce(
 
     seed_list = list(range(profile.seeds))
     train_cells, adapt_cells = plan_cells(profile, seed_list, identification, keys)
-    with open_backend(backend, workers=workers, address=address, preload=["kinofleet.models.kinodynamics"]) as be:
+    with open_backend(
+        backend, workers=workers, address=address, preload=[*TORCH_PRELOAD, "kinofleet.models.kinodynamics"]
+    ) as be:
         for name, cells in (("train", train_cells), ("adapt", adapt_cells)):
             todo = [c for c in cells if not cell_done(root, c)]
             key = key_of(sorted(c.key for c in cells))

@@ -19,7 +19,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from kinofleet.backends import map_on
+from kinofleet.backends import TORCH_PRELOAD, map_on
 from kinofleet.data.dataset import FleetDataset
 from kinofleet.data.transitions import TARGET_NAMES, Normalization, Transitions
 from kinofleet.data.windows import WindowStore, evenly_spaced, split_trajectories
@@ -224,7 +224,7 @@ def train_fleet_models(
     out_dir = Path(out_dir)
     tasks = [(str(fleet.root), name, str(out_dir / name), seed, config, extended) for name in fleet.names]
     records = map_on(
-        backend, _train_vehicle_unit, tasks, workers=workers, address=address, preload=["kinofleet.fleet.vehicle_models"],
+        backend, _train_vehicle_unit, tasks, workers=workers, address=address, preload=[*TORCH_PRELOAD, "kinofleet.fleet.vehicle_models"],
         describe=lambda t: f"vehicle {t[1]} (model training)", progress=(lambda _i: progress(1)) if progress else None,
     )  # fmt: skip
     return dict(zip(fleet.names, records))
