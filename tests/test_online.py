@@ -4,6 +4,8 @@ rehearsal, and a simulated drive with it is reproducible."""
 
 from __future__ import annotations
 
+from dataclasses import replace
+
 import numpy as np
 import pytest
 import torch
@@ -95,6 +97,13 @@ def test_an_update_is_deterministic_and_rehearses_the_fleet():
     assert any(not np.array_equal(a[k], c[k]) for k in a)  # the rehearsal data is in the batches
     with pytest.raises(KinofleetError, match="need more than"):
         _learner().update(tr.states[:3], tr.actions[:3], tr.targets[:3])
+    # a cosine update (the rate decaying to 0 over its steps) moves the weights less than a constant one
+    start = {k: v.detach().numpy().copy() for k, v in _learner().model.state_dict().items()}
+    cos = _learner()
+    cos.recipe = replace(TINY, cosine=True)
+    d = cos.update(tr.states, tr.actions, tr.targets)
+    moved = lambda w: sum(float(np.abs(w[k] - start[k]).sum()) for k in start)  # noqa: E731
+    assert 0 < moved(d) < moved(c) and cos.describe()["recipe"]["cosine"] is True
 
 
 def test_online_settings_refuse_nonsense():

@@ -45,10 +45,11 @@ class OnlineRecipe:
     lr: float = 5e-4
     new_share: float = 0.5
     horizon: int = 16
+    cosine: bool = False  # the rate decays on a half cosine to 0 over each update (else constant)
 
     def to_json(self) -> dict:
         return {"steps": self.steps, "batch_size": self.batch_size, "lr": self.lr, "new_share": self.new_share,
-                "horizon": self.horizon}  # fmt: skip
+                "horizon": self.horizon, "cosine": self.cosine}  # fmt: skip
 
 
 class OnlineFineTune:
@@ -77,7 +78,7 @@ class OnlineFineTune:
         self.model.train()
         with torch.random.fork_rng(devices=[]):
             train_groups(self.model, groups, steps=r.steps, batch_size=r.batch_size, lr=r.lr,
-                         seed=self.seed + self.updates, horizon=r.horizon, cosine=False)  # fmt: skip
+                         seed=self.seed + self.updates, horizon=r.horizon, cosine=r.cosine)  # fmt: skip
         self.model.eval()
         self.model.set_condition(self.condition)
         self.updates += 1
