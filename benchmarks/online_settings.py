@@ -123,18 +123,28 @@ def main() -> None:
                     f.write(json.dumps(r) + "\n")
                 print(json.dumps(r), flush=True)
     ref = {(r["vehicle"], r["seed"]): r["lap2"] for r in rows if r["row"] == "reference"}
-    print("\n| variant | online / reference, 2nd lap after the payload (per vehicle, seed) | median | <= 1.2 |")
-    print("| --- | --- | --- | --- |")
-    for variant in ["static", *a.variants]:
-        ratios = []
-        for r in rows:
-            if r["row"] == variant and r["vehicle"] in a.vehicles:
-                b = ref.get((r["vehicle"], r["seed"] if variant != "static" else a.seeds[0]))
-                ratios.append(None if r["lap2"] is None or not b else r["lap2"] / b)
-        ok = [x for x in ratios if x is not None]
-        text = ", ".join("failed" if x is None else f"{x:.2f}" for x in ratios)
-        med = f"{np.median(ok):.2f}" if ok else "-"
-        print(f"| {variant} | {text} | {med} | {sum(x <= 1.2 for x in ok)}/{len(ratios)} |")
+    print(
+        "\n| variant | 2nd lap after the payload, m (per vehicle and seed) | failures | median lap | "
+        "online / reference (where both finished) | median ratio | worst control step |"
+    )
+    print("| --- | --- | --- | --- | --- | --- | --- |")
+    for variant in ["static", "reference", *a.variants]:
+        mine = [r for r in rows if r["row"] == variant and r["vehicle"] in a.vehicles]
+        laps = [r["lap2"] for r in mine]
+        done_laps = [x for x in laps if x is not None]
+        ratios = [r["lap2"] / ref[(r["vehicle"], r["seed"])] for r in mine
+                  if r["lap2"] is not None and ref.get((r["vehicle"], r["seed"]))]  # fmt: skip
+        print(
+            f"| {variant} | "
+            + ", ".join("failed" if x is None else f"{x:.3f}" for x in laps)
+            + f" | {len(laps) - len(done_laps)}/{len(laps)} | "
+            + (f"{np.median(done_laps):.3f}" if done_laps else "-")
+            + " | "
+            + ", ".join(f"{x:.2f}" for x in ratios)
+            + " | "
+            + (f"{np.median(ratios):.2f}" if ratios else "-")
+            + f" | {max(r['max_control_ms'] for r in mine):.1f} ms |"
+        )
 
 
 if __name__ == "__main__":
