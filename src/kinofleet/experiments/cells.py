@@ -215,8 +215,11 @@ def plan_cells(profile: Profile, seeds: Sequence[int], identification: dict, key
                  {"profile": budget, "steps": steps, "upstream": {"kb": keys["kb"]}})  # fmt: skip
         train[c.id] = c
         pre["kinofleet"] = c.key
-    # kinofleet's adaptation recipe (its profile's) is in its cells' key: a changed recipe re-runs them
-    recipe = methods.get("kinofleet").ADAPTATION[budget].to_json()
+    # kinofleet's adaptation recipe (its profile's) and its spread rules are in its cells' key: a changed
+    # recipe or rule re-runs them (a cached cell would keep the spread of the rule it ran with)
+    kinofleet = methods.get("kinofleet")
+    recipe = kinofleet.ADAPTATION[budget].to_json()
+    spread_rules = {kind: list(rule) for kind, rule in kinofleet.SPREAD_RULES.items()}
 
     def add(cells: dict, c: Cell) -> None:
         cells.setdefault(c.id, c)
@@ -246,7 +249,8 @@ def plan_cells(profile: Profile, seeds: Sequence[int], identification: dict, key
             if "bicycle" in which:
                 add(adapt, Cell(f"bicycle-3@{v}#s{s}", "bicycle", v, s, {**common, "trajectories": n3}))
             if "kinofleet" in which:
-                params = {**common, "trajectories": n3, "pretrain": pre["kinofleet"], "recipe": recipe}
+                params = {**common, "trajectories": n3, "pretrain": pre["kinofleet"], "recipe": recipe,
+                          "spread_rules": spread_rules}  # fmt: skip
                 add(adapt, Cell(f"kinofleet-3@{v}#s{s}", "kinofleet", v, s, params))
             if "oracle" in which:
                 add(train, oracle_cell(profile, v, s, common))
