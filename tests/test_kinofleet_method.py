@@ -65,6 +65,14 @@ def test_rollout_equals_a_step_by_step_reference(small_fleet):
         torch.testing.assert_close(plain.rollout(s0, acts), plain.rollout_normalized(
             (s0 - plain.state_mean) / plain.state_std, (acts - plain.action_mean) / plain.action_std
         ) * plain.target_std + plain.target_mean, rtol=1e-5, atol=1e-6)  # fmt: skip
+    # the exported step (the ONNX step graph): the hand-built reference's first step, and exactly the
+    # inference rollout's, with and without a condition; its module holds constants, not the model
+    for m in (model, plain):
+        step = m.export_step()
+        with torch.no_grad():
+            assert torch.equal(step(s0, acts[:, 0]), m.rollout(s0, acts[:, :1])[:, 0])
+        assert not list(step.parameters())
+    torch.testing.assert_close(model.export_step()(s0, acts[:, 0]), ys[0], rtol=1e-4, atol=1e-5)
 
 
 def test_checkpoint_round_trip_keeps_weights_and_condition(small_fleet, tmp_path):

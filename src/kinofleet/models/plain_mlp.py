@@ -169,14 +169,12 @@ class PlainMLP(nn.Module):
         a_n = (actions - self.action_mean) / self.action_std
         return self.rollout_normalized(s_n, a_n) * self.target_std + self.target_mean
 
-    def rollout_inference(self, state0: Tensor, actions: Tensor) -> Tensor:
-        """:meth:`rollout` without autograd, laid out for speed: physical units in and out, and the
-        normalisations, the condition and the next-state map folded into the layers' weights, so that
-        a step is three products with their biases and two activations, as bare layers would be. Layer 1
-        reads ``[y, u_k]``: the previous step's physical target through ``diag(1/σ_y) W_next W_sᵀ``
-        (the next state it implies, in its place) and the physical action (step 0: ``[s_0, u_0]``);
-        layer 3 writes the physical target in place (docs/decisions.md, "The plain MLP's inference layout")."""
-        b, h, _ = actions.shape
+    def folded(self) -> dict[str, Tensor]:
+        """The layers with the normalisations, the stored condition and the next-state map folded in
+        (what :meth:`rollout_inference` and the exported step compute with): ``w_0, b_0`` layer 1 on
+        ``[s, u]`` (physical state and action), ``w_in, b_in`` layer 1 on ``[y, u]`` (the previous
+        physical target, through the next state it implies), ``w2, b2`` layer 2, ``w3, b3`` the
+        output layer writing the physical target. Weights transposed for ``addmm(b, x, w)``."""
         sd, ad, cd = self.config.state_dim, self.config.action_dim, self.config.cond_dim
         w1 = self.fc1.weight
         bias = F.linear(self.condition, w1[:, sd + ad :], self.fc1.bias) if cd else self.fc1.bias  # (W,)
@@ -187,21 +185,40 @@ class PlainMLP(nn.Module):
         # a step after the first: s_n = ((y - m_y) / σ_y) W_next + b_next, y the previous physical target
         w_y = (self.next_state_weight / t_std[:, None]) @ w_s  # (6, W)
         b_y = (self.next_state_bias - (t_mean / t_std) @ self.next_state_weight) @ w_s  # (W,)
-        w_in, b_in = torch.cat([w_y, w_a]), bias + b_y  # (6 + A, W), (W,)
-        w_0 = torch.cat([w_s / self.state_std[:, None], w_a])  # (S + A, W): step 0 reads the given state
-        b_0 = bias - (self.state_mean / self.state_std) @ w_s
-        w2, w3 = self.fc2.weight.t(), self.out.weight.t() * t_std  # (W, W), (W, 6): physical targets out
-        b3 = self.out.bias * t_std + t_mean
+        return {
+            "w_0": torch.cat([w_s / self.state_std[:, None], w_a]),  # (S + A, W): step 0 reads the given state
+            "b_0": bias - (self.state_mean / self.state_std) @ w_s,
+            "w_in": torch.cat([w_y, w_a]), "b_in": bias + b_y,  # (6 + A, W), (W,)
+            "w2": self.fc2.weight.t(), "b2": self.fc2.bias,  # (W, W), (W,)
+            "w3": self.out.weight.t() * t_std, "b3": self.out.bias * t_std + t_mean,  # physical targets out
+        }  # fmt: skip
+
+    def export_step(self) -> nn.Module:
+        """One step ``(state, action) -> target`` in physical units for export (the ONNX step graph):
+        the :meth:`folded` step 0 as constants, three products and two activations — not the
+        training rollout of one step, whose graph normalises, concatenates and maps next states."""
+        return FoldedStep({k: v.detach().clone() for k, v in self.folded().items()}).eval()
+
+    def rollout_inference(self, state0: Tensor, actions: Tensor) -> Tensor:
+        """:meth:`rollout` without autograd, laid out for speed: physical units in and out, and the
+        normalisations, the condition and the next-state map folded into the layers' weights, so that
+        a step is three products with their biases and two activations, as bare layers would be. Layer 1
+        reads ``[y, u_k]``: the previous step's physical target through ``diag(1/σ_y) W_next W_sᵀ``
+        (the next state it implies, in its place) and the physical action (step 0: ``[s_0, u_0]``);
+        layer 3 writes the physical target in place (docs/decisions.md, "The plain MLP's inference layout")."""
+        b, h, _ = actions.shape
+        f = self.folded()
+        w_0, b_0, w_in, b_in, w2, b2, w3, b3 = (f[k] for k in ("w_0", "b_0", "w_in", "b_in", "w2", "b2", "w3", "b3"))
         u = actions.transpose(0, 1)  # (H, B, A)
         out = torch.empty(h, b, len(TARGET_NAMES), dtype=state0.dtype)  # (H, B, 6)
-        inp = torch.empty(b, len(TARGET_NAMES) + ad, dtype=state0.dtype)  # (B, 6 + A): [y, u_k]
+        inp = torch.empty(b, len(TARGET_NAMES) + actions.shape[2], dtype=state0.dtype)  # (B, 6 + A): [y, u_k]
         x = F.gelu(torch.addmm(b_0, torch.cat([state0, u[0]], dim=1), w_0))  # (B, W)
         for k in range(h):
             if k:
                 inp[:, : len(TARGET_NAMES)] = out[k - 1]
                 inp[:, len(TARGET_NAMES) :] = u[k]
                 x = F.gelu(torch.addmm(b_in, inp, w_in))  # (B, W)
-            x = F.gelu(torch.addmm(self.fc2.bias, x, w2))  # (B, W)
+            x = F.gelu(torch.addmm(b2, x, w2))  # (B, W)
             torch.addmm(b3, x, w3, out=out[k])  # (B, 6), physical
         return out.transpose(0, 1).contiguous()  # (B, H, 6)
 
@@ -270,3 +287,17 @@ def load_plain_mlp(model_dir: str | Path) -> tuple[PlainMLP, dict]:
         raise KinofleetError(f"{path}: fields 'model' and 'normalization' are malformed ({e})") from None
     load_weights(model, model_dir, meta)
     return model, meta
+
+
+class FoldedStep(nn.Module):
+    """:meth:`PlainMLP.export_step`'s module: the folded step 0, ``(B, S), (B, A) -> (B, 6)``."""
+
+    def __init__(self, folded: dict[str, Tensor]) -> None:
+        super().__init__()
+        for k in ("w_0", "b_0", "w2", "b2", "w3", "b3"):
+            self.register_buffer(k, folded[k])
+
+    def forward(self, state: Tensor, action: Tensor) -> Tensor:
+        x = F.gelu(torch.addmm(self.b_0, torch.cat([state, action], dim=1), self.w_0))  # (B, W)
+        x = F.gelu(torch.addmm(self.b2, x, self.w2))  # (B, W)
+        return torch.addmm(self.b3, x, self.w3)  # (B, 6), physical

@@ -182,7 +182,9 @@ class PlainPredictor(Predictor):
                 f"a {type(self.model).__name__} is not a torch module and has no predictor of its own: "
                 "there is no graph to export"
             )
-        return _Step(self.model).eval(), step_inputs(self.state_dim, self.extended), TARGET_SPEC
+        own = getattr(self.model, "export_step", None)  # a lean one-step graph where the model has one
+        module = own() if callable(own) else _Step(self.model).eval()
+        return module, step_inputs(self.state_dim, self.extended), TARGET_SPEC
 
 
 def model_rate_hz(meta: dict, where: str) -> float:
