@@ -19,38 +19,22 @@ import argparse
 import tempfile
 from pathlib import Path
 
-import numpy as np
-
 from kinofleet.control.drive import DriveConfig, drive
 from kinofleet.control.mppi import MPPIConfig
 from kinofleet.control.paths import make_path
 from kinofleet.control.scenarios import PAYLOAD_OFFSET
 from kinofleet.data.dataset import FleetDataset
-from kinofleet.experiments.online import changed_vehicle_data, model_predictor, sprung_mass
+from kinofleet.experiments.online import adapt_to_changed, model_predictor, sprung_mass
 from kinofleet.fleet.knowledge_base import KnowledgeBase
 from kinofleet.sim.scenarios import GripPatch, Payload, Scenario
 
 
 def reference(q: Path, kb, spec, kind: str, grip: float, work: Path) -> Path:
     """kinofleet's method on 3 trajectories of the changed vehicle (the quick recipe)."""
-    from kinofleet.adapt.pretrained_mlp import MethodConfig
-    from kinofleet.data.dataset import NewVehicle, add_vehicles, simulation_source
-    from kinofleet.data.vehicle import VehicleSpec
-    from kinofleet.methods import get
-    from kinofleet.methods.base import NewVehicle as MethodInput
-    from kinofleet.methods.kinofleet import ADAPTATION, Settings
+    from kinofleet.methods.kinofleet import ADAPTATION
 
-    rows = changed_vehicle_data(spec, kind, grip, 20.0)
-    name = f"{spec.name}_{kind.replace('-', '_')}"
-    add_vehicles(work / f"data-{kind}", [NewVehicle(VehicleSpec.create(name, None), np.concatenate(rows),
-                                                     tuple(len(r) for r in rows), simulation_source(1000, 20.0))])  # fmt: skip
-    new = MethodInput(
-        FleetDataset.open(work / f"data-{kind}"), name, 3, kb=kb, pretrained=q / "models/kinofleet-pretrain"
-    )
-    out = work / f"reference-{kind}"
-    get("kinofleet").adapt(new, out, seed=0, settings=Settings(config=MethodConfig(**ADAPTATION["quick"].to_json()),
-                                                               estimate=False))  # fmt: skip
-    return out
+    return adapt_to_changed(kb, spec, kind, grip, 20.0, data=work / f"data-{kind}", out=work / f"reference-{kind}",
+                            pretrained=q / "models/kinofleet-pretrain", recipe=ADAPTATION["quick"].to_json())  # fmt: skip
 
 
 def main() -> None:

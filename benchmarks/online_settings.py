@@ -35,9 +35,8 @@ from kinofleet.control.mppi import MPPIConfig
 from kinofleet.control.online import BackgroundUpdates, OnlineConfig
 from kinofleet.control.paths import make_path
 from kinofleet.control.scenarios import make_scenario
-from kinofleet.data.dataset import FleetDataset, NewVehicle, add_vehicles, simulation_source
-from kinofleet.data.vehicle import VehicleSpec
-from kinofleet.experiments.online import DATA_SEED, changed_vehicle_data, model_predictor, sprung_mass
+from kinofleet.data.dataset import FleetDataset
+from kinofleet.experiments.online import adapt_kinofleet, adapt_to_changed, model_predictor, sprung_mass
 from kinofleet.experiments.profiles import load_profile
 from kinofleet.fleet.knowledge_base import KnowledgeBase
 
@@ -48,19 +47,6 @@ VARIANTS = {
     "buffer60": (OnlineRecipe(), OnlineConfig(buffer_s=60.0)),
     "lr1e-3": (OnlineRecipe(lr=1e-3), OnlineConfig()),
 }
-
-
-def _adapt(run: Path, kb, data: Path, name: str, out: Path, recipe: dict) -> Path:
-    """kinofleet's method (the profile's recipe, no estimate) on the first 3 trajectories of ``name``."""
-    from kinofleet.adapt.pretrained_mlp import MethodConfig
-    from kinofleet.methods import get
-    from kinofleet.methods.base import NewVehicle as MethodInput
-    from kinofleet.methods.kinofleet import Settings
-
-    if not (out / "config.json").is_file():
-        new = MethodInput(FleetDataset.open(data), name, 3, kb=kb, pretrained=run / "models" / "kinofleet-pretrain")
-        get("kinofleet").adapt(new, out, seed=0, settings=Settings(config=MethodConfig(**recipe), estimate=False))
-    return out
 
 
 def _lap2(summary: dict) -> float | None:
@@ -84,6 +70,7 @@ def main() -> None:
 
     recipe = ADAPTATION[prof.name if prof.name in ADAPTATION else "quick"].to_json()  # as reproduce's references
     kb = KnowledgeBase.open(on / "kb")
+    pretrained = a.run / "models" / "kinofleet-pretrain"
     fleet = FleetDataset.open(kb.fleet_path)
     path = make_path(st.path, size=st.size)
     change_at = st.change_at if a.change_at is None else a.change_at
@@ -93,14 +80,9 @@ def main() -> None:
     done = {(r["vehicle"], r["row"], r["seed"]) for r in rows}
     for v in a.vehicles:
         spec = fleet.vehicle(v).spec
-        own = _adapt(a.run, kb, kb.fleet_path, v, a.work / f"own-{v}", recipe)
-        data = a.work / f"data-{v}"
-        if not (data / "fleet.json").is_file():
-            traj = changed_vehicle_data(spec, "payload", st.grip, prof.new.duration_s)
-            name = f"{v}_payload"
-            add_vehicles(data, [NewVehicle(VehicleSpec.create(name, None), np.concatenate(traj),
-                                           tuple(len(t) for t in traj), simulation_source(DATA_SEED, prof.new.duration_s))])  # fmt: skip
-        ref = _adapt(a.run, kb, data, f"{v}_payload", a.work / f"ref-{v}", recipe)
+        own = adapt_kinofleet(kb, kb.fleet_path, v, pretrained, a.work / f"own-{v}", recipe)
+        ref = adapt_to_changed(kb, spec, "payload", st.grip, prof.new.duration_s, data=a.work / f"data-{v}",
+                               out=a.work / f"ref-{v}", pretrained=pretrained, recipe=recipe)  # fmt: skip
         change = make_scenario("payload", path, at_s=change_at, mass_kg=sprung_mass(spec), factor=st.grip)
         for seed in a.seeds:
             config = DriveConfig(speed=st.speed, laps=st.laps, mppi=MPPIConfig(samples=st.samples, horizon=st.horizon,

@@ -69,25 +69,40 @@ def sprung_mass(spec: VehicleSpec) -> float:
     return DEFAULT_GEOMETRY.chassis_mass * (spec.configuration[0] if spec.configuration else 1.0)
 
 
-def _reference(root: Path, kb: KnowledgeBase, spec: VehicleSpec, scenario: str, settings: OnlineSettings,
-               recipe: dict, duration: float) -> Path:  # fmt: skip
-    """``stages/online/reference-SCENARIO``: kinofleet's method on 3 trajectories of the changed vehicle."""
+def adapt_kinofleet(kb: KnowledgeBase, data: Path, name: str, pretrained: Path, out: Path, recipe: dict) -> Path:
+    """kinofleet's method (``recipe``, no estimate) on the first 3 trajectories of vehicle ``name`` of the
+    dataset ``data``, written to ``out`` (kept: an existing model there is reused)."""
     from kinofleet.adapt.pretrained_mlp import MethodConfig
     from kinofleet.methods.kinofleet import Settings
 
-    folder = root / "stages" / "online" / f"reference-{scenario}"
-    if (folder / "config.json").is_file():
-        return folder
-    rows = changed_vehicle_data(spec, scenario, settings.grip, duration)
+    if not (out / "config.json").is_file():
+        new = MethodInput(FleetDataset.open(data), name, REFERENCE_TRAJECTORIES, kb=kb, pretrained=pretrained)
+        get_method("kinofleet").adapt(
+            new, out, seed=0, settings=Settings(config=MethodConfig(**recipe), estimate=False)
+        )
+    return out
+
+
+def adapt_to_changed(kb: KnowledgeBase, spec: VehicleSpec, scenario: str, grip: float, duration: float, *,
+                     data: Path, out: Path, pretrained: Path, recipe: dict) -> Path:  # fmt: skip
+    """A reference: :func:`adapt_kinofleet` on 3 trajectories of ``spec`` after the change
+    (:func:`changed_vehicle_data`), kept as a dataset in ``data`` with the configuration unknown (what
+    changed is not measured); ``out`` is returned (reused when it exists)."""
     name = f"{spec.name}_{scenario.replace('-', '_')}"
-    data = root / "stages" / "online" / f"data-{scenario}"
-    if not (data / "fleet.json").is_file():  # configuration unknown: what changed is not measured
+    if not (out / "config.json").is_file() and not (data / "fleet.json").is_file():
+        rows = changed_vehicle_data(spec, scenario, grip, duration)
         add_vehicles(data, [NewVehicle(VehicleSpec.create(name, None), np.concatenate(rows), tuple(len(r) for r in rows),
                                        simulation_source(DATA_SEED, duration))])  # fmt: skip
-    new = MethodInput(FleetDataset.open(data), name, REFERENCE_TRAJECTORIES, kb=kb,
-                      pretrained=root / "models" / "kinofleet-pretrain")  # fmt: skip
-    get_method("kinofleet").adapt(new, folder, seed=0, settings=Settings(config=MethodConfig(**recipe), estimate=False))
-    return folder
+    return adapt_kinofleet(kb, data, name, pretrained, out, recipe)
+
+
+def _reference(root: Path, kb: KnowledgeBase, spec: VehicleSpec, scenario: str, settings: OnlineSettings,
+               recipe: dict, duration: float) -> Path:  # fmt: skip
+    """``stages/online/reference-SCENARIO``: kinofleet's method on 3 trajectories of the changed vehicle."""
+    on = root / "stages" / "online"
+    return adapt_to_changed(kb, spec, scenario, settings.grip, duration, data=on / f"data-{scenario}",
+                            out=on / f"reference-{scenario}", pretrained=root / "models" / "kinofleet-pretrain",
+                            recipe=recipe)  # fmt: skip
 
 
 def model_predictor(model_dir: Path):
@@ -175,18 +190,19 @@ def _ratio(a, b):
     return None if a is None or b is None or b <= 0 else a / b
 
 
-# the issue's targets: (what, at most, at least, the measured figure of one controller seed's rows)
+# the issue's targets: (what, at most, at least, the measured figure of one controller seed's rows, how the
+# seeds' figures combine: the median, or for the worst step the maximum)
 TARGETS = (
     ("payload: online / reference, 2nd lap after the change", 1.2, None,
-     lambda rs: _ratio(_lap(rs, "payload", "online", 2), _lap(rs, "payload", "reference", 2))),
+     lambda rs: _ratio(_lap(rs, "payload", "online", 2), _lap(rs, "payload", "reference", 2)), np.median),
     ("payload: online / static, 2nd lap after the change", 0.7, None,
-     lambda rs: _ratio(_lap(rs, "payload", "online", 2), _lap(rs, "payload", "static", 2))),
+     lambda rs: _ratio(_lap(rs, "payload", "online", 2), _lap(rs, "payload", "static", 2)), np.median),
     ("payload: static / reference, 2nd lap after the change (the change matters)", None, 1.5,
-     lambda rs: _ratio(_lap(rs, "payload", "static", 2), _lap(rs, "payload", "reference", 2))),
+     lambda rs: _ratio(_lap(rs, "payload", "static", 2), _lap(rs, "payload", "reference", 2)), np.median),
     ("prior: online / reference, 3rd lap", 1.5, None,
-     lambda rs: _ratio(_lap(rs, "prior", "online", 3), _lap(rs, "prior", "reference", 3))),
+     lambda rs: _ratio(_lap(rs, "prior", "online", 3), _lap(rs, "prior", "reference", 3)), np.median),
     ("worst control step (ms, planning + weight swap), every drive", 50.0, None,
-     lambda rs: max((r["max_step_ms"] for r in rs if r.get("max_step_ms") is not None), default=None)),
+     lambda rs: max((r["max_step_ms"] for r in rs if r.get("max_step_ms") is not None), default=None), max),
 )  # fmt: skip
 
 
@@ -198,19 +214,14 @@ def targets(rows: list[dict]) -> list[dict]:
     seeds on which it holds."""
     seeds = sorted({r.get("seed", 0) for r in rows})
     out = []
-    for what, limit, at_least, measure in TARGETS:
+    for what, limit, at_least, measure, combine in TARGETS:
 
         def holds(v, limit=limit, at_least=at_least):
             return None if v is None else (v >= at_least if limit is None else v <= limit)
 
         per_seed = [measure([r for r in rows if r.get("seed", 0) == s]) for s in seeds]
         measured = [v for v in per_seed if v is not None]
-        if not measured:
-            value = None
-        elif what.startswith("worst"):
-            value = max(measured)
-        else:
-            value = float(np.median(measured))
+        value = float(combine(measured)) if measured else None
         t = {"target": what, "limit": limit, "ratio": value, "holds": holds(value)}
         if at_least is not None:
             t["at_least"] = at_least
