@@ -159,8 +159,9 @@ def test_the_pretraining_envelope_is_its_fleet_where_at_hand(small_fleet_dir, sm
 def test_reproduce_cells_keep_the_estimate_off(small_fleet):
     """`reproduce` runs no estimate for its scratch, MAML, AnyCar and bicycle cells (no slower, same output)."""
     from kinofleet import methods
+    from kinofleet.methods.base import CellInputs
 
-    inputs = SimpleNamespace(new=small_fleet, kb=SimpleNamespace(metric_scales=np.ones(6)), models_dir=Path("m"))
+    inputs = CellInputs(SimpleNamespace(metric_scales=np.ones(6)), small_fleet, Path("kb-simple"), Path("m"))
     params = {"new": {"scratch_trajectories": 3}, "steps": 20, "trajectories": 3}
     for kind in ("scratch", "maml", "anycar", "bicycle"):
         method = methods.get(kind)

@@ -70,7 +70,7 @@ def test_a_changed_kinofleet_recipe_re_runs_only_kinofleets_cells(monkeypatch):
     keys = {k: k for k in ("fleet", "new", "kb", "kb-simple")}
 
     def plan() -> dict:
-        train, adapt = cells.plan_cells(profile, [0], ident, keys)
+        train, adapt = cells.plan_cells(profile, [0], {0: ident}, keys)
         return {c.id: c.key for c in (*train, *adapt)}
 
     before = plan()
@@ -82,7 +82,7 @@ def test_a_changed_kinofleet_recipe_re_runs_only_kinofleets_cells(monkeypatch):
     assert before.keys() == after.keys() and "kinofleet-3@new1#s0" in changed
     assert all(i.startswith(("kinofleet-3@", "oracle@")) for i in changed)  # the oracle trains with the recipe too
     # and the cell adapts with the recipe of its key
-    cell = next(c for c in cells.plan_cells(profile, [0], ident, keys)[1] if c.id == "kinofleet-3@new1#s0")
+    cell = next(c for c in cells.plan_cells(profile, [0], {0: ident}, keys)[1] if c.id == "kinofleet-3@new1#s0")
     _, settings = kf.cell("new1", cell.params, CellInputs(None, None, Path("kb-simple"), Path("models")))
     assert settings.config == MethodConfig(steps=7, average=0.9)
     assert not settings.force and not settings.strict  # out of distribution it chooses its model, as `adapt` does
@@ -96,10 +96,10 @@ def test_the_demos_restriction_plans_only_its_vehicles_cells_and_reuses_a_full_r
     ident = {v: {"conditional": {"neighbors": [{"name": "train3"}]}} for v in profile.new_vehicles}
     keys = {k: k for k in ("fleet", "new", "kb", "kb-simple")}
     demo = profile.restricted({"I": ("new1",), "beyond": ("new1",)}, beyond_methods=("kinofleet",))
-    train, adapt = cells.plan_cells(demo, [0], ident, keys)
+    train, adapt = cells.plan_cells(demo, [0], {0: ident}, keys)
     assert {c.id for c in train} == {"kinofleet-pretrain", "scratch@new1#s0"}
     assert {c.id for c in adapt} == {"car@new1#s0", "kinofleet-3@new1#s0", "neighbor-train3@new1"}
-    full_train, full_adapt = cells.plan_cells(profile, [0], ident, keys)
+    full_train, full_adapt = cells.plan_cells(profile, [0], {0: ident}, keys)
     full = {c.id: c.key for c in (*full_train, *full_adapt)}
     assert all(full[c.id] == c.key for c in (*train, *adapt))  # a demo in a full run's folder runs nothing
     assert demo.to_json()["beyond_methods"] == ["kinofleet"] and "beyond_methods" not in profile.to_json()

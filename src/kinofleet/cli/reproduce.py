@@ -57,7 +57,12 @@ def _timing_table(run) -> Table:
 def reproduce(
     out: Annotated[Path, typer.Option("--out", help="Results folder (created, or resumed if it holds a run).")],
     profile: Annotated[str, typer.Option(help="quick, paper, physical, or a profile YAML file.")] = "quick",
-    seeds: Annotated[int | None, typer.Option(help="Seeds per cell (default: the profile's).")] = None,
+    seeds: Annotated[
+        int | None,
+        typer.Option(
+            help="Seeds (default: the profile's); each trains its own encoder, fleet models and pretrainings."
+        ),
+    ] = None,
     tables: Annotated[str | None, typer.Option(help="Comma-separated subset of I,II,III,IV,V,beyond.")] = None,
     methods: Annotated[
         str | None,

@@ -16,7 +16,7 @@ import json
 import os
 import shutil
 import time
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 from datetime import UTC, datetime
 from pathlib import Path
@@ -36,6 +36,16 @@ from kinofleet.models.scoring import evaluate_model
 
 ABLATIONS = ("MN", "WD", "WL", "GR")
 PRETRAIN = "-pretrain"  # suffix of a pretraining cell's kind: maml-pretrain, anycar-pretrain
+
+
+def pipeline_suffix(seed: int) -> str:
+    """The suffix of seed ``seed``'s own pipeline folders and ids: '' for seed 0, else ``_sN``.
+
+    Each seed has its own knowledge base (encoder and fleet models: ``stages/kb_sN``), identification
+    (``stages/identify_sN.json``) and fleet-wide pretrainings (``models/<method>-pretrain_sN``); the
+    simulated data are shared. Seed 0's names are those of a one-seed run, so its caches carry over.
+    """
+    return "" if seed == 0 else f"_s{seed}"
 
 
 def key_of(obj) -> str:
@@ -111,12 +121,14 @@ def run_cell(task: dict) -> dict:
     tmp = fresh_dir(model_dir)
     try:
         score = None
+        sfx = pipeline_suffix(p.get("pipeline", 0))  # the knowledge base and pretrainings of the cell's seed
         if cell.kind.endswith(PRETRAIN):
             pre = methods.get(cell.kind.removesuffix(PRETRAIN)).pretraining
-            rec = pre.run(root / "stages" / pre.inputs, tmp, profile=p["profile"], seed=cell.seed)
+            source = root / "stages" / (pre.inputs + (sfx if pre.inputs == "kb" else ""))  # the fleet is shared
+            rec = pre.run(source, tmp, profile=p["profile"], seed=cell.seed)
             info["training"] = without_curve(rec.get("training"))
         else:
-            kb = KnowledgeBase.open(root / "stages" / "kb")
+            kb = KnowledgeBase.open(root / "stages" / f"kb{sfx}")
             new = FleetDataset.open(root / "stages" / "new")
             if cell.kind == "neighbor":  # a knowledge-base model, scored as it is
                 model = load_folder(kb.model_dir(p["neighbor"])).model
@@ -125,7 +137,7 @@ def run_cell(task: dict) -> dict:
                 info["model"] = str(kb.model_dir(p["neighbor"]))
             else:
                 method = methods.get(cell.kind)
-                inputs = CellInputs(kb, new, root / "stages" / "kb-simple", root / "models")
+                inputs = CellInputs(kb, new, root / "stages" / f"kb-simple{sfx}", root / "models", sfx)
                 target, settings = method.cell(cell.vehicle, p, inputs)
                 adapted = method.adapt(target, tmp, seed=cell.seed, settings=settings)
                 model = adapted.model
@@ -164,9 +176,11 @@ def run_cell(task: dict) -> dict:
 ORACLE_BUDGET = 4
 
 
-def common_params(profile: Profile, upstream: dict) -> dict:
-    """The parameters every cell of ``profile`` carries: its new-vehicle split, its evaluation, ``upstream`` keys."""
+def common_params(profile: Profile, upstream: dict, pipeline: int = 0) -> dict:
+    """The parameters every cell of ``profile`` carries: its new-vehicle split, its evaluation, ``upstream``
+    keys, and for a seed other than 0 that seed (``pipeline``: whose knowledge base and pretrainings it uses)."""
     return {
+        **({"pipeline": pipeline} if pipeline else {}),
         "new": {
             "adapt_trajectories": profile.new.adapt_trajectories,
             "scratch_trajectories": profile.new.scratch_trajectories,
@@ -191,30 +205,24 @@ def oracle_cell(profile: Profile, vehicle: str, seed: int, common: dict) -> Cell
     return Cell(f"oracle@{vehicle}#s{seed}", "oracle", vehicle, seed, params)
 
 
-def plan_cells(profile: Profile, seeds: Sequence[int], identification: dict, keys: dict) -> tuple[list, list]:
-    """The ``(train, adapt)`` cells the profile's tables need (``identification`` from the identify stage)."""
-    common = common_params(profile, {k: keys[k] for k in ("new", "kb")})
+def plan_cells(
+    profile: Profile, seeds: Sequence[int], identification: Mapping[int, dict], keys: dict
+) -> tuple[list, list]:
+    """The ``(train, adapt)`` cells the profile's tables need, for every seed.
+
+    ``identification[s]``: seed ``s``'s identify stage; ``keys``: the stage keys, ``kb_sN`` and
+    ``kb-simple_sN`` for seed N's own knowledge bases (:func:`pipeline_suffix`). Every seed has its own
+    pretraining cells (``anycar-pretrain#s1``) and neighbour cells (``neighbor-train3@new1#s1``);
+    seed 0's ids and keys are those of a one-seed run.
+    """
     train: dict[str, Cell] = {}
     adapt: dict[str, Cell] = {}
     tables = profile.tables
-    pre = {}
     beyond = tables.get("beyond", ())  # beyond the paper: every few-shot method on each vehicle
     # the few-shot methods the beyond table runs (a restricted profile's, e.g. the demo's kinofleet only)
     few = set(profile.beyond_methods or FEW_SHOT_METHODS) if beyond else set()
     physical = tables.get("V", ())  # the physical experiment: CAR, its neighbours, From Scratch, kinofleet
-    for method, prof in (("anycar", profile.anycar), ("maml", profile.maml)):
-        if "II" in tables or method in few or physical:
-            c = Cell(f"{method}-pretrain", f"{method}-pretrain", None, profile.kb_seed,
-                     {"profile": prof, "upstream": {"fleet": keys["fleet"]}})  # fmt: skip
-            train[c.id] = c
-            pre[method] = c.key
     budget = kinofleet_budget(profile)
-    if "kinofleet" in few or physical:  # kinofleet's fleet models, from the knowledge base (its fleet and embeddings)
-        steps = methods.get("kinofleet").pretraining.steps(budget)  # in the key: a changed budget re-runs the cell
-        c = Cell("kinofleet-pretrain", "kinofleet-pretrain", None, profile.kb_seed,
-                 {"profile": budget, "steps": steps, "upstream": {"kb": keys["kb"]}})  # fmt: skip
-        train[c.id] = c
-        pre["kinofleet"] = c.key
     # kinofleet's adaptation recipe (its profile's) and its spread rules are in its cells' key: a changed
     # recipe or rule re-runs them (a cached cell would keep the spread of the rule it ran with)
     kinofleet = methods.get("kinofleet")
@@ -226,6 +234,24 @@ def plan_cells(profile: Profile, seeds: Sequence[int], identification: dict, key
 
     car = {"steps": profile.adaptation_steps, "batch": profile.adaptation_batch}
     for s in seeds:
+        sfx, tag = pipeline_suffix(s), "" if s == 0 else f"#s{s}"
+        pipe = {"pipeline": s} if s else {}
+        common = common_params(profile, {"new": keys["new"], "kb": keys[f"kb{sfx}"]}, s)
+        pre = {}  # this seed's pretraining cells' keys
+        for method, prof in (("anycar", profile.anycar), ("maml", profile.maml)):
+            if "II" in tables or method in few or physical:
+                c = Cell(f"{method}-pretrain{tag}", f"{method}-pretrain", None, profile.kb_seed + s,
+                         {"profile": prof, "upstream": {"fleet": keys["fleet"]}, **pipe})  # fmt: skip
+                train[c.id] = c
+                pre[method] = c.key
+        if (
+            "kinofleet" in few or physical
+        ):  # kinofleet's fleet models, from the knowledge base (its fleet and embeddings)
+            steps = kinofleet.pretraining.steps(budget)  # in the key: a changed budget re-runs the cell
+            c = Cell(f"kinofleet-pretrain{tag}", "kinofleet-pretrain", None, profile.kb_seed + s,
+                     {"profile": budget, "steps": steps, "upstream": {"kb": keys[f"kb{sfx}"]}, **pipe})  # fmt: skip
+            train[c.id] = c
+            pre["kinofleet"] = c.key
         for v in tables.get("I", ()):
             add(train, Cell(f"scratch@{v}#s{s}", "scratch", v, s, {**common, "steps": profile.scratch_steps}))
             add(adapt, Cell(f"car@{v}#s{s}", "car", v, s, {**common, **car}))
@@ -265,12 +291,13 @@ def plan_cells(profile: Profile, seeds: Sequence[int], identification: dict, key
                 **common,
                 **car,
                 "encoder": "simple",
-                "upstream": {**common["upstream"], "kb-simple": keys["kb-simple"]},
+                "upstream": {**common["upstream"], "kb-simple": keys[f"kb-simple{sfx}"]},
             }
             add(adapt, Cell(f"car-simple@{v}#s{s}", "car", v, s, simple))
-    for v in dict.fromkeys((*tables.get("I", ()), *beyond, *physical)):  # neighbour models: deterministic, no seed
-        for n in identification[v]["conditional"]["neighbors"]:
-            add(adapt, Cell(f"neighbor-{n['name']}@{v}", "neighbor", v, 0, {**common, "neighbor": n["name"]}))
+        for v in dict.fromkeys((*tables.get("I", ()), *beyond, *physical)):  # neighbour models: as they are
+            for n in identification[s][v]["conditional"]["neighbors"]:
+                params = {**common, "neighbor": n["name"]}
+                add(adapt, Cell(f"neighbor-{n['name']}@{v}{tag}", "neighbor", v, s, params))
     return list(train.values()), list(adapt.values())
 
 

@@ -32,6 +32,13 @@ from kinofleet.experiments.closed_loop import render_closed_loop, write_closed_l
 from kinofleet.experiments.figures import write_figures
 from kinofleet.experiments.online import render_online
 from kinofleet.experiments.profiles import HERE, Profile, paper_results
+from kinofleet.experiments.seeds import (
+    cells_of_seed,
+    claims_over_seeds,
+    merged_identification,
+    neighbour_sets,
+    render_neighbour_sets,
+)
 from kinofleet.experiments.trust import estimate_rows, render_estimates, render_spread, spread_rows
 
 SCHEMA_PATH = HERE / "results.schema.json"
@@ -255,11 +262,11 @@ def _claim(
     }
 
 
-def build_claims(tables: dict[str, list[dict]], cells: dict | None = None) -> list[dict]:
-    """The paper's claims checked on ``tables``; ``cells`` (seed 0's) tell which neighbours each CAR variant used."""
+def build_claims(tables: dict[str, list[dict]], cells: dict | None = None, seed: int = 0) -> list[dict]:
+    """The paper's claims checked on ``tables``; ``cells`` (seed ``seed``'s) tell which neighbours each CAR variant used."""
     neighbors: dict[str, list[str]] = {}
     for cid, c in (cells or {}).items():
-        if c["kind"] == "car" and c["seed"] == 0:
+        if c["kind"] == "car" and c["seed"] == seed:
             neighbors[cid.split("#")[0]] = sorted(n["name"] for n in c["info"].get("neighbors", []))
     claims = []
     by = lambda t, v: {r["method"]: r for r in tables.get(t, []) if r["vehicle"] == v}  # noqa: E731
@@ -410,7 +417,11 @@ def render_markdown(results: dict) -> str:
             lines += [f"- **{c['claim']}** — {c['verdict']}" for c in claims]
             lines.append("")
     n_ok, n_test = count_reproduced(results["claims"])
-    lines += [f"**{n_ok} of {n_test} testable claims reproduced on our simulator.**", ""]
+    per_seed = results.get("claims_per_seed", [])
+    each = f" (on the means over {len(per_seed)} seeds; per seed " + ", ".join(
+        f"{c['reproduced']} of {c['testable']}" for c in per_seed) + ")" if per_seed else ""  # fmt: skip
+    lines += [f"**{n_ok} of {n_test} testable claims reproduced on our simulator{each}.**", ""]
+    lines += render_neighbour_sets(results.get("neighbour_sets", []))
     lines += render_estimates(results.get("estimates", []))
     lines += render_spread(results.get("spread", []))
     if results.get("closed_loop"):
@@ -490,10 +501,19 @@ def write_report(
     closed_loop: dict | None = None, online: dict | None = None,
 ) -> dict:  # fmt: skip
     """Write ``results.json``, ``results.md`` and ``figures/`` into ``root``; returns the results
-    (``closed_loop``, ``online``: those stages' documents, when the run has them)."""
+    (``identification[s]``: seed ``s``'s identify stage; ``closed_loop``, ``online``: those stages'
+    documents, when the run has them). The tables average over the seeds (a neighbour row over the
+    seeds that chose it); each claim also counts the seeds it holds on alone."""
 
-    tables = build_tables(profile, cells, identification)
-    figures = write_figures(root, profile, cells, identification, tables)
+    seeds = list(seeds)
+    tables = build_tables(profile, cells, merged_identification(identification))
+    per_seed = {}
+    if len(seeds) > 1:
+        for s in seeds:
+            own = cells_of_seed(cells, s)
+            per_seed[s] = build_claims(build_tables(profile, own, identification[s]), own, seed=s)
+    claims = claims_over_seeds(build_claims(tables, cells), per_seed)
+    figures = write_figures(root, profile, cells, identification[seeds[0]], tables)
     if closed_loop is not None:
         figures += write_closed_loop_figures(root, closed_loop)
     results = {
@@ -501,11 +521,11 @@ def write_report(
         "format_version": RESULTS_FORMAT_VERSION,
         "created": datetime.now(UTC).isoformat(timespec="seconds"),
         "profile": profile.to_json(),
-        "seeds": list(seeds),
+        "seeds": seeds,
         "versions": versions(),
         "tables": tables,
-        "claims": build_claims(tables, cells),
-        "identification": identification,
+        "claims": claims,
+        "identification": identification[seeds[0]],
         "timing": list(timing),
         "stages": stages,
         "cells": cells,
@@ -513,6 +533,11 @@ def write_report(
         **({"closed_loop": closed_loop} if closed_loop is not None else {}),
         **({"online": online} if online is not None else {}),
     }
+    if per_seed:
+        results["neighbour_sets"] = neighbour_sets(identification)
+        results["claims_per_seed"] = [
+            dict(zip(("seed", "reproduced", "testable"), (s, *count_reproduced(cs)))) for s, cs in per_seed.items()
+        ]
     if rows := estimate_rows(cells):
         results["estimates"] = rows
     if rows := spread_rows(cells):

@@ -31,6 +31,12 @@ trajectories of the new vehicle, in the training fleet's metric scales (docs/pro
 :func:`kinofleet.experiments.report.write_report` renders the results. ``stages.log``
 records what ran and what came from the cache; ``stages.json`` holds the keys.
 
+**Seeds** vary the whole pipeline after the simulated data: seed ``s`` has its own knowledge bases
+(encoder and fleet models drawn with the profile's knowledge-base seed + ``s``: ``stages/kb_sN``),
+its own identification (``stages/identify_sN.json``) and its own pretrainings (``models/<method>-pretrain_sN``),
+so a neighbour set or a claim that holds on one encoder only shows as such in the report. Seed 0's
+folders, ids and keys are those of a one-seed run.
+
     >>> run = reproduce(load_profile("quick"), "results")                     # doctest: +SKIP
     >>> run.results_md.read_text()[:60]                                       # doctest: +SKIP
 """
@@ -55,6 +61,7 @@ from kinofleet.experiments.cells import (
     fresh_dir,
     key_of,
     now,
+    pipeline_suffix,
     plan_cells,
     replace_dir,
     run_cell,
@@ -245,40 +252,44 @@ def reproduce(
     if r := stopped("new"):
         return r
 
-    def build_kb(variant: str, path: Path, models: bool) -> str:
+    def build_kb(variant: str, path: Path, models: bool, seed: int) -> str:
 
         def train_models(ds, tmp: Path) -> None:
-            train_fleet_models(ds, tmp / "models", seed=profile.kb_seed, steps=profile.model_steps, workers=workers,
+            train_fleet_models(ds, tmp / "models", seed=seed, steps=profile.model_steps, workers=workers,
                                backend=backend, address=address)  # fmt: skip
 
         if path.exists():
             shutil.rmtree(path)
         kb = build_knowledge_base(
-            st / "fleet", path, profile=profile.encoder, seed=profile.kb_seed, variant=variant,
+            st / "fleet", path, profile=profile.encoder, seed=seed, variant=variant,
             max_iters=profile.encoder_max_iters,
             extra_stage=train_models if models else None, beside=runs_in_workers(backend, workers),
         )  # fmt: skip
         tr = kb.manifest["encoder_training"]
         return f"separation {tr['separation']:.3f}, {tr['iterations_run']} iterations"
 
-    kb_inputs = {"fleet": keys["fleet"], "encoder": profile.encoder, "max_iters": profile.encoder_max_iters, "seed": profile.kb_seed,
-                 "model_steps": profile.model_steps}  # fmt: skip
-    stage("kb", kb_inputs, st / "kb", lambda: build_kb("conditional", st / "kb", True))
-    if "IV" in profile.tables:
-        simple_inputs = {"fleet": keys["fleet"], "encoder": profile.encoder, "max_iters": profile.encoder_max_iters,
-                         "seed": profile.kb_seed}  # fmt: skip
-        stage("kb-simple", simple_inputs, st / "kb-simple", lambda: build_kb("simple", st / "kb-simple", False))
-    else:
-        keys["kb-simple"] = ""
+    # every seed its own knowledge bases (encoder and fleet models), drawn with the profile's seed + s
+    seed_list = list(range(profile.seeds))
+    for s in seed_list:
+        sfx, kb_seed = pipeline_suffix(s), profile.kb_seed + s
+        kb_inputs = {"fleet": keys["fleet"], "encoder": profile.encoder, "max_iters": profile.encoder_max_iters,
+                     "seed": kb_seed, "model_steps": profile.model_steps}  # fmt: skip
+        stage(f"kb{sfx}", kb_inputs, st / f"kb{sfx}",
+              lambda sfx=sfx, kb_seed=kb_seed: build_kb("conditional", st / f"kb{sfx}", True, kb_seed))  # fmt: skip
+        if "IV" in profile.tables:
+            simple_inputs = {"fleet": keys["fleet"], "encoder": profile.encoder,
+                             "max_iters": profile.encoder_max_iters, "seed": kb_seed}  # fmt: skip
+            stage(f"kb-simple{sfx}", simple_inputs, st / f"kb-simple{sfx}",
+                  lambda sfx=sfx, kb_seed=kb_seed: build_kb("simple", st / f"kb-simple{sfx}", False, kb_seed))  # fmt: skip
+        else:
+            keys[f"kb-simple{sfx}"] = ""
     if r := stopped("kb") or stopped("kb-simple"):
         return r
 
-    ident_path = st / "identify.json"
+    def identify_all(sfx: str, path: Path) -> str:
 
-    def identify_all() -> str:
-
-        kb = KnowledgeBase.open(st / "kb")
-        simple = KnowledgeBase.open(st / "kb-simple") if "IV" in profile.tables else None
+        kb = KnowledgeBase.open(st / f"kb{sfx}")
+        simple = KnowledgeBase.open(st / f"kb-simple{sfx}") if "IV" in profile.tables else None
         new = FleetDataset.open(st / "new")
         out: dict = {}
         for v in new.names:
@@ -290,17 +301,20 @@ def reproduce(
             }
             if simple is not None:
                 out[v]["simple"] = identify(simple, trans, config, vehicle=v).to_json()
-        atomic_write_json(ident_path, out)
+        atomic_write_json(path, out)
         return ", ".join(f"{v}: {'/'.join(n['name'] for n in out[v]['conditional']['neighbors'])}" for v in out)
 
-    ident_inputs = {"kb": keys["kb"], "kb-simple": keys["kb-simple"], "new": keys["new"],
-                    "n": nw.adapt_trajectories}  # fmt: skip
-    stage("identify", ident_inputs, ident_path, identify_all)
-    identification = json.loads(ident_path.read_text())
+    identification: dict[int, dict] = {}  # seed -> its identify stage
+    for s in seed_list:
+        sfx = pipeline_suffix(s)
+        ident_path = st / f"identify{sfx}.json"
+        ident_inputs = {"kb": keys[f"kb{sfx}"], "kb-simple": keys[f"kb-simple{sfx}"], "new": keys["new"],
+                        "n": nw.adapt_trajectories}  # fmt: skip
+        stage(f"identify{sfx}", ident_inputs, ident_path, lambda sfx=sfx, path=ident_path: identify_all(sfx, path))
+        identification[s] = json.loads(ident_path.read_text())
     if r := stopped("identify"):
         return r
 
-    seed_list = list(range(profile.seeds))
     train_cells, adapt_cells = plan_cells(profile, seed_list, identification, keys)
     with open_backend(
         backend, workers=workers, address=address, preload=[*TORCH_PRELOAD, "kinofleet.models.kinodynamics"]

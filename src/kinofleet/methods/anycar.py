@@ -51,5 +51,5 @@ def adapt(
 
 def cell(vehicle: str, params: Mapping, inputs: CellInputs) -> tuple[NewVehicle, None]:
     """A reproduce ``anycar`` cell: fine-tune ``models/anycar-pretrain`` on ``trajectories`` trajectories."""
-    pretrained = inputs.models_dir / "anycar-pretrain"
+    pretrained = inputs.pretrained("anycar")
     return NewVehicle(inputs.new, vehicle, params["trajectories"], pretrained=pretrained), None

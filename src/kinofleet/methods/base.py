@@ -81,6 +81,11 @@ class CellInputs:
     new: FleetDataset  # stages/new
     simple_kb_dir: Path  # stages/kb-simple: the simple encoder (Table IV)
     models_dir: Path  # ROOT/models: the pretraining folders, models/<method>-pretrain
+    pipeline: str = ""  # the seed's suffix of those folders ('' for seed 0, '_s1' ...: each seed its own pretrainings)
+
+    def pretrained(self, method: str) -> Path:
+        """The folder of ``method``'s fleet-wide pretraining for this cell's seed: ``models/<method>-pretrain[_sN]``."""
+        return self.models_dir / f"{method}-pretrain{self.pipeline}"
 
 
 class Method(Protocol):

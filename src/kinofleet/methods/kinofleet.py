@@ -382,6 +382,6 @@ def update(
 def cell(vehicle: str, params: Mapping, inputs: CellInputs) -> tuple[NewVehicle, Settings]:
     """A reproduce ``kinofleet`` cell: ``trajectories`` trajectories, from ``models/kinofleet-pretrain``,
     with the ``recipe`` (:class:`MethodConfig` fields) of the cell's profile (:data:`ADAPTATION`)."""
-    pretrained = inputs.models_dir / f"{name}-pretrain"
+    pretrained = inputs.pretrained(name)
     new = NewVehicle(inputs.new, vehicle, params["trajectories"], kb=inputs.kb, pretrained=pretrained)
     return new, Settings(config=MethodConfig(**params["recipe"]))

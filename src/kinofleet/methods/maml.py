@@ -50,4 +50,4 @@ def adapt(
 
 def cell(vehicle: str, params: Mapping, inputs: CellInputs) -> tuple[NewVehicle, None]:
     """A reproduce ``maml`` cell: fine-tune ``models/maml-pretrain`` on ``trajectories`` trajectories."""
-    return NewVehicle(inputs.new, vehicle, params["trajectories"], pretrained=inputs.models_dir / "maml-pretrain"), None
+    return NewVehicle(inputs.new, vehicle, params["trajectories"], pretrained=inputs.pretrained("maml")), None
