@@ -17,6 +17,7 @@ members' mean disagreement on the fitted windows, ``s`` their disagreement on th
 Usage::
 
     python -m benchmarks.spread_rules DUMP [--out OUT.md] [--pattern '*-scratch.npz']
+    python -m benchmarks.spread_rules DUMP --pattern 's*/train?.npz'   # DUMP/s0, s1, ...: one dump per seed
 """
 
 from __future__ import annotations
@@ -73,7 +74,8 @@ def main() -> None:
     ap.add_argument("--top", type=int, default=15)
     ap.add_argument("--pattern", default="train?.npz", help="which dumps (e.g. '*-scratch.npz': that candidate's)")
     a = ap.parse_args()
-    vehicles = {p.stem: load(p) for p in sorted(Path(a.dump).glob(a.pattern))}
+    root = Path(a.dump)  # a pattern may reach into sub-folders, one per seed ('s*/train?.npz'): named s0/train1 ...
+    vehicles = {str(p.relative_to(root).with_suffix("")): load(p) for p in sorted(root.glob(a.pattern))}
     rows = []
     for rule, params in grid():
         cal = [calibration(d, pose_std(d, rule, **params)) for d in vehicles.values()]

@@ -101,7 +101,8 @@ def plot_ablations(out: Path, rows: list[dict]) -> Path:
 
 
 def write_figures(root: Path, profile, cells: dict, identification: dict, tables: dict) -> list[Path]:
-    """Every figure of the run into ``root/figures``; returns their paths."""
+    """Every figure of the run into ``root/figures``; returns their paths (``identification``: seed 0's,
+    whose models the figures show)."""
 
     figs = root / "figures"
     kb = KnowledgeBase.open(root / "stages" / "kb")
@@ -119,7 +120,8 @@ def write_figures(root: Path, profile, cells: dict, identification: dict, tables
         out.append(plot_latent(kb, figs / f"latent-{v}.png", mode=mode, new_z=z, result=result, new_name=v))
     for v in profile.tables.get("I", ()):
         car, scratch = cells.get(f"car@{v}#s0"), cells.get(f"scratch@{v}#s0")
-        nbrs = [r for r in tables["I"] if r["vehicle"] == v and r["method"].startswith("neighbor-")]
+        own = {f"neighbor-{n['name']}" for n in identification[v]["conditional"]["neighbors"]}  # seed 0's, as CAR's
+        nbrs = [r for r in tables["I"] if r["vehicle"] == v and r["method"] in own]
         if car is None or scratch is None:
             continue
         test = test_trajectories(new, v, {"scratch_trajectories": profile.new.scratch_trajectories,
