@@ -241,7 +241,7 @@ def test_adapt_out_of_distribution_writes_the_best_candidate_with_a_warning(tiny
     from kinofleet.methods import kinofleet as kinofleet_method
     from kinofleet.models.folders import load_folder
 
-    monkeypatch.setitem(kinofleet_method.PROFILES, "paper", PretrainConfig(steps=20, batch_size=16))
+    monkeypatch.setitem(kinofleet_method.PROFILES, "fleet", PretrainConfig(steps=20, batch_size=16))
     small_baseline_budgets(monkeypatch)
     _flag_every_vehicle(monkeypatch)
     kb = tmp_path / "kb"
@@ -323,7 +323,7 @@ def test_adapt_default_is_kinofleets_method(tiny_kb, new_dirs, tmp_path, monkeyp
     from kinofleet.adapt.pretrained_mlp import PretrainConfig
     from kinofleet.methods import kinofleet as kinofleet_method
 
-    monkeypatch.setitem(kinofleet_method.PROFILES, "paper", PretrainConfig(steps=20, batch_size=16))
+    monkeypatch.setitem(kinofleet_method.PROFILES, "fleet", PretrainConfig(steps=20, batch_size=16))
     kb = tmp_path / "kb"
     shutil.copytree(tiny_kb, kb)
     out = tmp_path / "kf"

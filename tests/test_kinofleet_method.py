@@ -137,7 +137,7 @@ def fleet_setup(adapt_dirs):
     z_new = np.array([0.5, 0.5]) + 0.05 * rng.standard_normal((len(new), 2))
     neighbours = [Neighbour(n, w, trajs[n], emb[n], 0.1) for n, w in zip(fleet.names, (0.6, 0.4))]
     latent = LatentCondition.from_json(rec["conditioning"])
-    return dict(fleet=fleet, trajs=trajs, model=model, rec=rec, new=new, test=test, z_new=z_new,
+    return dict(fleet=fleet, trajs=trajs, embeddings=emb, model=model, rec=rec, new=new, test=test, z_new=z_new,
                 neighbours=neighbours, latent=latent, scales=fleet.metric_scales)  # fmt: skip
 
 
@@ -266,6 +266,24 @@ def test_configuration_conditioned_fleet_model(fleet_setup):
     assert arec["adaptation"]["conditioned"] is True
     with pytest.raises(KinofleetError, match="condition"):
         PretrainConfig(condition="colour")
+
+
+def test_the_fleet_models_budget_in_passes_over_its_windows(fleet_setup):
+    """`kinofleet adapt`'s first-use budget: 2 passes over the fleet's windows at the batch, within the quick
+    profile's 1,000 steps and the paper profile's 20,000 (its fleet: 8 x 400 trajectories of 385 windows)."""
+    from kinofleet.methods.kinofleet import PROFILES
+
+    first_use = PROFILES["fleet"]
+    assert first_use.fleet_steps(8 * 400 * 385) == round(2 * 8 * 400 * 385 / 128) == 19250
+    assert first_use.fleet_steps(8 * 10 * 385) == 1000 == PROFILES["quick"].steps  # 481 steps, raised to the least
+    assert first_use.fleet_steps(10**7) == 20000 == PROFILES["paper"].steps  # at most the paper's budget
+    assert PROFILES["paper"].fleet_steps(10) == 20000  # without passes: the steps as given
+    # the budget reaches the training: 2 passes over the tiny fleet's windows at batch 32, at least 3 steps
+    s = fleet_setup
+    windows = sum(max(0, len(t) - 16 + 1) for ts in s["trajs"].values() for t in ts)
+    cfg = PretrainConfig(width=16, steps=50, batch_size=32, passes=2.0, min_steps=3)
+    _, rec = pretrain_fleet_model(s["trajs"], s["embeddings"], seed=0, config=cfg)
+    assert rec["pretraining"]["steps_run"] == min(50, max(3, round(2 * windows / 32)))
 
 
 @pytest.mark.slow

@@ -44,7 +44,7 @@ def example_code() -> str:
 # --- the documented example (MuJoCo: slow) --------------------------------------------------------
 @pytest.mark.slow
 def test_the_documented_example_runs_end_to_end(tmp_path, monkeypatch, capsys):
-    monkeypatch.setitem(kinofleet_method.PROFILES, "paper", TINY_PRETRAINING)
+    monkeypatch.setitem(kinofleet_method.PROFILES, "fleet", TINY_PRETRAINING)
     monkeypatch.chdir(tmp_path)
     code = example_code()
     assert code.count(DOC_SIZES) == 1, f"{DOC}: the example's sizes line changed; update DOC_SIZES"
@@ -169,7 +169,7 @@ def new_dir(tmp_path_factory) -> Path:
 
 def test_knowledge_base_neighbours_and_both_methods(small_fleet_dir, new_dir, tmp_path, monkeypatch):
     """build_kb -> neighbors (what `neighbors --json` prints) -> adapt_vehicle, kinofleet's method and CAR."""
-    monkeypatch.setitem(kinofleet_method.PROFILES, "paper", PretrainConfig(steps=20, batch_size=16))
+    monkeypatch.setitem(kinofleet_method.PROFILES, "fleet", PretrainConfig(steps=20, batch_size=16))
     kb = kinofleet.build_kb(small_fleet_dir, tmp_path / "kb", max_iters=5, model_steps=20, workers=1)
     assert kb.fleet_vehicles == ["light", "heavy"] and kinofleet.open_kb(tmp_path / "kb").root == kb.root
     report = kinofleet.neighbors(tmp_path / "kb", new_dir)

@@ -62,6 +62,8 @@ class PretrainConfig:
 
     width: int = 128  # hidden width of the plain MLP (two layers)
     steps: int = 1000  # fleet model: Adam steps, cosine decay
+    passes: float = 0.0  # > 0: the fleet model's steps are this many passes over its windows, within [min_steps, steps]
+    min_steps: int = 1000  # the least steps ``passes`` may give
     vehicle_steps: int = 500  # per-vehicle models
     batch_size: int = 128
     lr: float = 1e-3
@@ -78,6 +80,13 @@ class PretrainConfig:
 
     def to_json(self) -> dict:
         return asdict(self)
+
+    def fleet_steps(self, windows: int) -> int:
+        """The fleet model's Adam steps for a fleet of ``windows`` training windows: ``steps``, or with
+        ``passes`` that many passes over them at ``batch_size``, within ``[min_steps, steps]``."""
+        if self.passes <= 0:
+            return self.steps
+        return int(min(self.steps, max(self.min_steps, round(self.passes * windows / self.batch_size))))
 
 
 @dataclass(frozen=True)
@@ -187,16 +196,17 @@ def pretrain_fleet_model(
     norm = Normalization.fit(flat)
     sizes = [sum(max(0, len(t) - config.horizon + 1) for t in trajectories[n]) for n in names]
     groups = [Group(n, trajectories[n], bank[n], s) for n, s in zip(names, sizes)]
+    steps = config.fleet_steps(sum(sizes))
     with torch.random.fork_rng(devices=[]), torch_threads(threads):
         torch.manual_seed(torch_seed(seed, 10))
         model = PlainMLP(PlainMLPConfig(state_dim=flat[0].states.shape[1], width=config.width,
                                         cond_dim=latent.mean.shape[0]), norm)  # fmt: skip
-        curve = train_groups(model, groups, steps=config.steps, batch_size=config.batch_size, lr=config.lr,
+        curve = train_groups(model, groups, steps=steps, batch_size=config.batch_size, lr=config.lr,
                              seed=seed, horizon=config.horizon, cosine=True, null_prob=config.null_prob,
-                             checkpoints=[config.steps])  # fmt: skip
+                             checkpoints=[steps])  # fmt: skip
     record = {
         "pretraining": {
-            "kind": "fleet", "seed": seed, "settings": config.to_json(), "vehicles": names,
+            "kind": "fleet", "seed": seed, "settings": config.to_json(), "steps_run": steps, "vehicles": names,
             "trajectories": {n: len(trajectories[n]) for n in names},
             "final_train_loss": curve[-1].get("train_loss"), "wall_s": time.perf_counter() - t0,
         },

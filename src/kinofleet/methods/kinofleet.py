@@ -23,6 +23,7 @@ from kinofleet.adapt.new_vehicle import adapt_new_vehicle
 from kinofleet.adapt.pretrained_mlp import (
     MethodConfig,
     PretrainConfig,
+    fleet_model_folder,
     pretrain,
     train_from_scratch_together,
 )
@@ -66,13 +67,23 @@ def _pretrain_kb(kb_dir: Path, out_dir: Path, *, profile: str, seed: int, progre
     pretrain(FleetDataset.open(kb.fleet_path), kb, out_dir, seed=seed, config=PROFILES[profile])
     if progress is not None:
         progress(PROFILES[profile].steps)
-    return {"training": {"steps_run": PROFILES[profile].steps, "profile": profile, "seed": seed}}
+    steps = (
+        read_json_or_empty(Path(out_dir) / fleet_model_folder("latent") / CONFIG_FILE)
+        .get("pretraining", {})
+        .get("steps_run")
+    )
+    return {"training": {"steps_run": steps, "profile": profile, "seed": seed}}
 
 
 # pre-training budgets, chosen by leave-one-vehicle-out on the training fleet (docs/decisions.md): 1,000 steps
-# on the quick profile's fleet (10 trajectories a vehicle); 5,000 on the paper profile's (400 a vehicle:
-# 1,000 steps are a tenth of one pass over its windows) and for `kinofleet adapt`'s first-use pretraining
-PROFILES = {"quick": PretrainConfig(), "paper": PretrainConfig(steps=5000)}
+# on the quick profile's fleet (10 trajectories a vehicle: about 4 passes over its windows); 20,000 on the paper
+# profile's (400 a vehicle: 2 passes; 5,000 were worse on 7 of the 8 held-out vehicles). `kinofleet adapt`'s
+# first-use pretraining ("fleet") takes 2 passes over whatever fleet it has, within those two budgets.
+PROFILES = {
+    "quick": PretrainConfig(),
+    "paper": PretrainConfig(steps=20000),
+    "fleet": PretrainConfig(steps=20000, passes=2.0, min_steps=1000),
+}
 # adaptation recipes, chosen the same way (docs/decisions.md): `MethodConfig()` is the paper size's and
 # `kinofleet adapt`'s default; a reproduce cell runs its profile's (the recipe is in the cell's key)
 ADAPTATION = {"quick": MethodConfig(steps=QUICK_STEPS), "paper": MethodConfig()}
@@ -115,7 +126,7 @@ def ensure_pretrained(kb: KnowledgeBase, *, seed: int = 0, announce: Callable[[s
             announce(f"pretraining kinofleet's fleet models into {folder} (once per knowledge base)")
         tmp = temp_dir_for(folder)  # one per process
         try:
-            _pretrain_kb(Path(kb.root), tmp, profile="paper", seed=seed)
+            _pretrain_kb(Path(kb.root), tmp, profile="fleet", seed=seed)
             tmp.rename(folder)
         except OSError:  # another process finished the same (seeded, identical) pretraining first
             if not folder.is_dir():
