@@ -270,14 +270,14 @@ def test_configuration_conditioned_fleet_model(fleet_setup):
 
 def test_the_fleet_models_budget_in_passes_over_its_windows(fleet_setup):
     """`kinofleet adapt`'s first-use budget: 2 passes over the fleet's windows at the batch, within the quick
-    profile's 1,000 steps and the paper profile's 20,000 (its fleet: 8 x 400 trajectories of 385 windows)."""
+    profile's 1,000 steps and the paper profile's 5,000 (its fleet: 8 x 400 trajectories of 385 windows)."""
     from kinofleet.methods.kinofleet import PROFILES
 
     first_use = PROFILES["fleet"]
-    assert first_use.fleet_steps(8 * 400 * 385) == round(2 * 8 * 400 * 385 / 128) == 19250
+    assert first_use.fleet_steps(8 * 100 * 385) == round(2 * 8 * 100 * 385 / 128) == 4812  # 100 trajectories each
     assert first_use.fleet_steps(8 * 10 * 385) == 1000 == PROFILES["quick"].steps  # 481 steps, raised to the least
-    assert first_use.fleet_steps(10**7) == 20000 == PROFILES["paper"].steps  # at most the paper's budget
-    assert PROFILES["paper"].fleet_steps(10) == 20000  # without passes: the steps as given
+    assert first_use.fleet_steps(8 * 400 * 385) == 5000 == PROFILES["paper"].steps  # at most the paper's budget
+    assert PROFILES["paper"].fleet_steps(10) == 5000  # without passes: the steps as given
     # the budget reaches the training: 2 passes over the tiny fleet's windows at batch 32, at least 3 steps
     s = fleet_setup
     windows = sum(max(0, len(t) - 16 + 1) for ts in s["trajs"].values() for t in ts)

@@ -108,3 +108,24 @@ def test_two_seeds_train_two_encoders_and_the_report_counts_over_them(tmp_path):
     assert all(c["seeds_testable"] <= 2 for c in res["claims"]) and len(res["claims_per_seed"]) == 2
     md = (tmp_path / "r" / "results.md").read_text()
     assert "## Mobility neighbours over seeds" in md and "of 2 seeds" in md
+
+
+def test_the_best_neighbour_is_each_seeds_own_best():
+    """beyond's best-neighbour row: per seed the best of that seed's neighbours, then the mean over seeds."""
+    from dataclasses import replace
+
+    from kinofleet.experiments.report import _beyond_rows
+
+    def cell(name, seed, mse):
+        score = {"rollout_mse": mse, "rollout_mse_std": 0.1, "rollout_mse_5d": mse, "horizon_position_error_m": 0.2,
+                 "horizon_position_error_std_m": 0.1, "windows": 5}  # fmt: skip
+        cid = f"neighbor-{name}@v" + ("" if seed == 0 else f"#s{seed}")
+        return cid, {"kind": "neighbor", "vehicle": "v", "seed": seed, "score": score}
+
+    cells = dict([cell("a", 0, 1.0), cell("b", 0, 2.0), cell("a", 1, 3.0), cell("c", 1, 0.5)])
+    cells["scratch@v#s0"] = {**cell("x", 0, 4.0)[1], "kind": "scratch"}  # the row beyond always has
+    ident = merged_identification(_ident([("a", 0.1), ("b", 0.2)], [("a", 0.1), ("c", 0.3)]))
+    profile = replace(load_profile("quick"), tables={"beyond": ("v",)})
+    row = next(r for r in _beyond_rows(profile, cells, ident) if r["method"].startswith("neighbor-"))
+    assert row["method"] == "neighbor-best" and row["label"] == "Best neighbour (a/c), untouched"
+    assert row["mse"] == pytest.approx(0.75) and row["seeds"] == 2  # seed 0's a (1.0), seed 1's c (0.5)

@@ -173,7 +173,7 @@ def run_cell(task: dict) -> dict:
 # --- the grid -----------------------------------------------------------------------------------
 # the oracle's steps per kinofleet budget: 4x the fleet-model pretraining steps of the time it was chosen
 # (1000 quick, 5000 paper); at 1x it was not converged on the quick training fleet, at 4x it was
-# (docs/decisions.md, "The oracle"). Kept when the paper's pretraining grew to 20000 steps.
+# (docs/decisions.md, "The oracle"), written out so that a changed pretraining budget leaves the oracle be.
 ORACLE_STEPS = {"quick": 4000, "paper": 20000}
 
 

@@ -160,8 +160,8 @@ BEYOND_METHODS = (  # (cell prefix, label): the few-shot comparison beyond the p
 
 
 def _beyond_rows(profile: Profile, cells: dict, identification: dict) -> list[dict]:
-    """Every few-shot method on each vehicle, its best neighbour (lowest MSE, untouched), From Scratch
-    and the oracle (where it ran)."""
+    """Every few-shot method on each vehicle, its best neighbour (lowest MSE, untouched; with several
+    seeds each seed's best of its own neighbours), From Scratch and the oracle (where it ran)."""
     n3, n_many = profile.new.adapt_trajectories, profile.new.scratch_trajectories
     rows = []
     for v in profile.tables["beyond"]:
@@ -169,14 +169,18 @@ def _beyond_rows(profile: Profile, cells: dict, identification: dict) -> list[di
             recs = _group(cells, prefix, v)
             if recs:  # kinofleet's own method is absent from runs made before it existed
                 rows.append(_row("beyond", v, prefix, label.format(n3=n3), recs, None))
-        nbrs = []
+        best: dict[int, tuple[dict, dict]] = {}  # seed -> its best neighbour's cell (and identification entry)
         for n in identification[v]["conditional"]["neighbors"]:
-            recs = _group(cells, f"neighbor-{n['name']}", v)
-            if recs:
-                nbrs.append(_row("beyond", v, f"neighbor-{n['name']}", f"Best neighbour ({n['name']}), untouched",
-                                 recs, None, distance=n["distance"]))  # fmt: skip
-        if nbrs:
-            rows.append(min(nbrs, key=lambda r: r["mse"]))
+            for c in _group(cells, f"neighbor-{n['name']}", v):
+                if c["seed"] not in best or c["score"]["rollout_mse"] < best[c["seed"]][0]["score"]["rollout_mse"]:
+                    best[c["seed"]] = (c, n)
+        if best:  # each seed's best neighbour (seeds may choose different ones), averaged over the seeds
+            picks = [best[s] for s in sorted(best)]
+            names = list(dict.fromkeys(n["name"] for _, n in picks))
+            method = f"neighbor-{names[0]}" if len(names) == 1 else "neighbor-best"
+            distance = picks[0][1]["distance"] if len(names) == 1 else None
+            rows.append(_row("beyond", v, method, f"Best neighbour ({'/'.join(names)}), untouched",
+                             [c for c, _ in picks], None, distance=distance))  # fmt: skip
         rows.append(
             _row("beyond", v, "scratch", f"From Scratch, paper MLP ({n_many} traj.)", _group(cells, "scratch", v), None)
         )
