@@ -108,6 +108,13 @@ def test_two_seeds_train_two_encoders_and_the_report_counts_over_them(tmp_path):
     assert all(c["seeds_testable"] <= 2 for c in res["claims"]) and len(res["claims_per_seed"]) == 2
     md = (tmp_path / "r" / "results.md").read_text()
     assert "## Mobility neighbours over seeds" in md and "of 2 seeds" in md
+    # the command re-renders the cached run and gives each seed's own count beside the means'
+    from test_reproduce import _run
+
+    r = _run("reproduce", "--profile", _tiny_profile(tmp_path, seeds=2), "--out", tmp_path / "r", "--tables", "I",
+             "--workers", 1)  # fmt: skip
+    counts = ", ".join(f"{c['reproduced']} of {c['testable']}" for c in res["claims_per_seed"])
+    assert r.exit_code == 0 and f"(per seed {counts})" in " ".join(r.output.split()), r.output
 
 
 def test_the_best_neighbour_is_each_seeds_own_best():

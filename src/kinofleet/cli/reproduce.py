@@ -99,8 +99,14 @@ def reproduce(
         res = run.results
 
         n_ok, n_test = count_reproduced(res["claims"])
+        per_seed = res.get("claims_per_seed", [])  # several seeds: each seed's own count too
+        each = (
+            " (per seed " + ", ".join(f"{c['reproduced']} of {c['testable']}" for c in per_seed) + ")"
+            if per_seed
+            else ""
+        )
         console.print(
-            f"{n_ok} of the paper's {n_test} testable claims reproduced on our simulator; "
+            f"{n_ok} of the paper's {n_test} testable claims reproduced on our simulator{each}; "
             f"tables and verdicts in [bold]{run.results_md}[/], every number in {run.results_json}, "
             f"figures in {run.root / 'figures'}."
         )
