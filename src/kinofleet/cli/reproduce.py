@@ -79,6 +79,7 @@ def reproduce(
     """Regenerate the paper's Tables I-IV and figures on our simulator (paper §VI, docs/protocol.md §10)."""
     from kinofleet.experiments.profiles import load_profile
     from kinofleet.experiments.report import count_reproduced
+    from kinofleet.experiments.seeds import per_seed_counts
 
     with user_errors():
         prof = load_profile(profile)
@@ -100,11 +101,7 @@ def reproduce(
 
         n_ok, n_test = count_reproduced(res["claims"])
         per_seed = res.get("claims_per_seed", [])  # several seeds: each seed's own count too
-        each = (
-            " (per seed " + ", ".join(f"{c['reproduced']} of {c['testable']}" for c in per_seed) + ")"
-            if per_seed
-            else ""
-        )
+        each = f" (per seed {per_seed_counts(per_seed)})" if per_seed else ""
         console.print(
             f"{n_ok} of the paper's {n_test} testable claims reproduced on our simulator{each}; "
             f"tables and verdicts in [bold]{run.results_md}[/], every number in {run.results_json}, "

@@ -37,6 +37,7 @@ from kinofleet.experiments.seeds import (
     claims_over_seeds,
     merged_identification,
     neighbour_sets,
+    per_seed_counts,
     render_neighbour_sets,
 )
 from kinofleet.experiments.trust import estimate_rows, render_estimates, render_spread, spread_rows
@@ -422,8 +423,7 @@ def render_markdown(results: dict) -> str:
             lines.append("")
     n_ok, n_test = count_reproduced(results["claims"])
     per_seed = results.get("claims_per_seed", [])
-    each = f" (on the means over {len(per_seed)} seeds; per seed " + ", ".join(
-        f"{c['reproduced']} of {c['testable']}" for c in per_seed) + ")" if per_seed else ""  # fmt: skip
+    each = f" (on the means over {len(per_seed)} seeds; per seed {per_seed_counts(per_seed)})" if per_seed else ""
     lines += [f"**{n_ok} of {n_test} testable claims reproduced on our simulator{each}.**", ""]
     lines += render_neighbour_sets(results.get("neighbour_sets", []))
     lines += render_estimates(results.get("estimates", []))

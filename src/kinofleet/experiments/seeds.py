@@ -90,6 +90,11 @@ def claims_over_seeds(claims: list[dict], per_seed: Mapping[int, list[dict]]) ->
     return out
 
 
+def per_seed_counts(claims_per_seed: list[dict]) -> str:
+    """``results.json``'s ``claims_per_seed`` as text: ``10 of 18, 10 of 18, 9 of 16`` (reproduced of testable)."""
+    return ", ".join(f"{c['reproduced']} of {c['testable']}" for c in claims_per_seed)
+
+
 def render_neighbour_sets(rows: list[dict]) -> list[str]:
     """The markdown section of :func:`neighbour_sets` (only with several seeds)."""
     if not rows or rows[0]["of"] < 2:
