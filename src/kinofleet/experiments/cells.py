@@ -171,10 +171,9 @@ def run_cell(task: dict) -> dict:
 
 
 # --- the grid -----------------------------------------------------------------------------------
-# the oracle's steps per kinofleet budget: 4x the fleet-model pretraining steps of the time it was chosen
-# (1000 quick, 5000 paper); at 1x it was not converged on the quick training fleet, at 4x it was
-# (docs/decisions.md, "The oracle"), written out so that a changed pretraining budget leaves the oracle be.
-ORACLE_STEPS = {"quick": 4000, "paper": 20000}
+# the oracle's steps, in units of kinofleet's fleet-model pretraining budget (1000 quick, 5000 paper): at 1x
+# it was not converged on the quick training fleet, at 4x it was (docs/decisions.md, "The oracle")
+ORACLE_BUDGET = 4
 
 
 def common_params(profile: Profile, upstream: dict, pipeline: int = 0) -> dict:
@@ -199,10 +198,10 @@ def kinofleet_budget(profile: Profile) -> str:
 
 def oracle_cell(profile: Profile, vehicle: str, seed: int, common: dict) -> Cell:
     """The oracle's cell: kinofleet's model class on all of the vehicle's From Scratch trajectories,
-    kinofleet's recipe for :data:`ORACLE_STEPS` (a limit: trained to convergence)."""
+    kinofleet's recipe for :data:`ORACLE_BUDGET` × its fleet pretraining steps (a limit: trained to convergence)."""
     kf, budget = methods.get("kinofleet"), kinofleet_budget(profile)
     params = {**common, "trajectories": profile.new.scratch_trajectories,
-              "steps": ORACLE_STEPS[budget], "recipe": kf.ADAPTATION[budget].to_json()}  # fmt: skip
+              "steps": ORACLE_BUDGET * kf.pretraining.steps(budget), "recipe": kf.ADAPTATION[budget].to_json()}  # fmt: skip
     return Cell(f"oracle@{vehicle}#s{seed}", "oracle", vehicle, seed, params)
 
 

@@ -3,8 +3,8 @@
 The limit a few-shot figure is read against: the same plain MLP that ``kinofleet adapt`` writes,
 unconditioned and from scratch (no fleet), trained on the many trajectories From Scratch gets
 (the profile's ``scratch_trajectories``: 400 at the paper's size) with kinofleet's adaptation
-recipe for 4x the steps its fleet model was pretrained with when it was chosen (reproduce's cell sets them:
-:data:`kinofleet.experiments.cells.ORACLE_STEPS`). Unlike the paper's From Scratch (its capped
+recipe for 4x the steps its fleet model is pretrained with (reproduce's cell sets them:
+:data:`kinofleet.experiments.cells.ORACLE_BUDGET`). Unlike the paper's From Scratch (its capped
 MLP), its error is what this model class can reach with ample data of the vehicle.
 """
 
