@@ -176,11 +176,17 @@ def run_cell(task: dict) -> dict:
 ORACLE_BUDGET = 4
 
 
+def pipeline_params(seed: int) -> dict:
+    """The parameter naming a cell's pipeline seed (whose knowledge base and pretrainings it uses);
+    none for seed 0, so that its keys are those of a one-seed run."""
+    return {"pipeline": seed} if seed else {}
+
+
 def common_params(profile: Profile, upstream: dict, pipeline: int = 0) -> dict:
     """The parameters every cell of ``profile`` carries: its new-vehicle split, its evaluation, ``upstream``
-    keys, and for a seed other than 0 that seed (``pipeline``: whose knowledge base and pretrainings it uses)."""
+    keys, and :func:`pipeline_params` of its seed."""
     return {
-        **({"pipeline": pipeline} if pipeline else {}),
+        **pipeline_params(pipeline),
         "new": {
             "adapt_trajectories": profile.new.adapt_trajectories,
             "scratch_trajectories": profile.new.scratch_trajectories,
@@ -235,7 +241,7 @@ def plan_cells(
     car = {"steps": profile.adaptation_steps, "batch": profile.adaptation_batch}
     for s in seeds:
         sfx, tag = pipeline_suffix(s), "" if s == 0 else f"#s{s}"
-        pipe = {"pipeline": s} if s else {}
+        pipe = pipeline_params(s)
         common = common_params(profile, {"new": keys["new"], "kb": keys[f"kb{sfx}"]}, s)
         pre = {}  # this seed's pretraining cells' keys
         for method, prof in (("anycar", profile.anycar), ("maml", profile.maml)):
@@ -244,9 +250,8 @@ def plan_cells(
                          {"profile": prof, "upstream": {"fleet": keys["fleet"]}, **pipe})  # fmt: skip
                 train[c.id] = c
                 pre[method] = c.key
-        if (
-            "kinofleet" in few or physical
-        ):  # kinofleet's fleet models, from the knowledge base (its fleet and embeddings)
+        # kinofleet's fleet models, from the knowledge base (its fleet and embeddings)
+        if "kinofleet" in few or physical:
             steps = kinofleet.pretraining.steps(budget)  # in the key: a changed budget re-runs the cell
             c = Cell(f"kinofleet-pretrain{tag}", "kinofleet-pretrain", None, profile.kb_seed + s,
                      {"profile": budget, "steps": steps, "upstream": {"kb": keys[f"kb{sfx}"]}, **pipe})  # fmt: skip
