@@ -20,8 +20,8 @@ def merged_identification(identification: Mapping[int, dict]) -> dict:
     the seeds (in order of first appearance; ``distance`` the mean over the seeds that chose it,
     ``seeds`` those seeds): what the tables' neighbour rows list."""
     seeds = sorted(identification)
-    out = {v: dict(entry) for v, entry in identification[seeds[0]].items()}
-    for v in out:
+    out = {}
+    for v, entry in identification[seeds[0]].items():
         chosen: dict[str, list[tuple[int, dict]]] = {}
         for s in seeds:
             for n in identification[s][v]["conditional"]["neighbors"]:
@@ -31,7 +31,7 @@ def merged_identification(identification: Mapping[int, dict]) -> dict:
              "weight": float(np.mean([n["weight"] for _, n in picks])), "seeds": [s for s, _ in picks]}
             for name, picks in chosen.items()
         ]  # fmt: skip
-        out[v] = {**out[v], "conditional": {**out[v]["conditional"], "neighbors": neighbours}}
+        out[v] = {**entry, "conditional": {**entry["conditional"], "neighbors": neighbours}}
     return out
 
 
