@@ -33,6 +33,7 @@ from kinofleet.data.dataset import FleetDataset, NewVehicle, add_vehicles, simul
 from kinofleet.data.transitions import trajectory_transitions
 from kinofleet.data.vehicle import VehicleSpec
 from kinofleet.fleet.envelope import fleet_envelope
+from kinofleet.fleet.estimate import ErrorEstimate
 from kinofleet.fleet.knowledge_base import KnowledgeBase
 from kinofleet.methods import kinofleet as method
 from kinofleet.models.scoring import evaluate_model
@@ -65,11 +66,15 @@ def run_probe(kb, pretrained: Path, p: dict, *, n: int, n_test: int, seed: int, 
     for c in method.CANDIDATES:
         s = evaluate_model(models[c], test, kb.metric_scales, horizon=16, stride=1, min_start=100)
         cands[c] = {"estimated": estimates[c]["rollout_mse"], "test": s.rollout_mse, "test_5d": s.rollout_mse_5d,
-                    "test_position_m": s.horizon_position_error_m, "estimated_position_m": estimates[c]["position_error_m"]}  # fmt: skip
-    chosen = min(method.CANDIDATES, key=lambda c: cands[c]["estimated"])
+                    "test_position_m": s.horizon_position_error_m, "estimated_position_m": estimates[c]["position_error_m"],
+                    "folds": [{"held_out": f["held_out"], "rollout_mse": f["rollout_mse"]} for f in estimates[c]["folds"]]}  # fmt: skip
+    parsed = {c: ErrorEstimate.from_json(e) for c, e in estimates.items()}
+    rules = {rule: method.choose(parsed, rule) for rule in method.CHOICE_RULES}
+    chosen = rules[method.CHOICE_RULE]
     best = min(method.CANDIDATES, key=lambda c: cands[c]["test"])
     v = record["out_of_distribution"]
-    return {**rec, "candidates": cands, "chosen": chosen, "best": best,
+    return {**rec, "candidates": cands, "chosen": chosen, "best": best, "rules": {
+                rule: {"chosen": c, "ratio": cands[c]["test"] / cands[best]["test"]} for rule, c in rules.items()},
             "ratio": cands[chosen]["test"] / cands[best]["test"], "coverage": record["estimate"]["coverage"],
             "verdict": {"out_of_distribution": v["out_of_distribution"], "statistic": v["statistic"],
                         "threshold": v["threshold"]}, "wall_s": wall}  # fmt: skip
@@ -106,6 +111,25 @@ def report(r: dict) -> str:
         within = sum(p["ratio"] <= 1.2 for p in ok)
         lines += ["", f"Chosen within 1.2x of the best: {within}/{len(ok)}; worst ratio "
                       f"{max(p['ratio'] for p in ok):.2f}."]  # fmt: skip
+    ruled = [p for p in ok if "rules" in p]
+    if ruled:
+        lines += ["", "Each choice rule of `kinofleet.methods.kinofleet.choose` on the same candidates (chosen, "
+                      "chosen / best; the per-fold held-out MSEs are in results.json):", "",
+                  "| probe | " + " | ".join(method.CHOICE_RULES) + " |",
+                  "| --- |" + " --- |" * len(method.CHOICE_RULES)]  # fmt: skip
+        for p in ruled:
+            lines.append(
+                f"| {p['name']} | "
+                + " | ".join(f"{p['rules'][r]['chosen']} {p['rules'][r]['ratio']:.2f}" for r in method.CHOICE_RULES)
+                + " |"
+            )
+        summary = []
+        for r in method.CHOICE_RULES:
+            ratios = [p["rules"][r]["ratio"] for p in ruled]
+            tests = [p["candidates"][p["rules"][r]["chosen"]]["test"] for p in ruled]
+            summary.append(f"{sum(x <= 1.2 for x in ratios)}/{len(ratios)}, worst {max(ratios):.2f}, "
+                           f"summed test MSE {sum(tests):.3f}")  # fmt: skip
+        lines.append("| **within 1.2x** | " + " | ".join(summary) + " |")
     return "\n".join(lines) + "\n"
 
 

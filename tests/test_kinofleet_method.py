@@ -315,3 +315,31 @@ def test_pretrain_and_adapt_new_vehicle_end_to_end(small_fleet_dir, tmp_path):
     latent_cfg = MethodConfig(steps=2, batch_size=16, condition="latent")
     _, rec = adapt_new_vehicle(kb, out, new, "newbie", seed=0, config=latent_cfg, force=True, ood_rule="paper")
     assert rec["adaptation"]["settings"]["condition"] == "latent" and len(rec["adaptation"]["condition"]) > 3
+
+
+def _estimate(per_fold: list[float]):
+    from kinofleet.fleet.estimate import ErrorEstimate
+
+    folds = [{"held_out": i, "windows": 10, "rollout_mse": m} for i, m in enumerate(per_fold)]
+    return ErrorEstimate(float(np.mean(per_fold)), 0.0, 0.0, folds, None, 16, 2, 100)
+
+
+def test_the_choice_rules_by_hand():
+    """``lowest`` takes the lowest mean; the paired rules leave the fleet model only for a candidate that beats
+    it fold by fold (every fold / most folds), then the lowest mean among those."""
+    from kinofleet.methods.kinofleet import choose
+
+    # the bicycle's mean is lower thanks to one fold; the scratch model wins two folds of three, the bicycle one
+    est = {"fleet": _estimate([1.0, 1.0, 1.0]), "bicycle": _estimate([0.1, 1.2, 1.1]), "scratch": _estimate([0.9, 0.95, 1.3])}
+    assert est["bicycle"].rollout_mse < est["fleet"].rollout_mse < est["scratch"].rollout_mse
+    assert choose(est, "lowest") == "bicycle"
+    assert choose(est, "majority") == "scratch"  # the only one ahead on most folds, though its mean is worse
+    assert choose(est, "every-fold") == "fleet"
+    # ahead everywhere: both paired rules take the lower mean of the candidates that are
+    est = {"fleet": _estimate([1.0, 1.0, 1.0]), "bicycle": _estimate([0.5, 0.9, 0.8]), "scratch": _estimate([0.2, 0.3, 0.99])}
+    assert choose(est, "every-fold") == choose(est, "majority") == choose(est, "lowest") == "scratch"
+    # a tie is no win, and the lowest rule's ties go to the fleet model
+    est = {"fleet": _estimate([1.0, 1.0]), "bicycle": _estimate([1.0, 1.0]), "scratch": _estimate([1.0, 1.0])}
+    assert {choose(est, r) for r in ("lowest", "every-fold", "majority")} == {"fleet"}
+    with pytest.raises(KinofleetError, match="choice rule 'best'"):
+        choose(est, "best")
