@@ -6,7 +6,8 @@ weighed — the fleet model fine-tuned with rehearsal, the bicycle fitted withou
 MLP from scratch (:mod:`kinofleet.methods.kinofleet`), same seed, trajectories and recipe as the
 cell — and scores each on the cell's test windows (the reproduce protocol). Prints, per cell, each
 candidate's recorded estimate and test rollout MSE, the chosen and the best, and chosen / best
-(the target: at most 1.2).
+(the target: at most 1.2), and what each rule of :data:`benchmarks.ood_choice.RULES` would have
+chosen (from the folds the cell's model folder records).
 
 Usage::
 
@@ -19,11 +20,13 @@ import argparse
 import json
 from pathlib import Path
 
+from benchmarks.ood_choice import RULES
 from kinofleet.adapt.new_vehicle import adapt_new_vehicle
 from kinofleet.adapt.pretrained_mlp import MethodConfig
 from kinofleet.data.dataset import FleetDataset
 from kinofleet.experiments.cells import test_trajectories
 from kinofleet.fleet.envelope import fleet_envelope
+from kinofleet.fleet.estimate import ErrorEstimate
 from kinofleet.fleet.knowledge_base import KnowledgeBase
 from kinofleet.methods import kinofleet as method
 from kinofleet.models.scoring import evaluate_model
@@ -66,12 +69,20 @@ def main() -> None:
         c = candidates(a.reproduce, cell)
         chosen = cell["info"]["choice"]["chosen"]
         best = min(c, key=lambda k: c[k]["test"])
-        rows.append((cell["id"], c, chosen, best, c[chosen]["test"] / c[best]["test"]))
-    print("| cell | fleet est / test | bicycle est / test | scratch est / test | chosen | best | chosen / best |")
-    print("| --- | --- | --- | --- | --- | --- | --- |")
-    for cid, c, chosen, best, ratio in rows:
+        rules = {r: "?" for r in RULES}
+        config = a.reproduce / "models" / cell["id"] / "config.json"  # the model folder keeps the folds
+        if config.is_file():
+            ests = {e["name"]: ErrorEstimate.from_json(e["estimate"])
+                    for e in json.loads(config.read_text())["choice"]["candidates"]}  # fmt: skip
+            rules = {r: f"{k} {c[k]['test'] / c[best]['test']:.2f}" for r, choose in RULES.items()
+                     for k in [choose(ests)]}  # fmt: skip
+        rows.append((cell["id"], c, chosen, best, c[chosen]["test"] / c[best]["test"], rules))
+    print("| cell | fleet est / test | bicycle est / test | scratch est / test | chosen | best | chosen / best | "
+          + " | ".join(f"rule {r}" for r in RULES) + " |")  # fmt: skip
+    print("| --- | --- | --- | --- | --- | --- | --- |" + " --- |" * len(RULES))
+    for cid, c, chosen, best, ratio, rules in rows:
         cells = " | ".join(f"{c[k]['estimated']:.3f} / {c[k]['test']:.3f}" for k in method.CANDIDATES)
-        print(f"| {cid} | {cells} | {chosen} | {best} | {ratio:.2f} |")
+        print(f"| {cid} | {cells} | {chosen} | {best} | {ratio:.2f} | " + " | ".join(rules.values()) + " |")
     if not rows:
         print("(no cell of this run was found out of distribution)")
 

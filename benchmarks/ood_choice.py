@@ -41,6 +41,28 @@ from kinofleet.models.scoring import evaluate_model
 ISSUE_FAR = {"kind": "far", "name": "issue-far", "configuration": (7.5, 0.35, 2.8), "geometry": {}}
 
 
+def paired_choice(estimates: dict[str, ErrorEstimate], *, every: bool) -> str:
+    """The fleet model unless a fleet-free candidate's held-out rollout MSE is lower on every fold (``every``) or
+    on more than half of the folds; among those that are, the lowest estimate. The candidates hold out the same
+    trajectories, so their folds pair up; a tie is no win."""
+    home = {json.dumps(f["held_out"]): f["rollout_mse"] for f in estimates["fleet"].folds}
+    winners = []
+    for c in method.CANDIDATES:
+        paired = [(f["rollout_mse"], home[k]) for f in estimates[c].folds if (k := json.dumps(f["held_out"])) in home]
+        wins = sum(mine < theirs for mine, theirs in paired)
+        if c != "fleet" and paired and (wins == len(paired) if every else 2 * wins > len(paired)):
+            winners.append(c)
+    return min(winners, key=lambda c: estimates[c].rollout_mse) if winners else "fleet"
+
+
+# the choice rules tabled side by side: `kinofleet adapt`'s (the lowest estimate) and two paired ones
+RULES = {
+    "lowest": method.choose,
+    "every-fold": lambda e: paired_choice(e, every=True),
+    "majority": lambda e: paired_choice(e, every=False),
+}
+
+
 def run_probe(kb, pretrained: Path, p: dict, *, n: int, n_test: int, seed: int, duration: float, recipe) -> dict:
     """Candidates, estimates and test scores for probe ``p``."""
     rows = drive(p, n + n_test, seed, duration)
@@ -69,8 +91,8 @@ def run_probe(kb, pretrained: Path, p: dict, *, n: int, n_test: int, seed: int, 
                     "test_position_m": s.horizon_position_error_m, "estimated_position_m": estimates[c]["position_error_m"],
                     "folds": [{"held_out": f["held_out"], "rollout_mse": f["rollout_mse"]} for f in estimates[c]["folds"]]}  # fmt: skip
     parsed = {c: ErrorEstimate.from_json(e) for c, e in estimates.items()}
-    rules = {rule: method.choose(parsed, rule) for rule in method.CHOICE_RULES}
-    chosen = rules[method.CHOICE_RULE]
+    rules = {rule: choose(parsed) for rule, choose in RULES.items()}
+    chosen = rules["lowest"]
     best = min(method.CANDIDATES, key=lambda c: cands[c]["test"])
     v = record["out_of_distribution"]
     return {**rec, "candidates": cands, "chosen": chosen, "best": best, "rules": {
@@ -113,18 +135,18 @@ def report(r: dict) -> str:
                       f"{max(p['ratio'] for p in ok):.2f}."]  # fmt: skip
     ruled = [p for p in ok if "rules" in p]
     if ruled:
-        lines += ["", "Each choice rule of `kinofleet.methods.kinofleet.choose` on the same candidates (chosen, "
+        lines += ["", "Each choice rule (`RULES`; `lowest` is `kinofleet adapt`'s) on the same candidates (chosen, "
                       "chosen / best; the per-fold held-out MSEs are in results.json):", "",
-                  "| probe | " + " | ".join(method.CHOICE_RULES) + " |",
-                  "| --- |" + " --- |" * len(method.CHOICE_RULES)]  # fmt: skip
+                  "| probe | " + " | ".join(RULES) + " |",
+                  "| --- |" + " --- |" * len(RULES)]  # fmt: skip
         for p in ruled:
             lines.append(
                 f"| {p['name']} | "
-                + " | ".join(f"{p['rules'][r]['chosen']} {p['rules'][r]['ratio']:.2f}" for r in method.CHOICE_RULES)
+                + " | ".join(f"{p['rules'][r]['chosen']} {p['rules'][r]['ratio']:.2f}" for r in RULES)
                 + " |"
             )
         summary = []
-        for r in method.CHOICE_RULES:
+        for r in RULES:
             ratios = [p["rules"][r]["ratio"] for p in ruled]
             tests = [p["candidates"][p["rules"][r]["chosen"]]["test"] for p in ruled]
             summary.append(f"{sum(x <= 1.2 for x in ratios)}/{len(ratios)}, worst {max(ratios):.2f}, "

@@ -317,6 +317,7 @@ def test_pretrain_and_adapt_new_vehicle_end_to_end(small_fleet_dir, tmp_path):
     assert rec["adaptation"]["settings"]["condition"] == "latent" and len(rec["adaptation"]["condition"]) > 3
 
 
+
 def _estimate(per_fold: list[float]):
     from kinofleet.fleet.estimate import ErrorEstimate
 
@@ -325,21 +326,22 @@ def _estimate(per_fold: list[float]):
 
 
 def test_the_choice_rules_by_hand():
-    """``lowest`` takes the lowest mean; the paired rules leave the fleet model only for a candidate that beats
-    it fold by fold (every fold / most folds), then the lowest mean among those."""
+    """``adapt``'s rule takes the lowest mean (ties: the fleet model); the paired rules measured against it
+    (benchmarks.ood_choice) leave the fleet model only for a candidate that beats it fold by fold (every fold /
+    most folds), then take the lowest mean among those."""
+    from benchmarks.ood_choice import RULES
     from kinofleet.methods.kinofleet import choose
 
+    assert RULES["lowest"] is choose
     # the bicycle's mean is lower thanks to one fold; the scratch model wins two folds of three, the bicycle one
     est = {"fleet": _estimate([1.0, 1.0, 1.0]), "bicycle": _estimate([0.1, 1.2, 1.1]), "scratch": _estimate([0.9, 0.95, 1.3])}
     assert est["bicycle"].rollout_mse < est["fleet"].rollout_mse < est["scratch"].rollout_mse
-    assert choose(est, "lowest") == "bicycle"
-    assert choose(est, "majority") == "scratch"  # the only one ahead on most folds, though its mean is worse
-    assert choose(est, "every-fold") == "fleet"
-    # ahead everywhere: both paired rules take the lower mean of the candidates that are
+    assert choose(est) == "bicycle"
+    assert RULES["majority"](est) == "scratch"  # the only one ahead on most folds, though its mean is worse
+    assert RULES["every-fold"](est) == "fleet"
+    # ahead everywhere: every rule takes the lower mean of the candidates that are
     est = {"fleet": _estimate([1.0, 1.0, 1.0]), "bicycle": _estimate([0.5, 0.9, 0.8]), "scratch": _estimate([0.2, 0.3, 0.99])}
-    assert choose(est, "every-fold") == choose(est, "majority") == choose(est, "lowest") == "scratch"
-    # a tie is no win, and the lowest rule's ties go to the fleet model
+    assert {rule(est) for rule in RULES.values()} == {"scratch"}
+    # a tie is no win, and the lowest estimate's ties go to the fleet model
     est = {"fleet": _estimate([1.0, 1.0]), "bicycle": _estimate([1.0, 1.0]), "scratch": _estimate([1.0, 1.0])}
-    assert {choose(est, r) for r in ("lowest", "every-fold", "majority")} == {"fleet"}
-    with pytest.raises(KinofleetError, match="choice rule 'best'"):
-        choose(est, "best")
+    assert {rule(est) for rule in RULES.values()} == {"fleet"}

@@ -11,7 +11,6 @@ training fleet (docs/results/lovo-method/results.md); why: docs/decisions.md, "k
 from __future__ import annotations
 
 import hashlib
-import json
 import math
 import shutil
 from collections.abc import Callable, Mapping
@@ -118,39 +117,14 @@ CANDIDATES = {
     "scratch": "plain MLP trained from scratch without the fleet",
 }
 SHORT = {"fleet": "fine-tuned from the fleet", "bicycle": "for the bicycle", "scratch": "from scratch"}
-# how the candidates are weighed (docs/decisions.md, 'The out-of-distribution verdict informs'): "lowest" estimate;
-# "every-fold": the fleet model unless a fleet-free one is better on every held-out trajectory; "majority": on most
-CHOICE_RULES = ("lowest", "every-fold", "majority")
-CHOICE_RULE = "lowest"
 
 
-def choose(estimates: Mapping[str, ErrorEstimate], rule: str = CHOICE_RULE) -> str:
-    """The candidate (a key of :data:`CANDIDATES`) an out-of-distribution vehicle gets, from each candidate's
-    leave-one-trajectory-out estimate (the candidates share the held-out trajectories, so their folds pair up).
-
-    ``lowest``: the lowest estimated rollout MSE (ties: the fleet model). ``every-fold`` / ``majority``: the fleet
-    model unless a fleet-free candidate's rollout MSE is lower on every fold / on more than half of the folds;
-    among those that are, the lowest estimate. The paired rules ask for evidence that holds trajectory by
-    trajectory before leaving the fleet: the means of three folds are noisy, their per-fold differences less so."""
-    if rule not in CHOICE_RULES:
-        raise KinofleetError(f"choice rule {rule!r}: expected one of {', '.join(CHOICE_RULES)}")
-    if rule == "lowest":
-        return min(CANDIDATES, key=lambda c: estimates[c].rollout_mse)  # ties: the fleet model (first)
-    home = {_fold_key(f): f["rollout_mse"] for f in estimates["fleet"].folds}
-    winners = []
-    for c in CANDIDATES:
-        if c == "fleet":
-            continue
-        paired = [(f["rollout_mse"], home[_fold_key(f)]) for f in estimates[c].folds if _fold_key(f) in home]
-        wins = sum(mine < theirs for mine, theirs in paired)
-        if paired and (wins == len(paired) if rule == "every-fold" else 2 * wins > len(paired)):
-            winners.append(c)
-    return min(winners, key=lambda c: estimates[c].rollout_mse) if winners else "fleet"
-
-
-def _fold_key(fold: dict) -> str:
-    """A fold's held-out trajectories (one index, or a list of them), as a key that pairs the candidates' folds."""
-    return json.dumps(fold["held_out"])
+def choose(estimates: Mapping[str, ErrorEstimate]) -> str:
+    """The candidate (a key of :data:`CANDIDATES`) an out-of-distribution vehicle gets: the lowest
+    leave-one-trajectory-out estimate of the rollout MSE (ties: the fleet model). Paired rules (leave the fleet
+    model only for a candidate that beats it on every fold, or on most folds) were measured against it on two
+    probe seeds and did not do better (docs/decisions.md, 'The out-of-distribution verdict informs')."""
+    return min(CANDIDATES, key=lambda c: estimates[c].rollout_mse)  # ties: the fleet model (first)
 
 
 def ensure_pretrained(kb: KnowledgeBase, *, seed: int = 0, announce: Callable[[str], None] | None = None) -> Path:
