@@ -47,10 +47,10 @@ def paired_choice(estimates: dict[str, ErrorEstimate], *, every: bool) -> str:
     trajectories, so their folds pair up; a tie is no win."""
     home = {json.dumps(f["held_out"]): f["rollout_mse"] for f in estimates["fleet"].folds}
     winners = []
-    for c in method.CANDIDATES:
+    for c in (c for c in method.CANDIDATES if c != "fleet"):
         paired = [(f["rollout_mse"], home[k]) for f in estimates[c].folds if (k := json.dumps(f["held_out"])) in home]
         wins = sum(mine < theirs for mine, theirs in paired)
-        if c != "fleet" and paired and (wins == len(paired) if every else 2 * wins > len(paired)):
+        if paired and (wins == len(paired) if every else 2 * wins > len(paired)):
             winners.append(c)
     return min(winners, key=lambda c: estimates[c].rollout_mse) if winners else "fleet"
 

@@ -317,7 +317,6 @@ def test_pretrain_and_adapt_new_vehicle_end_to_end(small_fleet_dir, tmp_path):
     assert rec["adaptation"]["settings"]["condition"] == "latent" and len(rec["adaptation"]["condition"]) > 3
 
 
-
 def _estimate(per_fold: list[float]):
     from kinofleet.fleet.estimate import ErrorEstimate
 
