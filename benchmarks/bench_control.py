@@ -8,7 +8,10 @@ plain MLP (width 128, extended state):
 - each as a ratio to the 20 ms budget of a 50 Hz controller, and to a baseline measured in the
   same run: the bare PyTorch rollout of the same batch (what the model alone costs);
 - before: the PyTorch step with ``pytorch_mppi``'s own ``MPPI`` (its per-step rollout loop) instead
-  of :class:`kinofleet.control.mppi.SequenceMPPI` (the same commands, bitwise), over the same bare rollout.
+  of :class:`kinofleet.control.mppi.SequenceMPPI` (the same commands, bitwise), over the same bare rollout;
+- before the packed search: the PyTorch step with the nearest-path-point search of 2026-12-21
+  (:class:`FloatMinPath`: a float ``min(-1)`` with indices over the (16384, 51) distances instead
+  of :func:`kinofleet.control.paths.nearest_column`), over the same bare rollout.
 
 The models are untrained (their cost does not depend on the weights); the path is the oval and
 the vehicle sits on it at the reference speed. One torch thread, one onnxruntime thread.
@@ -20,6 +23,7 @@ Usage: ``python benchmarks/bench_control.py [--samples 1024] [--horizon 16] [--r
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import tempfile
 import time
 from pathlib import Path
@@ -30,7 +34,7 @@ from pytorch_mppi import MPPI
 
 from kinofleet.control.mppi import MPPIConfig, MPPIController
 from kinofleet.control.onnx_export import OnnxPredictor, export_onnx
-from kinofleet.control.paths import make_path
+from kinofleet.control.paths import ReferencePath, make_path
 from kinofleet.data.transitions import Normalization
 from kinofleet.models.folders import load_folder
 from kinofleet.models.kinodynamics import KinodynamicsConfig, KinodynamicsModel
@@ -45,6 +49,21 @@ def _norm(s: int) -> Normalization:
     sm, ss = np.array([0.0, 0.0, 0.0, 5.0, 0.0][:s]), np.array([0.02, 0.02, 1.0, 2.0, 0.3][:s])
     return Normalization(sm, ss, np.array([0.0, 5.0]), np.array([0.5, 2.0]),
                          np.array([0.25, 0.0, 0.0, 0.0, 0.0, 0.0]), np.array([0.1, 0.02, 0.002, 0.02, 0.02, 0.05]))  # fmt: skip
+
+
+class FloatMinPath(ReferencePath):
+    """The path search before the packed minimum (the baseline of ``*_search_before_*``): the squared
+    distances less the query's own norm in one ``addmm``, the nearest by a float ``min(-1)``."""
+
+    def locate(self, xy, start, count):
+        win = self.window(start, count)
+        pts = torch.as_tensor(self.points[win], dtype=xy.dtype)  # (W, 2)
+        head = torch.as_tensor(self.headings[win], dtype=xy.dtype)  # (W,)
+        x, q = xy - pts[0], pts - pts[0]
+        d2 = torch.addmm((q * q).sum(-1), x.reshape(-1, 2), q.T, alpha=-2.0)  # (Q, W)
+        nearest = d2.min(-1).indices.view(xy.shape[:-1])
+        off, h = xy - pts[nearest], head[nearest]
+        return torch.as_tensor(win)[nearest], -torch.sin(h) * off[..., 0] + torch.cos(h) * off[..., 1], h
 
 
 def _timed(fns: dict, repeats: int) -> dict[str, tuple[float, float]]:
@@ -91,6 +110,8 @@ def run(quick: bool = False, samples: int = 1024, horizon: int = 16, repeats: in
             # before: the same controller on pytorch_mppi's own MPPI (its per-step loop), the same commands
             ctrls["before"] = MPPIController(preds["torch"], path, config, speed=5.0)
             ctrls["before"].mppi.__class__ = MPPI
+            float_min = FloatMinPath(**{f.name: getattr(path, f.name) for f in dataclasses.fields(path)})
+            ctrls["search_before"] = MPPIController(preds["torch"], float_min, config, speed=5.0)
             fns = {"bare": lambda p=preds["torch"], s0=s0, a=acts: p.rollout(s0, a)}
             fns.update({k: (lambda c=c, x=state: c.command([0.0, 0.0, 0.0], x)) for k, c in ctrls.items()})
             times = _timed(fns, repeats)
@@ -104,6 +125,12 @@ def run(quick: bool = False, samples: int = 1024, horizon: int = 16, repeats: in
                 "value": before_cpu / bare_cpu, "unit": "×", "target": None,
                 "note": f"before: pytorch_mppi's MPPI with its per-step loop, {before_cpu:.2f} ms (thread CPU), "
                 "over the bare rollout, same run",
+            }  # fmt: skip
+            search_cpu = times["search_before"][1]
+            out[f"mppi_{name}_torch_search_before_over_rollout"] = {
+                "value": search_cpu / bare_cpu, "unit": "×", "target": None,
+                "note": f"before the packed path search (a float min over the distances), {search_cpu:.2f} ms "
+                "(thread CPU), over the bare rollout, same run",
             }  # fmt: skip
             for backend in preds:
                 wall, cpu = times[backend]

@@ -16,7 +16,7 @@ from kinofleet.cli import app
 from kinofleet.control.drive import DriveConfig, drive, observe, pure_pursuit, write_drive
 from kinofleet.control.mppi import MPPIConfig, MPPIController, SequenceMPPI, TrackingCost
 from kinofleet.control.onnx_export import OnnxPredictor, export_onnx
-from kinofleet.control.paths import make_path, polyline
+from kinofleet.control.paths import make_path, nearest_column, polyline
 from kinofleet.data.schema import DT
 from kinofleet.data.transitions import Normalization, next_state, trajectory_transitions
 from kinofleet.data.vehicle import VehicleSpec
@@ -174,8 +174,9 @@ def test_paths_start_at_the_origin_along_x_with_the_right_lengths():
 
 
 def test_nearest_path_point_is_the_brute_force_nearest_of_the_window():
-    """``locate`` (one fused product, the row constant dropped) against the plain distance to every
-    window point, on positions scattered round a closed path's wrap-around and a figure-8's crossing."""
+    """``locate`` (one product for the squared distances, one integer minimum) and ``nearest`` against
+    the plain distance to every window point, on positions scattered round a closed path's
+    wrap-around and a figure-8's crossing, in float64 and in the controller's float32."""
     gen = torch.Generator().manual_seed(0)
     for name, start in (("oval", -20), ("figure8", 40)):
         path = make_path(name)
@@ -190,6 +191,38 @@ def test_nearest_path_point_is_the_brute_force_nearest_of_the_window():
         off = xy - pts[brute]
         h = torch.as_tensor(path.headings[win])[brute]
         torch.testing.assert_close(cross.reshape(-1), -torch.sin(h) * off[:, 0] + torch.cos(h) * off[:, 1])
+        # the controller's progress: the same nearest point of one position, exact in float64
+        assert [path.nearest(p, start, count) for p in xy.numpy()] == torch.as_tensor(win)[brute].tolist()
+        # float32, as the controller's cost calls it: the point taken is the nearest within the
+        # search's resolution (2^-17 of the squared distance, 51 points) and its offsets are its own
+        idx32, cross32, head32 = path.locate(xy.float(), start, count)
+        pos = {int(i): k for k, i in enumerate(win)}
+        taken = torch.tensor([pos[int(i)] for i in idx32])  # (300,) into the window
+        d2 = ((xy[:, None, :] - pts[None]) ** 2).sum(-1)  # (300, W) float64
+        best, got = d2.gather(1, brute[:, None])[:, 0], d2.gather(1, taken[:, None])[:, 0]
+        assert bool((got <= best * (1 + 2e-5) + 1e-9).all()) and (taken == brute).float().mean() > 0.99
+        h32 = torch.as_tensor(path.headings[win])[taken]
+        off32 = xy - pts[taken]
+        torch.testing.assert_close(head32.double(), h32, atol=1e-6, rtol=0)
+        torch.testing.assert_close(
+            cross32.double(), -torch.sin(h32) * off32[:, 0] + torch.cos(h32) * off32[:, 1], atol=2e-5, rtol=0
+        )
+
+
+def test_nearest_column_packs_the_index_into_the_distance_by_hand():
+    """The integer minimum over distances with the column in their low bits: the smallest of each
+    row, the first of two equal ones, a distance rounded just below zero still the smallest, and
+    two distances closer than the packing's resolution resolved to the first column."""
+    d2 = torch.tensor([
+        [4.0, 1.0, 9.0, 1.0],  # tie: the first
+        [0.5, 0.25, -1e-7, 3.0],  # rounded below zero: still the nearest
+        [2.0 * (1 + 2**-22), 2.0 * (1 + 2**-23), 2.0, 7.0],  # 2 and 1 float32 steps above 2: in one bucket
+        [1e-3, 1e-4, 1e-5, 1e-6],  # the last
+    ])  # fmt: skip
+    assert nearest_column(d2.clone()).tolist() == [1, 2, 0, 3]  # 4 columns: 2 low bits of each
+    assert nearest_column(d2.double()).tolist() == [1, 2, 2, 3]  # float64: the exact smallest
+    with pytest.raises(KinofleetError, match="float32 or float64"):
+        nearest_column(d2.half())
 
 
 def test_observe_gives_the_states_and_history_the_data_defines():
@@ -317,9 +350,10 @@ def test_closed_loop_matched_model_tracks_and_mismatched_does_worse(tmp_path):
     """A model trained on ample data of a vehicle (20 trajectories of 20 s) tracks a path on it within
     MATCHED_MEAN_M; the same controller with another vehicle's model (4.4 times lighter, more grip)
     does measurably worse. About 2-3 minutes on one loaded core (most of it training the two models).
-    1500 training steps (2026-12-25, one drive each): matched 0.098 m, mismatched 0.214 m (2.2x); with 2000
-    steps 0.145 / 0.231 m (the matched one 3 % under its bound), with 1200 0.097 / 0.122 m (1.26x: the
-    drives are chaotic, one controller seed is one draw)."""
+    1500 training steps (2026-12-25, one drive each): matched 0.098 m, mismatched 0.176 m (1.8x; 0.214 m
+    before the path search's packed minimum, which resolves near-ties differently); with 2000 steps
+    0.145 / 0.231 m (the matched one 3 % under its bound), with 1200 0.097 / 0.122 m (1.26x: the drives
+    are chaotic, one controller seed is one draw)."""
     fleet = tmp_path / "fleet"
     res = runner.invoke(app, ["simulate", str(fleet), "--vehicle", "light=0.8,0.85,1.0", "--vehicle",
                               "heavy=3.5,0.65,1.5", "--trajectories", "20", "--duration", "20", "--workers", "1"])  # fmt: skip

@@ -102,17 +102,18 @@ class TrackingCost:
     ) -> Tensor:
         """(N, T, 3) world poses, (N, T, 6) targets, (N, T, A) actions -> (N,) costs; path points ``start`` .. +count."""
         _, cross, heading = self.path.locate(poses[..., :2], start, count)  # (N, T)
-        heading_err = 1.0 - torch.cos(poses[..., 2] - heading)
-        speed_err = targets[..., 0] / self.dt - self.speed
+        cos_err = torch.cos(poses[..., 2] - heading)  # (N, T)
+        speed_err = targets[..., 0] / self.dt - self.speed  # (N, T)
         steer = actions[..., 0]
-        d_steer = torch.diff(steer, dim=1, prepend=steer.new_full((steer.shape[0], 1), steer0))
-        per_step = (
-            self.w_cross_track * cross**2
-            + self.w_heading * heading_err
-            + self.w_speed * speed_err**2
-            + self.w_steer_rate * d_steer**2
-        )
-        return per_step.sum(dim=1)
+        d_steer = torch.diff(steer, dim=1, prepend=steer.new_full((steer.shape[0], 1), steer0))  # (N, T)
+        # each term summed over the horizon: Σ_t e_t² as one dot product per sequence
+        dot = torch.linalg.vecdot
+        return (
+            self.w_cross_track * dot(cross, cross)
+            + self.w_heading * (cross.shape[1] - cos_err.sum(dim=1))
+            + self.w_speed * dot(speed_err, speed_err)
+            + self.w_steer_rate * dot(d_steer, d_steer)
+        )  # (N,)
 
 
 class SequenceMPPI(MPPI):
@@ -205,19 +206,19 @@ class MPPIController:
         """Move the progress index to the path point nearest ``xy`` (2,), searching just behind to ahead of it."""
         back = max(1, int(2.0 / self.path.spacing))
         start = self.progress - back if self.path.closed else max(0, self.progress - back)
-        idx, _, _ = self.path.locate(torch.as_tensor(np.asarray(xy), dtype=torch.float64), start, self.window + back)
-        self.progress = int(idx)
+        self.progress = self.path.nearest(np.asarray(xy, dtype=np.float64), start, self.window + back)
         return self.progress
 
     def command(self, pose, state, history: History | None = None) -> np.ndarray:
         """The action ``[steer_cmd, speed_cmd]`` (2,) for the vehicle at world ``pose`` (3,) ``x, y, yaw``
         in model ``state`` (S,), after ``history`` (the last K transitions, for a history-conditioned model)."""
         self.predictor.check_history(history)
-        pose_t = torch.as_tensor(np.asarray(pose, dtype=np.float64)).float()
+        pose64 = np.asarray(pose, dtype=np.float64)
+        pose_t = torch.as_tensor(pose64).float()
         s = torch.as_tensor(np.asarray(state, dtype=np.float64)).float()
         if s.shape != (self.predictor.state_dim,):
             raise KinofleetError(f"state must have {self.predictor.state_dim} values, got {tuple(s.shape)}")
-        self.update_progress(pose_t[:2])
+        self.update_progress(pose64[:2])
         self._context = (pose_t, s[None], history)
         with torch.random.fork_rng(devices=[]), torch.no_grad():
             torch.set_rng_state(self._rng_state)

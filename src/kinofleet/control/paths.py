@@ -21,6 +21,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from functools import cached_property
 
 import numpy as np
 import torch
@@ -55,24 +56,62 @@ class ReferencePath:
         idx = start + np.arange(count)
         return idx % len(self) if self.closed else np.clip(idx, 0, len(self) - 1)
 
+    @cached_property
+    def _table(self) -> np.ndarray:
+        """Per point: x, y, the unit left normal ``(-sin h, cos h)`` and the heading ``h`` (M, 5)."""
+        h = self.headings
+        return np.column_stack([self.points, -np.sin(h), np.cos(h), h])
+
+    def nearest(self, xy, start: int, count: int) -> int:
+        """Index of the nearest of ``count`` points from ``start`` to one position ``xy`` (2,): exact
+        (float64, the first of ties), for the controller's progress along the path."""
+        win = self.window(start, count)
+        d = self.points[win] - np.asarray(xy, dtype=np.float64)  # (W, 2)
+        return int(win[np.argmin(np.einsum("ij,ij->i", d, d))])
+
     def locate(self, xy: Tensor, start: int, count: int) -> tuple[Tensor, Tensor, Tensor]:
         """Nearest of ``count`` points from ``start`` to each position ``xy`` (..., 2):
-        ``(index (...,) into the path, cross-track error (...,) m, left positive, path heading (...,))``."""
+        ``(index (...,) into the path, cross-track error (...,) m, left positive, path heading (...,))``.
+
+        The controller's hot spot (16,384 positions × 51 points a step): the squared distances come
+        from one matrix product, and the nearest point from one integer minimum over them with each
+        point's window position in the low bits of its distance (:func:`nearest_column`). Of two
+        points whose squared distances differ by less than ``2^-(mantissa - bits)`` of them (float32,
+        51 points: 8e-6) it takes the first, as ``argmin`` takes the first of exact ties.
+        """
         win = self.window(start, count)
-        idx = torch.as_tensor(win)
-        pts = torch.as_tensor(self.points[win], dtype=xy.dtype)  # (W, 2)
-        head = torch.as_tensor(self.headings[win], dtype=xy.dtype)  # (W,)
-        # squared distances less the query's own |x - c|² (the same for every point of its row, so the
-        # nearest is the same): |p - c|² - 2 (x - c)·(p - c), c the window's first point, in one fused
-        # matmul-add instead of an (..., W, 2) difference tensor (the controller's hot spot)
-        c = pts[0]
-        x, q = xy - c, pts - c  # (..., 2), (W, 2)
-        d2 = torch.addmm((q * q).sum(-1), x.reshape(-1, 2), q.T, alpha=-2.0)  # (N, W), N = the query count
-        nearest = d2.min(-1).indices.view(xy.shape[:-1])  # (...,): the first of ties, as argmin (twice as fast)
-        off = xy - pts[nearest]  # (..., 2)
-        h = head[nearest]
-        cross = -torch.sin(h) * off[..., 0] + torch.cos(h) * off[..., 1]  # along the left normal
-        return idx[nearest], cross, h
+        table = torch.as_tensor(self._table[win], dtype=xy.dtype)  # (W, 5): x, y, left normal, heading
+        flat = xy.reshape(-1, 2)  # (Q, 2)
+        c = table[0, :2]
+        x, q = flat - c, table[:, :2] - c  # (Q, 2), (W, 2): relative to the window's first point
+        # |x - q|² = |x|² - 2 x·q + |q|², one product: [x, |x|²] · [-2q, 1]ᵀ + |q|²
+        xa = torch.cat([x, (x * x).sum(-1, keepdim=True)], dim=1)  # (Q, 3)
+        qa = torch.cat([-2.0 * q, q.new_ones(len(q), 1)], dim=1)  # (W, 3)
+        d2 = torch.addmm((q * q).sum(-1), xa, qa.T)  # (Q, W)
+        nearest = nearest_column(d2)  # (Q,)
+        near = table.index_select(0, nearest)  # (Q, 5)
+        off = flat - near[:, :2]  # (Q, 2)
+        cross = near[:, 2] * off[:, 0] + near[:, 3] * off[:, 1]  # along the left normal
+        shape = xy.shape[:-1]
+        return torch.as_tensor(win).index_select(0, nearest).view(shape), cross.view(shape), near[:, 4].view(shape)
+
+
+def nearest_column(d2: Tensor) -> Tensor:
+    """Column of the smallest of each row of squared distances ``d2`` (Q, W) -> (Q,) int64.
+
+    Non-negative floats order as their bit patterns read as integers, so the column's index is
+    written into the lowest ``bits`` bits of each distance and one integer minimum (vectorised, a
+    tenth of a float ``min(-1)`` with indices on a (16384, 51) matrix) gives both. A distance
+    rounded just below zero (the position on a path point) reads as a negative integer and is
+    still the row's minimum. ``d2`` is overwritten.
+    """
+    if d2.dtype not in (torch.float32, torch.float64):
+        raise KinofleetError(f"path search needs float32 or float64 positions, got {d2.dtype}")
+    ints = d2.view(torch.int32 if d2.dtype == torch.float32 else torch.int64)
+    bits = max(1, (d2.shape[1] - 1).bit_length())
+    mask = (1 << bits) - 1
+    ints.bitwise_and_(~mask).bitwise_or_(torch.arange(d2.shape[1], dtype=ints.dtype))
+    return (ints.amin(dim=1) & mask).long()
 
 
 def polyline(name: str, xy: np.ndarray, closed: bool, spacing: float) -> ReferencePath:
