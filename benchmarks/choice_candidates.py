@@ -70,7 +70,8 @@ def main() -> None:
         chosen = cell["info"]["choice"]["chosen"]
         best = min(c, key=lambda k: c[k]["test"])
         rules = {r: "?" for r in RULES}
-        config = a.reproduce / "models" / f.stem / "config.json"  # the model folder (named as the cell file) keeps the folds
+        # the model folder (named as the cell file) keeps the folds
+        config = a.reproduce / "models" / f.stem / "config.json"
         if config.is_file():
             ests = {e["name"]: ErrorEstimate.from_json(e["estimate"])
                     for e in json.loads(config.read_text())["choice"]["candidates"]}  # fmt: skip

@@ -333,13 +333,21 @@ def test_the_choice_rules_by_hand():
 
     assert RULES["lowest"] is choose
     # the bicycle's mean is lower thanks to one fold; the scratch model wins two folds of three, the bicycle one
-    est = {"fleet": _estimate([1.0, 1.0, 1.0]), "bicycle": _estimate([0.1, 1.2, 1.1]), "scratch": _estimate([0.9, 0.95, 1.3])}
+    est = {
+        "fleet": _estimate([1.0, 1.0, 1.0]),
+        "bicycle": _estimate([0.1, 1.2, 1.1]),
+        "scratch": _estimate([0.9, 0.95, 1.3]),
+    }
     assert est["bicycle"].rollout_mse < est["fleet"].rollout_mse < est["scratch"].rollout_mse
     assert choose(est) == "bicycle"
     assert RULES["majority"](est) == "scratch"  # the only one ahead on most folds, though its mean is worse
     assert RULES["every-fold"](est) == "fleet"
     # ahead everywhere: every rule takes the lower mean of the candidates that are
-    est = {"fleet": _estimate([1.0, 1.0, 1.0]), "bicycle": _estimate([0.5, 0.9, 0.8]), "scratch": _estimate([0.2, 0.3, 0.99])}
+    est = {
+        "fleet": _estimate([1.0, 1.0, 1.0]),
+        "bicycle": _estimate([0.5, 0.9, 0.8]),
+        "scratch": _estimate([0.2, 0.3, 0.99]),
+    }
     assert {rule(est) for rule in RULES.values()} == {"scratch"}
     # a tie is no win, and the lowest estimate's ties go to the fleet model
     est = {"fleet": _estimate([1.0, 1.0]), "bicycle": _estimate([1.0, 1.0]), "scratch": _estimate([1.0, 1.0])}
