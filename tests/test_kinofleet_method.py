@@ -9,6 +9,7 @@ import pytest
 import torch
 import torch.nn.functional as F
 
+from kinofleet.adapt.group_training import Group, train_split
 from kinofleet.adapt.pretrained_mlp import (
     LatentCondition,
     MethodConfig,
@@ -202,6 +203,26 @@ def test_adaptations_trained_together_equal_each_trained_alone(fleet_setup, kw):
         assert a["condition"] == b["condition"] and a["groups"] == b["groups"] and a["curve"] == b["curve"]
     conditions = [tuple(r["adaptation"]["condition"]) for _, r in together]
     assert len(set(conditions)) == 3  # each member under its own condition
+    # split over 2 and 3 threads (parts of 2 + 1 and 1 + 1 + 1 members, each on its own thread): the same
+    for threads in (2, 3):
+        split = adapt_together(
+            sets, s["neighbours"], s["model"], seed=3, config=cfg, latent=s["latent"], threads=threads
+        )
+        for (m, rec), (m1, rec1) in zip(split, together):
+            for (k, x), y in zip(m1.state_dict().items(), m.state_dict().values()):
+                assert torch.equal(x, y), (threads, k)
+            assert rec["adaptation"]["curve"] == rec1["adaptation"]["curve"]
+
+
+def test_a_failure_on_a_training_thread_reaches_the_caller(fleet_setup):
+    """train_split's second part fails (its conditions have the wrong width): the error is the caller's."""
+    s = fleet_setup
+    good = [Group("a", s["new"], np.zeros((1, s["model"].config.cond_dim)), 1.0)]
+    bad = [Group("a", s["new"], np.zeros((1, s["model"].config.cond_dim + 1)), 1.0)]
+    with pytest.raises(KinofleetError, match="conditioning vectors must have"):
+        train_split([s["model"], s["model"]], [good, bad], threads=2, seeds=[0, 0], steps=2, batch_size=8, lr=1e-3)
+    with pytest.raises(KinofleetError, match="threads must be a positive integer"):
+        train_split([s["model"]], [good], threads=0, seeds=[0], steps=2, batch_size=8, lr=1e-3)
 
 
 def test_weight_average_is_the_exponential_moving_average_of_the_iterates(fleet_setup):

@@ -253,6 +253,7 @@ def adapt_vehicle(
     ood_rule: str = ood.DEFAULT_RULE,
     estimate: bool = True,
     seed: int = 0,
+    threads: int = 1,
     pretrained: PathLike | None = None,
     without: Sequence[str] = (),
     cold_start: bool = False,
@@ -276,6 +277,8 @@ def adapt_vehicle(
     the fleet model regardless; ``strict``: refused, :class:`~kinofleet.fleet.ood.OutOfDistributionError`);
     CAR refuses it unless ``force``. ``estimate`` records the model's held-out error estimate (one more
     adaptation per trajectory; kinofleet's method estimates an out-of-distribution vehicle's anyway).
+    ``threads`` (kinofleet's method): the model and its estimate's folds split over that many threads
+    (the same model on any count; ``kinofleet adapt`` uses 2).
 
     CAR only: ``without`` ablates components (any of ``"MN"``, ``"WD"``, ``"WL"``, ``"GR"``, paper
     Table III), ``cold_start`` starts from a new model instead of the top neighbour's,
@@ -305,11 +308,11 @@ def adapt_vehicle(
             base, steps=base.steps if steps is None else steps, batch_size=base.batch_size if batch is None else batch
         )
         settings: Any = kinofleet_method.Settings(
-            config=config, force=force, strict=strict, ood_rule=ood_rule, estimate=estimate
+            config=config, force=force, strict=strict, ood_rule=ood_rule, estimate=estimate, threads=threads
         )
     else:
-        if pretrained is not None or strict:
-            what = "pretrained" if pretrained is not None else "strict"
+        if pretrained is not None or strict or threads != 1:
+            what = "pretrained" if pretrained is not None else "strict" if strict else "threads"
             raise KinofleetError(f"{what}: an option of kinofleet's method (CAR refuses out of distribution already)")
         if not 0.0 <= new_weight <= 0.9:
             raise KinofleetError(f"new_weight: expected a share between 0 and 0.9, got {new_weight}")

@@ -5,11 +5,12 @@ Stacking M models of one architecture (:class:`~kinofleet.models.plain_mlp.Plain
 batched rollout and one Adam step for all; each member draws its batches from its own generator as it
 would alone, so it ends with the weights it would have alone (bitwise, on one thread:
 ``tests/test_kinofleet_method.py``). An estimate's folds and the model they estimate train this way
-(``python -m benchmarks.bench_train_step`` times it).
+(``python -m benchmarks.bench_train_step`` times it), split over the idle cores by :func:`train_split`.
 """
 
 from __future__ import annotations
 
+import threading
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 
@@ -21,7 +22,16 @@ from kinofleet.data.transitions import Normalization, Transitions
 from kinofleet.data.windows import HORIZON, WindowStore
 from kinofleet.errors import KinofleetError
 from kinofleet.models.plain_mlp import PlainMLP, PlainMLPStack
-from kinofleet.training import Evaluation, FitSettings, Task, WeightAverage, cosine_schedule, fit, torch_seed
+from kinofleet.training import (
+    Evaluation,
+    FitSettings,
+    Task,
+    WeightAverage,
+    cosine_schedule,
+    fit,
+    torch_seed,
+    torch_threads,
+)
 
 
 @dataclass(frozen=True)
@@ -174,4 +184,48 @@ def train_together(
     stack.load_into(models)
     for m in models:
         m.eval()
+    return curves
+
+
+def train_split(
+    models: Sequence[PlainMLP],
+    groups: Sequence[Sequence[Group]],
+    *,
+    threads: int | None,
+    seeds: Sequence[int],
+    **kwargs,
+) -> list[list[dict]]:
+    """:func:`train_together` with the members split over ``threads`` Python threads (contiguous parts,
+    each one stack on one torch thread; the first part on the calling thread): every member ends with
+    the weights and curve it has in one stack, bitwise, in about ``1/threads`` of the time on as many
+    idle cores — torch releases the GIL inside its kernels, and a member's result depends on neither
+    its stack nor the thread count (``tests/test_kinofleet_method.py``). ``threads`` None: one stack
+    on torch's threads as they are. ``kwargs`` as :func:`train_together`'s."""
+    models, groups, seeds = list(models), list(groups), list(seeds)
+    if threads is None:
+        return train_together(models, groups, seeds=seeds, **kwargs)
+    if isinstance(threads, bool) or not isinstance(threads, int) or threads < 1:
+        raise KinofleetError(f"threads must be a positive integer, got {threads!r}")
+    parts = [p.tolist() for p in np.array_split(np.arange(len(models)), min(threads, max(1, len(models))))]
+    curves: list[list[dict]] = [[] for _ in models]
+    errors: list[BaseException] = []
+
+    def run(part: list[int]) -> None:
+        try:
+            out = train_together([models[i] for i in part], [groups[i] for i in part],
+                                 seeds=[seeds[i] for i in part], **kwargs)  # fmt: skip
+            for i, curve in zip(part, out):
+                curves[i] = curve
+        except BaseException as e:  # re-raised on the calling thread
+            errors.append(e)
+
+    with torch_threads(1):
+        workers = [threading.Thread(target=run, args=(p,), daemon=True) for p in parts[1:]]
+        for w in workers:
+            w.start()
+        run(parts[0])
+        for w in workers:
+            w.join()
+    if errors:
+        raise errors[0]
     return curves

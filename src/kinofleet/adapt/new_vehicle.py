@@ -59,7 +59,9 @@ def adapt_new_vehicle(
     held-out error estimate (:func:`kinofleet.fleet.estimate.leave_one_out`: the same recipe from the
     same start on all but one trajectory, the neighbours kept) and the coverage of the fleet's driving
     envelope by the new trajectories; ``fold_models``, a list, receives the estimate's fold models in
-    fold order (the members of the model's spread, :mod:`kinofleet.models.spread`).
+    fold order (the members of the model's spread, :mod:`kinofleet.models.spread`). ``threads``: the
+    model and its folds split over that many threads, each on one torch thread (the same models on
+    any count; a model without an estimate trains on one).
     """
     entry = new.resolve_vehicle(vehicle)
     new_paper = new.first_transitions(entry.name, trajectories)
@@ -109,7 +111,7 @@ def adapt_new_vehicle(
     estimating = estimate or (estimate_if_out and verdict is not None and verdict.out_of_distribution)
     if not estimating:
         model, record = adapt(new_ext, neighbours, start, seed=seed, config=config, latent=latent,
-                              new_embeddings=z_new, threads=threads)  # fmt: skip
+                              new_embeddings=z_new, threads=None if threads is None else 1)  # fmt: skip
     else:  # the model and every leave-one-out fold, trained together (each as it would be alone)
 
         def train(index_sets):  # the first is all the trajectories: their latent is z_new

@@ -43,7 +43,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from kinofleet.adapt.group_training import Group, train_groups, train_together
+from kinofleet.adapt.group_training import Group, train_groups, train_split
 from kinofleet.data.transitions import Normalization, Transitions
 from kinofleet.data.windows import HORIZON
 from kinofleet.errors import KinofleetError
@@ -304,24 +304,28 @@ def adapt_together(
     old_weight: float = 0.0,
 ) -> list[tuple[PlainMLP, dict]]:
     """:func:`adapt` to each ``(new trajectories, their embeddings)`` of ``new_sets`` (e.g. all trajectories
-    and the leave-one-out folds of an estimate), trained together (:func:`train_together`): each model
-    and record as :func:`adapt` gives them one by one, in one batched run (its wall time in every
-    record). ``start_model``: one for all, or one per set (of one architecture); the other arguments
-    as :func:`adapt`'s, the same for every set."""
+    and the leave-one-out folds of an estimate), trained together
+    (:func:`~kinofleet.adapt.group_training.train_together`): each model and record as :func:`adapt`
+    gives them one by one, in one batched run (its wall time in every record). ``start_model``: one
+    for all, or one per set (of one architecture); ``threads``: the sets split over that many threads,
+    each stack on one torch thread (:func:`~kinofleet.adapt.group_training.train_split`: the same
+    models on any count; None: one stack on torch's threads as they are); the other arguments as
+    :func:`adapt`'s, the same for every set."""
     t0 = time.perf_counter()
     starts = [start_model] * len(new_sets) if isinstance(start_model, PlainMLP) else list(start_model)
     if len(starts) != len(new_sets):
         raise ValueError("adapt_together needs one start model, or one per set")
     plans = [_plan(t, neighbours, st, config, latent, z, condition, old_trajectories, old_weight)
              for (t, z), st in zip(new_sets, starts)]  # fmt: skip
-    with torch.random.fork_rng(devices=[]), torch_threads(threads):
+    with torch.random.fork_rng(devices=[]):
         models = [copy.deepcopy(st) for st in starts]
         for m, p in zip(models, plans):
             m.set_condition(p.condition[0])
         head = starts[0].head_parameter_names() if config.finetune == "head" else None
-        curves = train_together(models, [p.groups for p in plans], steps=config.steps, batch_size=config.batch_size,
-                                lr=config.lr, seeds=[seed] * len(plans), horizon=config.horizon,
-                                cosine=config.schedule == "cosine", trainable=head, average=config.average)  # fmt: skip
+        curves = train_split(models, [p.groups for p in plans], threads=threads, steps=config.steps,
+                             batch_size=config.batch_size, lr=config.lr, seeds=[seed] * len(plans),
+                             horizon=config.horizon, cosine=config.schedule == "cosine", trainable=head,
+                             average=config.average)  # fmt: skip
     wall = time.perf_counter() - t0
     return [(m, p.record(seed, config, neighbours, c, wall)) for m, p, c in zip(models, plans, curves)]
 

@@ -155,6 +155,7 @@ def update_model(
     fold_models: list | None = None,
     warn: Callable[[str], None] | None = None,
     origin: dict | None = None,
+    threads: int = 1,
 ) -> tuple[PlainMLP, dict]:
     """``start`` (a kinofleet model, its config ``meta``) updated with the first ``trajectories`` of
     ``vehicle`` in ``new`` (see the module doc); ``(model, record)``.
@@ -214,7 +215,7 @@ def update_model(
     def train(index_sets):
         return adapt_together([([new_ext[j] for j in r], None) for r in index_sets], neighbours, start, seed=seed,
                               config=config, latent=latent, condition=condition, old_trajectories=old.trajectories,
-                              old_weight=old_weight)  # fmt: skip
+                              old_weight=old_weight, threads=threads)  # fmt: skip
 
     if estimate and len(new_ext) >= 2:
         model, record, est = fitted_with_estimate(train, new_ext, kb.metric_scales, keep=fold_models,

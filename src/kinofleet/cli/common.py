@@ -110,6 +110,13 @@ def positive(value: int, option: str) -> None:
         raise KinofleetError(f"{option}: expected a positive count, got {value}")
 
 
+def default_threads() -> int:
+    """``--threads`` when not given: 2, or the machine's cores if fewer (the product's target is a 2-core machine)."""
+    import os
+
+    return max(1, min(2, os.cpu_count() or 1))
+
+
 def print_estimate(out, record: dict) -> None:
     """``OUT: estimated rollout MSE ...``: a model's recorded error estimate, if it has one."""
     if (est := record.get("estimate")) is not None:

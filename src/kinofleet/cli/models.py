@@ -21,6 +21,7 @@ from kinofleet.cli.common import (
     STATE_HELP,
     app,
     console,
+    default_threads,
     err_console,
     parse_state,
     positive,
@@ -241,6 +242,13 @@ def adapt(
         float | None,
         typer.Option("--old-weight", help="With --from: old : new windows per batch (default: the decided default)."),
     ] = None,
+    threads: Annotated[
+        int | None,
+        typer.Option(
+            help="kinofleet: CPU threads to train the model and its estimate's folds on, split over them (the same "
+            "model on any count; default: 2, or 1 on a one-core machine).",
+        ),
+    ] = None,
 ) -> None:
     """Adapt a model to a new vehicle from its few trajectories: kinofleet's method, or the paper's CAR (§III-D)."""
     from kinofleet import methods
@@ -257,12 +265,15 @@ def adapt(
             raise KinofleetError("--old-weight: weighs a model's old data in an update; add --from MODEL")
         if from_model is not None and method != "kinofleet":
             raise KinofleetError("--from: updates a model of kinofleet's method; drop --method paper")
+        if threads is not None and method != "kinofleet":
+            raise KinofleetError("--threads: an option of kinofleet's method; drop --method paper")
+        threads = default_threads() if threads is None else threads
         if from_model is not None:
             from kinofleet.cli.update import update_kinofleet
 
             update_kinofleet(kb_dir, new_dir, out, from_model, vehicle=vehicle, trajectories=trajectories,
                              steps=steps, batch=batch, strict=strict, ood_rule=ood_rule, pretrained=pretrained,
-                             seed=seed, estimate=not no_estimate, old_weight=old_weight,
+                             seed=seed, estimate=not no_estimate, old_weight=old_weight, threads=threads,
                              paper_only={"--no-mn": no_mn, "--no-wd": no_wd, "--no-wl": no_wl, "--no-gr": no_gr,
                                          "--cold-start": cold_start, "--unconditional": unconditional,
                                          "--new-weight": new_weight != 0.0, "--state": state != "auto"},
@@ -272,7 +283,7 @@ def adapt(
         if method == "kinofleet":
             _adapt_kinofleet(kb_dir, new_dir, out, vehicle=vehicle, trajectories=trajectories, steps=steps,
                              batch=batch, force=force, strict=strict, ood_rule=ood_rule, pretrained=pretrained,
-                             seed=seed, estimate=not no_estimate,
+                             seed=seed, estimate=not no_estimate, threads=threads,
                              paper_only={"--no-mn": no_mn, "--no-wd": no_wd, "--no-wl": no_wl, "--no-gr": no_gr,
                                          "--cold-start": cold_start, "--unconditional": unconditional,
                                          "--new-weight": new_weight != 0.0, "--state": state != "auto"})  # fmt: skip
@@ -340,7 +351,7 @@ def adapt(
 
 def _adapt_kinofleet(
     kb_dir, new_dir, out, *, vehicle, trajectories, steps, batch, force, strict, ood_rule, pretrained, seed,
-    paper_only, estimate,
+    paper_only, estimate, threads,
 ):  # fmt: skip
     """``adapt --method kinofleet``: the fleet model fine-tuned with rehearsal (kinofleet.methods.kinofleet)."""
     from kinofleet import methods
@@ -369,7 +380,7 @@ def _adapt_kinofleet(
         adapted = methods.get("kinofleet").adapt(
             NewVehicle(new, entry.name, trajectories, kb=kb, pretrained=pretrained), out, seed=seed,
             settings=kinofleet.Settings(config=config, force=force, strict=strict, ood_rule=ood_rule,
-                                        estimate=estimate),  # fmt: skip
+                                        estimate=estimate, threads=threads),  # fmt: skip
             progress=on_steps,
             warn=lambda w: err_console.print(escape(w), highlight=False, soft_wrap=True),
         )  # fmt: skip

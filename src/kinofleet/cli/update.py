@@ -16,7 +16,7 @@ from kinofleet.errors import KinofleetError
 
 def update_kinofleet(
     kb_dir: Path, new_dir: Path, out: Path, from_model: Path, *, vehicle, trajectories, steps, batch, strict, ood_rule,
-    pretrained, seed, estimate, old_weight, paper_only, force,
+    pretrained, seed, estimate, old_weight, paper_only, force, threads=1,
 ) -> None:  # fmt: skip
     """Check the options, update ``from_model`` with ``new_dir``'s trajectories into ``out`` and print what it did."""
     from kinofleet.data.dataset import FleetDataset
@@ -32,7 +32,7 @@ def update_kinofleet(
         if value is not None:
             positive(value, option)
     settings = kinofleet.UpdateSettings(
-        steps=steps, batch_size=batch, strict=strict, ood_rule=ood_rule, estimate=estimate,
+        steps=steps, batch_size=batch, strict=strict, ood_rule=ood_rule, estimate=estimate, threads=threads,
         **({} if old_weight is None else {"old_weight": old_weight}),
     )  # fmt: skip
     _, meta = kinofleet.updatable(from_model)  # the cheap checks first: the folder, then the new data

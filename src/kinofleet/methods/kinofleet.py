@@ -104,10 +104,18 @@ class Settings:
     strict: bool = False  # out of distribution: refuse (OutOfDistributionError, exit 2), as the paper does
     ood_rule: str = ood.DEFAULT_RULE  # the out-of-distribution rule (kinofleet.fleet.ood)
     estimate: bool = True  # record a held-out error estimate (leave one trajectory out: one adaptation per fold)
+    threads: int = 1  # the model and its folds split over this many threads (the same models on any count)
 
     def __post_init__(self) -> None:
+        check_threads(self.threads)
         if self.force and self.strict:
             raise KinofleetError("--force and --strict contradict each other: give one")
+
+
+def check_threads(threads: int) -> None:
+    """``--threads`` must be a positive integer."""
+    if isinstance(threads, bool) or not isinstance(threads, int) or threads < 1:
+        raise KinofleetError(f"--threads: expected a positive integer, got {threads!r}")
 
 
 # the candidates weighed for an out-of-distribution vehicle, by held-out estimate (docs/decisions.md)
@@ -173,7 +181,7 @@ def adapt(
     model, record = adapt_new_vehicle(
         new.kb, pretrained, new.dataset, new.vehicle, trajectories=new.trajectories, seed=seed, config=s.config,
         force=not s.strict, ood_rule=s.ood_rule, estimate=s.estimate and can_estimate,
-        estimate_if_out=can_estimate and not s.force, fold_models=members,
+        estimate_if_out=can_estimate and not s.force, fold_models=members, threads=s.threads,
     )  # fmt: skip
     record["method"] = name
     verdict = record["out_of_distribution"]
@@ -219,10 +227,13 @@ def _keeping(make: Callable, folds: list) -> Callable:
     return fit
 
 
-def fleet_free_candidates(trajectories, scales, *, seed: int, config: MethodConfig, envelope=None) -> dict:
+def fleet_free_candidates(
+    trajectories, scales, *, seed: int, config: MethodConfig, envelope=None, threads: int = 1
+) -> dict:
     """``{name: (model, record, estimate, fold models)}`` of the models made without the fleet from the
-    (extended-state) ``trajectories``: the bicycle fit and the plain MLP from scratch (``config``'s recipe),
-    each with its leave-one-trajectory-out estimate in ``scales`` (the coverage of ``envelope``, the fleet's)."""
+    (extended-state) ``trajectories``: the bicycle fit and the plain MLP from scratch (``config``'s recipe;
+    it and its folds split over ``threads``), each with its leave-one-trajectory-out estimate in
+    ``scales`` (the coverage of ``envelope``, the fleet's)."""
     trajs = list(trajectories)
 
     def bicycle(indices):
@@ -242,7 +253,8 @@ def fleet_free_candidates(trajectories, scales, *, seed: int, config: MethodConf
     # the plain MLP from scratch: on all trajectories and on each fold's, trained together
     folds = []
     model, rec, est = fitted_with_estimate(
-        lambda sets: train_from_scratch_together([[trajs[j] for j in r] for r in sets], seed=seed, config=config),
+        lambda sets: train_from_scratch_together([[trajs[j] for j in r] for r in sets], seed=seed, config=config,
+                                                 threads=threads),
         trajs, scales, keep=folds, fleet_envelope=envelope,
     )  # fmt: skip
     out["scratch"] = (model, rec, est, folds)
@@ -269,7 +281,7 @@ def _out_of_distribution(new: NewVehicle, model, record: dict, members: list, *,
              f"fleet, each with its held-out estimate ({fits_left} more fits)")  # fmt: skip
     env = fleet_envelope(FleetDataset.open(kb.fleet_path))
     fits = fleet_free_candidates(new.transitions(extended=True), kb.metric_scales, seed=seed, config=settings.config,
-                                 envelope=env)  # fmt: skip
+                                 envelope=env, threads=settings.threads)  # fmt: skip
     models = {"fleet": model, **{c: m for c, (m, _, _, _) in fits.items()}}
     estimates = {"fleet": ErrorEstimate.from_json(record["estimate"]), **{c: e for c, (_, _, e, _) in fits.items()}}
     folds = {"fleet": members, **{c: f for c, (_, _, _, f) in fits.items()}}
@@ -305,8 +317,10 @@ class UpdateSettings:
     strict: bool = False  # new trajectories out of distribution: refuse (exit 2); else a warning
     ood_rule: str = ood.DEFAULT_RULE
     estimate: bool = True  # leave one new trajectory out (the old data in every fold)
+    threads: int = 1  # the model and its folds split over this many threads (the same models on any count)
 
     def __post_init__(self) -> None:
+        check_threads(self.threads)
         if not (math.isfinite(self.old_weight) and self.old_weight >= 0.0):
             raise KinofleetError(f"--old-weight: expected a non-negative weight, got {self.old_weight}")
 
@@ -374,7 +388,7 @@ def update(
     model, record = update_model(
         new.kb, pretrained, start, meta, new.dataset, new.vehicle, trajectories=new.trajectories, seed=seed,
         config=recipe, old_weight=s.old_weight, ood_rule=s.ood_rule, strict=s.strict,
-        estimate=s.estimate, fold_models=members, warn=warn, origin=origin,
+        estimate=s.estimate, fold_models=members, warn=warn, origin=origin, threads=s.threads,
     )  # fmt: skip
     record["method"] = name
     _record_spread(record, members, new, model)
