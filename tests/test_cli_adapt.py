@@ -369,6 +369,15 @@ def test_adapt_default_is_kinofleets_method(tiny_kb, new_dirs, tmp_path, monkeyp
              "--no-estimate")  # fmt: skip
     assert r.exit_code == 0 and "pretraining" not in r.stderr, r.output
     assert "estimate" not in json.loads((tmp_path / "kf2" / "config.json").read_text())
+    # the model and its folds on one thread instead of the default two: the same files, byte for byte
+    r = _run("adapt", kb, new_dirs["new"], "--out", tmp_path / "kf1", "--steps", 12, "--batch", 16, "--force",
+             "--threads", 1)  # fmt: skip
+    assert r.exit_code == 0, r.output
+    for f in ("model.safetensors", *(f"members/{i}/model.safetensors" for i in range(3))):
+        assert (tmp_path / "kf1" / f).read_bytes() == (out / f).read_bytes(), f
+    assert_user_error(_run("adapt", kb, new_dirs["new"], "--out", tmp_path / "x", "--threads", 0), "--threads")
+    assert_user_error(_run("adapt", kb, new_dirs["new"], "--out", tmp_path / "x", "--threads", 2, "--method", "paper"),
+                      "--threads")  # fmt: skip
     assert_user_error(_run("adapt", kb, new_dirs["new"], "--out", tmp_path / "x", "--no-gr"), "--method paper")
     assert_user_error(
         _run("adapt", kb, new_dirs["new"], "--out", tmp_path / "x", "--method", "maml"), "expected kinofleet or paper"
