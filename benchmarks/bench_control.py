@@ -120,18 +120,15 @@ def run(quick: bool = False, samples: int = 1024, horizon: int = 16, repeats: in
                 "value": bare_cpu, "unit": "ms", "target": None,
                 "note": f"baseline: the bare PyTorch rollout of {samples}×{horizon} (thread CPU; wall {bare_wall:.2f})",
             }  # fmt: skip
-            before_cpu = times["before"][1]
-            out[f"mppi_{name}_torch_before_over_rollout"] = {
-                "value": before_cpu / bare_cpu, "unit": "×", "target": None,
-                "note": f"before: pytorch_mppi's MPPI with its per-step loop, {before_cpu:.2f} ms (thread CPU), "
-                "over the bare rollout, same run",
-            }  # fmt: skip
-            search_cpu = times["search_before"][1]
-            out[f"mppi_{name}_torch_search_before_over_rollout"] = {
-                "value": search_cpu / bare_cpu, "unit": "×", "target": None,
-                "note": f"before the packed path search (a float min over the distances), {search_cpu:.2f} ms "
-                "(thread CPU), over the bare rollout, same run",
-            }  # fmt: skip
+            for key, what in (
+                ("before", "before: pytorch_mppi's MPPI with its per-step loop"),
+                ("search_before", "before the packed path search (a float min over the distances)"),
+            ):
+                cpu = times[key][1]
+                out[f"mppi_{name}_torch_{key}_over_rollout"] = {
+                    "value": cpu / bare_cpu, "unit": "×", "target": None,
+                    "note": f"{what}, {cpu:.2f} ms (thread CPU), over the bare rollout, same run",
+                }  # fmt: skip
             for backend in preds:
                 wall, cpu = times[backend]
                 out[f"mppi_{name}_{backend}_ms"] = {
