@@ -215,12 +215,13 @@ def test_adaptations_trained_together_equal_each_trained_alone(fleet_setup, kw):
 
 
 def test_a_failure_on_a_training_thread_reaches_the_caller(fleet_setup):
-    """train_split's second part fails (its conditions have the wrong width): the error is the caller's."""
+    """One part of train_split fails (its conditions have the wrong width): the error is the caller's."""
     s = fleet_setup
     good = [Group("a", s["new"], np.zeros((1, s["model"].config.cond_dim)), 1.0)]
     bad = [Group("a", s["new"], np.zeros((1, s["model"].config.cond_dim + 1)), 1.0)]
-    with pytest.raises(KinofleetError, match="conditioning vectors must have"):
-        train_split([s["model"], s["model"]], [good, bad], threads=2, seeds=[0, 0], steps=2, batch_size=8, lr=1e-3)
+    for parts in ([good, bad], [bad, good]):  # on the worker thread, then on the calling one
+        with pytest.raises(KinofleetError, match="conditioning vectors must have"):
+            train_split([s["model"], s["model"]], parts, threads=2, seeds=[0, 0], steps=2, batch_size=8, lr=1e-3)
     with pytest.raises(KinofleetError, match="threads must be a positive integer"):
         train_split([s["model"]], [good], threads=0, seeds=[0], steps=2, batch_size=8, lr=1e-3)
 

@@ -211,19 +211,22 @@ def train_split(
     errors: list[BaseException] = []
 
     def run(part: list[int]) -> None:
+        out = train_together([models[i] for i in part], [groups[i] for i in part],
+                             seeds=[seeds[i] for i in part], **kwargs)  # fmt: skip
+        for i, curve in zip(part, out):
+            curves[i] = curve
+
+    def run_caught(part: list[int]) -> None:  # a worker's error, re-raised on the calling thread
         try:
-            out = train_together([models[i] for i in part], [groups[i] for i in part],
-                                 seeds=[seeds[i] for i in part], **kwargs)  # fmt: skip
-            for i, curve in zip(part, out):
-                curves[i] = curve
-        except BaseException as e:  # re-raised on the calling thread
+            run(part)
+        except BaseException as e:
             errors.append(e)
 
     with torch_threads(1):
-        workers = [threading.Thread(target=run, args=(p,), daemon=True) for p in parts[1:]]
+        workers = [threading.Thread(target=run_caught, args=(p,), daemon=True) for p in parts[1:]]
         for w in workers:
             w.start()
-        run(parts[0])
+        run(parts[0])  # an error or an interrupt here leaves at once (the daemon workers end with the process)
         for w in workers:
             w.join()
     if errors:
