@@ -5,6 +5,7 @@ Bad input anywhere ends as ``error: <one line>`` on stderr and exit code 2 (:fun
 
 from __future__ import annotations
 
+import os
 import sys
 from collections.abc import Iterator
 from contextlib import contextmanager
@@ -112,8 +113,6 @@ def positive(value: int, option: str) -> None:
 
 def default_threads() -> int:
     """``--threads`` when not given: 2, or the machine's cores if fewer (the product's target is a 2-core machine)."""
-    import os
-
     return max(1, min(2, os.cpu_count() or 1))
 
 
