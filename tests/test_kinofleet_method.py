@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import copy
 import json
 
 import numpy as np
@@ -220,8 +221,13 @@ def test_a_failure_on_a_training_thread_reaches_the_caller(fleet_setup):
     good = [Group("a", s["new"], np.zeros((1, s["model"].config.cond_dim)), 1.0)]
     bad = [Group("a", s["new"], np.zeros((1, s["model"].config.cond_dim + 1)), 1.0)]
     for parts in ([good, bad], [bad, good]):  # on the worker thread, then on the calling one
+        models = [copy.deepcopy(s["model"]) for _ in parts]  # trained in place: not the shared fixture's
         with pytest.raises(KinofleetError, match="conditioning vectors must have"):
-            train_split([s["model"], s["model"]], parts, threads=2, seeds=[0, 0], steps=2, batch_size=8, lr=1e-3)
+            train_split(models, parts, threads=2, seeds=[0, 0], steps=2, batch_size=8, lr=1e-3)
+        # the good part ran to its end before the error reached here: its model is trained, the other not
+        w0 = torch.cat([p.detach().flatten() for p in s["model"].parameters()])
+        moved = [not torch.equal(torch.cat([p.detach().flatten() for p in m.parameters()]), w0) for m in models]
+        assert moved == [parts[0] is good, parts[1] is good]
     with pytest.raises(KinofleetError, match="threads must be a positive integer"):
         train_split([s["model"]], [good], threads=0, seeds=[0], steps=2, batch_size=8, lr=1e-3)
 

@@ -226,7 +226,13 @@ def train_split(
         workers = [threading.Thread(target=run_caught, args=(p,), daemon=True) for p in parts[1:]]
         for w in workers:
             w.start()
-        run(parts[0])  # an error or an interrupt here leaves at once (the daemon workers end with the process)
+        try:
+            run(parts[0])
+        except Exception:
+            for w in workers:  # no model is still training when the error reaches the caller
+                w.join()
+            raise
+        # an interrupt leaves at once: the (daemon) workers end with the process
         for w in workers:
             w.join()
     if errors:
