@@ -380,3 +380,38 @@ def test_the_choice_rules_by_hand():
     # a tie is no win, and the lowest estimate's ties go to the fleet model
     est = {"fleet": _estimate([1.0, 1.0]), "bicycle": _estimate([1.0, 1.0]), "scratch": _estimate([1.0, 1.0])}
     assert {rule(est) for rule in RULES.values()} == {"fleet"}
+
+
+def test_fleet_free_candidates_are_the_same_on_one_thread_and_on_two(fleet_setup, monkeypatch):
+    """The bicycle's fits (model and folds, a thread pool) and the scratch stack (train_split) over two
+    threads: the same models, estimates and records as on one (the bicycle fits capped at a few
+    evaluations: the full ones take about 15 s each here)."""
+    from kinofleet.baselines import bicycle_fit
+    from kinofleet.methods import kinofleet as kinofleet_method
+
+    short = dict(starts=2, start_nfev=3, max_nfev=4, stride=8)
+    monkeypatch.setattr(
+        kinofleet_method, "fit_bicycle", lambda t, sc, **kw: bicycle_fit.fit_bicycle(t, sc, **kw, **short)
+    )
+    fleet_free_candidates = kinofleet_method.fleet_free_candidates
+    s = fleet_setup
+    cfg = MethodConfig(steps=5, batch_size=16)
+    one, two = (fleet_free_candidates(s["new"], s["scales"], seed=0, config=cfg, threads=t) for t in (1, 2))
+    assert set(one) == set(two) == {"bicycle", "scratch"}
+    for name in one:
+        (m1, r1, e1, f1), (m2, r2, e2, f2) = one[name], two[name]
+        assert e1.to_json() == e2.to_json() and len(f1) == len(f2) == len(s["new"])
+        for a, b in zip([m1, *f1], [m2, *f2]):
+            if name == "scratch":
+                for (k, x), y in zip(a.state_dict().items(), b.state_dict().values()):
+                    assert torch.equal(x, y), (name, k)
+            else:
+                assert np.array_equal(a.x, b.x) and a.config == b.config
+        assert _untimed(r1) == _untimed(r2)
+
+
+def _untimed(record):
+    """A record without its timings (``wall_s``, ``cpu_s``, at any depth)."""
+    if isinstance(record, dict):
+        return {k: _untimed(v) for k, v in record.items() if k not in ("wall_s", "cpu_s")}
+    return [_untimed(v) for v in record] if isinstance(record, list) else record

@@ -14,6 +14,7 @@ import hashlib
 import math
 import shutil
 from collections.abc import Callable, Mapping
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -34,7 +35,13 @@ from kinofleet.data.files import CONFIG_FILE, read_json_or_empty, temp_dir_for
 from kinofleet.errors import KinofleetError
 from kinofleet.fleet import ood
 from kinofleet.fleet.envelope import fleet_envelope
-from kinofleet.fleet.estimate import ErrorEstimate, fitted_with_estimate, leave_one_out
+from kinofleet.fleet.estimate import (
+    ErrorEstimate,
+    fitted_beforehand,
+    fitted_with_estimate,
+    leave_one_out,
+    leave_one_out_sets,
+)
 from kinofleet.fleet.knowledge_base import KnowledgeBase
 from kinofleet.methods.base import Adapted, CellInputs, NewVehicle, Pretraining, check_model_out, write_folder
 from kinofleet.models import spread
@@ -217,23 +224,13 @@ def _brief(choice: dict) -> dict:
         {"name": c["name"], "rollout_mse": c["estimate"]["rollout_mse"]} for c in cands]}  # fmt: skip
 
 
-def _keeping(make: Callable, folds: list) -> Callable:
-    """A fold fit for :func:`leave_one_out` that keeps each fold model in ``folds``."""
-
-    def fit(indices):
-        folds.append(make(indices)[0])
-        return folds[-1]
-
-    return fit
-
-
 def fleet_free_candidates(
     trajectories, scales, *, seed: int, config: MethodConfig, envelope=None, threads: int = 1
 ) -> dict:
     """``{name: (model, record, estimate, fold models)}`` of the models made without the fleet from the
-    (extended-state) ``trajectories``: the bicycle fit and the plain MLP from scratch (``config``'s recipe;
-    it and its folds split over ``threads``), each with its leave-one-trajectory-out estimate in
-    ``scales`` (the coverage of ``envelope``, the fleet's)."""
+    (extended-state) ``trajectories``: the bicycle fit and the plain MLP from scratch (``config``'s recipe),
+    each with its leave-one-trajectory-out estimate in ``scales`` (the coverage of ``envelope``, the
+    fleet's); each candidate's model and folds over ``threads`` threads (the same models on any count)."""
     trajs = list(trajectories)
 
     def bicycle(indices):
@@ -242,14 +239,16 @@ def fleet_free_candidates(
         return fit.model, fit.record
 
     out = {}
-    model, rec = bicycle(list(range(len(trajs))))
-    folds: list = []
-    out["bicycle"] = (
-        model,
-        rec,
-        leave_one_out(_keeping(bicycle, folds), trajs, scales, fleet_envelope=envelope),
-        folds,
-    )
+    # the bicycle on all trajectories and on each fold's, the fits (numpy, seeded) over ``threads`` threads
+    sets = [tuple(range(len(trajs))), *leave_one_out_sets(len(trajs))]
+    if threads > 1:
+        with ThreadPoolExecutor(max_workers=threads) as pool:
+            fits = list(pool.map(bicycle, sets))  # in order; an error reaches here once every fit has stopped
+    else:
+        fits = [bicycle(s) for s in sets]
+    (model, rec), folds = fits[0], []
+    fold_models = fitted_beforehand({s: m for s, (m, _) in zip(sets[1:], fits[1:])}, folds)
+    out["bicycle"] = (model, rec, leave_one_out(fold_models, trajs, scales, fleet_envelope=envelope), folds)
     # the plain MLP from scratch: on all trajectories and on each fold's, trained together
     folds = []
     model, rec, est = fitted_with_estimate(
