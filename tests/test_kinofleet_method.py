@@ -228,7 +228,7 @@ def test_a_failure_on_a_training_thread_reaches_the_caller(fleet_setup):
         w0 = torch.cat([p.detach().flatten() for p in s["model"].parameters()])
         moved = [not torch.equal(torch.cat([p.detach().flatten() for p in m.parameters()]), w0) for m in models]
         assert moved == [parts[0] is good, parts[1] is good]
-    with pytest.raises(KinofleetError, match="threads must be a positive integer"):
+    with pytest.raises(KinofleetError, match="threads: expected a positive integer, got 0"):
         train_split([s["model"]], [good], threads=0, seeds=[0], steps=2, batch_size=8, lr=1e-3)
 
 

@@ -41,6 +41,8 @@ import torch
 from torch import Tensor, nn
 from torch.optim import Optimizer
 
+from kinofleet.errors import KinofleetError
+
 
 # --- seeds and threads ------------------------------------------------------------------------
 def torch_seed(seed: int, *key: int) -> int:
@@ -51,6 +53,12 @@ def torch_seed(seed: int, *key: int) -> int:
 def vehicle_seed(seed: int, name: str) -> int:
     """Seed of one vehicle's unit of work: independent of worker count and of the order of vehicles."""
     return int.from_bytes(hashlib.sha256(f"{seed}:{name}".encode()).digest()[:4], "little")
+
+
+def check_threads(threads: int, what: str = "threads") -> None:
+    """A count of threads to split work over (``what``: its name in the error) must be a positive integer."""
+    if isinstance(threads, bool) or not isinstance(threads, int) or threads < 1:
+        raise KinofleetError(f"{what}: expected a positive integer, got {threads!r}")
 
 
 @contextmanager

@@ -27,6 +27,7 @@ from kinofleet.training import (
     FitSettings,
     Task,
     WeightAverage,
+    check_threads,
     cosine_schedule,
     fit,
     torch_seed,
@@ -204,8 +205,7 @@ def train_split(
     models, groups, seeds = list(models), list(groups), list(seeds)
     if threads is None:
         return train_together(models, groups, seeds=seeds, **kwargs)
-    if isinstance(threads, bool) or not isinstance(threads, int) or threads < 1:
-        raise KinofleetError(f"threads must be a positive integer, got {threads!r}")
+    check_threads(threads)
     parts = [p.tolist() for p in np.array_split(np.arange(len(models)), min(threads, max(1, len(models))))]
     curves: list[list[dict]] = [[] for _ in models]
     errors: list[BaseException] = []

@@ -47,6 +47,7 @@ from kinofleet.methods.base import Adapted, CellInputs, NewVehicle, Pretraining,
 from kinofleet.models import spread
 from kinofleet.models.bicycle import FORMAT as BICYCLE_FORMAT
 from kinofleet.models.plain_mlp import FORMAT, PlainMLP, load_plain_mlp
+from kinofleet.training import check_threads
 
 name = "kinofleet"
 formats = (FORMAT, BICYCLE_FORMAT)  # a bicycle folder when it wins out of distribution
@@ -114,15 +115,9 @@ class Settings:
     threads: int = 1  # the model and its folds split over this many threads (the same models on any count)
 
     def __post_init__(self) -> None:
-        check_threads(self.threads)
+        check_threads(self.threads, "--threads")
         if self.force and self.strict:
             raise KinofleetError("--force and --strict contradict each other: give one")
-
-
-def check_threads(threads: int) -> None:
-    """``--threads`` must be a positive integer."""
-    if isinstance(threads, bool) or not isinstance(threads, int) or threads < 1:
-        raise KinofleetError(f"--threads: expected a positive integer, got {threads!r}")
 
 
 # the candidates weighed for an out-of-distribution vehicle, by held-out estimate (docs/decisions.md)
@@ -319,7 +314,7 @@ class UpdateSettings:
     threads: int = 1  # the model and its folds split over this many threads (the same models on any count)
 
     def __post_init__(self) -> None:
-        check_threads(self.threads)
+        check_threads(self.threads, "--threads")
         if not (math.isfinite(self.old_weight) and self.old_weight >= 0.0):
             raise KinofleetError(f"--old-weight: expected a non-negative weight, got {self.old_weight}")
 
